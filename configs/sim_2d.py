@@ -71,6 +71,9 @@ def get_config(arg=None):
     config.data.point_cloud.num_points = 1024
     config.data.point_cloud.crop_low = DEFAULT_CROP_LOW  # the simulator's workspace box
     config.data.point_cloud.crop_high = DEFAULT_CROP_HIGH
+    # Bounded joint ranges: the state goes to [-1, 1] like the actions (DexVLA's default is mean/std);
+    # the models of docs/sim_experiment.md were trained so.
+    config.data.normalization.state = "min_max"
     config.data.val_fraction = 0.1  # 4 of 40 episodes held out
     config.data.shuffle_buffer_size = 2000
 

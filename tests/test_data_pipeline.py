@@ -3,6 +3,7 @@
 import itertools
 import json
 
+import ml_collections
 import numpy as np
 import pytest
 from data_helpers import ACTION_DIM, IMAGE_SIZE, LENGTHS, STATE_DIM
@@ -73,7 +74,7 @@ def test_round_trip_values_chunks_and_padding(pc_setup, data_root):
         )
         expected_pad = np.arange(t, t + CHUNK) >= length
         np.testing.assert_array_equal(sample["is_pad"], expected_pad)
-        actions = unnormalize(sample["actions"], stats["action"], "mean_std")
+        actions = unnormalize(sample["actions"], stats["action"], "min_max")
         valid = min(CHUNK, length - t)
         np.testing.assert_allclose(actions[:valid], source["action"][t : t + valid], rtol=1e-5, atol=1e-5)
         # Past the end the last action repeats (and is_pad masks it).
@@ -192,25 +193,35 @@ def test_statistics_are_saved_and_reused(pc_setup, data_root):
     config, statistics, workdir = pc_setup
     with open(f"{workdir}/{STATISTICS_FILE}") as f:
         saved = json.load(f)
-    assert saved["normalization"] == "mean_std"
+    assert saved["normalization"] == {"state": "mean_std", "action": "min_max"}  # DexVLA's
     entry = saved["datasets"]["pc"]
     assert entry["num_episodes"] == len(LENGTHS) and entry["num_steps"] == sum(LENGTHS)
     actions = np.concatenate([e["action"] for e in data_root["pc"]["episodes"].values()])
     np.testing.assert_allclose(entry["action"]["mean"], actions.mean(0), rtol=1e-5)
     reloaded = pipeline.load_or_compute_statistics(config, workdir)
     np.testing.assert_array_equal(reloaded["datasets"]["pc"]["state"]["std"], statistics["datasets"]["pc"]["state"]["std"])
-    with pytest.raises(ValueError, match="normalization 'mean_std'"):
-        pipeline.load_or_compute_statistics(small_config({"pc": "x"}, normalization="min_max"), workdir)
+    with pytest.raises(ValueError, match="statistics are for normalization .*'state': 'mean_std'"):
+        pipeline.load_or_compute_statistics(small_config({"pc": "x"}, **{"normalization.state": "min_max"}), workdir)
+    # A file written before the split (one method for both) still reads, and is checked the same way.
+    legacy = {**statistics, "normalization": "min_max"}
+    pipeline.check_statistics(legacy, small_config({"pc": "x"}, **{"normalization.state": "min_max"}))
+    with pytest.raises(ValueError, match="statistics are for normalization"):
+        pipeline.check_statistics(legacy, config)
     with pytest.raises(ValueError, match=r"no entry for datasets \['other'\]"):
         pipeline.check_statistics(statistics, small_config({"other": "x"}))
 
 
 def test_min_max_normalisation_spans_minus_one_to_one(data_root, tmp_path):
-    config = small_config({"pc": data_root["pc"]["dir"]}, normalization="min_max")
+    config = small_config({"pc": data_root["pc"]["dir"]}, **{"normalization.state": "min_max"})
     statistics = pipeline.load_or_compute_statistics(config, str(tmp_path))
-    states = np.stack([s["state"] for s in all_samples(config, statistics)])
+    samples = all_samples(config, statistics)
+    states = np.stack([s["state"] for s in samples])
     np.testing.assert_allclose(states.min(0), -1, atol=1e-5)
     np.testing.assert_allclose(states.max(0), 1, atol=1e-5)
+    # Actions (min_max by default) stay inside the sampler's clip range [-1, 1] and reach both ends.
+    actions = np.stack([s["actions"] for s in samples]).reshape(-1, statistics["datasets"]["pc"]["action"]["min"].size)
+    np.testing.assert_allclose(actions.min(0), -1, atol=1e-5)
+    np.testing.assert_allclose(actions.max(0), 1, atol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -219,7 +230,8 @@ def test_min_max_normalisation_spans_minus_one_to_one(data_root, tmp_path):
         ({"shuffle_bufer": 3}, r"unknown keys \['shuffle_bufer'\]"),
         ({"point_cloud.n_points": 3}, r"config.point_cloud: unknown keys \['n_points'\]"),
         ({"point_cloud.sampling": "random"}, "config.point_cloud.sampling"),
-        ({"normalization": "zscore"}, "config.normalization"),
+        ({"normalization.state": "zscore"}, "normalization.state: expected one of"),
+        ({"normalization.action": "mean_std"}, r"config.normalization.action: 'mean_std' cannot be sampled back.*clips"),
         ({"val_fraction": 1.0}, "config.val_fraction"),
         ({"batch_size": 3}, "multiple of the 2 hosts"),
         ({"datasets.pc.path": ""}, "config.datasets.pc.path: empty"),
@@ -233,13 +245,21 @@ def test_config_errors_name_the_key(overrides, message):
         pipeline.validate_data_config(config, process_count=2)
 
 
+def test_normalization_given_as_one_string_is_an_error_naming_the_section():
+    # A config file that builds the data section from a plain dict, in the old one-string form.
+    plain = small_config({"pc": "somewhere"}).to_dict()
+    plain["normalization"] = "min_max"
+    with pytest.raises(ValueError, match=r"config.normalization: expected a section with keys \['action', 'state'\]"):
+        pipeline.validate_data_config(ml_collections.ConfigDict(plain))
+
+
 def test_missing_camera_and_too_many_point_channels(data_root, pc_setup):
     _, statistics, _ = pc_setup
     config = small_config({"pc": data_root["pc"]["dir"]}, cameras=("top", "left"))
     with pytest.raises(ValueError, match=r"no cameras \['left'\]"):
         pipeline.make_dataset(config, "train", statistics, 0, 1)
     flat = small_config({"flat": data_root["flat"]["dir"]})
-    flat_stats = {"normalization": "mean_std", "datasets": {"flat": statistics["datasets"]["pc"]}}
+    flat_stats = {"normalization": statistics["normalization"], "datasets": {"flat": statistics["datasets"]["pc"]}}
     assert next(pipeline.numpy_batches(pipeline.make_dataset(flat, "train", flat_stats, 0, 1)))["point_cloud"].shape == (4, 16, 3)
 
 

@@ -58,6 +58,7 @@ def test_eval_runs_short_closed_loop_episodes(export):
                   "--config.eval.sim.video_size=(48, 64)")
     result = json.loads((out / "sim.json").read_text())
     assert result["mode"] == "sim" and result["uses_point_cloud"] and result["seeds"] == [900_000]
+    assert result["complete"] and not (out / "sim.json.tmp").exists()
     assert sorted(result["scenes"]) == ["transfer_cube/photo", "transfer_cube/standard"]
     standard = result["scenes"]["transfer_cube/standard"]
     assert standard["num_episodes"] == 1 and 0.0 <= standard["success_rate"] <= 1.0

@@ -3,10 +3,15 @@
 The statistics file (`dataset_statistics.json`, written beside the checkpoints
 in the training workdir and read back at evaluation) is
 
-  {"normalization": "mean_std" | "min_max",
+  {"normalization": {"state": METHOD, "action": METHOD},   (one METHOD string: both)
    "datasets": {NAME: {"path": ..., "num_episodes": E, "num_steps": T,
                        "state":  {"mean": [S], "std": [S], "min": [S], "max": [S]},
                        "action": {"mean": [A], "std": [A], "min": [A], "max": [A]}}}}
+
+with METHOD "mean_std" (zero mean, unit std) or "min_max" (to [-1, 1]). As in
+DexVLA, the state is normalised by mean/std and actions to [-1, 1]: the DDIM
+sampler clips its x0 estimate to [-1, 1] (clip_sample), so mean/std actions
+would lose everything beyond one standard deviation (`ACTION_NORMALIZATIONS`).
 
 `normalize` / `unnormalize` use only arithmetic operators, so the same code
 runs on numpy arrays (evaluation) and tf tensors (the tf.data pipeline).
@@ -21,6 +26,8 @@ import tempfile
 import numpy as np
 
 NORMALIZATIONS = ("mean_std", "min_max")
+ACTION_NORMALIZATIONS = ("min_max",)  # what the clipping sampler can reproduce
+QUANTITIES = ("state", "action")
 STATISTICS_FILE = "dataset_statistics.json"
 # A dimension that never moves (a locked joint) would otherwise divide by ~0;
 # ACT clips the std the same way.
@@ -96,6 +103,25 @@ def _offset_scale(stats: dict, method: str):
         half_range = np.maximum((stats["max"] - stats["min"]) / 2, MIN_SCALE / 2).astype(np.float32)
         return ((stats["max"] + stats["min"]) / 2).astype(np.float32), half_range
     raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {method!r}")
+
+
+def normalization_methods(normalization) -> dict[str, str]:
+    """{"state": method, "action": method} of a statistics file's or a config's `normalization`.
+
+    Accepts the mapping (a dict or ConfigDict with exactly the keys state and action) or one
+    method string for both (statistics files written before the split); raises ValueError
+    naming a missing or unknown key or method.
+    """
+    if isinstance(normalization, str):
+        methods = {quantity: normalization for quantity in QUANTITIES}
+    else:
+        methods = dict(normalization)
+        if set(methods) != set(QUANTITIES):
+            raise ValueError(f"normalization: expected the keys {list(QUANTITIES)}, got {sorted(methods)}")
+    for quantity, method in methods.items():
+        if method not in NORMALIZATIONS:
+            raise ValueError(f"normalization.{quantity}: expected one of {NORMALIZATIONS}, got {method!r}")
+    return methods
 
 
 def save_statistics(statistics: dict, path: str) -> None:

@@ -39,10 +39,11 @@ import numpy as np
 
 from pointvla_jax.data.features import spec_from_info
 from pointvla_jax.data.normalization import (
-    NORMALIZATIONS,
+    ACTION_NORMALIZATIONS,
     STATISTICS_FILE,
     compute_statistics,
     load_statistics,
+    normalization_methods,
     save_statistics,
 )
 from pointvla_jax.data.pointcloud import SAMPLING_METHODS
@@ -59,7 +60,8 @@ def get_data_config() -> ml_collections.ConfigDict:
     config.cameras = ()  # camera order of the batch; () takes the first dataset's cameras
     config.image_size = (224, 224)  # (H, W); () keeps the stored size
     config.chunk_size = 50
-    config.normalization = "mean_std"  # or "min_max" (to [-1, 1])
+    # DexVLA's: state by mean/std, actions to [-1, 1] (the sampler clips to [-1, 1]; see normalization.py)
+    config.normalization = ml_collections.ConfigDict({"state": "mean_std", "action": "min_max"})
     config.point_cloud = ml_collections.ConfigDict(
         {
             "num_points": 1024,
@@ -93,8 +95,12 @@ def validate_data_config(config: ml_collections.ConfigDict, process_count: int =
             raise ValueError(f"config.datasets.{name}.path: empty; set it to a dataset folder NAME/VERSION")
         if not float(entry.get("weight", 1.0)) > 0:
             raise ValueError(f"config.datasets.{name}.weight: must be > 0, got {entry.get('weight')}")
-    if config.normalization not in NORMALIZATIONS:
-        raise ValueError(f"config.normalization: expected one of {NORMALIZATIONS}, got {config.normalization!r}")
+    methods = normalization_methods(config.normalization)
+    if methods["action"] not in ACTION_NORMALIZATIONS:
+        raise ValueError(
+            f"config.normalization.action: {methods['action']!r} cannot be sampled back: the DDIM sampler clips "
+            f"its estimate of the normalised chunk to [-1, 1] (DexVLA's clip_sample=True), so actions beyond one "
+            f"standard deviation would be unreachable; use one of {ACTION_NORMALIZATIONS}")
     points = config.point_cloud
     if points.sampling not in SAMPLING_METHODS:
         raise ValueError(f"config.point_cloud.sampling: expected one of {SAMPLING_METHODS}, got {points.sampling!r}")
@@ -126,6 +132,9 @@ def check_config_keys(config, defaults, where: str, skip=()) -> None:
         if key not in config:
             raise ValueError(f"{where}: missing key {key!r}")
         if key not in skip and isinstance(defaults[key], ml_collections.ConfigDict):
+            if not isinstance(config[key], (ml_collections.ConfigDict, dict)):
+                raise ValueError(f"{where}.{key}: expected a section with keys {sorted(defaults[key].keys())}, "
+                                 f"got {config[key]!r}")
             check_config_keys(config[key], defaults[key], f"{where}.{key}", skip)
 
 
@@ -198,7 +207,7 @@ def load_or_compute_statistics(config: ml_collections.ConfigDict, directory: str
         statistics = load_statistics(path)
     else:
         statistics = {
-            "normalization": config.normalization,
+            "normalization": normalization_methods(config.normalization),
             "datasets": {
                 name: compute_statistics(tfds.builder_from_directory(entry.path), entry.path)
                 for name, entry in config.datasets.items()
@@ -212,11 +221,9 @@ def load_or_compute_statistics(config: ml_collections.ConfigDict, directory: str
 
 def check_statistics(statistics: dict, config: ml_collections.ConfigDict) -> None:
     """Raises ValueError when statistics do not cover the config's datasets and normalisation."""
-    if statistics["normalization"] != config.normalization:
-        raise ValueError(
-            f"statistics are for normalization {statistics['normalization']!r}, "
-            f"config asks for {config.normalization!r}"
-        )
+    stored, asked = normalization_methods(statistics["normalization"]), normalization_methods(config.normalization)
+    if stored != asked:
+        raise ValueError(f"statistics are for normalization {stored}, config asks for {asked}")
     missing = set(config.datasets.keys()) - set(statistics["datasets"])
     if missing:
         raise ValueError(f"statistics have no entry for datasets {sorted(missing)}")
@@ -270,7 +277,7 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
     def to_trajectory(episode):
         trajectory = transforms.restructure_episode(episode, cameras, spec.has_point_cloud)
         trajectory = transforms.chunk_actions(trajectory, config.chunk_size)
-        return transforms.normalize_trajectory(trajectory, stats, config.normalization)
+        return transforms.normalize_trajectory(trajectory, stats, normalization_methods(config.normalization))
 
     frames = episodes.map(to_trajectory, num_parallel_calls=parallel).flat_map(transforms.trajectory_to_frames)
     if train:

@@ -63,11 +63,12 @@ def chunk_actions(trajectory: dict, chunk_size: int) -> dict:
     return trajectory
 
 
-def normalize_trajectory(trajectory: dict, stats: dict, method: str) -> dict:
-    """Normalises state and actions with a dataset's statistics (`normalization.normalize`)."""
+def normalize_trajectory(trajectory: dict, stats: dict, methods: dict[str, str]) -> dict:
+    """Normalises state and actions with a dataset's statistics (`normalization.normalize`);
+    `methods` is {"state": method, "action": method} (`normalization.normalization_methods`)."""
     trajectory = dict(trajectory)
-    trajectory["state"] = normalize(trajectory["state"], stats["state"], method)
-    trajectory["actions"] = normalize(trajectory["actions"], stats["action"], method)
+    trajectory["state"] = normalize(trajectory["state"], stats["state"], methods["state"])
+    trajectory["actions"] = normalize(trajectory["actions"], stats["action"], methods["action"])
     return trajectory
 
 

@@ -38,10 +38,11 @@ def summarize_episodes(episodes: list[dict]) -> dict:
 
 
 def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video_dir: str | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, on_scene_done=None) -> dict:
     """Runs every scene's episodes with `policy` (a `rollout.Policy`); returns {scene name: summary + episodes}.
 
     `sim_config` is `config.eval.sim` (seeds, episode length, execution, video settings).
+    `on_scene_done(results)`, if given, is called with the scenes finished so far after each scene.
     """
     if "tensorflow" in sys.modules:  # a clear error instead of a segfault in the first render
         raise RuntimeError("TensorFlow is imported in this process and MuJoCo's EGL renderer crashes beside it: "
@@ -74,6 +75,8 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
                 bar.set_postfix(success=f"{np.mean([e['success'] for e in episodes]):.2f}")
             results[scene.name] = {"task": scene.sim.task, "variant": scene.sim.variant.name,
                                    **summarize_episodes(episodes), "episodes": episodes}
+            if on_scene_done is not None:
+                on_scene_done(results)
     return results
 
 
@@ -88,13 +91,21 @@ def evaluate_sim(config) -> dict:
                        max_new_tokens=ev.max_new_tokens, seed=ev.seed)
     os.makedirs(config.output_dir, exist_ok=True)
     video_dir = os.path.join(config.output_dir, "videos") if ev.sim.video else None
-    scenes_out = run_scenes(policy, scenes, config.num_episodes, ev.sim, video_dir)
-    result = {"mode": "sim", "checkpoint": os.path.abspath(config.checkpoint), "reasoning": bool(ev.reasoning),
+    header = {"mode": "sim", "checkpoint": os.path.abspath(config.checkpoint), "reasoning": bool(ev.reasoning),
               "num_episodes": int(config.num_episodes), "uses_point_cloud": loaded.use_points,
-              "execution": ev.sim.execution, "seeds": [int(ev.sim.first_seed) + i for i in range(config.num_episodes)],
-              "scenes": scenes_out}
+              "execution": ev.sim.execution, "seeds": [int(ev.sim.first_seed) + i for i in range(config.num_episodes)]}
     path = os.path.join(config.output_dir, SIM_FILE)
-    with open(path, "w") as handle:
-        json.dump(result, handle, indent=1)
+
+    def write(scenes_done: dict, complete: bool) -> dict:
+        # Rewritten after every scene, so an interrupted evaluation keeps the scenes it finished.
+        result = {**header, "complete": complete, "scenes": scenes_done}
+        with open(path + ".tmp", "w") as handle:
+            json.dump(result, handle, indent=1)
+        os.replace(path + ".tmp", path)
+        return result
+
+    scenes_out = run_scenes(policy, scenes, config.num_episodes, ev.sim, video_dir,
+                            on_scene_done=lambda done: write(done, complete=len(done) == len(scenes)))
+    result = write(scenes_out, complete=True)
     result["json"] = path
     return result

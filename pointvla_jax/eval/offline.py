@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from pointvla_jax.action_sampling import sample_action_chunk
-from pointvla_jax.data.normalization import unnormalize
+from pointvla_jax.data.normalization import normalization_methods, unnormalize
 from pointvla_jax.models.pointvla import fused_condition
 from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.training.batches import flatten_images, policy_batch
@@ -124,7 +124,7 @@ def _unnormalize_rows(values: np.ndarray, dataset_index: np.ndarray, statistics:
     for index in np.unique(dataset_index):
         rows = dataset_index == index
         out[rows] = unnormalize(values[rows], statistics["datasets"][names[index]]["action"],
-                                statistics["normalization"])
+                                normalization_methods(statistics["normalization"])["action"])
     return out
 
 

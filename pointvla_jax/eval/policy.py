@@ -18,7 +18,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from pointvla_jax.data.normalization import normalize, unnormalize
+from pointvla_jax.data.normalization import normalization_methods, normalize, unnormalize
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
 from pointvla_jax.training.batches import flatten_images, policy_batch
@@ -97,7 +97,7 @@ class VLAPolicy:
         if missing:
             raise ValueError(f"no observation camera for the policy's camera(s) {missing}")
         self.stats = loaded.dataset_statistics(dataset)
-        self.method = loaded.statistics["normalization"]
+        self.methods = normalization_methods(loaded.statistics["normalization"])
         self.reasoning = reasoning
         self.max_new_tokens = max_new_tokens or None
         self._base_key = jax.random.PRNGKey(seed)
@@ -117,7 +117,7 @@ class VLAPolicy:
                 raise ValueError(f"policy camera {camera!r} reads observation camera {source!r}, which the "
                                  f"observation lacks (it has {sorted(observation.images)})")
             images[camera] = np.asarray(observation.images[source])[None]
-        state = normalize(np.asarray(observation.state, np.float32), self.stats["state"], self.method)
+        state = normalize(np.asarray(observation.state, np.float32), self.stats["state"], self.methods["state"])
         raw = {"images": images, "language_instruction": [observation.instruction],
                "state": np.asarray(state, np.float32)[None]}
         if self.loaded.use_points:
@@ -137,4 +137,4 @@ class VLAPolicy:
         if out.reasoning is not None:
             self.last_reasoning = np.asarray(out.reasoning[0, :int(out.num_reasoning_tokens[0])])
         actions = np.asarray(out.actions[0], np.float32)
-        return np.asarray(unnormalize(actions, self.stats["action"], self.method), np.float32)
+        return np.asarray(unnormalize(actions, self.stats["action"], self.methods["action"]), np.float32)

@@ -1,0 +1,165 @@
+"""Side-by-side closed-loop results of several checkpoints (e.g. the 2D baseline and PointVLA).
+
+    python -m pointvla_jax.eval.compare 2D=/tmp/sim_eval_2d PointVLA=/tmp/sim_eval_pointvla \
+        --output_dir /tmp/sim_compare
+
+Each argument is NAME=PATH, PATH an `eval.py` output directory (or its `sim.json`). Writes
+DIR/compare.json (per scene and model: success rate with its 95% Wilson interval, average stages
+completed, average length, and for photo scenes the reaches and grasp attempts), DIR/compare.md (the
+same as a Markdown table) and DIR/compare.png (success rates with their intervals, grouped by scene).
+Only scenes every model was evaluated on are compared; models must share the episode seeds, so
+they met the same initial scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from collections.abc import Sequence
+
+from pointvla_jax.eval.closed_loop import SIM_FILE
+
+COMPARE_FILES = ("compare.json", "compare.md", "compare.png")
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% for z = 1.96); (0, 1) for no trials."""
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denominator = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denominator
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def load_sim_results(path: str) -> dict:
+    """An `eval.py` sim.json, given it or its directory; raises if it is not a finished sim run."""
+    file = os.path.join(path, SIM_FILE) if os.path.isdir(path) else path
+    if not os.path.exists(file):
+        raise FileNotFoundError(f"{file}: no such file (expected an eval.py --config.eval.mode=sim output)")
+    with open(file) as handle:
+        result = json.load(handle)
+    if result.get("mode") != "sim":
+        raise ValueError(f"{file}: mode is {result.get('mode')!r}, not 'sim'")
+    if not result.get("complete", True):
+        raise ValueError(f"{file}: the evaluation did not finish (complete: false; scenes done: "
+                         f"{sorted(result.get('scenes', {}))}); rerun it before comparing")
+    return result
+
+
+def scene_row(scene: dict) -> dict:
+    """The compared numbers of one scene of one model."""
+    episodes = scene["episodes"]
+    successes = sum(bool(e["success"]) for e in episodes)
+    low, high = wilson_interval(successes, len(episodes))
+    row = {"successes": successes, "num_episodes": len(episodes), "success_rate": successes / max(1, len(episodes)),
+           "success_interval": [low, high], "average_stages_completed": scene["average_stages_completed"],
+           "average_length": scene["average_length"]}
+    if "photo" in scene:
+        row["average_reaches"] = scene["photo"]["average_reaches"]
+        row["average_grasp_attempts"] = scene["photo"]["average_grasp_attempts"]
+    return row
+
+
+def compare(results: dict[str, dict]) -> dict:
+    """{"models", "seeds", "scenes": {scene: {model: scene_row}}} over the scenes all models share."""
+    if not results:
+        raise ValueError("nothing to compare: give at least one NAME=PATH")
+    names = list(results)
+    seeds = {name: result["seeds"] for name, result in results.items()}
+    if len({tuple(s) for s in seeds.values()}) > 1:
+        raise ValueError(f"the models were evaluated on different seeds: {seeds}")
+    shared = [scene for scene in results[names[0]]["scenes"] if all(scene in r["scenes"] for r in results.values())]
+    if not shared:
+        raise ValueError("the models share no scene: " + "; ".join(
+            f"{name}: {sorted(r['scenes'])}" for name, r in results.items()))
+    return {"models": names, "seeds": seeds[names[0]],
+            "uses_point_cloud": {name: r["uses_point_cloud"] for name, r in results.items()},
+            "scenes": {scene: {name: scene_row(results[name]["scenes"][scene]) for name in names}
+                       for scene in shared}}
+
+
+def markdown_table(comparison: dict) -> str:
+    """One row per scene and model: success (count, rate, 95% interval), stages, length, photo counts."""
+    lines = ["| scene | model | success | 95% interval | stages (0-4) | length | reaches | grasp attempts |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for scene, rows in comparison["scenes"].items():
+        for name, row in rows.items():
+            low, high = row["success_interval"]
+            photo = (f"{row['average_reaches']:.2f} | {row['average_grasp_attempts']:.2f}"
+                     if "average_reaches" in row else "– | –")
+            lines.append(f"| {scene} | {name} | {row['successes']}/{row['num_episodes']} ({row['success_rate']:.0%})"
+                         f" | {low:.2f}-{high:.2f} | {row['average_stages_completed']:.2f} | "
+                         f"{row['average_length']:.0f} | {photo} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_comparison(comparison: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    scenes, names = list(comparison["scenes"]), comparison["models"]
+    width = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(scenes)), 4.0))
+    for i, name in enumerate(names):
+        rows = [comparison["scenes"][scene][name] for scene in scenes]
+        rates = np.array([row["success_rate"] for row in rows])
+        low = rates - np.array([row["success_interval"][0] for row in rows])
+        high = np.array([row["success_interval"][1] for row in rows]) - rates
+        ax.bar(np.arange(len(scenes)) + (i - (len(names) - 1) / 2) * width, rates, width, yerr=[low, high],
+               capsize=3, label=name)
+    ax.set_xticks(np.arange(len(scenes)), [scene.replace("/", "\n") for scene in scenes], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% Wilson interval)")
+    ax.set_title(f"closed loop, {len(comparison['seeds'])} episodes per scene (photo: criterion met)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_comparison(comparison: dict, output_dir: str) -> dict[str, str]:
+    """Writes compare.json, compare.md and compare.png; returns their paths."""
+    os.makedirs(output_dir, exist_ok=True)
+    paths = dict(zip(("json", "md", "png"), (os.path.join(output_dir, f) for f in COMPARE_FILES)))
+    with open(paths["json"], "w") as handle:
+        json.dump(comparison, handle, indent=1)
+    with open(paths["md"], "w") as handle:
+        handle.write(markdown_table(comparison))
+    plot_comparison(comparison, paths["png"])
+    return paths
+
+
+def parse_named_paths(arguments: Sequence[str]) -> dict[str, str]:
+    named = {}
+    for argument in arguments:
+        name, sep, path = argument.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"{argument!r}: expected NAME=PATH (e.g. 2D=/tmp/sim_eval_2d)")
+        if name in named:
+            raise ValueError(f"model name {name!r} given twice")
+        named[name] = path
+    return named
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py sim output directory or its sim.json")
+    parser.add_argument("--output_dir", required=True)
+    args = parser.parse_args(argv)
+    results = {name: load_sim_results(path) for name, path in parse_named_paths(args.runs).items()}
+    comparison = compare(results)
+    paths = write_comparison(comparison, args.output_dir)
+    print(markdown_table(comparison), end="")
+    print("wrote " + ", ".join(paths.values()))
+
+
+if __name__ == "__main__":
+    main()
