@@ -110,6 +110,19 @@ def test_skip_blocks_curves_and_recommendation(export):
     assert f'inject_blocks="{expected}"' in done.stdout
 
 
+def test_skip_blocks_sim_metric_refuses_a_model_that_never_succeeds(export):
+    # The tiny random model cannot succeed in 6 steps: the baseline is scored first and stops the run.
+    out = export["root"] / "skip_sim"
+    done = export["run"]("-m", "pointvla_jax.eval.skip_blocks", "--config", TINY, "--checkpoint", export["dir"],
+                         "--output_dir", str(out), "--metric", "sim", "--config.num_episodes=1",
+                         "--config.eval.sim.tasks=('transfer_cube',)", "--config.eval.sim.variants=('standard',)",
+                         "--config.eval.sim.max_steps=6", "--config.eval.sim.execute_steps=3",
+                         "--config.eval.max_new_tokens=2", check=False)
+    assert done.returncode != 0
+    assert "succeeds in none of the 1 episode(s) of each of ['transfer_cube/standard']" in done.stderr
+    assert not (out / "skip_blocks.json").exists()
+
+
 def test_skip_rule_on_paper_like_curves():
     from pointvla_jax.eval.skip_blocks import analyse
 

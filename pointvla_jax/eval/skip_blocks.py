@@ -13,7 +13,9 @@ without its injector (the vanilla expert's blocks are what the analysis is about
 
 Scores (lower is better): `offline` (default, cheap) is the normalised action MSE on the
 held-out episodes (`offline.score_expert`, the same condition, frames and noise for every
-variant); `sim` is the closed-loop failure rate (1 - success rate over the config's scenes).
+variant); `sim` is the closed-loop failure rate (1 - success rate over the config's scenes); it
+needs a model that succeeds somewhere (an unskipped model that never succeeds is an error, since
+every variant would then look skippable).
 
 The rule. With e0 the unskipped model's error, a variant is *skippable* when its error is at
 most tolerance * e0 + slack (defaults: offline 1.25 and 0; sim 1 and 0.1). The *critical
@@ -164,6 +166,12 @@ def sim_score(loaded, config) -> Callable[[tuple[int, ...]], dict]:
                            reasoning=ev.reasoning, max_new_tokens=ev.max_new_tokens, seed=ev.seed)
         results = run_scenes(policy, scenes, config.num_episodes, ev.sim, progress=False)
         success = float(np.mean([r["success_rate"] for r in results.values()]))
+        if not blocks and success == 0.0:
+            # Checked on the unskipped model, which is scored first: stop before the variants' episodes.
+            raise ValueError(
+                f"the unskipped model succeeds in none of the {config.num_episodes} episode(s) of each of "
+                f"{sorted(results)}: a failure rate of 1 cannot get worse, so every block would look skippable. "
+                f"Use --metric offline, or scenes where the model succeeds")
         return {"error": 1.0 - success, "success_rate": success,
                 "average_stages_completed": float(np.mean([r["average_stages_completed"] for r in results.values()]))}
 
