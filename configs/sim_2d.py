@@ -13,21 +13,24 @@ The experiment (2 CPU cores; each training about an hour):
         --checkpoint /tmp/pointvla_sim_2d/export --output_dir /tmp/sim_skip_blocks
     # 4. PointVLA from the 2D export, injecting into the recommended blocks
     python train.py --config configs/sim_pointvla.py:/tmp/pointvla_sim_2d/export \
-        --config.model.expert.inject_blocks="(3, 4)"
+        --config.model.expert.inject_blocks="(6,)"
     # 5. both in closed loop, at the training height, on a 52 mm platform and against the photo
     python eval.py --config configs/sim_2d.py --config.checkpoint=/tmp/pointvla_sim_2d/export \
         --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_2d
     python eval.py --config configs/sim_pointvla.py --config.checkpoint=/tmp/pointvla_sim_pointvla/export \
         --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_pointvla
     # (+ --config.eval.mode=offline: action error on the held-out demos)
+    # 6. the table and plot of both
+    python -m pointvla_jax.eval.compare 2D=/tmp/sim_eval_2d PointVLA=/tmp/sim_eval_pointvla --output_dir /tmp/sim_compare
+
+The run of these commands and its numbers: docs/sim_experiment.md.
 
 Overrides that matter: --config.data.datasets.main.path (another make_demos output),
 --config.num_steps, --config.eval.sim.variants, --config.eval.sim.platform_heights,
 --config.eval.sim.video=true (an mp4 per episode). Sizes: 3 cameras at 84x112 (12 merged
 patches each), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP, chunk 50 (3.4M parameters with sim_pointvla's injector).
-Measured here on 2 cores (a 2-demo dataset, a few steps): 18.5 samples/s for this config
-(batch 16), 26 samples/s for sim_pointvla; a 100-step closed-loop episode of sim_pointvla (4 queries,
-video on) ~2.5 s after compilation, so ~10 s for a 400-step one.
+Measured on 2 cores with the 40 demos: this config's 3500 steps in 32 min (~30 samples/s), 120
+closed-loop episodes of 400 steps (6 scenes x 20) in 3.3 min.
 """
 
 import ml_collections
@@ -42,7 +45,7 @@ def get_config(arg=None):
     del arg
     config = tiny.get_config()
     config.workdir = "/tmp/pointvla_sim_2d"
-    config.num_steps = 3500  # ~0.87 s a step of 16 on 2 cores (measured over 8 steps): ~50 min
+    config.num_steps = 3500  # 32 min on 2 cores (docs/sim_experiment.md)
     config.batch_size = 16
     config.checkpoint_every = 500
     config.log_every = 25

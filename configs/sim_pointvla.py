@@ -3,14 +3,15 @@ layer, and trains the point encoder, the injectors (and the VLM) on the same dem
 recipe at small scale.
 
     python train.py --config configs/sim_pointvla.py:/tmp/pointvla_sim_2d/export \
-        --config.model.expert.inject_blocks="(3, 4)"
+        --config.model.expert.inject_blocks="(6,)"
     python eval.py --config configs/sim_pointvla.py --config.checkpoint=/tmp/pointvla_sim_pointvla/export \
         --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_pointvla
 
 The argument after the colon is `init_checkpoint` (default /tmp/pointvla_sim_2d/export). The whole
-experiment's commands are in configs/sim_2d.py. `inject_blocks` defaults to (3, 4), the paper's
-choice scaled to 8 blocks (blocks 0-10 of 32 critical, 5 skippable from block 11); pass what
-`python -m pointvla_jax.eval.skip_blocks` recommends for the trained 2D expert instead.
+experiment's commands are in configs/sim_2d.py. `inject_blocks` defaults to (6,), what
+`python -m pointvla_jax.eval.skip_blocks` recommended for the 2D expert that configs/sim_2d.py
+trained in docs/sim_experiment.md (blocks 0-5 critical, only block 6 skippable within the
+tolerance); pass what it recommends for your own 2D expert.
 """
 
 from configs import sim_2d
@@ -21,7 +22,7 @@ def get_config(arg=None):
     config.workdir = "/tmp/pointvla_sim_pointvla"
     config.init_checkpoint = arg or "/tmp/pointvla_sim_2d/export"
     config.num_steps = 4000  # ~0.62 s a step of 16 on 2 cores (0.9M of 3.4M parameters trained): ~40 min
-    config.model.expert.inject_blocks = (3, 4)
+    config.model.expert.inject_blocks = (6,)
     config.freeze = "pointvla"
     config.output_dir = "/tmp/sim_eval_pointvla"
     return config
