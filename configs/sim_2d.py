@@ -1,7 +1,7 @@
 """The sim-sized "pre-trained VLA": a small Qwen2-VL + ScaleDP trained on scripted ALOHA demos, images
 only, everything trainable (the 2D baseline of the sim experiment; configs/sim_pointvla.py adds points).
 
-The experiment (2 CPU cores; each training about an hour):
+The experiment (2 CPU cores; each training 30-45 minutes):
 
     # 1. demonstrations: TransferCube + Insertion, 20 each, 3 cameras at 120x160, 1024-point clouds (~10 min)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube insertion --episodes-per-task 20 \
