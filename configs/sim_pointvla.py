@@ -21,7 +21,8 @@ def get_config(arg=None):
     config = sim_2d.get_config()
     config.workdir = "/tmp/pointvla_sim_pointvla"
     config.init_checkpoint = arg or "/tmp/pointvla_sim_2d/export"
-    config.num_steps = 4000  # 0.86M of 3.4M parameters trained; 46 min on 2 cores beside other jobs (docs/sim_experiment.md)
+    # 0.86M of 3.4M parameters trained; 46 min on 2 cores beside other jobs (docs/sim_experiment.md)
+    config.num_steps = 4000
     config.model.expert.inject_blocks = (6,)
     config.freeze = "pointvla"
     config.output_dir = "/tmp/sim_eval_pointvla"

@@ -3,7 +3,8 @@
 Modules: `config` (the eval keys of a config and the scenes they describe; no MuJoCo, no
 TensorFlow), `policy` (an export loaded for inference and the closed-loop `Policy` adapter),
 `offline` (action error on held-out RLDS episodes; TensorFlow), `closed_loop` (episodes in the
-simulator; MuJoCo), `skip_blocks` (the analysis CLI), `compare` (several models' sim results side by side). TensorFlow and MuJoCo's EGL renderer crash
+simulator; MuJoCo), `skip_blocks` (the analysis CLI), `compare`
+(several models' sim results side by side). TensorFlow and MuJoCo's EGL renderer crash
 in one process, so each mode imports only its own side; `evaluate` picks by `config.eval.mode`.
 """
 
