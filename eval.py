@@ -14,6 +14,7 @@ import json
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from pointvla_jax.compilation_cache import enable_compilation_cache
 from pointvla_jax.eval import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -23,6 +24,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     result = evaluate(_CONFIG.value)
     if result["mode"] == "sim":
         summary = {name: {k: v for k, v in scene.items() if k != "episodes"} for name, scene in result["scenes"].items()}

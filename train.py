@@ -11,6 +11,7 @@ final export go to config.workdir; a run restarted on the same workdir resumes.
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from pointvla_jax.compilation_cache import enable_compilation_cache
 from pointvla_jax.training.loop import train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -20,6 +21,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     result = train(_CONFIG.value)
     logging.info("done at step %d; workdir %s; export %s", result["step"], result["workdir"], result["export"])
 

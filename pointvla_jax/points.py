@@ -1,131 +1,384 @@
-"""Point-cloud preprocessing as pure jnp functions: validation, workspace crop, fixed-count sampling.
+"""Point clouds on the host: checks, depth back-projection, workspace crop, fixed-count sampling.
 
-A cloud is `points: (B, N, C)` float32 with C = 3 (xyz) or 6 (xyz + rgb) and a
-validity mask `mask: (B, N)` bool; padding rows are kept in place and masked
-so every shape stays static under `jit`.
+The one implementation of point-cloud preprocessing, in numpy (farthest-point
+sampling in a compiled numba kernel that releases the GIL). Every consumer calls
+these functions, so training, evaluation, serving and simulation see the same
+crop and sampling for the same seed:
+
+* the tf.data pipeline (`data/transforms.py`, through `tf.numpy_function`),
+* the policy at inference and the simulator (`preprocess_point_cloud` on one
+  live cloud),
+* the conversion CLIs (`depth_to_points`, `check_point_cloud`),
+* the model boundary (`check_point_cloud` on a (B, N, C) batch, also under `jit`).
+
+Shapes: `N` points in, `M` after the crop, `P` the fixed count out; `C` is 3
+(xyz) or 6 (xyz + rgb in [0, 1]).
 """
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
+import functools
+
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
 
-VALID_POINT_DIMS = (3, 6)
+SAMPLING_METHODS = ("uniform", "farthest")
+POINT_DIMS = (3, 6)
+CAMERA_CONVENTIONS = ("opencv", "opengl")
 
 
-def check_point_cloud(points, mask=None, *, point_dim: int | None = None, name: str = "points") -> None:
-    """Raises a ValueError naming the problem if a (B, N, C) cloud is malformed.
+class PointCloudError(ValueError):
+    """A point cloud that cannot be used: wrong shape or dtype, non-finite values, empty."""
 
-    Shape checks always run; value checks (NaN/inf, empty clouds) run when the
-    arrays are concrete, i.e. outside `jit` — call this at the boundary where
-    data enters a compiled function.
+
+def check_point_cloud(points, mask=None, *, point_dim: int | None = None, name: str = "point cloud"):
+    """Checks one cloud (N, C) or a batch (B, N, C) and returns it as float32.
+
+    Shape checks always run; dtype and value checks (NaN/inf among the valid
+    points, no valid point at all) run when the arrays are concrete, i.e.
+    outside `jit`: call this where data enters a compiled function.
+
+    Args:
+      points: (N, C) or (B, N, C) float array, C = 3 or 6 (or `point_dim`);
+        numpy, a JAX array or a tracer.
+      mask: optional bool array of points.shape[:-1], True on valid points
+        (padding rows may hold anything).
+      point_dim: the channel count required; None accepts 3 or 6.
+      name: what to call the cloud in error messages (e.g. an episode and step).
+    Returns:
+      points as float32 numpy when concrete; a tracer unchanged.
+    Raises:
+      PointCloudError (a ValueError) naming what is wrong.
     """
+    if not hasattr(points, "shape"):
+        points = np.asarray(points)
     shape = tuple(points.shape)
-    if len(shape) != 3:
-        raise ValueError(f"{name} must have shape (batch, num_points, {point_dim or '3|6'}), got {shape}")
-    if shape[1] == 0:
-        raise ValueError(f"{name} is an empty point cloud: shape {shape} has no points")
-    expected = (point_dim,) if point_dim else VALID_POINT_DIMS
-    if shape[2] not in expected:
-        raise ValueError(f"{name} has {shape[2]} channels per point, expected {' or '.join(map(str, expected))}"
-                         " (xyz or xyz+rgb)")
-    if mask is not None and tuple(mask.shape) != shape[:2]:
-        raise ValueError(f"{name} mask has shape {tuple(mask.shape)}, expected {shape[:2]}")
-    if isinstance(points, jax.core.Tracer) or isinstance(mask, jax.core.Tracer):
-        return
+    expected = (point_dim,) if point_dim else POINT_DIMS
+    if len(shape) not in (2, 3) or shape[-1] not in expected:
+        channels = " or ".join(map(str, expected))
+        if len(shape) in (2, 3):
+            raise PointCloudError(f"{name} has {shape[-1]} channels per point, expected {channels} (xyz or xyz+rgb)")
+        raise PointCloudError(f"{name}: expected shape (N, {channels}) or (batch, N, {channels}), got {shape}")
+    if shape[-2] == 0:
+        raise PointCloudError(f"{name} is empty: shape {shape} holds no points (an empty point cloud cannot "
+                              "be sampled or encoded)")
+    if mask is not None and tuple(mask.shape) != shape[:-1]:
+        raise PointCloudError(f"{name}: mask has shape {tuple(mask.shape)}, expected {shape[:-1]}")
+    if _is_traced(points) or _is_traced(mask):
+        return points
     values = np.asarray(points)
-    valid = np.ones(shape[:2], bool) if mask is None else np.asarray(mask, bool)
+    if not (np.issubdtype(values.dtype, np.floating) or values.dtype.name == "bfloat16"):
+        raise PointCloudError(f"{name}: expected a float array, got dtype {values.dtype}")
+    values = values.astype(np.float32, copy=False)
+    valid = np.ones(shape[:-1], bool) if mask is None else np.asarray(mask, bool)
     bad = ~np.isfinite(values).all(-1) & valid
     if bad.any():
-        batch, index = np.argwhere(bad)[0]
-        raise ValueError(f"{name} has {int(bad.sum())} non-finite (NaN/inf) valid points, "
-                         f"first at batch {batch}, point {index}")
-    empty = ~valid.any(-1)
-    if mask is not None and empty.any():
-        raise ValueError(f"{name} has no valid points for batch element(s) {np.flatnonzero(empty).tolist()}")
-
-
-def crop_to_workspace(points: Float[Array, "B N C"], low: Float[Array, "3"], high: Float[Array, "3"],
-                      mask: Bool[Array, "B N"] | None = None) -> Bool[Array, "B N"]:
-    """The mask of points whose xyz lies inside the axis-aligned box [low, high] (and were valid)."""
-    xyz = points[..., :3]
-    inside = jnp.all((xyz >= jnp.asarray(low)) & (xyz <= jnp.asarray(high)), axis=-1)
-    inside &= jnp.all(jnp.isfinite(points), axis=-1)
-    return inside if mask is None else inside & mask
-
-
-def _gather(points, mask, index):
-    take = jax.vmap(lambda values, idx: values[idx])
-    return take(points, index), take(mask, index)
-
-
-def sample_uniform(rng: jax.Array, points: Float[Array, "B N C"], mask: Bool[Array, "B N"],
-                   num_samples: int) -> tuple[Float[Array, "B M C"], Bool[Array, "B M"]]:
-    """Draws `num_samples` valid points per cloud uniformly without replacement.
-
-    Clouds with fewer valid points than `num_samples` keep all of them and pad
-    with masked rows (the returned mask is False there).
-    """
-    batch, num_points = mask.shape
-    # Valid points get a uniform key in [0, 1), invalid ones 2: the smallest
-    # keys are a uniform subset of the valid points, padding comes last.
-    keys = jax.random.uniform(rng, (batch, num_points))
-    keys = jnp.where(mask, keys, 2.0)
-    if num_samples > num_points:
-        raise ValueError(f"cannot sample {num_samples} points from clouds of {num_points}")
-    _, index = jax.lax.top_k(-keys, num_samples)
-    return _gather(points, mask, index)
-
-
-def sample_farthest(points: Float[Array, "B N C"], mask: Bool[Array, "B N"], num_samples: int,
-                    start: Int[Array, "B"] | None = None) -> tuple[Float[Array, "B M C"], Bool[Array, "B M"]]:
-    """Farthest-point sampling on xyz, `num_samples` iterations under one `fori_loop`.
-
-    Starts at the first valid point (or `start`), then repeatedly takes the valid
-    point farthest from those chosen. A cloud with fewer valid points than
-    `num_samples` returns each valid point once, then masked padding.
-    """
-    batch, num_points = mask.shape
-    if num_samples > num_points:
-        raise ValueError(f"cannot sample {num_samples} points from clouds of {num_points}")
-    xyz = points[..., :3].astype(jnp.float32)
-    first = jnp.argmax(mask, axis=-1) if start is None else start
-    dist = jnp.where(mask, jnp.inf, -1.0)
-    chosen = jnp.zeros((batch, num_samples), jnp.int32)
-
-    def body(i, state):
-        chosen, dist, current = state
-        chosen = chosen.at[:, i].set(current)
-        here = jnp.take_along_axis(xyz, current[:, None, None], axis=1)
-        dist = jnp.minimum(dist, jnp.sum(jnp.square(xyz - here), -1))
-        dist = jnp.where(mask, dist, -1.0)
-        return chosen, dist, jnp.argmax(dist, axis=-1).astype(jnp.int32)
-
-    chosen, _, _ = jax.lax.fori_loop(0, num_samples, body, (chosen, dist, first.astype(jnp.int32)))
-    sampled, sampled_mask = _gather(points, mask, chosen)
-    # Past the valid count the loop revisits points: mask those repeats.
-    count = jnp.sum(mask, axis=-1, keepdims=True)
-    sampled_mask &= jnp.arange(num_samples)[None] < count
-    return sampled, sampled_mask
-
-
-def preprocess_point_cloud(rng: jax.Array, points: Float[Array, "B N C"], num_samples: int,
-                           low: Float[Array, "3"], high: Float[Array, "3"], method: str = "uniform",
-                           mask: Bool[Array, "B N"] | None = None
-                           ) -> tuple[Float[Array, "B M C"], Bool[Array, "B M"]]:
-    """Crop to the workspace box, then sample a fixed count ("uniform" or "farthest")."""
-    check_point_cloud(points, mask)
-    mask = crop_to_workspace(points, low, high, mask)
-    if not isinstance(mask, jax.core.Tracer):
-        empty = ~np.asarray(mask).any(-1)
+        where = np.argwhere(bad)[0]
+        at = f"point {where[0]}" if len(where) == 1 else f"batch {where[0]}, point {where[1]}"
+        raise PointCloudError(f"{name}: contains {int(bad.sum())} non-finite (NaN or inf) valid points, first at {at}")
+    if mask is not None:
+        empty = ~valid.reshape(-1, shape[-2]).any(-1)
         if empty.any():
-            raise ValueError(f"no points inside the workspace box [{np.asarray(low)}, {np.asarray(high)}] "
-                             f"for batch element(s) {np.flatnonzero(empty).tolist()}")
-    points = jnp.where(mask[..., None], points, 0.0)
-    if method == "uniform":
-        return sample_uniform(rng, points, mask, num_samples)
-    if method == "farthest":
-        return sample_farthest(points, mask, num_samples)
-    raise ValueError(f"unknown sampling method {method!r}; expected 'uniform' or 'farthest'")
+            raise PointCloudError(f"{name} has no valid points for batch element(s) {np.flatnonzero(empty).tolist()}")
+    return values
+
+
+def _is_traced(array) -> bool:
+    if array is None or isinstance(array, np.ndarray):
+        return False
+    import jax  # only when handed something that is not numpy
+
+    return isinstance(array, jax.core.Tracer)
+
+
+def depth_to_points(
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    rgb: np.ndarray | None = None,
+    convention: str = "opencv",
+    max_depth: float = np.inf,
+) -> np.ndarray:
+    """Back-projects a depth image to world-frame points.
+
+    Pixel (row v, column u) with depth z along the camera axis goes to the camera
+    frame point ((u - cx) z / fx, (v - cy) z / fy, z) (OpenCV: x right, y down,
+    looking along +z). With `convention="opengl"` (MuJoCo, OpenGL: y up, looking
+    along -z) the camera-frame point is (x, -y, -z) instead. Pixels with a
+    non-finite depth, depth <= 0 or depth > `max_depth` carry no measurement and
+    are dropped.
+
+    Args:
+      depth: (H, W) float, metric depth along the camera's viewing axis.
+      intrinsics: (3, 3) float, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels.
+      extrinsics: (4, 4) float, camera-to-world transform [[R, t], [0, 1]].
+      rgb: optional (H, W, 3) uint8 image registered with the depth image.
+      convention: "opencv" or "opengl", the camera frame's axes (see above).
+      max_depth: depths beyond this are dropped (e.g. the far wall).
+    Returns:
+      (M, 3) float32 xyz, or (M, 6) with rgb in [0, 1] appended when `rgb` is given.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    intrinsics = np.asarray(intrinsics, dtype=np.float64)
+    extrinsics = np.asarray(extrinsics, dtype=np.float64)
+    if depth.ndim != 2:
+        raise PointCloudError(f"depth: expected shape (H, W), got {depth.shape}")
+    if intrinsics.shape != (3, 3):
+        raise PointCloudError(f"intrinsics: expected shape (3, 3), got {intrinsics.shape}")
+    if extrinsics.shape != (4, 4):
+        raise PointCloudError(f"extrinsics: expected shape (4, 4), got {extrinsics.shape}")
+    if convention not in CAMERA_CONVENTIONS:
+        raise PointCloudError(f"convention: expected one of {CAMERA_CONVENTIONS}, got {convention!r}")
+    if rgb is not None and np.shape(rgb) != depth.shape + (3,):
+        raise PointCloudError(f"rgb: expected shape {depth.shape + (3,)}, got {np.shape(rgb)}")
+
+    rows, cols = np.indices(depth.shape)
+    valid = np.isfinite(depth) & (depth > 0) & (depth <= max_depth)
+    z = depth[valid]
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    x = (cols[valid] - cx) * z / fx
+    y = (rows[valid] - cy) * z / fy
+    camera_points = np.stack([x, y, z], axis=-1)
+    if convention == "opengl":
+        camera_points = camera_points * np.array([1.0, -1.0, -1.0])
+    world = camera_points @ extrinsics[:3, :3].T + extrinsics[:3, 3]
+    world = world.astype(np.float32)
+    if rgb is None:
+        return world
+    colours = np.asarray(rgb)[valid].astype(np.float32) / 255.0
+    return np.concatenate([world, colours], axis=-1)
+
+
+def crop_to_box(points: np.ndarray, low, high) -> np.ndarray:
+    """Keeps the points whose xyz lies inside the axis-aligned box [low, high].
+
+    Args:
+      points: (N, C) float32.
+      low, high: (3,) box corners, world frame.
+    Returns:
+      (M, C) float32, M <= N, order kept.
+    """
+    low = np.asarray(low, dtype=np.float32)
+    high = np.asarray(high, dtype=np.float32)
+    if low.shape != (3,) or high.shape != (3,):
+        raise PointCloudError(f"crop box: expected corners of shape (3,), got {low.shape} and {high.shape}")
+    if np.any(low > high):
+        raise PointCloudError(f"crop box: low {low.tolist()} exceeds high {high.tolist()}")
+    xyz = points[:, :3]
+    inside = np.all((xyz >= low) & (xyz <= high), axis=-1)
+    return points[inside]
+
+
+def farthest_point_indices(xyz: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Greedy farthest-point sampling from a random start point.
+
+    Exact: the same indices as the textbook loop (start, then repeatedly the
+    point of largest float32 squared distance to the chosen set, the first such
+    index on ties), computed by `farthest_point_indices_from`.
+
+    Args:
+      xyz: (M, 3) float, M >= num_points, finite.
+      num_points: P, how many indices to pick.
+      rng: picks the start point (one `rng.integers(M)` draw).
+    Returns:
+      (P,) int64 indices into xyz, all distinct.
+    """
+    return farthest_point_indices_from(xyz, num_points, int(rng.integers(len(xyz))))
+
+
+def farthest_point_indices_from(xyz: np.ndarray, num_points: int, start: int) -> np.ndarray:
+    """Farthest-point sampling from a given start index (see `farthest_point_indices`).
+
+    Args:
+      xyz: (M, 3) float, M >= num_points, finite.
+      num_points: P.
+      start: index of the first point, 0 <= start < M.
+    Returns:
+      (P,) int64 indices into xyz, chosen[0] = start.
+    """
+    xyz = np.ascontiguousarray(np.asarray(xyz, np.float32)[:, :3])
+    if not 0 < num_points <= len(xyz):
+        raise PointCloudError(f"farthest-point sampling: cannot pick {num_points} of {len(xyz)} points")
+    if not 0 <= start < len(xyz):
+        raise PointCloudError(f"farthest-point sampling: start {start} outside the {len(xyz)} points")
+    return _farthest_point_kernel()(xyz, num_points, start, _FPS_BLOCK)
+
+
+# Points per spatial block of the kernel: small enough that a new centre leaves
+# most blocks untouched, large enough that the per-block bound stays cheap.
+_FPS_BLOCK = 32
+
+
+@functools.cache
+def _farthest_point_kernel():
+    """Compiles (once per process; numba caches the machine code on disk) the FPS kernel.
+
+    Points are ordered along a Morton curve and cut into blocks with bounding
+    boxes. A new centre c can only lower the nearest-distance of a block's points
+    if the box's lower bound on |p - c|^2 is below the block's largest
+    nearest-distance; other blocks are skipped. Updated blocks recompute their
+    maximum (smallest original index on ties), so the argmax, and therefore every
+    chosen index, equals the full O(P M) loop's. Distances are float32
+    ((dx*dx + dy*dy) + dz*dz, no FMA, as numpy computes them); the bound is float64
+    with a relative margin far above float32 rounding, so a skip is always safe.
+    """
+    import numba
+
+    @numba.njit(cache=True)
+    def spread_bits(v):
+        v &= 0x3FF
+        v = (v | (v << 16)) & 0x030000FF
+        v = (v | (v << 8)) & 0x0300F00F
+        v = (v | (v << 4)) & 0x030C30C3
+        return (v | (v << 2)) & 0x09249249
+
+    @numba.njit(nogil=True, cache=True)
+    def kernel(xyz, num_points, start, block):
+        m = xyz.shape[0]
+        low = np.empty(3, np.float64)
+        span = np.empty(3, np.float64)
+        for a in range(3):
+            low[a] = xyz[:, a].min()
+            span[a] = xyz[:, a].max() - low[a]
+        codes = np.empty(m, np.int64)
+        for p in range(m):
+            code = 0
+            for a in range(3):
+                q = int((xyz[p, a] - low[a]) / span[a] * 1023.0) if span[a] > 0 else 0
+                code |= spread_bits(q) << a
+            codes[p] = code
+        order = np.argsort(codes, kind="mergesort")
+        position = np.empty(m, np.int64)
+        coords = np.empty((3, m), np.float32)
+        for j in range(m):
+            position[order[j]] = j
+            for a in range(3):
+                coords[a, j] = xyz[order[j], a]
+        x, y, z = coords[0], coords[1], coords[2]
+        num_blocks = (m + block - 1) // block
+        box_low = np.empty((num_blocks, 3), np.float64)
+        box_high = np.empty((num_blocks, 3), np.float64)
+        block_max = np.full(num_blocks, np.inf, np.float32)
+        block_arg = np.empty(num_blocks, np.int64)  # original index of the block's first maximum
+        for k in range(num_blocks):
+            s, e = k * block, min(m, (k + 1) * block)
+            for a in range(3):
+                box_low[k, a] = coords[a, s:e].min()
+                box_high[k, a] = coords[a, s:e].max()
+            block_arg[k] = order[s:e].min()
+        nearest = np.full(m, np.inf, np.float32)
+        chosen = np.empty(num_points, np.int64)
+        current = start
+        for i in range(num_points):
+            chosen[i] = current
+            j = position[current]
+            cx, cy, cz = x[j], y[j], z[j]
+            for k in range(num_blocks):
+                bound = 0.0
+                for a, ca in ((0, cx), (1, cy), (2, cz)):
+                    gap = box_low[k, a] - ca
+                    if gap < 0.0:
+                        gap = ca - box_high[k, a]
+                    if gap > 0.0:
+                        bound += gap * gap
+                if bound * (1.0 - 1e-5) >= block_max[k]:
+                    continue
+                best, arg = np.float32(-1.0), m
+                for q in range(k * block, min(m, (k + 1) * block)):
+                    dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
+                    d = dx * dx + dy * dy + dz * dz
+                    if d < nearest[q]:
+                        nearest[q] = d
+                    value, original = nearest[q], order[q]
+                    if value > best or (value == best and original < arg):
+                        best, arg = value, original
+                block_max[k], block_arg[k] = best, arg
+            best, arg = np.float32(-1.0), m
+            for k in range(num_blocks):
+                if block_max[k] > best or (block_max[k] == best and block_arg[k] < arg):
+                    best, arg = block_max[k], block_arg[k]
+            current = arg
+        return chosen
+
+    return kernel
+
+
+def sample_points(points: np.ndarray, num_points: int, method: str, rng: np.random.Generator) -> np.ndarray:
+    """Samples a fixed number of points, uniformly or by farthest-point sampling.
+
+    With fewer than `num_points` points, all are kept (first, in order) and the
+    rest are drawn again uniformly with replacement (duplicates do not change a
+    max-pooled encoder; `preprocess_point_cloud`'s mask marks them too).
+
+    Args:
+      points: (M, C) float32, M >= 1.
+      num_points: P.
+      method: "uniform" or "farthest".
+      rng: the only source of randomness.
+    Returns:
+      (P, C) float32.
+    """
+    if method not in SAMPLING_METHODS:
+        raise PointCloudError(f"sampling method: expected one of {SAMPLING_METHODS}, got {method!r}")
+    count = points.shape[0]
+    if count == 0:
+        raise PointCloudError("cannot sample from an empty point cloud")
+    if count < num_points:
+        extra = rng.integers(count, size=num_points - count)
+        indices = np.concatenate([np.arange(count), extra])
+    elif method == "uniform":
+        indices = rng.choice(count, size=num_points, replace=False)
+    else:
+        indices = farthest_point_indices(points[:, :3], num_points, rng)
+    return points[indices]
+
+
+def preprocess_point_cloud(
+    points: np.ndarray,
+    crop_low,
+    crop_high,
+    num_points: int,
+    point_dim: int,
+    method: str,
+    seed,
+    name: str = "point cloud",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Crop to the workspace box, then sample to a fixed count: what the model sees.
+
+    The training pipeline calls this on every sample, so a policy or simulator
+    that calls it on a live cloud with the training config's values gets exactly
+    the preprocessing the model was trained with.
+
+    Args:
+      points: (N, 3) or (N, 6) float raw point cloud.
+      crop_low, crop_high: (3,) workspace box corners.
+      num_points: P.
+      point_dim: 3 (xyz) or 6 (xyz + rgb); 3 drops the colours of a (N, 6) cloud.
+      method: "uniform" or "farthest".
+      seed: an int, a sequence of ints or a `np.random.Generator` (used as is).
+      name: names the cloud in error messages.
+    Returns:
+      points (P, point_dim) float32, and mask (P,) bool: False on the repeats
+      that pad a cropped cloud of fewer than P points (the model's `points_mask`).
+    Raises:
+      PointCloudError: bad input, rgb asked of an xyz cloud, or nothing inside the box.
+    """
+    points = check_point_cloud(np.asarray(points), name=name)
+    if point_dim not in POINT_DIMS:
+        raise PointCloudError(f"point_dim: expected 3 or 6, got {point_dim}")
+    if point_dim > points.shape[1]:
+        raise PointCloudError(f"{name}: point_dim {point_dim} asked of a cloud with {points.shape[1]} channels")
+    if method not in SAMPLING_METHODS:
+        raise PointCloudError(f"sampling method: expected one of {SAMPLING_METHODS}, got {method!r}")
+    cropped = crop_to_box(points[:, :point_dim], crop_low, crop_high)
+    if cropped.shape[0] == 0:
+        raise PointCloudError(
+            f"{name}: empty after the crop to the workspace box "
+            f"low={_fmt(crop_low)} high={_fmt(crop_high)} "
+            f"({points.shape[0]} points before)"
+        )
+    sampled = sample_points(cropped, num_points, method, np.random.default_rng(seed))
+    return sampled, np.arange(num_points) < cropped.shape[0]
+
+
+def _fmt(corner) -> str:
+    return "[" + ", ".join(f"{float(v):g}" for v in np.asarray(corner).ravel()) + "]"

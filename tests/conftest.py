@@ -1,10 +1,18 @@
 """Test setup: 8 virtual CPU devices for the multi-device tests, and small shared models."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 # Must happen before jax is imported anywhere.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+# The CLIs run here (often as subprocesses) enable JAX's persistent compilation cache: point it at a
+# folder of this test session, never the user's cache (it also lets repeated CLI runs share compilations).
+_JAX_CACHE = tempfile.mkdtemp(prefix="pointvla_test_jax_cache_")
+atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
+os.environ["POINTVLA_JAX_CACHE_DIR"] = _JAX_CACHE
 
 import functools  # noqa: E402
 

@@ -1,144 +1,214 @@
-"""Point encoder against a PyTorch iDP3-style encoder, and the jnp preprocessing against numpy."""
+"""pointvla_jax.points: checks, depth back-projection, crop, sampling (against numpy oracles)."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
-from torch import nn
 
-from pointvla_jax.models.point_encoder import MultiStagePointEncoder
-from pointvla_jax.points import (check_point_cloud, crop_to_workspace, preprocess_point_cloud, sample_farthest,
-                                 sample_uniform)
+from pointvla_jax.points import (
+    PointCloudError,
+    check_point_cloud,
+    crop_to_box,
+    depth_to_points,
+    farthest_point_indices,
+    farthest_point_indices_from,
+    preprocess_point_cloud,
+    sample_points,
+)
 
-
-class TorchMultiStage(nn.Module):
-    """iDP3's multi-stage PointNet as Conv1d(k=1) layers (the layout of its PyTorch code)."""
-
-    def __init__(self, in_dim, hidden, out, stages):
-        super().__init__()
-        self.conv_in = nn.Conv1d(in_dim, hidden, 1)
-        self.layers = nn.ModuleList([nn.Conv1d(hidden, hidden, 1) for _ in range(stages)])
-        self.global_layers = nn.ModuleList([nn.Conv1d(2 * hidden, hidden, 1) for _ in range(stages)])
-        self.conv_out = nn.Conv1d(hidden * stages, out, 1)
-
-    def forward(self, points):
-        y = torch.relu(self.conv_in(points.transpose(1, 2)))
-        features = []
-        for layer, global_layer in zip(self.layers, self.global_layers):
-            y = torch.relu(layer(y))
-            y = torch.relu(global_layer(torch.cat([y, y.max(-1, keepdim=True).values.expand_as(y)], 1)))
-            features.append(y)
-        return self.conv_out(torch.cat(features, 1)).max(-1).values
+# fx=2, fy=4, cx=1, cy=0; camera at (1, 2, 3), rotated 90° about world z.
+INTRINSICS = np.array([[2.0, 0, 1], [0, 4.0, 0], [0, 0, 1]])
+EXTRINSICS = np.array([[0.0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
+DEPTH = np.array([[1.0, 2.0], [0.0, 4.0]])  # the 0 is a missing measurement
 
 
-def params_from_conv1d(module: TorchMultiStage) -> dict:
-    dense = lambda conv: {"kernel": conv.weight.detach().numpy()[:, :, 0].T, "bias": conv.bias.detach().numpy()}
-    params = {"conv_in": dense(module.conv_in), "conv_out": dense(module.conv_out)}
-    for i, (layer, global_layer) in enumerate(zip(module.layers, module.global_layers)):
-        params[f"layers_{i}"], params[f"global_layers_{i}"] = dense(layer), dense(global_layer)
-    return params
+def test_depth_to_points_matches_hand_computation():
+    # Camera frame (OpenCV): (0,0)->(-0.5,0,1), (0,1)->(0,0,2), (1,1)->(0,1,4);
+    # world = R p + t with R = 90° about z.
+    points = depth_to_points(DEPTH, INTRINSICS, EXTRINSICS)
+    np.testing.assert_allclose(points, [[1, 1.5, 4], [1, 2, 5], [0, 2, 7]], atol=1e-6)
+    assert points.dtype == np.float32
 
 
-@pytest.mark.parametrize("in_dim", [3, 6])
-def test_encoder_matches_idp3_layout(in_dim):
-    torch.manual_seed(in_dim)
-    reference = TorchMultiStage(in_dim, 32, 24, 4)
-    points = np.random.default_rng(0).normal(size=(2, 200, in_dim)).astype(np.float32)
-    with torch.no_grad():
-        expected = reference(torch.from_numpy(points)).numpy()
-    ours = MultiStagePointEncoder(32, 24, 4).apply({"params": params_from_conv1d(reference)}, points)
-    np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=1e-5)
+def test_depth_to_points_opengl_convention_and_rgb():
+    rgb = np.array([[[255, 0, 0], [0, 255, 0]], [[9, 9, 9], [0, 0, 51]]], dtype=np.uint8)
+    points = depth_to_points(DEPTH, INTRINSICS, EXTRINSICS, rgb=rgb, convention="opengl")
+    # Camera frame (OpenGL) is (x, -y, -z) of the OpenCV one.
+    np.testing.assert_allclose(points[:, :3], [[1, 1.5, 2], [1, 2, 1], [2, 2, -1]], atol=1e-6)
+    np.testing.assert_allclose(points[:, 3:], [[1, 0, 0], [0, 1, 0], [0, 0, 0.2]], atol=1e-6)
 
 
-def test_encoder_ignores_masked_points():
-    encoder = MultiStagePointEncoder(16, 8, 2)
-    points = np.random.default_rng(1).normal(size=(2, 50, 3)).astype(np.float32)
-    params = encoder.init(jax.random.PRNGKey(0), points)["params"]
-    mask = np.zeros((2, 50), bool)
-    mask[:, :30] = True
-    garbage = points.copy()
-    garbage[:, 30:] = 1e3
-    masked = encoder.apply({"params": params}, garbage, mask)
-    np.testing.assert_allclose(masked, encoder.apply({"params": params}, points[:, :30]), rtol=1e-6)
-    empty = encoder.apply({"params": params}, points, np.zeros((2, 50), bool))
-    np.testing.assert_array_equal(empty, np.zeros((2, 8)))
+def test_depth_to_points_drops_far_and_nonfinite_depth():
+    depth = np.array([[1.0, np.nan], [np.inf, 9.0]])
+    points = depth_to_points(depth, INTRINSICS, np.eye(4), max_depth=5.0)
+    assert points.shape == (1, 3)
 
 
-def test_crop_to_workspace():
-    points = np.array([[[0, 0, 0], [1, 1, 1], [0.5, -0.2, 0.1], [np.nan, 0, 0]]], np.float32)
-    mask = crop_to_workspace(points, np.array([-0.5, -0.5, -0.5]), np.array([0.6, 0.6, 0.6]))
-    np.testing.assert_array_equal(mask, [[True, False, True, False]])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(depth=np.ones((2, 2, 1))), "depth: expected shape"),
+        (dict(intrinsics=np.eye(4)), "intrinsics"),
+        (dict(extrinsics=np.eye(3)), "extrinsics"),
+        (dict(convention="ros"), "convention"),
+        (dict(rgb=np.zeros((3, 3, 3), np.uint8)), "rgb"),
+    ],
+)
+def test_depth_to_points_rejects_bad_input(kwargs, message):
+    args = dict(depth=DEPTH, intrinsics=INTRINSICS, extrinsics=EXTRINSICS) | kwargs
+    with pytest.raises(PointCloudError, match=message):
+        depth_to_points(**args)
 
 
-def numpy_farthest(xyz, count):
-    chosen, dist = [0], np.full(len(xyz), np.inf)
+def test_crop_keeps_exactly_the_points_inside_the_box():
+    points = np.array([[0, 0, 0, 1, 1, 1], [2, 0, 0, 0, 0, 0], [1, 1, 1, 0.5, 0.5, 0.5]], np.float32)
+    np.testing.assert_array_equal(crop_to_box(points, [-1, -1, -1], [1, 1, 1]), points[[0, 2]])
+    with pytest.raises(PointCloudError, match="exceeds"):
+        crop_to_box(points, [1, 1, 1], [0, 0, 0])
+
+
+@pytest.mark.parametrize("method", ["uniform", "farthest"])
+def test_sampling_is_seeded_and_draws_from_the_cloud(method):
+    points = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)
+    a = sample_points(points, 32, method, np.random.default_rng(7))
+    b = sample_points(points, 32, method, np.random.default_rng(7))
+    c = sample_points(points, 32, method, np.random.default_rng(8))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.shape == (32, 3)
+    rows = {tuple(p) for p in points}
+    assert all(tuple(p) in rows for p in a)
+    assert len({tuple(p) for p in a}) == 32  # no duplicates while M >= P
+
+
+def test_farthest_point_sampling_spreads_points():
+    # Two tight clusters far apart: FPS picks from both at once.
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.normal(0, 0.01, (100, 3)), rng.normal(10, 0.01, (5, 3))]).astype(np.float32)
+    sampled = sample_points(points, 2, "farthest", np.random.default_rng(0))
+    assert sorted(np.round(sampled[:, 0]).tolist()) == [0.0, 10.0]
+
+
+def test_sampling_pads_small_clouds_with_repeats():
+    points = np.arange(9, dtype=np.float32).reshape(3, 3)
+    sampled = sample_points(points, 8, "farthest", np.random.default_rng(0))
+    assert sampled.shape == (8, 3)
+    np.testing.assert_array_equal(sampled[:3], points)
+    assert {tuple(p) for p in sampled} == {tuple(p) for p in points}
+
+
+def test_preprocess_crops_then_samples_and_drops_colours():
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.uniform(-2, 2, (500, 3)), rng.uniform(0, 1, (500, 3))], axis=1).astype(np.float32)
+    out, mask = preprocess_point_cloud(points, [-1, -1, 0], [1, 1, 1], 64, 3, "uniform", [0, 1])
+    inside = np.all((points[:, :3] >= [-1, -1, 0]) & (points[:, :3] <= [1, 1, 1]), axis=1).sum()
+    assert out.shape == (64, 3) and out.dtype == np.float32
+    assert mask.sum() == min(64, inside)
+    assert np.all(out >= [-1, -1, 0]) and np.all(out <= [1, 1, 1])
+
+
+def test_preprocess_masks_the_padding_of_small_clouds():
+    points = np.array([[0, 0, 0], [0.5, 0, 0], [9, 9, 9]], np.float32)  # the last is outside the box
+    out, mask = preprocess_point_cloud(points, [-1] * 3, [1] * 3, 5, 3, "farthest", 0)
+    np.testing.assert_array_equal(mask, [True, True, False, False, False])
+    np.testing.assert_array_equal(out[:2], points[:2])
+
+
+@pytest.mark.parametrize(
+    "points, kwargs, message",
+    [
+        (np.zeros((5, 4), np.float32), {}, "4 channels per point, expected 3 or 6"),
+        (np.zeros((5,), np.float32), {}, r"expected shape \(N, 3 or 6\)"),
+        (np.full((5, 3), np.nan, np.float32), {}, "NaN"),
+        (np.zeros((5, 3), np.int32), {}, "float"),
+        (np.full((5, 3), 5.0, np.float32), {}, "empty after the crop"),
+        (np.zeros((0, 3), np.float32), {}, "ep0 step 3 is empty"),
+        (np.zeros((5, 3), np.float32), {"point_dim": 6}, "point_dim 6 asked of a cloud with 3"),
+        (np.zeros((5, 3), np.float32), {"method": "random"}, "sampling method"),
+    ],
+)
+def test_preprocess_rejects_bad_clouds(points, kwargs, message):
+    args = dict(crop_low=[-1] * 3, crop_high=[1] * 3, num_points=4, point_dim=3, method="uniform", seed=0)
+    with pytest.raises(PointCloudError, match=message):
+        preprocess_point_cloud(points, **(args | kwargs), name="ep0 step 3")
+
+
+def textbook_farthest(xyz, count, start):
+    """The O(P M) loop in float32, first index on ties: the oracle (and the implementation before the kernel)."""
+    xyz = xyz.astype(np.float32)
+    chosen, nearest = [start], np.full(len(xyz), np.inf, np.float32)
     for _ in range(count - 1):
-        dist = np.minimum(dist, ((xyz - xyz[chosen[-1]]) ** 2).sum(-1))
-        chosen.append(int(np.argmax(dist)))
+        diff = xyz - xyz[chosen[-1]]
+        nearest = np.minimum(nearest, (diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]) + diff[:, 2] * diff[:, 2])
+        chosen.append(int(np.argmax(nearest)))
     return np.array(chosen)
 
 
-def test_farthest_point_sampling_matches_numpy():
-    points = np.random.default_rng(2).uniform(size=(2, 300, 6)).astype(np.float32)
-    mask = np.ones((2, 300), bool)
-    sampled, sampled_mask = jax.jit(sample_farthest, static_argnums=2)(points, mask, 32)
-    for b in range(2):
-        np.testing.assert_array_equal(sampled[b], points[b, numpy_farthest(points[b, :, :3], 32)])
-    assert sampled_mask.all()
+CLOUDS = {
+    "uniform": np.random.default_rng(1).uniform(-1, 1, (2500, 3)),
+    "clustered": np.concatenate([np.random.default_rng(2).normal(c, 0.02, (300, 3)) for c in range(4)]),
+    "ties on a grid": np.stack(np.meshgrid(*[np.arange(12.0)] * 3), -1).reshape(-1, 3) * 0.1,
+    "duplicates": np.repeat(np.random.default_rng(3).uniform(size=(40, 3)), 5, axis=0),
+    "flat": np.concatenate([np.random.default_rng(4).uniform(size=(200, 2)), np.zeros((200, 1))], 1),
+    "tiny": np.random.default_rng(5).normal(size=(7, 3)),
+}
 
 
-def test_sampling_pads_clouds_with_fewer_valid_points():
-    points = np.random.default_rng(3).normal(size=(2, 40, 3)).astype(np.float32)
-    mask = np.zeros((2, 40), bool)
-    mask[0, :5] = True
-    mask[1] = True
-    for sampled, sampled_mask in (sample_uniform(jax.random.PRNGKey(0), points, mask, 16),
-                                  sample_farthest(points, mask, 16)):
-        assert sampled.shape == (2, 16, 3)
-        assert int(sampled_mask[0].sum()) == 5 and bool(sampled_mask[1].all())
-        valid_rows = {tuple(row) for row in np.asarray(sampled[0])[np.asarray(sampled_mask[0])]}
-        assert valid_rows == {tuple(row) for row in points[0, :5]}
+@pytest.mark.parametrize("cloud", sorted(CLOUDS))
+def test_farthest_point_kernel_picks_the_textbook_indices(cloud):
+    xyz = CLOUDS[cloud].astype(np.float32)
+    count = min(len(xyz), 300)
+    for start in (0, len(xyz) // 3, len(xyz) - 1):
+        np.testing.assert_array_equal(farthest_point_indices_from(xyz, count, start),
+                                      textbook_farthest(xyz, count, start))
 
 
-def test_uniform_sampling_is_seeded_and_without_replacement():
-    points = np.arange(300, dtype=np.float32).reshape(1, 100, 3)
-    mask = np.ones((1, 100), bool)
-    a, _ = sample_uniform(jax.random.PRNGKey(4), points, mask, 50)
-    b, _ = sample_uniform(jax.random.PRNGKey(4), points, mask, 50)
-    c, _ = sample_uniform(jax.random.PRNGKey(5), points, mask, 50)
-    np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(a, c)
-    assert len({tuple(r) for r in np.asarray(a[0])}) == 50
+def test_farthest_point_indices_draw_the_start_from_the_rng():
+    xyz = CLOUDS["uniform"].astype(np.float32)
+    start = int(np.random.default_rng(5).integers(len(xyz)))
+    np.testing.assert_array_equal(farthest_point_indices(xyz, 64, np.random.default_rng(5)),
+                                  textbook_farthest(xyz, 64, start))
+    with pytest.raises(PointCloudError, match="cannot pick 9 of 7"):
+        farthest_point_indices_from(CLOUDS["tiny"], 9, 0)
+    with pytest.raises(PointCloudError, match="start 7 outside"):
+        farthest_point_indices_from(CLOUDS["tiny"], 3, 7)
 
 
-def test_preprocess_crops_then_samples():
-    rng = np.random.default_rng(6)
-    points = rng.uniform(-1, 1, size=(1, 500, 3)).astype(np.float32)
-    sampled, mask = preprocess_point_cloud(jax.random.PRNGKey(0), points, 64, np.zeros(3), np.ones(3),
-                                           method="farthest")
-    assert bool(mask.all()) and bool((sampled >= 0).all()) and bool((sampled <= 1).all())
-
-
-def test_bad_point_clouds_raise_clear_errors():
+def test_check_point_cloud_single_and_batched():
+    cloud = np.zeros((10, 3), np.float64)
+    assert check_point_cloud(cloud).dtype == np.float32
+    assert check_point_cloud([[0.0, 1.0, 2.0]]).shape == (1, 3)
     good = np.zeros((2, 10, 3), np.float32)
-    with pytest.raises(ValueError, match="must have shape"):
-        check_point_cloud(good[0])
-    with pytest.raises(ValueError, match="empty point cloud"):
-        check_point_cloud(np.zeros((2, 0, 3), np.float32))
-    with pytest.raises(ValueError, match="4 channels"):
-        check_point_cloud(np.zeros((2, 10, 4), np.float32))
+    with pytest.raises(PointCloudError, match=r"expected shape \(N, 3 or 6\) or \(batch, N, 3 or 6\)"):
+        check_point_cloud(good[None])
+    with pytest.raises(PointCloudError, match="points is empty"):
+        check_point_cloud(np.zeros((2, 0, 3), np.float32), name="points")
+    with pytest.raises(PointCloudError, match="6 channels per point, expected 3"):
+        check_point_cloud(np.zeros((2, 10, 6), np.float32), point_dim=3)
     nan = good.copy()
     nan[1, 3, 0] = np.nan
-    with pytest.raises(ValueError, match="non-finite.*batch 1, point 3"):
+    with pytest.raises(PointCloudError, match="1 non-finite.*first at batch 1, point 3"):
         check_point_cloud(nan)
+    with pytest.raises(PointCloudError, match="first at point 3"):
+        check_point_cloud(nan[1])
     mask = np.ones((2, 10), bool)
     mask[1, 3] = False
     check_point_cloud(nan, mask)  # a NaN in a masked padding row is fine
-    with pytest.raises(ValueError, match="no valid points for batch element"):
+    with pytest.raises(PointCloudError, match="no valid points for batch element"):
         check_point_cloud(good, np.zeros((2, 10), bool))
-    with pytest.raises(ValueError, match="no points inside the workspace"):
-        preprocess_point_cloud(jax.random.PRNGKey(0), good + 5, 4, np.zeros(3), np.ones(3))
-    with pytest.raises(ValueError, match="unknown sampling method"):
-        preprocess_point_cloud(jax.random.PRNGKey(0), good, 4, -np.ones(3), np.ones(3), method="grid")
-    with pytest.raises(ValueError, match="cannot sample 20"):
-        sample_uniform(jax.random.PRNGKey(0), good, np.ones((2, 10), bool), 20)
+    with pytest.raises(PointCloudError, match=r"mask has shape \(2, 9\), expected \(2, 10\)"):
+        check_point_cloud(good, np.ones((2, 9), bool))
+    with pytest.raises(PointCloudError, match="float array"):
+        check_point_cloud(good.astype(np.int32))
+    assert check_point_cloud(jnp.zeros((2, 10, 3), jnp.bfloat16)).dtype == np.float32
+
+
+def test_check_point_cloud_under_jit_checks_shapes_only():
+    @jax.jit
+    def checked(points, mask):
+        return check_point_cloud(points, mask, point_dim=3).sum()
+
+    nan = np.full((2, 10, 3), np.nan, np.float32)
+    assert np.isnan(checked(nan, np.ones((2, 10), bool)))  # values are not concrete under jit
+    with pytest.raises(PointCloudError, match="6 channels"):
+        checked(np.zeros((2, 10, 6), np.float32), np.ones((2, 10), bool))

@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from pointvla_jax.data.features import IMAGE_PREFIX, DatasetSpec
-from pointvla_jax.data.pointcloud import PointCloudError, check_point_cloud, depth_to_points
+from pointvla_jax.points import PointCloudError, check_point_cloud, depth_to_points
 
 
 class EpisodeError(ValueError):
@@ -151,7 +151,7 @@ def validate_episode(episode: Mapping, spec: DatasetSpec) -> dict:
         point_cloud = []
         for t, cloud in enumerate(raw):
             try:
-                cloud = check_point_cloud(cloud, f"{where}: point_cloud step {t}")
+                cloud = check_point_cloud(cloud, name=f"{where}: point_cloud step {t}")
             except PointCloudError as e:
                 raise EpisodeError(str(e)) from e
             if cloud.shape[1] != spec.point_dim:

@@ -46,7 +46,7 @@ from pointvla_jax.data.normalization import (
     normalization_methods,
     save_statistics,
 )
-from pointvla_jax.data.pointcloud import SAMPLING_METHODS
+from pointvla_jax.points import SAMPLING_METHODS
 from pointvla_jax.data.writer import SPLIT
 
 SPLITS = ("train", "val", "all")

@@ -25,7 +25,7 @@ import tensorflow as tf
 
 from pointvla_jax.data.features import IMAGE_PREFIX
 from pointvla_jax.data.normalization import normalize
-from pointvla_jax.data.pointcloud import preprocess_point_cloud
+from pointvla_jax.points import preprocess_point_cloud
 
 
 def restructure_episode(episode: dict, cameras, has_point_cloud: bool) -> dict:
