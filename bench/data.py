@@ -1,11 +1,15 @@
 """Throughput of the data pipeline: samples/s for 3 cameras at 224 px and 4096 → 1024 points.
 
-  python bench/data.py [--episodes 8] [--steps 50] [--batch-size 8] [--batches 30] [--cores 2]
+  python bench/data.py [--episodes 8] [--steps 50] [--batch-size 8] [--batches 30] [--cores 2] [--repeats 3]
 
 Writes a synthetic RLDS dataset to a temporary folder (smooth images with
 noise, so PNGs are of a realistic size), then times `make_dataset(...,
-"train")` after a warm-up, for uniform and farthest-point sampling. Prints a
-table and writes bench/results/data.json.
+"train")` after a warm-up for three point samplings, interleaved `--repeats`
+times (on a shared machine the load moves: compare medians and ratios of the
+same run): uniform, farthest-point sampling (the numba kernel), and the
+baseline "farthest_numpy": the per-axis numpy loop the pipeline ran before the
+kernel (same indices, holds the GIL), swapped in for this process only. Prints
+the CPU, a table and writes bench/results/data.json.
 """
 
 from __future__ import annotations
@@ -14,13 +18,13 @@ import argparse
 import itertools
 import json
 import os
-import platform
 import tempfile
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import numpy as np
+from machine import describe_machine, machine_line
 
 CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 IMAGE_SIZE = (224, 224)
@@ -46,6 +50,41 @@ def synthetic_episode(length: int, seed: int) -> dict:
     }
 
 
+def numpy_loop_farthest_point_indices(xyz: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """The baseline: farthest-point sampling as the pipeline ran it before the kernel (same draws, same indices)."""
+    x, y, z = np.ascontiguousarray(np.asarray(xyz, np.float32).T)
+    chosen = np.empty(num_points, dtype=np.int64)
+    chosen[0] = rng.integers(x.shape[0])
+    nearest = np.full(x.shape, np.inf, np.float32)
+    distance, scratch = np.empty_like(nearest), np.empty_like(nearest)
+    for i in range(num_points):
+        if i:
+            chosen[i] = nearest.argmax()
+        c = chosen[i]
+        np.subtract(x, x[c], out=distance)
+        np.multiply(distance, distance, out=distance)
+        for axis in (y, z):
+            np.subtract(axis, axis[c], out=scratch)
+            np.multiply(scratch, scratch, out=scratch)
+            np.add(distance, scratch, out=distance)
+        np.minimum(nearest, distance, out=nearest)
+    return chosen
+
+
+def time_sampling(config, statistics, batches: int, variant: str) -> float:
+    """samples/s of the pipeline with one sampling variant (see the module doc)."""
+    from pointvla_jax import points
+
+    kernel = points.farthest_point_indices
+    config.point_cloud.sampling = "uniform" if variant == "uniform" else "farthest"
+    if variant == "farthest_numpy":
+        points.farthest_point_indices = numpy_loop_farthest_point_indices
+    try:
+        return time_pipeline(config, statistics, batches)
+    finally:
+        points.farthest_point_indices = kernel
+
+
 def time_pipeline(config, statistics, batches: int, warmup: int = 3) -> float:
     from pointvla_jax.data import pipeline
 
@@ -65,10 +104,13 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--cores", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="rounds of the three samplings, interleaved")
     parser.add_argument("--output", default=os.path.join(os.path.dirname(__file__), "results", "data.json"))
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[: args.cores]))
+    machine = describe_machine()
+    print(machine_line(machine), flush=True)
 
     from pointvla_jax.data import pipeline
     from pointvla_jax.data.features import DatasetSpec
@@ -89,21 +131,32 @@ def main() -> None:
         config.num_threads = args.cores
         config.point_cloud.num_points = POINTS
         statistics = pipeline.load_or_compute_statistics(config, os.path.join(root, "work"))
-        rows = []
-        for sampling in ("uniform", "farthest"):
-            config.point_cloud.sampling = sampling
-            rows.append({"sampling": sampling, "samples_per_s": time_pipeline(config, statistics, args.batches)})
+        print(f"{args.episodes} episodes x {args.steps} steps written in {write_s:.1f} s", flush=True)
+        runs = {"uniform": [], "farthest": [], "farthest_numpy": []}
+        for repeat in range(args.repeats):
+            for sampling in runs:
+                runs[sampling].append(time_sampling(config, statistics, args.batches, sampling))
+                print(f"round {repeat + 1}/{args.repeats} {sampling}: {runs[sampling][-1]:.1f} samples/s", flush=True)
 
-    print(f"{args.episodes} episodes x {args.steps} steps written in {write_s:.1f} s")
-    print(f"{'cameras':>8} {'image':>8} {'points':>12} {'sampling':>9} {'batch':>6} {'samples/s':>10}")
+    rows = [{"sampling": sampling, "samples_per_s": float(np.median(rates)), "runs": rates}
+            for sampling, rates in runs.items()]
+    rate = {row["sampling"]: row["samples_per_s"] for row in rows}
+    ratios = {"farthest / uniform": rate["farthest"] / rate["uniform"],
+              "farthest_numpy / uniform": rate["farthest_numpy"] / rate["uniform"],
+              "farthest / farthest_numpy": rate["farthest"] / rate["farthest_numpy"]}
+    print(machine_line(machine))
+    print(f"{'cameras':>8} {'image':>8} {'points':>12} {'sampling':>14} {'batch':>6} {'samples/s':>10}  (median of "
+          f"{args.repeats})")
     for row in rows:
-        print(f"{len(CAMERAS):>8} {'224x224':>8} {f'{RAW_POINTS}->{POINTS}':>12} {row['sampling']:>9} "
+        print(f"{len(CAMERAS):>8} {'224x224':>8} {f'{RAW_POINTS}->{POINTS}':>12} {row['sampling']:>14} "
               f"{args.batch_size:>6} {row['samples_per_s']:>10.1f}")
+    for name, value in ratios.items():
+        print(f"{name}: {value:.2f}")
     result = {
         "cameras": len(CAMERAS), "image_size": IMAGE_SIZE, "raw_points": RAW_POINTS, "points": POINTS,
-        "batch_size": args.batch_size, "batches": args.batches, "cores": args.cores,
+        "batch_size": args.batch_size, "batches": args.batches, "cores": args.cores, "repeats": args.repeats,
         "episodes": args.episodes, "steps": args.steps, "write_s": write_s, "results": rows,
-        "machine": platform.processor() or platform.machine(),
+        "ratios": ratios, "machine": machine,
     }
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
     with open(args.output, "w") as f:

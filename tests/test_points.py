@@ -163,6 +163,13 @@ def test_farthest_point_kernel_picks_the_textbook_indices(cloud):
                                       textbook_farthest(xyz, count, start))
 
 
+def test_farthest_point_kernel_at_the_pipeline_size():
+    # 4096 raw points cropped to a box (~2370 left), 1024 picked: the benchmark's case.
+    raw = np.random.default_rng(6).uniform(-1.2, 1.2, (4096, 3)).astype(np.float32)
+    xyz = crop_to_box(raw, [-1] * 3, [1] * 3)
+    np.testing.assert_array_equal(farthest_point_indices_from(xyz, 1024, 17), textbook_farthest(xyz, 1024, 17))
+
+
 def test_farthest_point_indices_draw_the_start_from_the_rng():
     xyz = CLOUDS["uniform"].astype(np.float32)
     start = int(np.random.default_rng(5).integers(len(xyz)))
