@@ -71,6 +71,26 @@ def numpy_loop_farthest_point_indices(xyz: np.ndarray, num_points: int, rng: np.
     return chosen
 
 
+def time_farthest_alone(repeats: int = 20) -> dict:
+    """ms per cloud of farthest-point sampling alone (4096 points cropped to the box, 1024 picked): kernel vs loop."""
+    from pointvla_jax import points
+
+    raw = np.random.default_rng(0).uniform(-1.2, 1.2, (RAW_POINTS, 3)).astype(np.float32)
+    xyz = points.crop_to_box(raw, (-1.0,) * 3, (1.0,) * 3)
+    variants = {"kernel": points.farthest_point_indices, "numpy_loop": numpy_loop_farthest_point_indices}
+    times = {name: [] for name in variants}
+    for name, sample in variants.items():  # compile / warm up, and check they agree
+        times[name].append(sample(xyz, POINTS, np.random.default_rng(1)))
+    np.testing.assert_array_equal(times["kernel"].pop(), times["numpy_loop"].pop())
+    for _ in range(repeats):
+        for name, sample in variants.items():
+            start = time.perf_counter()
+            sample(xyz, POINTS, np.random.default_rng(1))
+            times[name].append(1e3 * (time.perf_counter() - start))
+    return {name: {"median_ms": float(np.median(t)), "min_ms": float(np.min(t)), "cropped_points": len(xyz)}
+            for name, t in times.items()}
+
+
 def time_sampling(config, statistics, batches: int, variant: str) -> float:
     """samples/s of the pipeline with one sampling variant (see the module doc)."""
     from pointvla_jax import points
@@ -132,6 +152,7 @@ def main() -> None:
         config.point_cloud.num_points = POINTS
         statistics = pipeline.load_or_compute_statistics(config, os.path.join(root, "work"))
         print(f"{args.episodes} episodes x {args.steps} steps written in {write_s:.1f} s", flush=True)
+        alone = time_farthest_alone()
         runs = {"uniform": [], "farthest": [], "farthest_numpy": []}
         for repeat in range(args.repeats):
             for sampling in runs:
@@ -152,11 +173,14 @@ def main() -> None:
               f"{args.batch_size:>6} {row['samples_per_s']:>10.1f}")
     for name, value in ratios.items():
         print(f"{name}: {value:.2f}")
+    print(f"farthest-point sampling alone, {alone['kernel']['cropped_points']} -> {POINTS} points: kernel "
+          f"{alone['kernel']['median_ms']:.2f} ms (min {alone['kernel']['min_ms']:.2f}), numpy loop "
+          f"{alone['numpy_loop']['median_ms']:.2f} ms (min {alone['numpy_loop']['min_ms']:.2f}), median of 20")
     result = {
         "cameras": len(CAMERAS), "image_size": IMAGE_SIZE, "raw_points": RAW_POINTS, "points": POINTS,
         "batch_size": args.batch_size, "batches": args.batches, "cores": args.cores, "repeats": args.repeats,
         "episodes": args.episodes, "steps": args.steps, "write_s": write_s, "results": rows,
-        "ratios": ratios, "machine": machine,
+        "ratios": ratios, "farthest_alone": alone, "machine": machine,
     }
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
     with open(args.output, "w") as f:

@@ -116,6 +116,10 @@ def process_point_cloud(
 ) -> dict:
     """Decodes the stored point cloud, crops it to the workspace box, samples a fixed count.
 
+    The crop and sampling are `pointvla_jax.points.preprocess_point_cloud`, the
+    function inference and simulation call too, run through `tf.numpy_function`:
+    its farthest-point kernel releases the GIL, so parallel map calls overlap.
+
     Args:
       frame: with point_cloud string () (serialised float32 (N, C)).
       point_feature: the dataset's `tfds` point_cloud feature (decodes the bytes).
