@@ -53,3 +53,58 @@ def tiny_episodes(prefix: str, point_dim: int, lengths=LENGTHS) -> list[dict]:
         tiny_episode(length, seed=i + 100 * point_dim, point_dim=point_dim, file_path=f"{prefix}_{i}")
         for i, length in enumerate(lengths)
     ]
+
+
+# An Open-X-style RLDS schema (other key names, a raw-tensor camera, no reasoning, no
+# episode metadata) and the key map that reads it as this project's cameras "top" and "wrist".
+OPENX_KEY_MAP = {"images": {"top": "image", "wrist": "wrist_image"}, "state": "proprio", "action": "action",
+                 "language": "natural_language_instruction", "point_cloud": "points"}
+OPENX_IMAGE_SIZES = {"image": (32, 32), "wrist_image": (24, 20)}
+OPENX_DIM = 14
+OPENX_POINTS = 64
+
+
+def write_openx_dataset(output_dir: str, lengths=(6, 9, 5, 7)) -> tuple[str, list[dict]]:
+    """Writes an Open-X-keyed RLDS dataset OUTPUT/openx_like/0.1.0; returns its folder and source steps.
+
+    Returns:
+      (dataset folder, episodes): episode i is {"image", "wrist_image": uint8 (T, H, W, 3), "proprio",
+      "action": float32 (T, 14), "points": float32 (T, 64, 3), "instruction": str}.
+    """
+    import tensorflow_datasets as tfds
+
+    from pointvla_jax.data.writer import write_examples
+
+    features = tfds.features
+    observation = {
+        "image": features.Image(shape=(*OPENX_IMAGE_SIZES["image"], 3), encoding_format="png"),
+        "wrist_image": features.Tensor(shape=(*OPENX_IMAGE_SIZES["wrist_image"], 3), dtype=np.uint8),
+        "proprio": features.Tensor(shape=(OPENX_DIM,), dtype=np.float32),
+        "points": features.Tensor(shape=(OPENX_POINTS, 3), dtype=np.float32),
+    }
+    schema = features.FeaturesDict({"steps": features.Dataset({
+        "observation": features.FeaturesDict(observation),
+        "action": features.Tensor(shape=(OPENX_DIM,), dtype=np.float32),
+        "natural_language_instruction": features.Text(),
+        "is_first": features.Scalar(dtype=np.bool_),
+        "is_last": features.Scalar(dtype=np.bool_),
+        "is_terminal": features.Scalar(dtype=np.bool_),
+    })})
+    episodes, examples = [], []
+    for i, length in enumerate(lengths):
+        rng = np.random.default_rng(1000 + i)
+        episode = {key: rng.integers(0, 256, (length, *size, 3), dtype=np.uint8)
+                   for key, size in OPENX_IMAGE_SIZES.items()}
+        episode["proprio"] = rng.normal(size=(length, OPENX_DIM)).astype(np.float32)
+        episode["action"] = rng.uniform(-2, 2, size=(length, OPENX_DIM)).astype(np.float32)
+        episode["points"] = np.concatenate([rng.uniform(-0.5, 0.5, (length, OPENX_POINTS, 2)),
+                                            rng.uniform(0.0, 0.4, (length, OPENX_POINTS, 1))], -1).astype(np.float32)
+        episode["instruction"] = f"open-x task {i}"
+        episodes.append(episode)
+        examples.append({"steps": [{
+            "observation": {key: episode[key][t] for key in observation},
+            "action": episode["action"][t],
+            "natural_language_instruction": episode["instruction"],
+            "is_first": t == 0, "is_last": t == length - 1, "is_terminal": t == length - 1,
+        } for t in range(length)]})
+    return write_examples(examples, schema, output_dir, "openx_like", "0.1.0"), episodes

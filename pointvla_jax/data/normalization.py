@@ -45,12 +45,13 @@ def summarize(values: np.ndarray) -> dict:
     }
 
 
-def compute_statistics(builder, path: str = "") -> dict:
+def compute_statistics(builder, path: str = "", state_key: str = "state", action_key: str = "action") -> dict:
     """Statistics of state and action over every step of every episode of a dataset.
 
     Args:
       builder: a `tfds` builder (`tfds.builder_from_directory`).
       path: recorded in the statistics, for the reader's benefit.
+      state_key, action_key: the observation / step keys to read (a key-mapped dataset's, `key_map.py`).
     Returns:
       {"path", "num_episodes", "num_steps", "state": {...}, "action": {...}} with
       float32 arrays of shape (state_dim,) and (action_dim,).
@@ -59,7 +60,7 @@ def compute_statistics(builder, path: str = "") -> dict:
 
     episodes = builder.as_dataset(split="train", decoders={"steps": tfds.decode.SkipDecoding()})
     episodes = episodes.map(
-        lambda episode: (episode["steps"]["observation"]["state"], episode["steps"]["action"])
+        lambda episode: (episode["steps"]["observation"][state_key], episode["steps"][action_key])
     )
     states, actions = [], []
     for state, action in episodes.as_numpy_iterator():

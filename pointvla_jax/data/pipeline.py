@@ -37,7 +37,7 @@ import os
 import ml_collections
 import numpy as np
 
-from pointvla_jax.data.features import spec_from_info
+from pointvla_jax.data.key_map import check_key_map, default_key_map, entry_keys
 from pointvla_jax.data.normalization import (
     ACTION_NORMALIZATIONS,
     STATISTICS_FILE,
@@ -55,8 +55,9 @@ SPLITS = ("train", "val", "all")
 def get_data_config() -> ml_collections.ConfigDict:
     """The default data config; every key the pipeline reads is here."""
     config = ml_collections.ConfigDict()
-    # name → {path: a dataset folder NAME/VERSION, weight: sampling weight in the mixture}
-    config.datasets = ml_collections.ConfigDict({"main": {"path": "", "weight": 1.0}})
+    # name → {path: a dataset folder NAME/VERSION, weight: sampling weight in the mixture,
+    #         key_map: how to read a dataset of another RLDS schema (empty: this project's; key_map.py)}
+    config.datasets = ml_collections.ConfigDict({"main": dataset_entry("")})
     config.cameras = ()  # camera order of the batch; () takes the first dataset's cameras
     config.image_size = (224, 224)  # (H, W); () keeps the stored size
     config.chunk_size = 50
@@ -81,6 +82,15 @@ def get_data_config() -> ml_collections.ConfigDict:
     return config
 
 
+def dataset_entry(path: str, weight: float = 1.0, key_map=None) -> ml_collections.ConfigDict:
+    """One dataset entry of `config.datasets`: its folder, mixture weight and key map (`key_map.py`)."""
+    entry = ml_collections.ConfigDict({"path": path, "weight": weight, "key_map": default_key_map()})
+    if key_map:
+        check_key_map(key_map, "key_map")
+        entry.key_map.update(dict(key_map))
+    return entry
+
+
 def validate_data_config(config: ml_collections.ConfigDict, process_count: int = 1) -> None:
     """Raises ValueError naming any unknown key or bad value of a data config."""
     defaults = get_data_config()
@@ -88,9 +98,10 @@ def validate_data_config(config: ml_collections.ConfigDict, process_count: int =
     if not config.datasets:
         raise ValueError("config.datasets: at least one dataset is needed")
     for name, entry in config.datasets.items():
-        unknown = set(entry.keys()) - {"path", "weight"}
+        unknown = set(entry.keys()) - {"path", "weight", "key_map"}
         if unknown:
-            raise ValueError(f"config.datasets.{name}: unknown keys {sorted(unknown)} (known: path, weight)")
+            raise ValueError(f"config.datasets.{name}: unknown keys {sorted(unknown)} (known: path, weight, key_map)")
+        check_key_map(entry.get("key_map"), f"config.datasets.{name}.key_map")
         if not entry.get("path"):
             raise ValueError(f"config.datasets.{name}.path: empty; set it to a dataset folder NAME/VERSION")
         if not float(entry.get("weight", 1.0)) > 0:
@@ -199,8 +210,6 @@ def load_or_compute_statistics(config: ml_collections.ConfigDict, directory: str
     The file is reused as it is (at evaluation, on resume); it must name every
     dataset of the config and the config's normalisation.
     """
-    import tensorflow_datasets as tfds
-
     configure_tensorflow(config.num_threads)  # before the first TF op, or it is too late
     path = os.path.join(directory, STATISTICS_FILE)
     if os.path.exists(path):
@@ -209,7 +218,7 @@ def load_or_compute_statistics(config: ml_collections.ConfigDict, directory: str
         statistics = {
             "normalization": normalization_methods(config.normalization),
             "datasets": {
-                name: compute_statistics(tfds.builder_from_directory(entry.path), entry.path)
+                name: _statistics_of(name, entry)
                 for name, entry in config.datasets.items()
             },
         }
@@ -217,6 +226,11 @@ def load_or_compute_statistics(config: ml_collections.ConfigDict, directory: str
         save_statistics(statistics, path)
     check_statistics(statistics, config)
     return statistics
+
+
+def _statistics_of(name: str, entry) -> dict:
+    builder, keys = entry_keys(entry, name)
+    return compute_statistics(builder, entry.path, state_key=keys.state, action_key=keys.action)
 
 
 def check_statistics(statistics: dict, config: ml_collections.ConfigDict) -> None:
@@ -236,15 +250,14 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
 
     from pointvla_jax.data import transforms
 
-    builder = tfds.builder_from_directory(entry.path)
-    spec = spec_from_info(builder.info)
-    missing = [c for c in cameras if c not in spec.cameras]
+    builder, keys = entry_keys(entry, name)
+    missing = [c for c in cameras if c not in keys.cameras]
     if missing:
-        raise ValueError(f"dataset {name} ({entry.path}): no cameras {missing}; it has {list(spec.cameras)}")
-    if spec.has_point_cloud and config.point_cloud.point_dim > spec.point_dim:
+        raise ValueError(f"dataset {name} ({entry.path}): no cameras {missing}; it has {list(keys.cameras)}")
+    if keys.has_point_cloud and config.point_cloud.point_dim > keys.point_dim:
         raise ValueError(
             f"dataset {name}: config.point_cloud.point_dim {config.point_cloud.point_dim} "
-            f"but its point clouds have {spec.point_dim} channels"
+            f"but its point clouds have {keys.point_dim} channels"
         )
     num_episodes = builder.info.splits[SPLIT].num_examples
     if split == "all":
@@ -275,7 +288,7 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
     stats = statistics["datasets"][name]
 
     def to_trajectory(episode):
-        trajectory = transforms.restructure_episode(episode, cameras, spec.has_point_cloud)
+        trajectory = transforms.restructure_episode(episode, keys, cameras)
         trajectory = transforms.chunk_actions(trajectory, config.chunk_size)
         return transforms.normalize_trajectory(trajectory, stats, normalization_methods(config.normalization))
 
@@ -283,7 +296,8 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
     if train:
         frames = frames.shuffle(config.shuffle_buffer_size, seed=config.seed + dataset_index)
     image_size = tuple(config.image_size) or None
-    point_feature = builder.info.features["steps"]["observation"]["point_cloud"] if spec.has_point_cloud else None
+    observation_features = builder.info.features["steps"]["observation"]
+    point_feature = observation_features[keys.point_cloud] if keys.has_point_cloud else None
 
     def to_model_frame(counter, frame):
         frame = transforms.decode_images(frame, image_size)
@@ -331,7 +345,7 @@ def make_dataset(
     configure_tensorflow(config.num_threads)
 
     names = sorted(config.datasets.keys())
-    cameras = tuple(config.cameras) or _first_dataset_cameras(config.datasets[names[0]].path)
+    cameras = tuple(config.cameras) or entry_keys(config.datasets[names[0]], names[0])[1].cameras
     per_dataset = [
         _frames(name, config.datasets[name], i, config, split, statistics, cameras, process_index, process_count)
         for i, name in enumerate(names)
@@ -351,12 +365,6 @@ def make_dataset(
     options.deterministic = True
     options.threading.private_threadpool_size = config.num_threads
     return batches.with_options(options)
-
-
-def _first_dataset_cameras(path: str) -> tuple[str, ...]:
-    import tensorflow_datasets as tfds
-
-    return spec_from_info(tfds.builder_from_directory(path).info).cameras
 
 
 STRING_KEYS = ("language_instruction", "reasoning", "file_path")

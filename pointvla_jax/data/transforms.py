@@ -28,23 +28,37 @@ from pointvla_jax.data.normalization import normalize
 from pointvla_jax.data.pointcloud import preprocess_point_cloud
 
 
-def restructure_episode(episode: dict, cameras, has_point_cloud: bool) -> dict:
-    """Flattens an RLDS episode (steps decoded with SkipDecoding) into a trajectory dict."""
+def restructure_episode(episode: dict, keys, cameras) -> dict:
+    """Flattens an RLDS episode (steps decoded with SkipDecoding) into a trajectory dict.
+
+    Args:
+      episode: one TFDS example of an RLDS dataset.
+      keys: the dataset's `key_map.DatasetKeys` (which observation / step entries to read).
+      cameras: the cameras to keep, in batch order (a subset of keys.cameras).
+    """
     steps = episode["steps"]
     observation = steps["observation"]
-    length = tf.shape(steps["action"])[0]
+    length = tf.shape(steps[keys.action])[0]
+    image_keys = dict(keys.images)
+    reasoning = steps[keys.reasoning] if keys.reasoning else tf.fill([length], "")
     trajectory = {
-        "images": {cam: observation[f"{IMAGE_PREFIX}{cam}"] for cam in cameras},
-        "state": observation["state"],
-        "action": steps["action"],
-        "language_instruction": steps["language_instruction"],
-        "reasoning": steps["reasoning"],
+        "images": {cam: observation[image_keys[cam]] for cam in cameras},
+        "state": tf.cast(observation[keys.state], tf.float32),
+        "action": tf.cast(steps[keys.action], tf.float32),
+        "language_instruction": steps[keys.language],
+        "reasoning": reasoning,
         "step_index": tf.range(length, dtype=tf.int32),
-        "file_path": tf.fill([length], episode["episode_metadata"]["file_path"]),
+        "file_path": tf.fill([length], _file_path(episode)),
     }
-    if has_point_cloud:
-        trajectory["point_cloud"] = observation["point_cloud"]
+    if keys.has_point_cloud:
+        trajectory["point_cloud"] = observation[keys.point_cloud]
     return trajectory
+
+
+def _file_path(episode: dict):
+    """The episode's `episode_metadata/file_path`, or "" where a dataset (e.g. an Open-X one) has none."""
+    metadata = episode.get("episode_metadata", {})
+    return metadata["file_path"] if "file_path" in metadata else tf.constant("")
 
 
 def chunk_actions(trajectory: dict, chunk_size: int) -> dict:
@@ -81,7 +95,7 @@ def decode_images(frame: dict, image_size) -> dict:
     """Decodes every camera image and resizes it.
 
     Args:
-      frame: with images {cam: string ()}.
+      frame: with images {cam: string ()} (encoded) or {cam: uint8 (H, W, 3)}.
       image_size: (H, W) output size, or None to keep the stored size.
     Returns:
       frame with images {cam: uint8 (H, W, 3)}. Images already of the target
@@ -90,7 +104,11 @@ def decode_images(frame: dict, image_size) -> dict:
     frame = dict(frame)
     images = {}
     for cam, encoded in frame["images"].items():
-        image = tf.io.decode_image(encoded, channels=3, expand_animations=False)
+        # Datasets of other schemas may store raw uint8 (H, W, 3) tensors instead of PNG/JPEG bytes.
+        if encoded.dtype == tf.string:
+            image = tf.io.decode_image(encoded, channels=3, expand_animations=False)
+        else:
+            image = tf.ensure_shape(encoded, (None, None, 3))
         if image_size is not None:
             image = _resize(image, tuple(image_size))
         images[cam] = image

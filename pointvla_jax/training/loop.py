@@ -19,6 +19,7 @@ import ml_collections
 import numpy as np
 
 from pointvla_jax.data import pipeline
+from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
 from pointvla_jax.training import sharding
@@ -38,12 +39,11 @@ METRICS_FILE = "metrics.jsonl"
 
 def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
     """Every distinct instruction and reasoning of the datasets (to train a tiny tokenizer on)."""
-    import tensorflow_datasets as tfds
-
     texts = set()
-    for entry in data_config.datasets.values():
-        steps = tfds.builder_from_directory(entry.path).as_dataset(split="train").flat_map(lambda e: e["steps"])
-        keys = [k for k in ("language_instruction", "reasoning") if k in steps.element_spec]
+    for name, entry in data_config.datasets.items():
+        builder, dataset_keys = entry_keys(entry, name)  # a key-mapped dataset's language key
+        steps = builder.as_dataset(split="train").flat_map(lambda e: e["steps"])
+        keys = [k for k in (dataset_keys.language, dataset_keys.reasoning) if k]
         for step in steps.map(lambda s: {k: s[k] for k in keys}).as_numpy_iterator():
             texts.update(step[k].decode("utf-8") for k in keys)
     return sorted(t for t in texts if t)
