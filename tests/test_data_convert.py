@@ -128,3 +128,58 @@ def test_existing_dataset_needs_overwrite(hdf5_dir, tmp_path, capsys):
 def test_missing_input_folder_is_an_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a folder"):
         convert_folder(str(tmp_path / "nope"), str(tmp_path), "x")
+
+
+def test_an_odd_first_file_is_skipped_and_the_majority_schema_kept(tmp_path, capsys):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    odd = tiny_episode(3, 7, 3, "odd")  # the wrist camera dropped below
+    for index in range(3):
+        write_hdf5(folder / f"b_{index}.hdf5", tiny_episode(3 + index, 10 + index, 3, f"g{index}"))
+    write_hdf5(folder / "a_odd.hdf5", odd, drop=("observations/images/wrist",))
+    status = main(["--input", str(folder), "--output", str(tmp_path / "out"), "--name", "mixed"])
+    out = capsys.readouterr().out
+    assert status == 0
+    assert "converted 3 episode(s), skipped 1" in out
+    assert "schema: cameras ['top', 'wrist'] 8x10, state 4, action 3, point_dim 3" in out
+    assert ("SKIPPED a_odd.hdf5: schema differs from the majority (3 of 4 episodes): "
+            "cameras ('top',) vs ('top', 'wrist')") in out
+
+
+def test_strict_writes_nothing_when_a_file_is_skipped(hdf5_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["--input", str(hdf5_dir), "--output", str(out), "--name", "s", "--strict"]) == 1
+    assert "--strict: episodes were skipped, so nothing was written" in capsys.readouterr().out
+    assert not out.exists() or os.listdir(out) == []
+
+
+def test_strict_writes_nothing_when_an_episode_fails_validation(tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    write_hdf5(folder / "a.hdf5", tiny_episode(3, 0, 3, "a"))
+    nan = tiny_episode(3, 1, 3, "b")
+    nan["action"][1, 0] = np.inf  # the schema agrees: only loading the episode finds it
+    write_hdf5(folder / "b.hdf5", nan)
+    report = convert_folder(str(folder), str(tmp_path / "out"), "v", progress=False, strict=True)
+    assert report.dataset_dir is None and report.strict_refused and report.converted == []
+    assert [os.path.basename(p) for p, _ in report.skipped] == ["b.hdf5"]
+    assert os.listdir(tmp_path / "out") == []  # staging removed too
+
+
+def test_stale_staging_of_killed_conversions_is_removed(hdf5_dir, tmp_path):
+    import subprocess
+
+    out = tmp_path / "out"
+    out.mkdir()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = out / f".clean-1.0.0.staging-{dead.pid}-k1ll3d"
+    (stale / "clean" / "1.0.0").mkdir(parents=True)
+    running = out / f".clean-1.0.0.staging-{os.getpid()}-al1ve"  # a conversion still running
+    running.mkdir()
+    other = out / f".other-1.0.0.staging-{dead.pid}-x"  # another dataset's: not this run's business
+    other.mkdir()
+    unrelated = out / ".clean-notes"
+    unrelated.mkdir()
+    assert main(["--input", str(hdf5_dir), "--output", str(out), "--name", "clean"]) == 0
+    assert sorted(os.listdir(out)) == sorted(["clean", running.name, other.name, unrelated.name])

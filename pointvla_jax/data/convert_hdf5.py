@@ -6,40 +6,26 @@ Every `*.hdf5` / `*.h5` file in DIR_OF_HDF5 (sorted by name) is read
 (`pointvla_jax.data.hdf5`) and validated (lengths agree, dtypes, shapes, no
 NaN, non-empty point clouds); files that fail are skipped and reported by
 name with the reason. The dataset schema (cameras, image size, dimensions)
-comes from the first good file. The dataset is written all or nothing to
-DIR/NAME/1.0.0 and loads with `tfds.builder_from_directory`. Exit status: 0
-when the dataset was written (1 with --strict and a skipped file), 1 when no
-file converted, 2 when the input folder is missing or the dataset exists
+is the one most files share (read from their headers first); files with
+another are skipped, the report saying how they differ. The dataset is
+written all or nothing to DIR/NAME/1.0.0 and loads with
+`tfds.builder_from_directory`; with --strict nothing is written when any
+file is skipped (`pointvla_jax.data.conversion`). Exit status: 0 when the
+dataset was written, 1 when it was not (no file converted, or --strict and a
+skipped file), 2 when the input folder is missing or the dataset exists
 (without --overwrite).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import functools
 import glob
 import os
 import sys
 
-from pointvla_jax.data.episodes import validate_episode
-from pointvla_jax.data.features import DEFAULT_VERSION
-from pointvla_jax.data.hdf5 import read_hdf5_episode, spec_from_episode
-from pointvla_jax.data.writer import write_dataset
-
-
-@dataclasses.dataclass
-class ConversionReport:
-    """What a conversion did: files written, files skipped (path, reason), where."""
-
-    converted: list[str] = dataclasses.field(default_factory=list)
-    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)
-    dataset_dir: str | None = None
-
-    def summary(self) -> str:
-        lines = [f"converted {len(self.converted)} episode(s), skipped {len(self.skipped)}"]
-        lines += [f"  SKIPPED {os.path.basename(path)}: {reason}" for path, reason in self.skipped]
-        lines.append(f"dataset: {self.dataset_dir}" if self.dataset_dir else "no dataset written")
-        return "\n".join(lines)
+from pointvla_jax.data.conversion import ConversionReport, Source, convert_sources, exit_status
+from pointvla_jax.data.hdf5 import read_hdf5_episode, read_hdf5_spec
 
 
 def find_hdf5_files(input_dir: str) -> list[str]:
@@ -59,6 +45,7 @@ def convert_folder(
     image_encoding: str = "png",
     overwrite: bool = False,
     progress: bool = True,
+    strict: bool = False,
 ) -> ConversionReport:
     """Converts every HDF5 episode of `input_dir` into the RLDS dataset OUTPUT/NAME/1.0.0.
 
@@ -66,58 +53,25 @@ def convert_folder(
       input_dir: folder of HDF5 files.
       output_dir: parent folder of the dataset.
       name: dataset name.
-      cameras: cameras to keep (all of the first good file's when None).
+      cameras: cameras to keep (all of each file's when None).
       point_dim: 3 or 6 for clouds back-projected from depth; 0 drops point clouds.
       image_encoding: "png" or "jpeg".
       overwrite: replace an existing dataset of that name.
       progress: show a tqdm bar.
+      strict: write nothing when any file is skipped.
     Returns:
-      The report; `dataset_dir` is None when no file converted (nothing written).
+      The report; `dataset_dir` is None when nothing was written.
     """
-    from tqdm import tqdm
-
     files = find_hdf5_files(input_dir)
-    destination = os.path.join(output_dir, name, DEFAULT_VERSION)
-    if os.path.exists(destination) and not overwrite:  # say so before reading anything
-        raise FileExistsError(f"{destination} exists; pass --overwrite to replace it")
-    report = ConversionReport()
-    bar = tqdm(total=len(files), desc=f"convert {name}", unit="episode", disable=not progress)
-    state = {"spec": None}
-
-    def load(path):
-        try:
-            episode = read_hdf5_episode(path, cameras=cameras, point_dim=point_dim)
-            spec = state["spec"] or spec_from_episode(episode, name, point_dim, image_encoding)
-            validated = validate_episode(episode, spec)
-        # Corrupt files raise OSError, layout and episode errors ValueError; h5py
-        # raises KeyError/TypeError on broken links and odd dtypes. All mean: skip, say why.
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            report.skipped.append((path, f"{type(e).__name__}: {e}"))
-            return None
-        finally:
-            bar.update(1)
-        state["spec"] = spec
-        report.converted.append(path)
-        return validated
-
-    remaining = iter(files)
-    first = None
-    for path in remaining:  # the first good file fixes the schema
-        first = load(path)
-        if first is not None:
-            break
-    if first is not None:
-
-        def good_episodes():
-            yield first
-            for path in remaining:
-                episode = load(path)
-                if episode is not None:
-                    yield episode
-
-        report.dataset_dir = write_dataset(good_episodes(), output_dir, state["spec"], overwrite=overwrite)
-    bar.close()
-    return report
+    sources = [
+        Source(
+            label=path,
+            schema=functools.partial(read_hdf5_spec, path, name, cameras, point_dim, image_encoding),
+            load=functools.partial(read_hdf5_episode, path, cameras=cameras, point_dim=point_dim),
+        )
+        for path in files
+    ]
+    return convert_sources(sources, output_dir, name, overwrite=overwrite, strict=strict, progress=progress)
 
 
 def main(argv=None) -> int:
@@ -133,21 +87,19 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    parser.add_argument("--strict", action="store_true", help="exit 1 if any file was skipped")
+    parser.add_argument("--strict", action="store_true", help="write nothing and exit 1 if any file is skipped")
     args = parser.parse_args(argv)
     name = args.name or os.path.basename(os.path.normpath(args.input))
     try:
         report = convert_folder(
             args.input, args.output, name, cameras=args.cameras, point_dim=args.point_dim,
-            image_encoding=args.image_encoding, overwrite=args.overwrite,
+            image_encoding=args.image_encoding, overwrite=args.overwrite, strict=args.strict,
         )
     except (FileNotFoundError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(report.summary())
-    if report.dataset_dir is None or (args.strict and report.skipped):
-        return 1
-    return 0
+    return exit_status(report)
 
 
 if __name__ == "__main__":

@@ -42,16 +42,19 @@ def _decode_string(value) -> str:
     return value.decode("utf-8") if isinstance(value, (bytes, np.bytes_)) else str(value)
 
 
-def _decode_images(encoded: np.ndarray, cam: str, path: str) -> np.ndarray:
+def decode_image_bytes(data: bytes, where: str, error=ValueError) -> np.ndarray:
+    """PNG/JPEG (any PIL format) bytes → uint8 (H, W, 3) RGB; `error` (naming `where`) when they do not decode."""
     from PIL import Image
 
-    frames = []
-    for t, row in enumerate(encoded):
-        try:
-            frames.append(np.asarray(Image.open(io.BytesIO(row.tobytes())).convert("RGB")))
-        except Exception as e:  # PIL raises several types for bad bytes
-            raise HDF5LayoutError(f"{path}: compressed image {cam} step {t} does not decode: {e}") from e
-    return np.stack(frames)
+    try:
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+    except Exception as e:  # PIL raises several types for bad bytes
+        raise error(f"{where} does not decode: {e}") from e
+
+
+def _decode_images(encoded: np.ndarray, cam: str, path: str) -> np.ndarray:
+    return np.stack([decode_image_bytes(row.tobytes(), f"{path}: compressed image {cam} step {t}", HDF5LayoutError)
+                     for t, row in enumerate(encoded)])
 
 
 def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
@@ -132,3 +135,44 @@ def spec_from_episode(episode: dict, name: str, point_dim: int, image_encoding: 
         point_dim=point_dim if has_points else 0,
         image_encoding=image_encoding,
     )
+
+
+def read_hdf5_spec(path: str, name: str, cameras=None, point_dim: int = 3, image_encoding: str = "png") -> DatasetSpec:
+    """The dataset spec an HDF5 episode implies, from its headers (and one compressed frame), not its pixels.
+
+    Same arguments as `read_hdf5_episode`; equal to `spec_from_episode(read_hdf5_episode(...))`.
+    Raises:
+      HDF5LayoutError, OSError: as `read_hdf5_episode`.
+    """
+    import h5py
+
+    with h5py.File(path, "r") as root:
+        observations = _require(root, "observations", path)
+        image_group = _require(observations, "images", path)
+        available = sorted(image_group.keys())
+        cameras = available if cameras is None else list(cameras)
+        unknown = [c for c in cameras if c not in available]
+        if unknown:
+            raise HDF5LayoutError(f"{path}: cameras {unknown} not in the file (it has {available})")
+        if not cameras:
+            raise HDF5LayoutError(f"{path}: no cameras under /observations/images")
+        first = image_group[cameras[0]]
+        if bool(root.attrs.get("compress", False)):
+            if len(first) == 0:
+                raise HDF5LayoutError(f"{path}: images {cameras[0]} has no frames")
+            image_size = _decode_images(first[:1], cameras[0], path).shape[1:3]
+        else:
+            image_size = first.shape[1:3]
+        _require(root, "language_raw", path)
+        stored = 0
+        if point_dim and "point_cloud" in observations:
+            cloud = observations["point_cloud"]
+            stored = min(cloud.shape[-1], point_dim) if cloud.ndim == 3 else point_dim
+        elif point_dim and "depth" in observations:
+            stored = point_dim
+        return DatasetSpec(
+            name=name, cameras=tuple(cameras), image_size=tuple(int(s) for s in image_size),
+            state_dim=int(_require(observations, "qpos", path).shape[-1]),
+            action_dim=int(_require(root, "action", path).shape[-1]), point_dim=stored,
+            image_encoding=image_encoding,
+        )
