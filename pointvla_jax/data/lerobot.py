@@ -1,0 +1,373 @@
+"""Reads LeRobot datasets (v3.0, and v2.1) into episode dicts with pyarrow and PyAV only.
+
+Layout (design §9; `ROOT/meta/info.json` names the version and the path templates):
+
+  v3.0  meta/episodes/chunk-*/file-*.parquet  one row an episode: episode_index, tasks, length,
+                                              data/chunk_index, data/file_index, and per video key
+                                              videos/<key>/{chunk_index, file_index, from_timestamp}
+        meta/tasks.parquet                    task_index and the task text
+        data/chunk-XXX/file-XXX.parquet       the frames of many episodes (column episode_index)
+        videos/<key>/chunk-XXX/file-XXX.mp4   the frames of many episodes, one after the other
+  v2.1  meta/episodes.jsonl, meta/tasks.jsonl, one parquet and one mp4 per episode (from_timestamp 0)
+
+Frames are chosen as LeRobot's own reader chooses them: frame i of episode e is the
+decoded video frame nearest in time to `from_timestamp + timestamp[i]` (the parquet
+row's timestamp), and it must lie within `tolerance_s` (LeRobot's default 1e-4 s) or
+the episode is refused; pixels are PyAV's `rgb24` conversion, as LeRobot's PyAV
+backend returns them. "image" features are PNG bytes inside the parquet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import glob
+import json
+import os
+
+import numpy as np
+
+from pointvla_jax.data.features import DatasetSpec
+from pointvla_jax.data.hdf5 import decode_image_bytes
+
+VERSIONS = ("v3.0", "v2.1")
+IMAGE_DTYPES = ("video", "image")
+DEFAULT_TOLERANCE_S = 1e-4  # LeRobotDataset's tolerance_s
+
+
+class LeRobotFormatError(ValueError):
+    """A LeRobot dataset (or episode) this reader cannot read; the message says what and where."""
+
+
+def _read_json(path: str) -> dict:
+    try:
+        with open(path) as handle:
+            return json.load(handle)
+    except FileNotFoundError as e:
+        raise LeRobotFormatError(f"{path} is missing") from e
+    except json.JSONDecodeError as e:
+        raise LeRobotFormatError(f"{path} is not valid JSON: {e}") from e
+
+
+def _read_jsonl(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        raise LeRobotFormatError(f"{path} is missing")
+    with open(path) as handle:
+        return [json.loads(line) for line in handle if line.strip()]
+
+
+def _column_array(column, shape, where: str) -> np.ndarray:
+    """A pyarrow column of (nested) lists → numpy (rows, *shape)."""
+    import pyarrow as pa
+
+    values = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    rows = len(values)
+    while pa.types.is_list(values.type) or pa.types.is_fixed_size_list(values.type) or \
+            pa.types.is_large_list(values.type):
+        values = values.flatten()
+    array = np.asarray(values.to_numpy(zero_copy_only=False))
+    expected = int(np.prod(shape)) * rows
+    if array.size != expected:
+        raise LeRobotFormatError(f"{where}: {array.size} values for {rows} rows of shape {tuple(shape)}")
+    return array.reshape(rows, *shape)
+
+
+def image_shape(feature: dict, key: str) -> tuple[int, int]:
+    """(H, W) of an image/video feature, whether its shape is (H, W, C) or (C, H, W) (by its names)."""
+    shape, names = list(feature.get("shape", ())), list(feature.get("names") or ())
+    if len(shape) != 3:
+        raise LeRobotFormatError(f"feature {key}: expected an image shape of 3 values, got {shape}")
+    if names[:1] == ["channels"] or (shape[0] == 3 and shape[-1] != 3):
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyMapping:
+    """Which LeRobot features become which parts of an episode.
+
+    Attributes:
+      cameras: ((LeRobot image/video key, camera name), ...).
+      state, action: LeRobot feature keys of the state and action vectors.
+      point_cloud: the key of an (N, 3|6) float feature, or None.
+    """
+
+    cameras: tuple[tuple[str, str], ...]
+    state: str = "observation.state"
+    action: str = "action"
+    point_cloud: str | None = None
+
+
+class LeRobotReader:
+    """One LeRobot dataset: its metadata, and episodes read on demand (`read_episode`)."""
+
+    def __init__(self, root: str, tolerance_s: float = DEFAULT_TOLERANCE_S):
+        if not os.path.isdir(root):
+            raise FileNotFoundError(f"--input {root} is not a folder")
+        info_path = os.path.join(root, "meta", "info.json")
+        if not os.path.exists(info_path):
+            below = sorted(os.path.dirname(os.path.dirname(p)) for p in glob.glob(os.path.join(root, "*", "meta",
+                                                                                                "info.json")))
+            hint = f"; datasets below it: {below[:5]}" if below else ""
+            raise FileNotFoundError(f"--input {root} is not a LeRobot dataset root (no meta/info.json){hint}")
+        self.root = root
+        self.tolerance_s = float(tolerance_s)
+        self.info = _read_json(info_path)
+        self.version = str(self.info.get("codebase_version", ""))
+        if self.version not in VERSIONS:
+            raise LeRobotFormatError(f"{info_path}: codebase_version {self.version!r}; this reader knows {VERSIONS}")
+        for key in ("fps", "features", "data_path"):
+            if key not in self.info:
+                raise LeRobotFormatError(f"{info_path}: no {key!r}")
+        self.fps = float(self.info["fps"])
+        self.features = self.info["features"]
+        self.episodes = self._read_episodes()
+        self.tasks = self._read_tasks()
+
+    # Metadata.
+
+    @property
+    def image_keys(self) -> list[str]:
+        return [k for k, f in self.features.items() if f.get("dtype") in IMAGE_DTYPES]
+
+    @property
+    def video_keys(self) -> list[str]:
+        return [k for k, f in self.features.items() if f.get("dtype") == "video"]
+
+    def _read_episodes(self) -> list[dict]:
+        if self.version == "v2.1":
+            return sorted(_read_jsonl(os.path.join(self.root, "meta", "episodes.jsonl")),
+                          key=lambda e: e["episode_index"])
+        import pyarrow.parquet as pq
+
+        files = sorted(glob.glob(os.path.join(self.root, "meta", "episodes", "chunk-*", "file-*.parquet")))
+        if not files:
+            raise LeRobotFormatError(f"{self.root}: no meta/episodes/chunk-*/file-*.parquet")
+        wanted = {"episode_index", "tasks", "length", "data/chunk_index", "data/file_index"}
+        for key in self.video_keys:
+            wanted |= {f"videos/{key}/{field}" for field in ("chunk_index", "file_index", "from_timestamp")}
+        rows = []
+        for path in files:
+            table = pq.read_table(path)
+            missing = sorted(wanted - set(table.column_names) - {"tasks"})
+            if missing:
+                raise LeRobotFormatError(f"{path}: episode metadata lacks columns {missing}")
+            rows += table.select([c for c in table.column_names if c in wanted]).to_pylist()
+        return sorted(rows, key=lambda e: e["episode_index"])
+
+    def _read_tasks(self) -> dict[int, str]:
+        if self.version == "v2.1":
+            rows = _read_jsonl(os.path.join(self.root, "meta", "tasks.jsonl"))
+            return {int(r["task_index"]): str(r["task"]) for r in rows}
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        path = os.path.join(self.root, "meta", "tasks.parquet")
+        if not os.path.exists(path):
+            raise LeRobotFormatError(f"{path} is missing")
+        table = pq.read_table(path)
+        # pandas writes the task text as the index: a column "task" or "__index_level_0__".
+        is_text = lambda c: pa.types.is_string(table.schema.field(c).type) or \
+            pa.types.is_large_string(table.schema.field(c).type)
+        text = [c for c in table.column_names if c != "task_index" and is_text(c)]
+        if "task_index" not in table.column_names or not text:
+            raise LeRobotFormatError(f"{path}: expected columns task_index and the task text, got "
+                                     f"{table.column_names}")
+        column = "task" if "task" in text else text[0]
+        return dict(zip(table.column("task_index").to_pylist(), table.column(column).to_pylist()))
+
+    def default_mapping(self) -> KeyMapping:
+        """Every image/video feature as a camera named by its last dotted part (observation.images.top → top)."""
+        return KeyMapping(cameras=tuple((k, k.split(".")[-1]) for k in self.image_keys))
+
+    def check_mapping(self, mapping: KeyMapping) -> None:
+        """Raises LeRobotFormatError naming a mapped key the dataset lacks, or one of the wrong kind."""
+        features = sorted(self.features)
+        if not mapping.cameras:
+            raise LeRobotFormatError(f"{self.root}: no cameras; it has image/video features {self.image_keys}")
+        for key, _ in mapping.cameras:
+            if key not in self.features or self.features[key].get("dtype") not in IMAGE_DTYPES:
+                raise LeRobotFormatError(f"--camera {key}: not an image/video feature of {self.root}; "
+                                         f"it has {self.image_keys}")
+        for flag, key in (("--state", mapping.state), ("--action", mapping.action),
+                          ("--point_cloud", mapping.point_cloud)):
+            if key is None:
+                continue
+            if key not in self.features:
+                raise LeRobotFormatError(f"{flag} {key}: not a feature of {self.root}; it has {features}")
+            shape = list(self.features[key].get("shape", ()))
+            if flag == "--point_cloud" and (len(shape) != 2 or shape[-1] not in (3, 6)):
+                raise LeRobotFormatError(f"--point_cloud {key}: expected an (N, 3|6) feature, got shape {shape}")
+            if flag != "--point_cloud" and len(shape) != 1:
+                raise LeRobotFormatError(f"{flag} {key}: expected a vector feature, got shape {shape}")
+        sizes = {camera: image_shape(self.features[key], key) for key, camera in mapping.cameras}
+        if len(set(sizes.values())) > 1:
+            raise LeRobotFormatError(f"cameras of different sizes {sizes}: a PointVLA dataset has one image size; "
+                                     "pass the cameras of one size (--camera), or resize them first")
+
+    def spec(self, mapping: KeyMapping, name: str, image_encoding: str = "png") -> DatasetSpec:
+        """The `DatasetSpec` of the converted dataset (the same for every episode)."""
+        self.check_mapping(mapping)
+        first_key = mapping.cameras[0][0]
+        point_dim = int(self.features[mapping.point_cloud]["shape"][-1]) if mapping.point_cloud else 0
+        return DatasetSpec(
+            name=name, cameras=tuple(camera for _, camera in mapping.cameras),
+            image_size=image_shape(self.features[first_key], first_key),
+            state_dim=int(self.features[mapping.state]["shape"][0]),
+            action_dim=int(self.features[mapping.action]["shape"][0]),
+            point_dim=point_dim, image_encoding=image_encoding,
+        )
+
+    def episode_label(self, episode: dict) -> str:
+        return os.path.join(self.root, f"episode_{int(episode['episode_index']):06d}")
+
+    # Episodes.
+
+    def _data_path(self, episode: dict) -> str:
+        index = int(episode["episode_index"])
+        if self.version == "v2.1":
+            chunk = index // int(self.info.get("chunks_size", 1000))
+            relative = self.info["data_path"].format(episode_chunk=chunk, episode_index=index)
+        else:
+            relative = self.info["data_path"].format(chunk_index=int(episode["data/chunk_index"]),
+                                                     file_index=int(episode["data/file_index"]))
+        return os.path.join(self.root, relative)
+
+    def _video(self, episode: dict, key: str) -> tuple[str, float]:
+        """The mp4 holding an episode's frames of one camera, and where in it the episode starts (s)."""
+        index = int(episode["episode_index"])
+        template = self.info.get("video_path")
+        if not template:
+            raise LeRobotFormatError(f"{self.root}/meta/info.json: no video_path for the video feature {key}")
+        if self.version == "v2.1":
+            chunk = index // int(self.info.get("chunks_size", 1000))
+            return os.path.join(self.root, template.format(episode_chunk=chunk, video_key=key,
+                                                           episode_index=index)), 0.0
+        relative = template.format(video_key=key, chunk_index=int(episode[f"videos/{key}/chunk_index"]),
+                                   file_index=int(episode[f"videos/{key}/file_index"]))
+        return os.path.join(self.root, relative), float(episode[f"videos/{key}/from_timestamp"])
+
+    @functools.lru_cache(maxsize=2)  # consecutive episodes share a data file
+    def _table(self, path: str):
+        import pyarrow.parquet as pq
+
+        if not os.path.exists(path):
+            raise LeRobotFormatError(f"{path} is missing")
+        return pq.read_table(path)
+
+    def _rows(self, episode: dict, mapping: KeyMapping):
+        import pyarrow.compute as pc
+
+        path = self._data_path(episode)
+        table = self._table(path)
+        needed = {mapping.state, mapping.action, "timestamp", "episode_index", "frame_index"}
+        needed |= {k for k, _ in mapping.cameras if self.features[k]["dtype"] == "image"}
+        if mapping.point_cloud:
+            needed.add(mapping.point_cloud)
+        missing = sorted(needed - set(table.column_names))
+        if missing:
+            raise LeRobotFormatError(f"{path}: no columns {missing} (it has {table.column_names})")
+        rows = table.filter(pc.equal(table.column("episode_index"), int(episode["episode_index"])))
+        return rows.sort_by("frame_index"), path
+
+    def read_episode(self, episode: dict, mapping: KeyMapping) -> dict:
+        """One episode (a row of `self.episodes`) as an episode dict (`pointvla_jax.data.episodes`), not validated.
+
+        Raises:
+          LeRobotFormatError: missing files or columns, a length that disagrees with the metadata,
+            a frame outside the timestamp tolerance, undecodable images.
+        """
+        label = self.episode_label(episode)
+        rows, path = self._rows(episode, mapping)
+        length = rows.num_rows
+        if length != int(episode.get("length", length)):
+            raise LeRobotFormatError(f"{label}: {path} holds {length} frames, the metadata says {episode['length']}")
+        if length == 0:
+            raise LeRobotFormatError(f"{label}: no frames in {path}")
+        timestamps = np.asarray(rows.column("timestamp").to_numpy(zero_copy_only=False), np.float64)
+        images = {}
+        for key, camera in mapping.cameras:
+            if self.features[key]["dtype"] == "video":
+                video, start = self._video(episode, key)
+                images[camera] = decode_video_frames(video, start + timestamps, self.tolerance_s, f"{label} {key}")
+            else:
+                images[camera] = self._parquet_images(rows.column(key), f"{label} {key}")
+        result = {
+            "file_path": label,
+            "images": images,
+            "state": _column_array(rows.column(mapping.state), self.features[mapping.state]["shape"],
+                                   f"{label} {mapping.state}"),
+            "action": _column_array(rows.column(mapping.action), self.features[mapping.action]["shape"],
+                                    f"{label} {mapping.action}"),
+            "language_instruction": self._instructions(rows, episode, label),
+        }
+        if mapping.point_cloud:
+            result["point_cloud"] = _column_array(rows.column(mapping.point_cloud),
+                                                  self.features[mapping.point_cloud]["shape"],
+                                                  f"{label} {mapping.point_cloud}").astype(np.float32)
+        return result
+
+    def _instructions(self, rows, episode: dict, label: str) -> list[str] | str:
+        if "task_index" in rows.column_names:
+            indices = rows.column("task_index").to_pylist()
+            unknown = sorted(set(indices) - set(self.tasks))
+            if unknown:
+                raise LeRobotFormatError(f"{label}: task_index {unknown} not in the tasks table")
+            return [self.tasks[i] for i in indices]
+        tasks = list(episode.get("tasks") or [])
+        if not tasks:
+            raise LeRobotFormatError(f"{label}: no task_index column and no tasks in the episode metadata")
+        return tasks[0]
+
+    def _parquet_images(self, column, where: str) -> np.ndarray:
+        frames = []
+        for t, value in enumerate(column.to_pylist()):
+            data = value.get("bytes") if isinstance(value, dict) else value
+            if not data and isinstance(value, dict) and value.get("path"):
+                with open(os.path.join(self.root, value["path"]), "rb") as handle:
+                    data = handle.read()
+            if not data:
+                raise LeRobotFormatError(f"{where} frame {t}: no image bytes")
+            frames.append(decode_image_bytes(data, f"{where} frame {t}", LeRobotFormatError))
+        return np.stack(frames)
+
+
+def decode_video_frames(path: str, timestamps: np.ndarray, tolerance_s: float, where: str) -> np.ndarray:
+    """The video frames nearest to `timestamps` (s), each within `tolerance_s`, as uint8 (T, H, W, 3) RGB.
+
+    Seeks to the keyframe at or before the first timestamp and decodes forward until the
+    last one is covered (as LeRobot's PyAV backend does).
+    """
+    import av
+
+    if not os.path.exists(path):
+        raise LeRobotFormatError(f"{where}: video {path} is missing")
+    first, last = float(np.min(timestamps)), float(np.max(timestamps))
+    stamps, frames = [], []
+    try:
+        with av.open(path) as container:
+            stream = container.streams.video[0]
+            container.seek(max(round(first / stream.time_base) - 1, 0), backward=True, any_frame=False,
+                           stream=stream)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                stamp = float(frame.pts * stream.time_base)
+                if stamp >= first - tolerance_s:  # earlier frames cannot be within tolerance of any query
+                    stamps.append(stamp)
+                    frames.append(frame.to_ndarray(format="rgb24"))
+                if stamp >= last:
+                    break
+    except av.error.FFmpegError as e:
+        raise LeRobotFormatError(f"{where}: video {path} does not decode: {e}") from e
+    if not frames:
+        raise LeRobotFormatError(f"{where}: no frames in {path} between {first:.4f} s and {last:.4f} s")
+    stamps = np.asarray(stamps)
+    nearest = np.abs(timestamps[:, None] - stamps[None, :]).argmin(axis=1)
+    distance = np.abs(stamps[nearest] - timestamps)
+    if np.any(distance > tolerance_s):
+        worst = int(np.argmax(distance))
+        raise LeRobotFormatError(
+            f"{where}: frame {worst} at {timestamps[worst]:.4f} s has no video frame within {tolerance_s} s in "
+            f"{path} (nearest {stamps[nearest[worst]]:.4f} s); the video and the parquet timestamps disagree")
+    return np.stack([frames[i] for i in nearest])
