@@ -151,3 +151,70 @@ def test_cli_reports_checkpoint_errors(tmp_path):
     result = subprocess.run([sys.executable, "-m", "pointvla_jax.convert", "scaledp", "--checkpoint",
                              str(tmp_path), "--out", str(tmp_path / "out")], capture_output=True, text=True)
     assert result.returncode == 2 and "not a readable safetensors" in result.stderr
+
+
+def test_random_bytes_and_lying_headers_are_clear_errors(tmp_path):
+    random = tmp_path / "random.safetensors"
+    random.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    with pytest.raises(CheckpointError, match=r"its first 8 bytes give a header of [\d,]+ bytes, the file has 4,096"):
+        load_state_dict(str(random))
+    header = json.dumps({"w": {"dtype": "F32", "shape": [4, 4], "data_offsets": [0, 16]}}).encode()
+    lying = tmp_path / "lying.safetensors"
+    lying.write_bytes(len(header).to_bytes(8, "little") + header + b"\0" * 64)
+    with pytest.raises(CheckpointError, match=r"tensor w spans bytes 0..16, but F32 \[4, 4\] needs 64"):
+        load_state_dict(str(lying))
+    listed = tmp_path / "list.safetensors"
+    listed.write_bytes((2).to_bytes(8, "little") + b"[]")
+    with pytest.raises(CheckpointError, match="not a name → tensor map"):
+        load_state_dict(str(listed))
+
+
+def test_nan_and_inf_weights_are_refused_by_name(state_dict, config):
+    from pointvla_jax.convert.state_dict import params_from_state_dict
+
+    damaged = dict(state_dict)
+    damaged["policy_head.blocks.1.mlp.fc2.weight"] = state_dict["policy_head.blocks.1.mlp.fc2.weight"].clone()
+    damaged["policy_head.blocks.1.mlp.fc2.weight"][0, :3] = float("nan")
+    damaged["policy_head.x_embedder.bias"] = state_dict["policy_head.x_embedder.bias"].clone()
+    damaged["policy_head.x_embedder.bias"][0] = float("inf")
+    with pytest.raises(CheckpointError, match=r"2 tensor\(s\) hold NaN or inf.*policy_head.blocks.1.mlp.fc2.weight "
+                                              r"\(3 NaN, 0 inf of \d+\), policy_head.x_embedder.bias \(0 NaN, 1 inf"):
+        scaledp_params_from_torch(damaged, config)
+    shapes = {"proj": {"kernel": np.zeros((2, 3)), "bias": np.zeros(3)}}
+    tensors = {"proj.weight": np.ones((3, 2), np.float32), "proj.bias": np.array([0, np.nan, 0], np.float32)}
+    with pytest.raises(CheckpointError, match=r"fusion: 1 tensor\(s\) hold NaN or inf.*proj.bias \(1 NaN"):
+        params_from_state_dict(tensors, shapes, what="fusion")
+
+
+def test_cli_refuses_an_existing_out_unless_overwrite_and_replaces_it_whole(tmp_path, checkpoint_dirs):
+    out = tmp_path / "converted"
+    args = [sys.executable, "-m", "pointvla_jax.convert", "scaledp", "--checkpoint",
+            str(checkpoint_dirs["single"] / "model.safetensors"), "--out", str(out), "--num-heads", "4"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    first = subprocess.run(args, capture_output=True, text=True, env=env)
+    assert first.returncode == 0, first.stderr
+    again = subprocess.run(args, capture_output=True, text=True, env=env)
+    assert again.returncode == 2 and "exists; pass --overwrite to replace it" in again.stderr
+    (out / "stale_file").write_text("from the first conversion")
+    replaced = subprocess.run(args + ["--overwrite", "--inject-blocks", "1"], capture_output=True, text=True, env=env)
+    assert replaced.returncode == 0, replaced.stderr
+    _, config, _ = load_params(str(out))
+    assert config.inject_blocks == (1,) and not (out / "stale_file").exists()
+    assert sorted(os.listdir(tmp_path)) == ["converted"]  # no staging folder left beside it
+    elsewhere = tmp_path / "notes"
+    elsewhere.mkdir()
+    (elsewhere / "mine.txt").write_text("not a checkpoint")
+    refused = subprocess.run(args[:-4] + ["--out", str(elsewhere), "--num-heads", "4", "--overwrite"],
+                             capture_output=True, text=True, env=env)
+    assert refused.returncode == 2 and "is not a converted checkpoint" in refused.stderr
+    assert (elsewhere / "mine.txt").exists()
+
+
+def test_loading_a_directory_that_is_not_a_converted_checkpoint_says_so(tmp_path, checkpoint_dirs):
+    with pytest.raises(CheckpointError, match="must be converted first with python -m pointvla_jax.convert"):
+        (tmp_path / "hf").mkdir()
+        (tmp_path / "hf" / "config.json").write_text(json.dumps({"model_type": "qwen2_vl"}))
+        load_params(str(tmp_path / "hf"))
+    (tmp_path / "workdir" / "export").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="looks like a training workdir: its export is .*workdir/export"):
+        load_params(str(tmp_path / "workdir"))

@@ -12,6 +12,11 @@ the Flax parameters with a config.json (see `params_io.py`).
 
 converts the whole policy (Qwen2-VL + FiLM fusion + ScaleDP head; `convert/dexvla.py`),
 loadable with `pointvla_jax.convert.dexvla.load_pointvla(OUT_DIR)`.
+
+An existing OUT_DIR is an error unless --overwrite is given; the new checkpoint is
+written beside it and swapped in only when complete (a killed conversion leaves the old
+one whole). A NaN or inf weight, or a file that is not what its name says, is an error
+naming it (exit status 2).
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import dataclasses
 import sys
 import time
 
-from pointvla_jax.convert.params_io import save_params
+from pointvla_jax.convert.params_io import check_output_dir, save_params
 from pointvla_jax.convert.scaledp import scaledp_config_from_torch, scaledp_params_from_torch
 from pointvla_jax.convert.torch_io import CheckpointError, load_state_dict
 from pointvla_jax.training.optimizer import count_parameters
@@ -33,13 +38,14 @@ def _block_list(text: str) -> tuple[int, ...]:
 
 def convert_scaledp(args: argparse.Namespace) -> None:
     start = time.perf_counter()
+    check_output_dir(args.out, args.overwrite)  # before reading a multi-GB checkpoint
     state_dict = load_state_dict(args.checkpoint, prefixes=(args.prefix,))
     print(f"read {len(state_dict)} tensors under {args.prefix!r} from {args.checkpoint} "
           f"in {time.perf_counter() - start:.1f}s", flush=True)
     config = scaledp_config_from_torch(state_dict, prefix=args.prefix, num_heads=args.num_heads)
     config = dataclasses.replace(config, inject_blocks=args.inject_blocks, point_dim=args.point_dim)
     params = scaledp_params_from_torch(state_dict, config, prefix=args.prefix, injector_seed=args.injector_seed)
-    out = save_params(args.out, params, config, source=args.checkpoint, prefix=args.prefix)
+    out = save_params(args.out, params, config, overwrite=args.overwrite, source=args.checkpoint, prefix=args.prefix)
     sizes = ", ".join(f"{f}={getattr(config, f)}" for f in ("depth", "width", "num_heads", "horizon", "action_dim",
                                                               "state_dim", "cond_dim", "inject_blocks"))
     print(f"wrote {count_parameters(params)['total']:,} parameters ({sizes}) to {out} "
@@ -50,9 +56,10 @@ def convert_dexvla(args: argparse.Namespace) -> None:
     from pointvla_jax.convert.dexvla import load_dexvla, save_pointvla
 
     start = time.perf_counter()
+    check_output_dir(args.out, args.overwrite)
     policy, params = load_dexvla(args.checkpoint, inject_blocks=args.inject_blocks, point_dim=args.point_dim,
                                  num_heads=args.num_heads, injector_seed=args.injector_seed)
-    out = save_pointvla(args.out, policy, params, source=args.checkpoint)
+    out = save_pointvla(args.out, policy, params, source=args.checkpoint, overwrite=args.overwrite)
     counts = {part: count_parameters(tree)["total"] for part, tree in params.items()}
     print(f"wrote {sum(counts.values()):,} parameters ({', '.join(f'{k}={v:,}' for k, v in counts.items())}) "
           f"to {out} in {time.perf_counter() - start:.1f}s")
@@ -71,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                          help="comma-separated blocks to add a fresh point injector to, e.g. 11,12,13,14,15")
     scaledp.add_argument("--point-dim", type=int, default=3, choices=(3, 6))
     scaledp.add_argument("--injector-seed", type=int, default=0)
+    scaledp.add_argument("--overwrite", action="store_true", help="replace an existing converted --out")
     scaledp.set_defaults(run=convert_scaledp)
     dexvla = commands.add_parser("dexvla", help="whole DexVLA checkpoint (VLM + fusion + ScaleDP) → PointVLA params")
     dexvla.add_argument("--checkpoint", required=True, help="DexVLA checkpoint directory (config.json + weights)")
@@ -80,11 +88,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated expert blocks to add a fresh point injector to")
     dexvla.add_argument("--point-dim", type=int, default=3, choices=(3, 6))
     dexvla.add_argument("--injector-seed", type=int, default=0)
+    dexvla.add_argument("--overwrite", action="store_true", help="replace an existing converted --out")
     dexvla.set_defaults(run=convert_dexvla)
     args = parser.parse_args(argv)
     try:
         args.run(args)
-    except CheckpointError as error:
+    except (CheckpointError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0

@@ -18,7 +18,7 @@ from typing import Mapping
 import jax
 import numpy as np
 
-from pointvla_jax.convert.torch_io import CheckpointError, as_numpy_state_dict
+from pointvla_jax.convert.torch_io import CheckpointError, as_numpy_state_dict, check_finite
 from pointvla_jax.models.scaledp import SCALEDP_SIZES, ScaleDPConfig, init_injector, init_scaledp
 
 # torch module path (without .weight/.bias) → Flax module path, for the parts outside the blocks.
@@ -150,6 +150,7 @@ def scaledp_params_from_torch(state_dict: Mapping, cfg: ScaleDPConfig, prefix: s
         problems.append(f"mis-shaped {len(misshaped)}: {misshaped}")
     if problems:
         raise CheckpointError("DexVLA ScaleDP checkpoint does not match the model; " + "; ".join(problems))
+    check_finite({prefix + name: value for name, value in tensors.items()}, "DexVLA ScaleDP checkpoint")
 
     tree = _unflatten(params)
     if cfg.inject_blocks:

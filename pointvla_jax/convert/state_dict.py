@@ -4,7 +4,8 @@ A Flax path maps to a torch key by joining with "." and turning a trailing
 `_<i>` (Flax's list naming, `layers_3`) into `.<i>`; leaves map as
 `kernel` → `weight` transposed (a conv weight is flattened first: a Conv3d with
 stride = kernel is a Dense over the flat patch), `scale`/`embedding` → `weight`,
-`bias` → `bias`. Every mismatch is collected and reported in one error.
+`bias` → `bias`. Every mismatch is collected and reported in one error; a NaN or inf
+weight is refused by name.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 import numpy as np
 from flax import traverse_util
 
-from pointvla_jax.convert.torch_io import CheckpointError, to_numpy
+from pointvla_jax.convert.torch_io import CheckpointError, check_finite, to_numpy
 
 _LEAF_NAMES = {"kernel": "weight", "scale": "weight", "embedding": "weight", "bias": "bias"}
 
@@ -67,4 +68,5 @@ def params_from_state_dict(
                 + [f"unexpected: {u}" for u in unexpected])
     if problems:
         raise CheckpointError(f"{what}: {len(problems)} key problem(s):\n  " + "\n  ".join(problems))
+    check_finite({key: state_dict[key] for key in sorted(used)}, what)
     return traverse_util.unflatten_dict(out), used

@@ -28,30 +28,71 @@ class CheckpointError(ValueError):
 
 
 def read_safetensors(path: str, keep=lambda name: True) -> dict[str, np.ndarray]:
-    """Memory-mapped arrays of the tensors of one safetensors file whose names pass `keep`."""
+    """Memory-mapped arrays of the tensors of one safetensors file whose names pass `keep`.
+
+    The header is checked against the file before anything is allocated: a random or
+    truncated file is a CheckpointError, not a MemoryError.
+    """
+    not_safetensors = f"{path} is not a readable safetensors file"
     try:
+        file_size = os.path.getsize(path)
         with open(path, "rb") as handle:
-            (header_size,) = struct.unpack("<Q", handle.read(8))
+            head = handle.read(8)
+            if len(head) < 8:
+                raise CheckpointError(f"{not_safetensors} (it has {len(head)} bytes, fewer than the 8 of the header "
+                                      "length)")
+            (header_size,) = struct.unpack("<Q", head)
+            if header_size > file_size - 8:
+                raise CheckpointError(f"{not_safetensors}: its first 8 bytes give a header of {header_size:,} bytes, "
+                                      f"the file has {file_size:,} (a truncated download, or another format)")
             header = json.loads(handle.read(header_size))
     except (OSError, struct.error, json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise CheckpointError(f"{path} is not a readable safetensors file ({error})") from error
+        raise CheckpointError(f"{not_safetensors} ({error})") from error
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{not_safetensors}: its header is JSON but not a name → tensor map")
     header.pop("__metadata__", None)
     data_start = 8 + header_size
-    file_size = os.path.getsize(path)
     blob = np.memmap(path, dtype=np.uint8, mode="r") if file_size > data_start else np.zeros((0,), np.uint8)
     tensors = {}
     for name, info in header.items():
         if not keep(name):
             continue
+        if not isinstance(info, dict) or not {"dtype", "shape", "data_offsets"} <= set(info):
+            raise CheckpointError(f"{not_safetensors}: header entry {name!r} lacks dtype, shape or data_offsets")
         if info["dtype"] not in _SAFETENSORS_DTYPES:
             raise CheckpointError(f"{path}: tensor {name} has unsupported dtype {info['dtype']}")
         begin, end = info["data_offsets"]
         if data_start + end > file_size:
             raise CheckpointError(f"{path} is truncated: tensor {name} ends at byte {data_start + end}, "
                                   f"the file has {file_size}")
+        dtype = np.dtype(_SAFETENSORS_DTYPES[info["dtype"]])
+        if end - begin != int(np.prod(info["shape"])) * dtype.itemsize or begin > end:
+            raise CheckpointError(f"{path}: tensor {name} spans bytes {begin}..{end}, but {info['dtype']} "
+                                  f"{info['shape']} needs {int(np.prod(info['shape'])) * dtype.itemsize}")
         raw = blob[data_start + begin:data_start + end]
-        tensors[name] = raw.view(_SAFETENSORS_DTYPES[info["dtype"]]).reshape(info["shape"])
+        tensors[name] = raw.view(dtype).reshape(info["shape"])
     return tensors
+
+
+def check_finite(tensors: Mapping[str, object], what: str = "checkpoint") -> None:
+    """Raises CheckpointError naming every floating tensor that holds NaN or inf.
+
+    Args:
+      tensors: name → numpy array (or torch tensor); integer tensors are not checked.
+      what: names the checkpoint in the message.
+    """
+    bad = []
+    for name, value in tensors.items():
+        array = to_numpy(value)
+        if array.dtype.kind not in "fc" and array.dtype != ml_dtypes.bfloat16:
+            continue
+        finite = np.isfinite(array)
+        if not finite.all():
+            nan = int(np.isnan(array).sum())
+            bad.append(f"{name} ({nan} NaN, {array.size - int(finite.sum()) - nan} inf of {array.size})")
+    if bad:
+        raise CheckpointError(f"{what}: {len(bad)} tensor(s) hold NaN or inf, refusing to convert them: "
+                              + ", ".join(sorted(bad)) + " (a damaged file, or one saved after training diverged)")
 
 
 def read_torch_bin(path: str, keep=lambda name: True) -> dict[str, np.ndarray]:

@@ -2,7 +2,8 @@
 
 The dataset lands in `OUTPUT/NAME/VERSION/` and loads with
 `tfds.builder_from_directory(OUTPUT/NAME/VERSION)`. It is written with
-`tfds.core.SequentialWriter` into a temporary folder beside the destination and
+`tfds.core.SequentialWriter` into a staging folder beside the destination
+(OUTPUT/.NAME-VERSION.staging-PID-*, `pointvla_jax.staging`) and
 moved into place only once every episode is in, so a failure leaves nothing
 half-written; the staging folders of writers that were killed are removed by the
 next write of the same dataset.
@@ -11,16 +12,14 @@ next write of the same dataset.
 from __future__ import annotations
 
 import os
-import re
 import shutil
-import tempfile
 from collections.abc import Iterable, Mapping
 
 from pointvla_jax.data.episodes import episode_to_example, validate_episode
 from pointvla_jax.data.features import DatasetSpec, make_features
+from pointvla_jax.staging import make_staging_dir, replace_directory
 
 SPLIT = "train"  # RLDS datasets hold one split; train/val is chosen by episode when reading.
-STAGING_MARK = ".staging-"  # staging folders: OUTPUT/.NAME-VERSION.staging-PID-RANDOM
 
 
 def dataset_dir(output_dir: str, spec: DatasetSpec) -> str:
@@ -84,9 +83,7 @@ def write_examples(
     final = os.path.join(output_dir, name, version)
     if os.path.exists(final) and not overwrite:
         raise FileExistsError(f"{final} exists; pass overwrite=True (--overwrite) to replace it")
-    os.makedirs(output_dir, exist_ok=True)
-    remove_stale_staging(output_dir, name, version)
-    staging = tempfile.mkdtemp(prefix=_staging_prefix(name, version), dir=output_dir)
+    staging = make_staging_dir(output_dir, name, version)  # removes those of killed writers first
     try:
         staged = os.path.join(staging, name, version)
         os.makedirs(staged)
@@ -104,41 +101,7 @@ def write_examples(
         if count == 0:
             raise ValueError(f"no episodes to write for dataset {name}")
         writer.close_splits([SPLIT])
-        if os.path.exists(final):
-            shutil.rmtree(final)
-        os.makedirs(os.path.dirname(final), exist_ok=True)
-        os.replace(staged, final)
+        replace_directory(staged, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return final
-
-
-def _staging_prefix(name: str, version: str, pid: int | None = None) -> str:
-    return f".{name}-{version}{STAGING_MARK}{os.getpid() if pid is None else pid}-"
-
-
-def remove_stale_staging(output_dir: str, name: str, version: str) -> list[str]:
-    """Removes the staging folders of OUTPUT/NAME/VERSION left by killed writers; returns them.
-
-    Only folders named by this module's pattern (`.NAME-VERSION.staging-PID-*`) whose process
-    no longer runs on this machine are touched, so a conversion running beside this one keeps its own.
-    """
-    removed = []
-    prefix = f".{name}-{version}{STAGING_MARK}"
-    for entry in os.listdir(output_dir) if os.path.isdir(output_dir) else ():
-        match = re.fullmatch(re.escape(prefix) + r"(\d+)-[A-Za-z0-9_]+", entry)
-        path = os.path.join(output_dir, entry)
-        if match and os.path.isdir(path) and not _process_alive(int(match.group(1))):
-            shutil.rmtree(path, ignore_errors=True)
-            removed.append(path)
-    return removed
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: alive
-        return True
-    return True
