@@ -183,3 +183,12 @@ def test_stale_staging_of_killed_conversions_is_removed(hdf5_dir, tmp_path):
     unrelated.mkdir()
     assert main(["--input", str(hdf5_dir), "--output", str(out), "--name", "clean"]) == 0
     assert sorted(os.listdir(out)) == sorted(["clean", running.name, other.name, unrelated.name])
+
+
+def test_an_input_folder_without_episodes_says_where_they_are(tmp_path, capsys):
+    inner = tmp_path / "session" / "episodes"
+    inner.mkdir(parents=True)
+    write_hdf5(inner / "episode_0.hdf5", tiny_episode(3, 0, 3, "e0"))
+    assert main(["--input", str(tmp_path / "session"), "--output", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"holds no *.hdf5 or *.h5 files; folders below it that do: ['{inner}']" in err

@@ -19,3 +19,21 @@ def test_inspect_prints_counts_and_writes_png(data_root, tmp_path, capsys, name)
 def test_inspect_rejects_a_missing_episode(data_root, tmp_path):
     with pytest.raises(ValueError, match="--episode 9"):
         main([data_root["pc"]["dir"], "--episode", "9", "--output", str(tmp_path / "x.png")])
+
+
+def test_wrong_directories_say_what_was_expected_and_where_it_is(data_root, tmp_path, capsys):
+    import os
+
+    from pointvla_jax.data import pipeline
+
+    dataset = data_root["pc"]["dir"]
+    root = os.path.dirname(os.path.dirname(dataset))  # the output folder, not NAME/VERSION
+    assert main([root]) == 2
+    err = capsys.readouterr().err
+    assert "is not a dataset folder but holds datasets: use one of" in err and dataset in err
+    assert main([str(tmp_path / "absent")]) == 2
+    assert "does not exist; expected a dataset folder NAME/VERSION" in capsys.readouterr().err
+    config = pipeline.get_data_config()
+    config.datasets.main.path = os.path.dirname(dataset)  # NAME without VERSION
+    with pytest.raises(FileNotFoundError, match=r"config.datasets.main.path .* holds datasets: use one of .*1\.0\.0"):
+        pipeline.load_or_compute_statistics(config, str(tmp_path / "work"))

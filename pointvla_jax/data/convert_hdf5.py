@@ -33,6 +33,11 @@ def find_hdf5_files(input_dir: str) -> list[str]:
     if not os.path.isdir(input_dir):
         raise FileNotFoundError(f"--input {input_dir} is not a folder")
     files = glob.glob(os.path.join(input_dir, "*.hdf5")) + glob.glob(os.path.join(input_dir, "*.h5"))
+    if not files:
+        below = sorted({os.path.dirname(p) for ext in ("hdf5", "h5")
+                        for p in glob.glob(os.path.join(input_dir, "**", f"*.{ext}"), recursive=True)})
+        hint = f"; folders below it that do: {below[:5]}" if below else ""
+        raise FileNotFoundError(f"--input {input_dir} holds no *.hdf5 or *.h5 files{hint}")
     return sorted(files)
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from pointvla_jax.data.features import IMAGE_PREFIX, spec_from_info
 from pointvla_jax.data.normalization import compute_statistics
+from pointvla_jax.data.paths import open_dataset
 
 
 def describe(builder) -> str:
@@ -103,10 +104,13 @@ def main(argv=None) -> int:
     parser.add_argument("--output", default=None, help="PNG path (default: ./inspect_<NAME>.png)")
     args = parser.parse_args(argv)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    import tensorflow_datasets as tfds
-
-    builder = tfds.builder_from_directory(args.dir)
-    print(describe(builder))
+    try:
+        builder = open_dataset(args.dir, "DIR")
+        description = describe(builder)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(description)
     steps = load_steps(builder, args.episode)
     if not 0 <= args.step < len(steps):
         raise ValueError(f"--step {args.step}: episode {args.episode} has steps 0..{len(steps) - 1}")
