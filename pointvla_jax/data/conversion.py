@@ -161,3 +161,35 @@ def convert_sources(
 def exit_status(report: ConversionReport) -> int:
     """0 when the dataset was written, 1 when nothing was (no episode converted, or --strict and a skip)."""
     return 0 if report.dataset_dir is not None else 1
+
+
+def add_output_arguments(parser, input_help: str) -> None:
+    """The flags every conversion CLI has: --input, --output, --name, --image-encoding, --overwrite, --strict."""
+    parser.add_argument("--input", required=True, help=input_help)
+    parser.add_argument("--output", required=True, help="parent folder of the RLDS dataset")
+    parser.add_argument("--name", default=None, help="dataset name (default: the input folder's name)")
+    parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    parser.add_argument("--strict", action="store_true", help="write nothing and exit 1 if any episode is skipped")
+
+
+def dataset_name(args) -> str:
+    """--name, or the input folder's name."""
+    return args.name or os.path.basename(os.path.normpath(args.input))
+
+
+def run_conversion(convert: Callable[[], ConversionReport], input_errors=()) -> int:
+    """Runs a CLI's conversion: prints the report and returns the exit status (module doc of the CLIs).
+
+    Input errors (a missing or wrong input, an existing dataset, and `input_errors`) print
+    `error: ...` on stderr and give 2.
+    """
+    import sys
+
+    try:
+        report = convert()
+    except (FileNotFoundError, FileExistsError, *input_errors) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    return exit_status(report)

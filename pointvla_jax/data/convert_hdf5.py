@@ -24,7 +24,8 @@ import glob
 import os
 import sys
 
-from pointvla_jax.data.conversion import ConversionReport, Source, convert_sources, exit_status
+from pointvla_jax.data.conversion import (ConversionReport, Source, add_output_arguments, convert_sources,
+                                          dataset_name, run_conversion)
 from pointvla_jax.data.hdf5 import read_hdf5_episode, read_hdf5_spec
 
 
@@ -81,30 +82,17 @@ def convert_folder(
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--input", required=True, help="folder of ACT/DexVLA HDF5 episodes")
-    parser.add_argument("--output", required=True, help="parent folder of the RLDS dataset")
-    parser.add_argument("--name", default=None, help="dataset name (default: the input folder's name)")
+    add_output_arguments(parser, "folder of ACT/DexVLA HDF5 episodes")
     parser.add_argument("--cameras", nargs="+", default=None, help="cameras to keep (default: all)")
     parser.add_argument(
         "--point-dim", type=int, default=3, choices=(0, 3, 6),
         help="point channels kept: 3 = xyz, 6 = xyz + rgb (from the images when back-projecting depth); "
         "0 drops point clouds (a 2D-only dataset)",
     )
-    parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    parser.add_argument("--strict", action="store_true", help="write nothing and exit 1 if any file is skipped")
     args = parser.parse_args(argv)
-    name = args.name or os.path.basename(os.path.normpath(args.input))
-    try:
-        report = convert_folder(
-            args.input, args.output, name, cameras=args.cameras, point_dim=args.point_dim,
-            image_encoding=args.image_encoding, overwrite=args.overwrite, strict=args.strict,
-        )
-    except (FileNotFoundError, FileExistsError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(report.summary())
-    return exit_status(report)
+    return run_conversion(lambda: convert_folder(
+        args.input, args.output, dataset_name(args), cameras=args.cameras, point_dim=args.point_dim,
+        image_encoding=args.image_encoding, overwrite=args.overwrite, strict=args.strict))
 
 
 if __name__ == "__main__":

@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
 import sys
 
-from pointvla_jax.data.conversion import ConversionReport, Source, convert_sources, exit_status
-from pointvla_jax.data.lerobot import DEFAULT_TOLERANCE_S, KeyMapping, LeRobotFormatError, LeRobotReader
+from pointvla_jax.data.conversion import (ConversionReport, Source, add_output_arguments, convert_sources,
+                                          dataset_name, run_conversion)
+from pointvla_jax.data.lerobot import DEFAULT_TOLERANCE_S, KeyMapping, LeRobotReader
 
 
 def parse_cameras(values) -> tuple[tuple[str, str], ...] | None:
@@ -84,32 +84,19 @@ def convert_lerobot(
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--input", required=True, help="LeRobot dataset root (holds meta/info.json)")
-    parser.add_argument("--output", required=True, help="parent folder of the RLDS dataset")
-    parser.add_argument("--name", default=None, help="dataset name (default: the input folder's name)")
+    add_output_arguments(parser, "LeRobot dataset root (holds meta/info.json)")
     parser.add_argument("--camera", action="append", default=[], metavar="LEROBOT_KEY=CAMERA",
                         help="an image/video feature and its camera name (repeatable; default: all)")
     parser.add_argument("--state", default="observation.state", help="state feature key")
     parser.add_argument("--action", default="action", help="action feature key")
     parser.add_argument("--point_cloud", "--point-cloud", default=None, help="an (N, 3|6) point-cloud feature key")
-    parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
     parser.add_argument("--tolerance_s", type=float, default=DEFAULT_TOLERANCE_S,
                         help="largest gap between a frame's timestamp and its video frame (LeRobot's default)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    parser.add_argument("--strict", action="store_true", help="write nothing and exit 1 if any episode is skipped")
     args = parser.parse_args(argv)
-    name = args.name or os.path.basename(os.path.normpath(args.input))
-    try:
-        report = convert_lerobot(
-            args.input, args.output, name, cameras=parse_cameras(args.camera), state=args.state,
-            action=args.action, point_cloud=args.point_cloud, image_encoding=args.image_encoding,
-            overwrite=args.overwrite, strict=args.strict, tolerance_s=args.tolerance_s,
-        )
-    except (FileNotFoundError, FileExistsError, LeRobotFormatError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(report.summary())
-    return exit_status(report)
+    return run_conversion(lambda: convert_lerobot(
+        args.input, args.output, dataset_name(args), cameras=parse_cameras(args.camera), state=args.state,
+        action=args.action, point_cloud=args.point_cloud, image_encoding=args.image_encoding,
+        overwrite=args.overwrite, strict=args.strict, tolerance_s=args.tolerance_s), input_errors=(ValueError,))
 
 
 if __name__ == "__main__":

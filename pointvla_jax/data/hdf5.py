@@ -57,6 +57,20 @@ def _decode_images(encoded: np.ndarray, cam: str, path: str) -> np.ndarray:
                      for t, row in enumerate(encoded)])
 
 
+def _cameras(root, path: str, cameras):
+    """(/observations, /observations/images, the cameras to read: all when None, each checked to be there)."""
+    observations = _require(root, "observations", path)
+    image_group = _require(observations, "images", path)
+    available = sorted(image_group.keys())
+    cameras = available if cameras is None else list(cameras)
+    unknown = [c for c in cameras if c not in available]
+    if unknown:
+        raise HDF5LayoutError(f"{path}: cameras {unknown} not in the file (it has {available})")
+    if not cameras:
+        raise HDF5LayoutError(f"{path}: no cameras under /observations/images")
+    return observations, image_group, cameras
+
+
 def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
     """Reads an ACT/DexVLA HDF5 episode (layout in the module doc).
 
@@ -74,13 +88,7 @@ def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
     import h5py
 
     with h5py.File(path, "r") as root:
-        observations = _require(root, "observations", path)
-        image_group = _require(observations, "images", path)
-        available = sorted(image_group.keys())
-        cameras = available if cameras is None else list(cameras)
-        unknown = [c for c in cameras if c not in available]
-        if unknown:
-            raise HDF5LayoutError(f"{path}: cameras {unknown} not in the file (it has {available})")
+        observations, image_group, cameras = _cameras(root, path, cameras)
         compressed = bool(root.attrs.get("compress", False))
         images = {}
         for cam in cameras:
@@ -147,15 +155,7 @@ def read_hdf5_spec(path: str, name: str, cameras=None, point_dim: int = 3, image
     import h5py
 
     with h5py.File(path, "r") as root:
-        observations = _require(root, "observations", path)
-        image_group = _require(observations, "images", path)
-        available = sorted(image_group.keys())
-        cameras = available if cameras is None else list(cameras)
-        unknown = [c for c in cameras if c not in available]
-        if unknown:
-            raise HDF5LayoutError(f"{path}: cameras {unknown} not in the file (it has {available})")
-        if not cameras:
-            raise HDF5LayoutError(f"{path}: no cameras under /observations/images")
+        observations, image_group, cameras = _cameras(root, path, cameras)
         first = image_group[cameras[0]]
         if bool(root.attrs.get("compress", False)):
             if len(first) == 0:
