@@ -34,7 +34,8 @@ def parse_cameras(values) -> tuple[tuple[str, str], ...] | None:
     for value in values:
         key, sep, camera = value.partition("=")
         if not sep or not key or not camera:
-            raise ValueError(f"--camera {value!r}: expected LEROBOT_KEY=CAMERA, e.g. observation.images.cam_high=cam_high")
+            raise ValueError(f"--camera {value!r}: expected LEROBOT_KEY=CAMERA, "
+                             "e.g. observation.images.cam_high=cam_high")
         pairs.append((key, camera))
     return tuple(pairs)
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import numpy as np
 import tensorflow as tf
 
-from pointvla_jax.data.features import IMAGE_PREFIX
 from pointvla_jax.data.normalization import normalize
 from pointvla_jax.data.pointcloud import preprocess_point_cloud
 
