@@ -39,7 +39,7 @@ def av1_encoder() -> str:
     raise RuntimeError(f"PyAV here has none of the AV1 encoders {AV1_ENCODERS}")
 
 
-def source_episode(index: int) -> dict:
+def source_episode(index: int, wrist_size=SIZE) -> dict:
     """Episode `index`'s values: smooth, distinct frames (so a frame off by one is visible after AV1)."""
     length = LENGTHS[index]
     rng = np.random.default_rng(index)
@@ -51,7 +51,7 @@ def source_episode(index: int) -> dict:
         frames.append(frame.astype(np.uint8))
     return {
         "video": np.stack(frames),
-        "image": rng.integers(0, 256, (length, *SIZE, 3), dtype=np.uint8),
+        "image": rng.integers(0, 256, (length, *wrist_size, 3), dtype=np.uint8),
         "state": rng.normal(size=(length, DIM)).astype(np.float32),
         "action": rng.normal(size=(length, DIM)).astype(np.float32),
         "points": rng.uniform(-0.5, 0.5, size=(length, NUM_POINTS, 3)).astype(np.float32),
@@ -110,11 +110,11 @@ def _frames_table(episodes: list[tuple[int, dict]], first_index: int):
     })
 
 
-def _info(version: str) -> dict:
-    image = {"shape": [*SIZE, 3], "names": ["height", "width", "channels"]}
+def _info(version: str, wrist_size) -> dict:
+    names = {"names": ["height", "width", "channels"]}
     features = {
-        VIDEO_KEY: {"dtype": "video", **image},
-        IMAGE_KEY: {"dtype": "image", **image},
+        VIDEO_KEY: {"dtype": "video", "shape": [*SIZE, 3], **names},
+        IMAGE_KEY: {"dtype": "image", "shape": [*wrist_size, 3], **names},
         "observation.state": {"dtype": "float32", "shape": [DIM], "names": None},
         "action": {"dtype": "float32", "shape": [DIM], "names": None},
         POINTS_KEY: {"dtype": "float32", "shape": [NUM_POINTS, 3], "names": None},
@@ -133,8 +133,11 @@ def _info(version: str) -> dict:
             "features": features, **paths}
 
 
-def write_lerobot_dataset(root: str, version: str = "v3.0", timestamp_shift: dict | None = None) -> dict:
+def write_lerobot_dataset(root: str, version: str = "v3.0", timestamp_shift: dict | None = None,
+                          wrist_size=SIZE) -> dict:
     """Writes the fixture dataset to ROOT; returns {episode index: source_episode(index)}.
+
+    wrist_size: (H, W) of the PNG camera (the video camera is SIZE).
 
     timestamp_shift: {episode index: seconds} added to that episode's video from_timestamp
       (v3.0), to make its frames miss the tolerance.
@@ -142,10 +145,10 @@ def write_lerobot_dataset(root: str, version: str = "v3.0", timestamp_shift: dic
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    episodes = {index: source_episode(index) for index in range(len(LENGTHS))}
+    episodes = {index: source_episode(index, wrist_size) for index in range(len(LENGTHS))}
     os.makedirs(os.path.join(root, "meta"), exist_ok=True)
     with open(os.path.join(root, "meta", "info.json"), "w") as handle:
-        json.dump(_info(version), handle, indent=2)
+        json.dump(_info(version, wrist_size), handle, indent=2)
     if version == "v2.1":
         os.makedirs(os.path.join(root, "data", "chunk-000"), exist_ok=True)
         for index, episode in episodes.items():

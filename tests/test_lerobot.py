@@ -124,3 +124,24 @@ def test_input_that_is_not_a_lerobot_root_says_where_one_is(lerobot_root, capsys
     err = capsys.readouterr().err
     assert "is not a LeRobot dataset root (no meta/info.json); datasets below it:" in err
     assert lerobot_root[0] in err
+
+
+def test_cameras_of_different_sizes_need_image_size(tmp_path, capsys):
+    import tensorflow_datasets as tfds
+
+    from pointvla_jax.data.lerobot import resize_frames
+
+    root = str(tmp_path / "sizes")
+    sources = write_lerobot_dataset(root, wrist_size=(32, 48))
+    args = ["--input", root, "--output", str(tmp_path / "out"), *CAMERAS]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "cameras of different sizes {'top': (64, 64), 'wrist': (32, 48)}" in err and "--image_size H W" in err
+    assert main(args + ["--image_size", "32", "48"]) == 0
+    directory = str(tmp_path / "out" / "sizes" / "1.0.0")
+    steps = read_rlds(directory)
+    top = resize_frames(video_frames_v3(root)[1], (32, 48))
+    np.testing.assert_array_equal(steps[1][2]["observation"]["image_top"], top[2])
+    np.testing.assert_array_equal(steps[1][2]["observation"]["image_wrist"], sources[1]["image"][2])  # kept as is
+    observation = tfds.builder_from_directory(directory).info.features["steps"]["observation"]
+    assert observation["image_top"].shape == (32, 48, 3)

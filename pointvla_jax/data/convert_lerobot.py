@@ -2,7 +2,7 @@
 
   python -m pointvla_jax.data.convert_lerobot --input LEROBOT_ROOT --output DIR --name NAME \
       [--camera observation.images.cam_high=cam_high ...] [--state observation.state] [--action action] \
-      [--point_cloud observation.points]
+      [--point_cloud observation.points] [--image_size H W]
 
 LEROBOT_ROOT holds `meta/info.json` (a local copy of a LeRobot dataset). Every episode
 is read with pyarrow and PyAV (`pointvla_jax.data.lerobot`: frames as LeRobot's reader
@@ -52,6 +52,7 @@ def convert_lerobot(
     overwrite: bool = False,
     strict: bool = False,
     tolerance_s: float = DEFAULT_TOLERANCE_S,
+    image_size=None,
     progress: bool = True,
 ) -> ConversionReport:
     """Converts a LeRobot dataset into the RLDS dataset OUTPUT/NAME/1.0.0.
@@ -65,6 +66,7 @@ def convert_lerobot(
       image_encoding: "png" or "jpeg" in the RLDS dataset.
       overwrite, strict, progress: as `convert_sources`.
       tolerance_s: the largest gap between a frame's timestamp and its video frame.
+      image_size: (H, W) to resize every camera to, or None to keep the stored (shared) size.
     Raises:
       FileNotFoundError: input_dir is not a LeRobot dataset root.
       LeRobotFormatError: unreadable metadata, or a mapped key the dataset lacks.
@@ -72,7 +74,7 @@ def convert_lerobot(
     """
     reader = LeRobotReader(input_dir, tolerance_s)
     mapping = KeyMapping(cameras=cameras or reader.default_mapping().cameras, state=state, action=action,
-                         point_cloud=point_cloud or None)
+                         point_cloud=point_cloud or None, image_size=tuple(image_size) if image_size else None)
     spec = reader.spec(mapping, name, image_encoding)
     sources = [
         Source(label=reader.episode_label(episode), schema=lambda: spec,
@@ -93,11 +95,14 @@ def main(argv=None) -> int:
     parser.add_argument("--point_cloud", "--point-cloud", default=None, help="an (N, 3|6) point-cloud feature key")
     parser.add_argument("--tolerance_s", type=float, default=DEFAULT_TOLERANCE_S,
                         help="largest gap between a frame's timestamp and its video frame (LeRobot's default)")
+    parser.add_argument("--image_size", "--image-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                        help="resize every camera to H W (needed when the cameras differ in size)")
     args = parser.parse_args(argv)
     return run_conversion(lambda: convert_lerobot(
         args.input, args.output, dataset_name(args), cameras=parse_cameras(args.camera), state=args.state,
         action=args.action, point_cloud=args.point_cloud, image_encoding=args.image_encoding,
-        overwrite=args.overwrite, strict=args.strict, tolerance_s=args.tolerance_s), input_errors=(ValueError,))
+        overwrite=args.overwrite, strict=args.strict, tolerance_s=args.tolerance_s, image_size=args.image_size),
+        input_errors=(ValueError,))
 
 
 if __name__ == "__main__":

@@ -90,12 +90,15 @@ class KeyMapping:
       cameras: ((LeRobot image/video key, camera name), ...).
       state, action: LeRobot feature keys of the state and action vectors.
       point_cloud: the key of an (N, 3|6) float feature, or None.
+      image_size: (H, W) every camera is resized to (bilinear, antialiased), or None to keep the
+        stored size (then all cameras must share one).
     """
 
     cameras: tuple[tuple[str, str], ...]
     state: str = "observation.state"
     action: str = "action"
     point_cloud: str | None = None
+    image_size: tuple[int, int] | None = None  # (H, W) to resize every camera to; None keeps the stored size
 
 
 class LeRobotReader:
@@ -201,9 +204,9 @@ class LeRobotReader:
             if flag != "--point_cloud" and len(shape) != 1:
                 raise LeRobotFormatError(f"{flag} {key}: expected a vector feature, got shape {shape}")
         sizes = {camera: image_shape(self.features[key], key) for key, camera in mapping.cameras}
-        if len(set(sizes.values())) > 1:
+        if len(set(sizes.values())) > 1 and mapping.image_size is None:
             raise LeRobotFormatError(f"cameras of different sizes {sizes}: a PointVLA dataset has one image size; "
-                                     "pass the cameras of one size (--camera), or resize them first")
+                                     "resize them on import (--image_size H W) or pick cameras of one size (--camera)")
 
     def spec(self, mapping: KeyMapping, name: str, image_encoding: str = "png") -> DatasetSpec:
         """The `DatasetSpec` of the converted dataset (the same for every episode)."""
@@ -212,7 +215,7 @@ class LeRobotReader:
         point_dim = int(self.features[mapping.point_cloud]["shape"][-1]) if mapping.point_cloud else 0
         return DatasetSpec(
             name=name, cameras=tuple(camera for _, camera in mapping.cameras),
-            image_size=image_shape(self.features[first_key], first_key),
+            image_size=tuple(mapping.image_size or image_shape(self.features[first_key], first_key)),
             state_dim=int(self.features[mapping.state]["shape"][0]),
             action_dim=int(self.features[mapping.action]["shape"][0]),
             point_dim=point_dim, image_encoding=image_encoding,
@@ -292,6 +295,8 @@ class LeRobotReader:
                 images[camera] = decode_video_frames(video, start + timestamps, self.tolerance_s, f"{label} {key}")
             else:
                 images[camera] = self._parquet_images(rows.column(key), f"{label} {key}")
+            if mapping.image_size is not None:
+                images[camera] = resize_frames(images[camera], mapping.image_size)
         result = {
             "file_path": label,
             "images": images,
@@ -330,6 +335,16 @@ class LeRobotReader:
                 raise LeRobotFormatError(f"{where} frame {t}: no image bytes")
             frames.append(decode_image_bytes(data, f"{where} frame {t}", LeRobotFormatError))
         return np.stack(frames)
+
+
+def resize_frames(frames: np.ndarray, size) -> np.ndarray:
+    """uint8 (T, H, W, 3) → uint8 (T, size[0], size[1], 3), bilinear with antialiasing (PIL); same size: unchanged."""
+    from PIL import Image
+
+    height, width = (int(s) for s in size)
+    if frames.shape[1:3] == (height, width):
+        return frames
+    return np.stack([np.asarray(Image.fromarray(f).resize((width, height), Image.BILINEAR)) for f in frames])
 
 
 def decode_video_frames(path: str, timestamps: np.ndarray, tolerance_s: float, where: str) -> np.ndarray:
