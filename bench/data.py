@@ -155,9 +155,9 @@ def main() -> None:
         alone = time_farthest_alone()
         runs = {"uniform": [], "farthest": [], "farthest_numpy": []}
         for repeat in range(args.repeats):
-            for sampling in runs:
-                runs[sampling].append(time_sampling(config, statistics, args.batches, sampling))
-                print(f"round {repeat + 1}/{args.repeats} {sampling}: {runs[sampling][-1]:.1f} samples/s", flush=True)
+            for sampling, rates in runs.items():
+                rates.append(time_sampling(config, statistics, args.batches, sampling))
+                print(f"round {repeat + 1}/{args.repeats} {sampling}: {rates[-1]:.1f} samples/s", flush=True)
 
     rows = [{"sampling": sampling, "samples_per_s": float(np.median(rates)), "runs": rates}
             for sampling, rates in runs.items()]

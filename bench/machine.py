@@ -17,7 +17,7 @@ LIBRARIES = ("jax", "jaxlib", "numpy", "numba", "tensorflow-cpu", "tensorflow", 
 def cpu_model() -> str:
     """The CPU's model name from `lscpu` (or /proc/cpuinfo), e.g. 'Intel(R) Xeon(R) Processor @ 2.60GHz'."""
     try:
-        output = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        output = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=False).stdout
         for line in output.splitlines():
             if line.startswith("Model name:"):
                 return line.split(":", 1)[1].strip()

@@ -69,10 +69,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_startup_") as root:
         for repeat in range(args.repeats):
             cache_dir = os.path.join(root, f"cache_{repeat}")
-            for kind in runs:
+            for kind, kind_runs in runs.items():
                 workdir = tempfile.mkdtemp(prefix=f"{kind}_{repeat}_", dir=root)
                 run = timed_run([part.replace("{workdir}", workdir) for part in command], cache_dir, until)
-                runs[kind].append(run)
+                kind_runs.append(run)
                 shown = f"{run['until_s']:.1f} s to --until, " if until else ""
                 print(f"round {repeat + 1}/{args.repeats} {kind} start: {shown}{run['exit_s']:.1f} s to exit",
                       flush=True)

@@ -42,7 +42,7 @@ def test_a_second_process_loads_from_the_cache(tmp_path):
 
     def run():
         result = subprocess.run([sys.executable, "-c", PROGRAM, str(cache)], capture_output=True, text=True,
-                                env=env, timeout=120)
+                                env=env, timeout=120, check=False)
         assert result.returncode == 0, result.stderr
         return dict(line.split(" ", 1) for line in result.stdout.splitlines())
 
