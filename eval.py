@@ -5,15 +5,18 @@
 
 The config is the one the checkpoint was trained with (its processor and data sections say
 how observations reach the model) plus the eval keys (`pointvla_jax/eval/config.py`); any key
-can be overridden with --config.KEY=VALUE, and a key the config does not have is an error.
+can be overridden with --config.KEY=VALUE, and a key the config does not have is an error; the
+whole config is checked (pointvla_jax/config.py) before the checkpoint is loaded.
 Results: OUTPUT_DIR/offline.json + offline_errors.png, or OUTPUT_DIR/sim.json (+ videos/).
 """
 
 import json
+import sys
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from pointvla_jax.config import validate_config
 from pointvla_jax.eval import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -23,6 +26,10 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    try:
+        validate_config(_CONFIG.value, "eval")
+    except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
+        sys.exit(f"eval.py: bad config: {error}")
     result = evaluate(_CONFIG.value)
     if result["mode"] == "sim":
         summary = {name: {k: v for k, v in scene.items() if k != "episodes"} for name, scene in result["scenes"].items()}

@@ -1,26 +1,72 @@
 """Train PointVLA (or its 2D DexVLA baseline) from a config file.
 
-    python train.py --config configs/tiny.py --config.workdir=/tmp/pointvla_tiny \
-        --config.data.datasets.main.path=/tmp/pointvla_data/synthetic_lift/1.0.0
+    python train.py --config configs/tiny.py
 
 Any config key can be overridden with --config.KEY=VALUE; a key the config does not
-have is an error naming it. Checkpoints, statistics, logs, TensorBoard events and the
+have is an error naming it, and the whole config is checked (pointvla_jax/config.py)
+before any data is read. Checkpoints, statistics, logs, TensorBoard events and the
 final export go to config.workdir; a run restarted on the same workdir resumes.
+
+A config whose one dataset has no path (configs/tiny.py) trains on the synthetic task of
+pointvla_jax/data/synthetic.py, which it writes to WORKDIR/synthetic_data first (once).
 """
+
+import os
+import sys
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from pointvla_jax.training.loop import train
+from pointvla_jax.config import validate_config
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
+SYNTHETIC_DIR = "synthetic_data"
+
+
+def synthetic_dataset_path(config) -> str | None:
+    """WORKDIR/synthetic_data/NAME/VERSION when the config names no dataset (the quick start), else None."""
+    from pointvla_jax.data.synthetic import CAMERAS, NAME
+
+    datasets = config.data.datasets
+    if len(datasets) != 1 or next(iter(datasets.values())).path:
+        return None
+    name = next(iter(datasets.keys()))
+    missing = sorted(set(config.data.cameras) - set(CAMERAS))
+    if missing:
+        raise ValueError(f"config.data.datasets.{name}.path: empty, and the synthetic quick-start dataset has no "
+                         f"cameras {missing} (it has {list(CAMERAS)}); pass "
+                         f"--config.data.datasets.{name}.path=NAME/VERSION (an RLDS dataset folder)")
+    return os.path.join(os.path.abspath(config.workdir), SYNTHETIC_DIR, NAME, "1.0.0")
 
 
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
-    result = train(_CONFIG.value)
+    config = _CONFIG.value
+    try:
+        synthetic = synthetic_dataset_path(config)
+    except ValueError as error:
+        sys.exit(f"train.py: bad config: {error}")
+    if synthetic:
+        config.data.datasets[next(iter(config.data.datasets.keys()))].path = synthetic
+    # Everything but the device count (train() checks that after starting jax.distributed) and, for the
+    # quick start, the dataset that is not written yet.
+    try:
+        validate_config(config, "train", check_paths=not synthetic or os.path.isdir(synthetic))
+    except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
+        sys.exit(f"train.py: bad config: {error}")
+    if synthetic and not os.path.isdir(synthetic):
+        from pointvla_jax.data.synthetic import write_synthetic_dataset
+
+        logging.info("no dataset named (config.data.datasets.*.path): writing the synthetic task to %s", synthetic)
+        write_synthetic_dataset(os.path.dirname(os.path.dirname(synthetic)))
+    elif synthetic:
+        logging.info("no dataset named: training on the synthetic task in %s", synthetic)
+
+    from pointvla_jax.training.loop import train
+
+    result = train(config)
     logging.info("done at step %d; workdir %s; export %s", result["step"], result["workdir"], result["export"])
 
 

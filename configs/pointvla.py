@@ -10,15 +10,90 @@ The argument after the colon is `init_checkpoint` (a `convert dexvla` output or 
 configs/dexvla_2d.py). Overrides that matter: --config.model.expert.inject_blocks (the blocks
 `python -m pointvla_jax.eval.skip_blocks` recommends), --config.data.point_cloud.crop_low/crop_high
 (the workspace box), --config.parallel.fsdp.
+
+This is the base of every config: configs/dexvla_2d.py drops the point branch, configs/tiny.py
+shrinks the sizes (and configs/sim_*.py build on tiny). Each quantity is set once:
+`model.expert.horizon` is also `data.chunk_size`, `model.expert.point_dim` also
+`data.point_cloud.point_dim`, and the cameras of `processor.camera_sizes` are `data.cameras`
+(`pointvla_jax.config.tie_config_keys`); override the first and the other follows.
+
+Hyper-parameters follow DexVLA's stage-2 script: learning rate 2e-5, constant after a 1% warm-up,
+bfloat16 compute, AdamW betas 0.9/0.95 and weight decay 1e-3 on kernels (ScaleDP's
+configure_optimizers). `processor.path` is the directory with the checkpoint's tokenizer files
+(tokenizer.json, chat template, preprocessor_config.json).
 """
 
-from configs import dexvla_2d
+import ml_collections
+
+from pointvla_jax.config import get_model_config, get_training_config, tie_config_keys
+from pointvla_jax.data.pipeline import get_data_config
+from pointvla_jax.eval.config import add_eval_keys
+
+CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
 
 def get_config(arg=None):
-    config = dexvla_2d.get_config()
+    config = get_training_config()
+    config.update(get_model_config())
     config.workdir = "/tmp/pointvla"
     config.init_checkpoint = arg or ""
-    config.model.expert.inject_blocks = (11, 12, 13, 14, 15)
-    config.freeze = "pointvla"
+    config.num_steps = 20_000
+    config.batch_size = 32  # global, over all devices and hosts
+    config.seed = 0
+    config.checkpoint_every = 5_000
+    config.keep_checkpoints = 4
+    config.log_every = 50
+    config.eval_every = 1_000  # 0: no validation
+    config.val_batches = 20
+    config.use_reasoning = True  # train the LM on "<reasoning>Next action:" answers
+    config.stop_after_steps = 0  # stop (with a checkpoint) after this many steps in this process; 0: never
+
+    # Qwen2-VL-2B and ScaleDP_H (~1B).
+    model = config.model
+    model.vlm.text = dict(hidden_size=1536, intermediate_size=8960, num_hidden_layers=28, num_attention_heads=12,
+                          num_key_value_heads=2, mrope_section=(16, 24, 24), rope_theta=1_000_000.0,
+                          max_position_embeddings=32768)
+    model.vlm.vision = dict(depth=32, embed_dim=1280, num_heads=16, mlp_ratio=4.0)
+    model.vlm.tie_word_embeddings = True
+    model.expert = dict(depth=32, width=1280, num_heads=16, action_dim=14, state_dim=14, horizon=50,
+                        inject_blocks=(11, 12, 13, 14, 15), point_dim=3, combine_hidden_dim=1024,
+                        point_hidden_dim=128, point_out_dim=128, injector_bottleneck_dim=32, dtype="bfloat16")
+    model.using_film = True
+    model.llm_loss_weight = 1.0
+    model.max_reasoning_tokens = 60
+    model.vlm_dtype = "bfloat16"  # bf16 compute, float32 master weights
+    model.vision_per_row = True  # every row has the same cameras: attend within rows only
+
+    # DexVLA's 320x240 images, rounded to the 28-pixel grid of Qwen2-VL's merged patches.
+    config.processor.path = ""  # set to the checkpoint's tokenizer directory ("": a tiny one trained on the data)
+    config.processor.camera_sizes = ml_collections.ConfigDict({camera: (252, 336) for camera in CAMERAS})
+    config.processor.max_length = 2048
+    config.processor.tiny_vocab_size = 256
+
+    config.data = get_data_config()
+    tie_config_keys(config)  # data.chunk_size, point_dim, cameras, batch_size, seed follow their sources
+    config.data.image_size = (252, 336)
+    config.data.point_cloud.num_points = 1024
+    config.data.point_cloud.crop_low = (-1.0, -1.0, -0.1)
+    config.data.point_cloud.crop_high = (1.0, 1.0, 1.0)
+    config.data.val_fraction = 0.05
+    config.data.shuffle_buffer_size = 1000
+
+    opt = config.optimizer
+    opt.learning_rate = 2e-5
+    opt.warmup_steps = config.get_ref("num_steps") // 100  # 1%, of the num_steps given
+    opt.decay = "constant"
+    opt.b1, opt.b2, opt.weight_decay = 0.9, 0.95, 1e-3
+    opt.clip_grad_norm = 1.0
+    config.freeze = "pointvla"  # the expert frozen except final_layer; "none": everything trained
+    config.parallel = ml_collections.ConfigDict(dict(mode="jit", fsdp=1, grad_accum_steps=1))
+    config.export = ml_collections.ConfigDict(dict(enabled=True, dtype="bfloat16"))
+
+    # Evaluation (eval.py): the keys of pointvla_jax/eval/config.py. In the simulator
+    # (--config.eval.mode=sim) the ALOHA cameras render DexVLA's three views.
+    add_eval_keys(config)
+    config.eval.sim.cameras = ml_collections.ConfigDict(
+        {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"})
+    config.eval.sim.image_size = (240, 320)
+    config.eval.reasoning = True
     return config

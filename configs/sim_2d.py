@@ -52,25 +52,26 @@ def get_config(arg=None):
     config.eval_every = 500
     config.val_batches = 4
 
-    horizon = ml_collections.FieldReference(50)
-    config.model.vlm.text = dict(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
-                                 num_key_value_heads=2, mrope_section=(4, 6, 6), rope_theta=10000.0,
-                                 max_position_embeddings=1024)
-    config.model.vlm.vision = dict(depth=2, embed_dim=64, num_heads=4, mlp_ratio=2.0)
-    config.model.expert = ml_collections.ConfigDict(dict(
-        depth=8, width=128, num_heads=4, action_dim=14, state_dim=14, horizon=horizon, inject_blocks=(),
-        point_dim=3, combine_hidden_dim=128, point_hidden_dim=64, point_out_dim=64, injector_bottleneck_dim=8,
-        dtype="float32"))
+    model = config.model
+    model.vlm.text = dict(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
+                          num_key_value_heads=2, mrope_section=(4, 6, 6), rope_theta=10000.0,
+                          max_position_embeddings=1024)
+    model.vlm.vision = dict(depth=2, embed_dim=64, num_heads=4, mlp_ratio=2.0)
+    expert = model.expert
+    expert.depth, expert.width, expert.num_heads = 8, 128, 4
+    expert.horizon = 50
+    expert.inject_blocks = ()
+    expert.combine_hidden_dim, expert.point_hidden_dim, expert.point_out_dim = 128, 64, 64
+    expert.injector_bottleneck_dim = 8
+    expert.dtype = "float32"
     config.model.max_reasoning_tokens = 8
 
     # make_demos' 120x160 images, resized by the processor (PIL bicubic, in training and in the
     # simulator alike) to the 28-pixel grid at the same aspect ratio.
-    config.processor.camera_sizes = {camera: (84, 112) for camera in CAMERAS}
+    config.processor.camera_sizes = ml_collections.ConfigDict({camera: (84, 112) for camera in CAMERAS})
     config.processor.max_length = 256
     config.data.datasets.main.path = "/tmp/sim_demos/aloha_sim_fewshot/1.0.0"
-    config.data.cameras = CAMERAS
     config.data.image_size = ()  # keep the stored size; the processor resizes
-    config.data.chunk_size = horizon
     config.data.point_cloud.num_points = 1024
     config.data.point_cloud.crop_low = DEFAULT_CROP_LOW  # the simulator's workspace box
     config.data.point_cloud.crop_high = DEFAULT_CROP_HIGH
@@ -92,6 +93,7 @@ def get_config(arg=None):
     config.eval.sim.cameras = ml_collections.ConfigDict({camera: camera for camera in CAMERAS})
     config.eval.sim.image_size = (120, 160)
     config.eval.sim.variants = ("standard", "height", "photo")
+    config.eval.sim.tasks = ("transfer_cube", "insertion")
     config.eval.sim.platform_heights = (0.052,)
     config.eval.sim.execution = "chunk"
     config.eval.sim.execute_steps = 25  # 16 queries per 400-step episode

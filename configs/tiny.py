@@ -1,85 +1,78 @@
 """Tiny PointVLA that trains on 2 CPU cores in about a second per step; the tests and the quick start use it.
 
-    python -m pointvla_jax.data.synthetic --output /tmp/pointvla_data --episodes 16
-    python train.py --config configs/tiny.py --config.workdir=/tmp/pointvla_tiny \
-        --config.data.datasets.main.path=/tmp/pointvla_data/synthetic_lift/1.0.0
+    python train.py --config configs/tiny.py
 
-Evaluate its export (closed loop in the simulator, or --config.eval.mode=offline on the val split):
+trains from scratch on a synthetic dataset that it makes under the workdir (WORKDIR/synthetic_data;
+pass --config.data.datasets.main.path=NAME/VERSION for another), and exports to WORKDIR/export.
+Evaluate the export (closed loop in the simulator, or --config.eval.mode=offline on the val split):
 
     python eval.py --config configs/tiny.py --config.checkpoint=/tmp/pointvla_tiny/export \
-        --config.num_episodes=1 --config.eval.sim.tasks="('transfer_cube',)" --config.eval.sim.max_steps=50 \
-        --config.output_dir=/tmp/pointvla_tiny_eval
+        --config.num_episodes=1 --config.eval.sim.max_steps=50 --config.output_dir=/tmp/pointvla_tiny_eval
+
+Its tokenizer is trained on the dataset's few texts, so the simulator's instructions take many
+tokens: TransferCube's prompt fits max_length=160, Insertion's (180 tokens) needs
+--config.processor.max_length=192 with --config.eval.sim.tasks="('transfer_cube','insertion')".
 
 Overrides that matter: --config.num_steps, --config.batch_size, --config.parallel.mode=pmap,
 --config.parallel.fsdp=2, --config.parallel.grad_accum_steps=2, --config.freeze=pointvla.
-Every training config has the keys of this file (configs/pointvla.py and
-configs/dexvla_2d.py change the sizes and hyper-parameters).
+configs/pointvla.py (the paper's settings) with the sizes shrunk: every training config has its keys.
 """
 
 import ml_collections
 
-from pointvla_jax.data.pipeline import get_data_config
-from pointvla_jax.eval.config import add_eval_keys
+from configs import pointvla
 
 
 def get_config(arg=None):
-    config = ml_collections.ConfigDict()
+    del arg
+    config = pointvla.get_config()
     config.workdir = "/tmp/pointvla_tiny"
+    config.init_checkpoint = ""
     config.num_steps = 20
-    config.batch_size = 8  # global, over all devices and hosts
-    config.seed = 0
+    config.batch_size = 8
     config.checkpoint_every = 10
     config.keep_checkpoints = 3
     config.log_every = 5
-    config.eval_every = 10  # 0: no validation
+    config.eval_every = 10
     config.val_batches = 2
-    config.init_checkpoint = ""  # a converted DexVLA or exported directory (convert/dexvla.py layout)
-    config.use_reasoning = True  # train the LM on "<reasoning>Next action:" answers
-    config.stop_after_steps = 0  # stop (with a checkpoint) after this many steps in this process; 0: never
 
-    horizon = ml_collections.FieldReference(16)
-    config.model = ml_collections.ConfigDict()
-    config.model.vlm = ml_collections.ConfigDict(dict(
-        text=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
-                  num_key_value_heads=2, mrope_section=(2, 3, 3), rope_theta=10000.0, max_position_embeddings=1024),
-        vision=dict(depth=1, embed_dim=32, num_heads=4, mlp_ratio=2.0),
-        tie_word_embeddings=True))
-    config.model.expert = ml_collections.ConfigDict(dict(
-        depth=4, width=64, num_heads=4, action_dim=14, state_dim=14, horizon=horizon, inject_blocks=(2,),
-        point_dim=3, combine_hidden_dim=64, point_hidden_dim=32, point_out_dim=32, injector_bottleneck_dim=8,
-        dtype="float32"))
-    config.model.using_film = True
-    config.model.llm_loss_weight = 1.0
-    config.model.max_reasoning_tokens = 16
-    config.model.vlm_dtype = "float32"  # "bfloat16": bf16 compute, float32 master weights
-    config.model.vision_per_row = True  # every row has the same cameras: attend within rows only
+    model = config.model
+    model.vlm.text = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
+                          num_key_value_heads=2, mrope_section=(2, 3, 3), rope_theta=10000.0,
+                          max_position_embeddings=1024)
+    model.vlm.vision = dict(depth=1, embed_dim=32, num_heads=4, mlp_ratio=2.0)
+    expert = model.expert
+    expert.depth, expert.width, expert.num_heads = 4, 64, 4
+    expert.horizon = 16
+    expert.inject_blocks = (2,)
+    expert.combine_hidden_dim, expert.point_hidden_dim, expert.point_out_dim = 64, 32, 32
+    expert.injector_bottleneck_dim = 8
+    expert.dtype = "float32"
+    model.max_reasoning_tokens = 16
+    model.vlm_dtype = "float32"
 
-    config.processor = ml_collections.ConfigDict(dict(
-        path="",  # "" trains a tiny tokenizer on the datasets' texts into workdir/processor
-        camera_sizes={"top": (56, 56), "wrist": (28, 28)},
-        max_length=160, tiny_vocab_size=256))
+    config.processor.path = ""  # a tiny tokenizer trained on the datasets' texts into workdir/processor
+    config.processor.camera_sizes = ml_collections.ConfigDict({"top": (56, 56), "wrist": (28, 28)})
+    config.processor.max_length = 160
 
-    config.data = get_data_config()
-    config.data.cameras = ("top", "wrist")
+    config.data.datasets.main.path = ""  # "": train.py makes the synthetic dataset under the workdir
     config.data.image_size = (56, 56)
-    config.data.chunk_size = horizon
-    config.data.batch_size = config.get_ref("batch_size")
-    config.data.seed = config.get_ref("seed")
     config.data.point_cloud.num_points = 256
     config.data.point_cloud.crop_low = (-0.6, -0.6, -0.05)
     config.data.point_cloud.crop_high = (0.6, 0.6, 0.5)
     config.data.val_fraction = 0.15
     config.data.shuffle_buffer_size = 256
 
-    config.optimizer = ml_collections.ConfigDict(dict(
-        learning_rate=1e-3, warmup_steps=2, decay="cosine", b1=0.9, b2=0.95, weight_decay=1e-3, clip_grad_norm=1.0))
+    opt = config.optimizer
+    opt.learning_rate = 1e-3
+    opt.warmup_steps = 2
+    opt.decay = "cosine"
     config.freeze = "none"  # "pointvla": the expert frozen except final_layer (configs/pointvla.py)
-    config.parallel = ml_collections.ConfigDict(dict(mode="jit", fsdp=1, grad_accum_steps=1))
-    config.export = ml_collections.ConfigDict(dict(enabled=True, dtype="float32"))
+    config.export.dtype = "float32"
 
-    # Evaluation (eval.py): the keys of pointvla_jax/eval/config.py. In the simulator the tiny
-    # policy's two cameras are rendered by the scene's top and left wrist cameras.
-    add_eval_keys(config)
+    # In the simulator the tiny policy's two cameras are rendered by the scene's top and left wrist cameras.
     config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top", "wrist": "left_wrist"})
     config.eval.sim.image_size = (56, 56)
+    # Insertion's prompt is over max_length with the tiny tokenizer (see above).
+    config.eval.sim.tasks = ("transfer_cube",)
     return config

@@ -18,6 +18,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from pointvla_jax.config import validate_config
 from pointvla_jax.data import pipeline
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
@@ -113,6 +114,7 @@ def _progress(total: int, initial: int, enabled: bool):
 def train(config: ml_collections.ConfigDict) -> dict:
     """Runs the training the config describes; returns {"step": last step, "workdir": ..., "export": path or None}."""
     sharding.initialize_distributed()
+    validate_config(config, "train", num_devices=jax.device_count(), process_count=jax.process_count())
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
     os.makedirs(workdir, exist_ok=True)
