@@ -32,7 +32,8 @@ def main(argv):
         sys.exit(f"eval.py: bad config: {error}")
     result = evaluate(_CONFIG.value)
     if result["mode"] == "sim":
-        summary = {name: {k: v for k, v in scene.items() if k != "episodes"} for name, scene in result["scenes"].items()}
+        summary = {name: {k: v for k, v in scene.items() if k != "episodes"}
+                   for name, scene in result["scenes"].items()}
     else:
         summary = {k: result[k] for k in ("num_samples", "mse", "mse_normalized")}
     print(json.dumps(summary, indent=1))

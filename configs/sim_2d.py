@@ -21,14 +21,16 @@ The experiment (2 CPU cores; each training 30-45 minutes):
         --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_pointvla
     # (+ --config.eval.mode=offline: action error on the held-out demos)
     # 6. the table and plot of both
-    python -m pointvla_jax.eval.compare 2D=/tmp/sim_eval_2d PointVLA=/tmp/sim_eval_pointvla --output_dir /tmp/sim_compare
+    python -m pointvla_jax.eval.compare 2D=/tmp/sim_eval_2d PointVLA=/tmp/sim_eval_pointvla \
+        --output_dir /tmp/sim_compare
 
 The run of these commands and its numbers: docs/sim_experiment.md.
 
 Overrides that matter: --config.data.datasets.main.path (another make_demos output),
 --config.num_steps, --config.eval.sim.variants, --config.eval.sim.platform_heights,
 --config.eval.sim.video=true (an mp4 per episode). Sizes: 3 cameras at 84x112 (12 merged
-patches each), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP, chunk 50 (3.4M parameters with sim_pointvla's injector).
+patches each), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP, chunk 50 (3.4M parameters with
+sim_pointvla's injector).
 Measured on 2 cores with the 40 demos: this config's 3500 steps in 32 min (~30 samples/s), 120
 closed-loop episodes of 400 steps (6 scenes x 20) in 3.3 min.
 """

@@ -14,7 +14,6 @@ from absl import flags
 from ml_collections import config_flags
 
 from pointvla_jax.config import validate_config
-
 from pointvla_jax.models.scaledp import ScaleDPConfig
 
 REQUIRED = ("workdir", "num_steps", "batch_size", "seed", "checkpoint_every", "log_every", "init_checkpoint")

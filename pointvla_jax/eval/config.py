@@ -23,10 +23,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import TYPE_CHECKING
 
 import ml_collections
 
 from pointvla_jax.data.pipeline import check_config_keys
+
+if TYPE_CHECKING:  # imported by the functions that build scenes only
+    from pointvla_jax.sim.config import SimConfig, Variant
 
 MODES = ("offline", "sim")
 VIDEO_FORMATS = ("mp4", "gif")
