@@ -122,7 +122,7 @@ class _Schedule:
         return pred_original, pred_epsilon
 
     def add_noise(self, original: Float[Array, "B ..."], noise: Float[Array, "B ..."],
-                  t: Int[Array, "B"]) -> Float[Array, "B ..."]:
+                  t: Int[Array, " B"]) -> Float[Array, "B ..."]:
         """Forward process q(x_t | x_0): sqrt(ᾱ_t)·x_0 + sqrt(1-ᾱ_t)·noise, as diffusers' add_noise."""
         alpha_prod = jnp.asarray(self.alphas_cumprod)[t]
         sqrt_alpha = _expand_like(alpha_prod**0.5, original)

@@ -80,7 +80,7 @@ def sample_uniform(rng: jax.Array, points: Float[Array, "B N C"], mask: Bool[Arr
 
 
 def sample_farthest(points: Float[Array, "B N C"], mask: Bool[Array, "B N"], num_samples: int,
-                    start: Int[Array, "B"] | None = None) -> tuple[Float[Array, "B M C"], Bool[Array, "B M"]]:
+                    start: Int[Array, " B"] | None = None) -> tuple[Float[Array, "B M C"], Bool[Array, "B M"]]:
     """Farthest-point sampling on xyz, `num_samples` iterations under one `fori_loop`.
 
     Starts at the first valid point (or `start`), then repeatedly takes the valid

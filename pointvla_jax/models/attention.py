@@ -45,7 +45,7 @@ def dot_product_attention(
 
 def causal_padding_mask(
     key_valid: Bool[Array, "B S"],
-    query_positions: Int[Array, "B T"] | Int[Array, "T"],
+    query_positions: Int[Array, "B T"] | Int[Array, " T"],
 ) -> Bool[Array, "B 1 T S"]:
     """Mask for causal attention over a left-padded (or cached) key sequence.
 

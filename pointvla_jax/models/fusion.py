@@ -40,7 +40,7 @@ def prompt_reasoning_masks(
 
 
 def generation_masks(
-    attention_mask: Bool[Array, "B L"], num_tokens: Int[Array, "B"], max_new_tokens: int
+    attention_mask: Bool[Array, "B L"], num_tokens: Int[Array, " B"], max_new_tokens: int
 ) -> tuple[Bool[Array, "B L+N"], Bool[Array, "B L+N"]]:
     """Masks over `concat(prompt_hidden, generated_hidden)` of `greedy_generate`: the whole prompt,
     and the generated tokens that were fed back (all but the last), as DexVLA's evaluate uses them."""

@@ -65,7 +65,7 @@ class PointInjector(nn.Module):
         }
 
     def encode(self, points: Float[Array, "B N C"], mask: Bool[Array, "B N"] | None
-               ) -> tuple[Float[Array, "B D"], Bool[Array, "B"]]:
+               ) -> tuple[Float[Array, "B D"], Bool[Array, " B"]]:
         """The projected scene embedding (B, D) and whether each sample has any valid point (B,)."""
         scene = self.point_encoder(points, mask)
         has_points = jnp.ones(points.shape[:1], bool) if mask is None else jnp.any(mask, axis=1)
@@ -78,7 +78,7 @@ class PointInjector(nn.Module):
             self.inject(index, jnp.zeros((1, horizon, self.width), jnp.float32), embedding, has_points)
 
     def inject(self, block_index: int, tokens: Float[Array, "B T D"], point_embedding: Float[Array, "B D"],
-               has_points: Bool[Array, "B"]) -> Float[Array, "B T D"]:
+               has_points: Bool[Array, " B"]) -> Float[Array, "B T D"]:
         """Tokens of block `block_index` with the point features added (unchanged where has_points is False)."""
         addend = self.blocks[str(block_index)](tokens, point_embedding)
         addend = jnp.where(has_points[:, None], addend, 0.0)

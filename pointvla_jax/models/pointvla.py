@@ -78,7 +78,7 @@ class PointVLA(nn.Module):
         return self.fusion(hidden, prompt, reasoning).astype(jnp.float32), self.vlm.head(hidden)
 
     def __call__(self, input_ids, attention_mask, pixel_values, image_grid_thw, labels,
-                 noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, "B"], state: Float[Array, "B S"],
+                 noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, " B"], state: Float[Array, "B S"],
                  points: Float[Array, "B N C"] | None = None, points_mask: Bool[Array, "B N"] | None = None):
         """ε̂ (B, T, A) float32 and the LM logits (B, L, V)."""
         cond, logits = self.condition(input_ids, attention_mask, pixel_values, image_grid_thw, labels)
@@ -138,7 +138,7 @@ class PolicyOutput(NamedTuple):
 
     actions: Float[Array, "B T A"]
     reasoning: Int[Array, "B N"] | None
-    num_reasoning_tokens: Int[Array, "B"] | None
+    num_reasoning_tokens: Int[Array, " B"] | None
 
 
 @functools.lru_cache(maxsize=16)

@@ -30,7 +30,7 @@ from pointvla_jax.models.rope import mrope_cos_sin
 def mrope_positions(
     input_ids: Int[Array, "B L"], attention_mask: Bool[Array, "B L"], image_grid_thw: Int[Array, "I 3"] | None,
     image_token_id: int, merge: int,
-) -> tuple[Int[Array, "3 B L"], Int[Array, "B"]]:
+) -> tuple[Int[Array, "3 B L"], Int[Array, " B"]]:
     """transformers' `get_rope_index`, vectorised: (t, h, w) positions and each row's next free position.
 
     A run of consecutive image tokens is one image (images are taken in batch-row
@@ -114,9 +114,9 @@ class Qwen2VL(nn.Module):
                                  f"does not split into {rows} equal rows")
 
     def embed_inputs(
-        self, input_ids: Int[Array, "B L"], attention_mask: Bool[Array, "B L"] | None = None,
-        pixel_values: Float[Array, "P C*T*p*p"] | None = None, image_grid_thw: Int[Array, "I 3"] | None = None,
-    ) -> tuple[Float[Array, "B L D"], Int[Array, "3 B L"], Int[Array, "B"], Bool[Array, "B L"]]:
+        self, input_ids: Int[Array, "B L"], attention_mask: Int[Array, "B L"] | Bool[Array, "B L"] | None = None,
+        pixel_values: Float[Array, "P patch"] | None = None, image_grid_thw: Int[Array, "I 3"] | None = None,
+    ) -> tuple[Float[Array, "B L D"], Int[Array, "3 B L"], Int[Array, " B"], Bool[Array, "B L"]]:
         """Token embeddings with image features scattered in; M-RoPE positions; next position; validity."""
         self._check(input_ids, attention_mask, pixel_values, image_grid_thw)
         valid = jnp.ones(input_ids.shape, bool) if attention_mask is None else attention_mask.astype(bool)
@@ -138,8 +138,8 @@ class Qwen2VL(nn.Module):
         return mrope_cos_sin(positions, cfg.head_dim, cfg.rope_theta, cfg.mrope_section)
 
     def __call__(
-        self, input_ids: Int[Array, "B L"], attention_mask: Bool[Array, "B L"] | None = None,
-        pixel_values: Float[Array, "P C*T*p*p"] | None = None, image_grid_thw: Int[Array, "I 3"] | None = None,
+        self, input_ids: Int[Array, "B L"], attention_mask: Int[Array, "B L"] | Bool[Array, "B L"] | None = None,
+        pixel_values: Float[Array, "P patch"] | None = None, image_grid_thw: Int[Array, "I 3"] | None = None,
     ) -> Float[Array, "B L D"]:
         """Last hidden state after the final norm, (B, L, hidden), compute dtype.
 
@@ -180,7 +180,7 @@ class Qwen2VL(nn.Module):
         hidden, cache = self.model(embeds, cos, sin, causal_padding_mask(cache.valid, jnp.arange(length)), cache)
         return hidden, self.head(hidden[:, -1]), cache, next_position
 
-    def decode(self, tokens: Int[Array, "B"], positions: Int[Array, "B"], cache: KVCache):
+    def decode(self, tokens: Int[Array, " B"], positions: Int[Array, " B"], cache: KVCache):
         """One decoding step: returns hidden (B, D), logits (B, V) and the cache with the new slot written."""
         embeds = self.model.embed(tokens[:, None])
         cos, sin = self._rope(jnp.broadcast_to(positions[None, :, None], (3, tokens.shape[0], 1)))
@@ -196,7 +196,7 @@ class GreedyOutput(NamedTuple):
     prompt_hidden (B, L, D): the prompt's last hidden state."""
 
     tokens: Int[Array, "B N"]
-    num_tokens: Int[Array, "B"]
+    num_tokens: Int[Array, " B"]
     hidden: Float[Array, "B N D"]
     prompt_hidden: Float[Array, "B L D"]
 

@@ -24,7 +24,7 @@ from pointvla_jax.models.rope import apply_rotary, vision_cos_sin
 
 def patch_layout(
     grid_thw: Int[Array, "I 3"], num_patches: int, merge: int
-) -> tuple[Int[Array, "P"], Int[Array, "P 2"]]:
+) -> tuple[Int[Array, " P"], Int[Array, "P 2"]]:
     """Per patch: the id of its (image, frame) segment and its (row, column) in the image.
 
     Patches come in the processor's order: image by image, frame by frame, and
@@ -119,7 +119,7 @@ class VisionTower(nn.Module):
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, pixel_values: Float[Array, "P C*T*p*p"], grid_thw: Int[Array, "I 3"],
+    def __call__(self, pixel_values: Float[Array, "P patch"], grid_thw: Int[Array, "I 3"],
                  groups: int = 1) -> Float[Array, "P/4 D"]:
         """pixel_values: float (patches, C*T*14*14) in the processor's order; grid_thw: int (images, 3)
         as (t, h, w) in patches. Returns the merged image tokens, (patches / merge^2, LM width).

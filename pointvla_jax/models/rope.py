@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 
-def inverse_frequencies(dim: int, theta: float) -> Float[Array, "dim/2"]:
+def inverse_frequencies(dim: int, theta: float) -> Float[Array, " half_dim"]:
     """`1 / theta^(2i/dim)` for i < dim/2 (float32)."""
     return 1.0 / (theta ** (jnp.arange(0, dim, 2, dtype=jnp.float32) / dim))
 

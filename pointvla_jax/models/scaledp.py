@@ -257,7 +257,7 @@ class ScaleDP(nn.Module):
         return tuple(self.blocks[i].modulation(c) for i in self.run_blocks), self.final_layer.modulation(c)
 
     def encode_points(self, points: Float[Array, "B N C"], points_mask: Bool[Array, "B N"] | None = None
-                      ) -> tuple[Float[Array, "B D"], Bool[Array, "B"]]:
+                      ) -> tuple[Float[Array, "B D"], Bool[Array, " B"]]:
         check_expert_points(self.config, points, points_mask)
         return self.injector.encode(points, points_mask)
 
@@ -271,7 +271,7 @@ class ScaleDP(nn.Module):
                 x = self.injector.inject(index, x, context.point_embedding, context.has_points)
         return self.final_layer(x, context.final_modulation)
 
-    def __call__(self, noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, "B"], cond: Float[Array, "B C"],
+    def __call__(self, noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, " B"], cond: Float[Array, "B C"],
                  state: Float[Array, "B S"], points: Float[Array, "B N P"] | None = None,
                  points_mask: Bool[Array, "B N"] | None = None) -> Float[Array, "B T A"]:
         """Predicted noise (B, T, A) float32.
