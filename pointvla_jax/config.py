@@ -21,6 +21,7 @@ references (ml_collections FieldReferences), so an override of the source
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Callable
 
@@ -47,8 +48,13 @@ def derived(source: ml_collections.FieldReference, fn: Callable, field_type: typ
     (`FieldReference` arithmetic keeps the source's type; this one may change it, e.g. a
     camera → size map to its tuple of cameras.)
     """
+    # A partial of module-level functions, not a lambda: configs stay picklable.
     return ml_collections.FieldReference(field_type(), field_type=field_type,
-                                         op=_Op(lambda _, value: fn(value), [source]))
+                                         op=_Op(functools.partial(_apply_to_source, fn), [source]))
+
+
+def _apply_to_source(fn: Callable, _unused_default, value):
+    return fn(value)
 
 
 def camera_names(camera_sizes) -> tuple[str, ...]:

@@ -129,6 +129,15 @@ def test_cameras_follow_the_processor_camera_sizes():
     assert tuple(sim.data.cameras) == tuple(sim.processor.camera_sizes) == ("left_wrist", "right_wrist", "top")
 
 
+def test_configs_pickle_with_their_ties():
+    import pickle
+
+    config = pickle.loads(pickle.dumps(importlib.import_module("configs.tiny").get_config()))
+    config.model.expert.horizon = 5
+    config.processor.camera_sizes = ml_collections.ConfigDict({"high": (28, 28)})
+    assert (config.data.chunk_size, tuple(config.data.cameras)) == (5, ("high",))
+
+
 def test_derived_configs_keep_the_papers_numbers():
     paper = importlib.import_module("configs.pointvla").get_config()
     two_d = importlib.import_module("configs.dexvla_2d").get_config()
