@@ -104,8 +104,16 @@ def get_training_config() -> ml_collections.ConfigDict:
 
 
 def get_model_config() -> ml_collections.ConfigDict:
-    """The model and processor sections' keys (sizes: the fields of Qwen2VLTextConfig, Qwen2VLVisionConfig and
-    ScaleDPConfig but `cond_dim`, which is the LM width)."""
+    """The model and processor sections' keys with their defaults.
+
+      model.vlm.text / .vision   fields of Qwen2VLTextConfig / Qwen2VLVisionConfig (vision's hidden_size is the LM's)
+      model.expert               fields of ScaleDPConfig but `cond_dim` (the LM width)
+      model.*                    fusion and loss options of PointVLAConfig
+      processor.path             tokenizer directory; "": a tiny tokenizer trained on the datasets' texts
+      processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides)
+      processor.max_length       prompt + answer tokens, every batch padded to it
+      processor.tiny_vocab_size  vocabulary of that tiny tokenizer
+    """
     return ml_collections.ConfigDict(dict(
         model=dict(vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True,
                    llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False),
