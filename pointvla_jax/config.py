@@ -293,16 +293,15 @@ def _check_tied_keys(config) -> None:
 
 
 def _check_data(data, process_count: int, check_paths: bool) -> None:
+    from pointvla_jax.data.paths import check_dataset_dir
+
     if check_paths:  # first: an unset path is the commonest mistake, and the pipeline's first read
         for name, entry in data.datasets.items():
             path = entry.get("path", "") if isinstance(entry, (dict, ml_collections.ConfigDict)) else ""
-            if not path or not os.path.isdir(path):
-                raise ValueError(f"config.data.datasets.{name}.path: {path!r} does not exist; pass "
-                                 f"--config.data.datasets.{name}.path=NAME/VERSION, an RLDS dataset folder "
-                                 f"(python -m pointvla_jax.data.convert_hdf5 or .convert_lerobot writes one)")
-            if not os.path.isfile(os.path.join(path, "dataset_info.json")):
-                raise ValueError(f"config.data.datasets.{name}.path: {path!r} has no dataset_info.json; pass "
-                                 f"the NAME/VERSION folder of an RLDS dataset (e.g. .../synthetic_lift/1.0.0)")
+            try:
+                check_dataset_dir(path, f"config.data.datasets.{name}.path")
+            except FileNotFoundError as error:
+                raise ValueError(f"{error}; pass --config.data.datasets.{name}.path=NAME/VERSION") from None
     validate_data_config(data, process_count)
 
 

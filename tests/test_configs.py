@@ -223,11 +223,13 @@ def test_unknown_and_missing_keys_are_named(dataset_dir):
 
 
 def test_dataset_paths_are_checked_first(dataset_dir, tmp_path):
-    with pytest.raises(ValueError, match=r"config.data.datasets.main.path: '/no/such/data' does not exist; pass "
-                                         r"--config.data.datasets.main.path=NAME/VERSION"):
+    with pytest.raises(ValueError, match=r"config.data.datasets.main.path /no/such/data does not exist; expected a "
+                                         r"dataset folder NAME/VERSION .*; pass --config.data.datasets.main.path="):
         validate_config(tiny_with("/no/such/data"), "train")
     with pytest.raises(ValueError, match="has no dataset_info.json"):
         validate_config(tiny_with(str(tmp_path)), "train")
+    with pytest.raises(ValueError, match="is not a dataset folder but holds datasets: use one of"):
+        validate_config(tiny_with(os.path.dirname(os.path.dirname(dataset_dir))), "train")
     # The quick start: train.py checks the config before it writes the synthetic dataset.
     validate_config(tiny_with(str(tmp_path / "synthetic_data")), "train", check_paths=False)
 
