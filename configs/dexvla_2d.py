@@ -9,8 +9,8 @@
 chat template, preprocessor_config.json). On a pod slice add
 --config.parallel.fsdp=8 (parameters and Adam moments sharded over 8 devices).
 configs/pointvla.py with the point branch removed: the same sizes and DexVLA stage-2
-hyper-parameters (learning rate 2e-5, constant after a 1% warm-up, bfloat16 compute, chunk 50,
-AdamW betas 0.9/0.95 and weight decay 1e-3 on kernels).
+hyper-parameters (DexVLA's scripts/stage2_train.sh: learning rate 2e-5, constant after a 1% warm-up,
+weight decay 0, bfloat16 compute, chunk 50; AdamW betas 0.9/0.98 of its train_vla.py).
 """
 
 from configs import pointvla

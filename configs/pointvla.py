@@ -17,9 +17,14 @@ shrinks the sizes (and configs/sim_*.py build on tiny). Each quantity is set onc
 `data.point_cloud.point_dim`, and the cameras of `processor.camera_sizes` are `data.cameras`
 (`pointvla_jax.config.tie_config_keys`); override the first and the other follows.
 
-Hyper-parameters follow DexVLA's stage-2 script: learning rate 2e-5, constant after a 1% warm-up,
-bfloat16 compute, AdamW betas 0.9/0.95 and weight decay 1e-3 on kernels (ScaleDP's
-configure_optimizers). `processor.path` is the directory with the checkpoint's tokenizer files
+Hyper-parameters are DexVLA's stage 2, which the paper (§4) says PointVLA trains with: from
+DexVLA's scripts/stage2_train.sh, learning rate 2e-5, constant after a 1% warm-up
+(`--warmup_ratio 0.01 --lr_scheduler_type constant`), weight decay 0 (`--weight_decay 0.`), bfloat16,
+12 samples per device on 8 GPUs (a global batch of 96; here 32, pass --config.batch_size=96 to match);
+AdamW betas 0.9/0.98 from the TrainingArguments defaults of its train_vla.py (its eps 1e-7 against
+optax's 1e-8 is the one difference left) and gradient clipping at 1.0 (the HF Trainer's default).
+ScaleDP's own configure_optimizers (betas 0.9/0.95, weight decay 1e-3) is not what DexVLA's trainer
+calls. Stage 3 (scripts/stage3_train.sh) differs only by a cosine decay after a 0.1% warm-up. `processor.path` is the directory with the checkpoint's tokenizer files
 (tokenizer.json, chat template, preprocessor_config.json).
 """
 
@@ -82,8 +87,8 @@ def get_config(arg=None):
     opt = config.optimizer
     opt.learning_rate = 2e-5
     opt.warmup_steps = config.get_ref("num_steps") // 100  # 1%, of the num_steps given
-    opt.decay = "constant"
-    opt.b1, opt.b2, opt.weight_decay = 0.9, 0.95, 1e-3
+    opt.decay = "constant"  # DexVLA stage 2 (stage2_train.sh); its stage 3 is "cosine"
+    opt.b1, opt.b2, opt.weight_decay = 0.9, 0.98, 0.0  # train_vla.py's TrainingArguments; --weight_decay 0.
     opt.clip_grad_norm = 1.0
     config.freeze = "pointvla"  # the expert frozen except final_layer; "none": everything trained
     config.parallel = ml_collections.ConfigDict(dict(mode="jit", fsdp=1, grad_accum_steps=1))

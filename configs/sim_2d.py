@@ -44,7 +44,11 @@ CAMERAS = ("top", "left_wrist", "right_wrist")
 
 
 def get_config(arg=None):
-    del arg
+    """`configs/sim_2d.py` is the recipe above; `configs/sim_2d.py:smoke` its CI-sized variant
+    (tests/test_sim_smoke.py): the top camera alone at 48x64, a 2-block 64-wide expert, chunk 10,
+    batch 2, for make_demos data made with `--cameras top --image-size 48 64 --num-points 256`."""
+    if arg not in (None, "", "smoke"):
+        raise ValueError(f"configs/sim_2d.py takes no argument or 'smoke', got {arg!r}")
     config = tiny.get_config()
     config.workdir = "/tmp/pointvla_sim_2d"
     config.num_steps = 3500  # 32 min on 2 cores (docs/sim_experiment.md)
@@ -86,6 +90,9 @@ def get_config(arg=None):
     config.optimizer.learning_rate = 3e-4
     config.optimizer.warmup_steps = 100
     config.optimizer.decay = "cosine"
+    # From scratch, not DexVLA's stage 2 (configs/pointvla.py): ScaleDP's configure_optimizers values,
+    # those of the runs in docs/sim_experiment.md.
+    config.optimizer.b1, config.optimizer.b2, config.optimizer.weight_decay = 0.9, 0.95, 1e-3
     config.freeze = "none"
 
     config.output_dir = "/tmp/sim_eval_2d"
@@ -99,4 +106,27 @@ def get_config(arg=None):
     config.eval.sim.platform_heights = (0.052,)
     config.eval.sim.execution = "chunk"
     config.eval.sim.execute_steps = 25  # 16 queries per 400-step episode
+    if arg == "smoke":
+        _shrink_for_smoke_test(config)
     return config
+
+
+def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
+    config.workdir = "/tmp/pointvla_sim_smoke"
+    config.num_steps, config.batch_size, config.log_every = 3, 2, 1
+    config.checkpoint_every, config.eval_every = 3, 0
+    config.data.val_fraction = 0.0
+    config.data.point_cloud.num_points = 256
+    config.data.shuffle_buffer_size = 64
+    expert = config.model.expert
+    expert.depth, expert.width, expert.num_heads, expert.horizon = 2, 64, 4, 10
+    expert.combine_hidden_dim = 64
+    config.processor.camera_sizes = ml_collections.ConfigDict({"top": (56, 56)})
+    config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top"})
+    config.eval.sim.image_size = (48, 64)
+    config.eval.sim.tasks = ("transfer_cube",)
+    config.eval.sim.variants = ("standard",)
+    config.eval.sim.max_steps = 20
+    config.eval.sim.execute_steps = 10
+    config.num_episodes = 1
+    config.output_dir = "/tmp/sim_eval_smoke"

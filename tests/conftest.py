@@ -42,9 +42,23 @@ def tiny_point_config() -> ScaleDPConfig:
                          injector_bottleneck_dim=8)
 
 
+def as_pretrained(params: dict, rng: jax.Array, scale: float = 0.02) -> dict:
+    """Fresh expert params with every expert leaf (not the injector) moved by normal(scale) noise.
+
+    A stand-in for a trained expert: the adaLN-Zero init makes a fresh expert's output identically
+    zero, which would hide what the injector, freezing and skip-block tests must see.
+    """
+    expert = {name: subtree for name, subtree in params.items() if name != "injector"}
+    leaves, treedef = jax.tree_util.tree_flatten(expert)
+    keys = jax.random.split(rng, len(leaves))
+    moved = [leaf + scale * jax.random.normal(key, leaf.shape, leaf.dtype) for leaf, key in zip(leaves, keys)]
+    return {**params, **jax.tree_util.tree_unflatten(treedef, moved)}
+
+
 @pytest.fixture(scope="session")
 def tiny_point_params(tiny_point_config):
-    return init_scaledp(tiny_point_config, jax.random.PRNGKey(0))
+    """A 'pre-trained' tiny expert with a fresh (zero-output) injector."""
+    return as_pretrained(init_scaledp(tiny_point_config, jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
 
 
 @pytest.fixture(scope="session")

@@ -101,3 +101,34 @@ def trivial_rollout(mode: str, video_path: str) -> dict:
                          max_steps=20, video_camera="angle", video_size=(48, 64), video_every=2)
     save_video(result.frames, video_path, fps=25)
     return {"summary": result.summary(), "rewards": result.rewards, "frames": result.frames, "seen": policy.seen}
+
+
+def demo_alignment(seed: int) -> dict:
+    """Records a demo, then replays its actions in closed loop (chunk execution and ACT's temporal
+    ensembling); returns what each policy query saw next to what the demo recorded for that step."""
+    from pointvla_jax.sim.config import SimConfig
+    from pointvla_jax.sim.demos import DemoRecorder
+    from pointvla_jax.sim.env import AlohaSimEnv
+    from pointvla_jax.sim.execution import ExecutionConfig
+    from pointvla_jax.sim.rollout import ReplayPolicy, run_episode
+
+    config = SimConfig(task="transfer_cube", **TINY)
+    episode, attempt = DemoRecorder(config).record(seed)
+    assert episode is not None, attempt
+
+    class SeeingReplay(ReplayPolicy):
+        def __init__(self, actions):
+            super().__init__(actions, chunk_size=50)
+            self.seen = []
+
+        def act(self, observation):
+            self.seen.append((observation.step, observation.state.copy(), observation.images["top"].copy()))
+            return super().act(observation)
+
+    out = {"demo_state": episode["state"], "demo_image": episode["images"]["top"], "demo_action": episode["action"]}
+    for name, execution in (("chunk", ExecutionConfig("chunk", execute_steps=25)),
+                            ("temporal_ensemble", ExecutionConfig("temporal_ensemble", query_every=5))):
+        policy = SeeingReplay(episode["action"])
+        result = run_episode(AlohaSimEnv(config), policy, seed, execution, stop_on_success=False)
+        out[name] = {"summary": result.summary(), "seen": policy.seen}
+    return out

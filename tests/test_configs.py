@@ -144,6 +144,8 @@ def test_derived_configs_keep_the_papers_numbers():
     assert two_d.model.expert.inject_blocks == () and two_d.freeze == "none" and paper.freeze == "pointvla"
     for config in (paper, two_d):
         assert config.optimizer.warmup_steps == 200 and config.optimizer.decay == "constant"
+        # DexVLA stage 2 (scripts/stage2_train.sh, train_vla.py): no weight decay, betas 0.9/0.98.
+        assert (config.optimizer.weight_decay, config.optimizer.b1, config.optimizer.b2) == (0.0, 0.9, 0.98)
         assert (config.batch_size, config.num_steps, config.export.dtype) == (32, 20_000, "bfloat16")
     # The 1% warm-up follows an overridden num_steps.
     assert parse_command_line("pointvla", "--config.num_steps=1000").optimizer.warmup_steps == 10

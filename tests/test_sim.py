@@ -105,3 +105,25 @@ def test_make_demos_writes_a_loadable_rlds_dataset(tmp_path):
     assert first["observation"]["state"].shape == (14,) and first["action"].shape == (14,)
     assert first["language_instruction"].decode().startswith("Pick up the red cube")
     assert episodes[0]["episode_metadata"]["file_path"].numpy().decode() == "sim://transfer_cube/standard/seed=0"
+
+
+def test_demo_action_t_follows_observation_t_through_closed_loop_execution(sim):
+    """The recorded action of step t is the one taken after observing step t, and the executed chunk's
+    row 0 is applied at the step whose observation the policy saw: replaying a demo's own chunks
+    (chunk execution, then ACT's temporal ensembling) shows the policy the demo's observations bit
+    for bit at every query and completes the task. (The pipeline's chunk of frame t = actions[t:t+K]
+    is tested in test_data_pipeline.)"""
+    out = sim(sim_workers.demo_alignment, 0)
+    states, images = out["demo_state"], out["demo_image"]
+    assert states.shape == (400, 14) and out["demo_action"].shape == (400, 14)
+    # Position control: the arms move towards the action of step t between observations t and t+1.
+    moved = np.abs(states[1:] - states[:-1]).sum()
+    toward = np.abs(out["demo_action"][:-1] - states[1:]).sum() < np.abs(out["demo_action"][:-1] - states[:-1]).sum()
+    assert moved > 0 and toward
+    for mode, queries in (("chunk", list(range(0, 400, 25))), ("temporal_ensemble", list(range(0, 400, 5)))):
+        run = out[mode]
+        assert run["summary"]["success"] and run["summary"]["stages_completed"] == 4, mode
+        assert [step for step, _, _ in run["seen"]] == queries, mode
+        for step, state, image in run["seen"]:
+            np.testing.assert_array_equal(state, states[step], err_msg=f"{mode} step {step}")
+            np.testing.assert_array_equal(image, images[step], err_msg=f"{mode} step {step}")

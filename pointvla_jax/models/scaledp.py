@@ -9,6 +9,11 @@ Blocks listed in `inject_blocks` add point-cloud features after they run
 The parameter tree mirrors DexVLA's `policy_head.*` names (see
 `pointvla_jax/convert/scaledp.py`), so converted checkpoints load one-to-one.
 
+From-scratch initialisation follows DexVLA's `ScaleDP.initialize_weights` (the DiT recipe):
+xavier-uniform Linear weights with zero biases, `cond_obs_emb` and the timestep MLP normal(0.02),
+`pos_embed` normal(0.02), and zero adaLN modulations and final linear, so every block starts as the
+identity and the untrained expert predicts ε̂ = 0. Converted checkpoints overwrite all of it.
+
 Axes: B batch, T chunk steps (= horizon), A action dim, D width, N heads,
 H head dim, S diffusion steps of a sampling schedule.
 """
@@ -127,6 +132,12 @@ def modulate(x: Float[Array, "B T D"], shift: Float[Array, "B D"], scale: Float[
     return x * (1 + scale[:, None, :]) + shift[:, None, :]
 
 
+# DiT's initialisation (see the module docstring); Dense biases default to zero in Flax.
+XAVIER = nn.initializers.xavier_uniform()
+SMALL_NORMAL = nn.initializers.normal(0.02)
+ZEROS = nn.initializers.zeros
+
+
 class SelfAttention(nn.Module):
     width: int
     num_heads: int
@@ -136,10 +147,10 @@ class SelfAttention(nn.Module):
     def __call__(self, x: Float[Array, "B T D"]) -> Float[Array, "B T D"]:
         batch, length, _ = x.shape
         head_dim = self.width // self.num_heads
-        qkv = nn.Dense(3 * self.width, dtype=self.dtype, name="qkv")(x)
+        qkv = nn.Dense(3 * self.width, dtype=self.dtype, kernel_init=XAVIER, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(batch, length, 3, self.num_heads, head_dim), 3, axis=2)
         out = dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0])
-        return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(batch, length, self.width))
+        return nn.Dense(self.width, dtype=self.dtype, kernel_init=XAVIER, name="proj")(out.reshape(batch, length, self.width))
 
 
 class Mlp(nn.Module):
@@ -149,8 +160,8 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: Float[Array, "B T D"]) -> Float[Array, "B T D"]:
-        x = nn.gelu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="fc1")(x), approximate=True)
-        return nn.Dense(self.out_dim, dtype=self.dtype, name="fc2")(x)
+        x = nn.gelu(nn.Dense(self.hidden_dim, dtype=self.dtype, kernel_init=XAVIER, name="fc1")(x), approximate=True)
+        return nn.Dense(self.out_dim, dtype=self.dtype, kernel_init=XAVIER, name="fc2")(x)
 
 
 class ScaleDPBlock(nn.Module):
@@ -164,7 +175,7 @@ class ScaleDPBlock(nn.Module):
     def setup(self):
         self.attn = SelfAttention(self.width, self.num_heads, dtype=self.dtype)
         self.mlp = Mlp(int(self.width * self.mlp_ratio), self.width, dtype=self.dtype)
-        self.adaLN_modulation = nn.Dense(6 * self.width, dtype=self.dtype)
+        self.adaLN_modulation = nn.Dense(6 * self.width, dtype=self.dtype, kernel_init=ZEROS)
 
     def modulation(self, c: Float[Array, "... D"]) -> Float[Array, "... 6D"]:
         return self.adaLN_modulation(nn.silu(c)).astype(jnp.float32)
@@ -181,8 +192,8 @@ class FinalLayer(nn.Module):
     dtype: jnp.dtype = jnp.float32
 
     def setup(self):
-        self.adaLN_modulation = nn.Dense(2 * self.width, dtype=self.dtype)
-        self.linear = nn.Dense(self.out_dim, dtype=self.dtype)
+        self.adaLN_modulation = nn.Dense(2 * self.width, dtype=self.dtype, kernel_init=ZEROS)
+        self.linear = nn.Dense(self.out_dim, dtype=self.dtype, kernel_init=ZEROS)
 
     def modulation(self, c: Float[Array, "... D"]) -> Float[Array, "... 2D"]:
         return self.adaLN_modulation(nn.silu(c)).astype(jnp.float32)
@@ -220,10 +231,10 @@ class ScaleDP(nn.Module):
         cfg = self.config
         dtype = cfg.compute_dtype
         self.combine = CombineMLP(cfg.combine_hidden_dim, cfg.cond_dim, dtype=dtype)
-        self.x_embedder = nn.Dense(cfg.width, dtype=dtype)
-        self.pos_embed = self.param("pos_embed", nn.initializers.normal(0.02), (1, cfg.horizon, cfg.width))
+        self.x_embedder = nn.Dense(cfg.width, dtype=dtype, kernel_init=XAVIER)
+        self.pos_embed = self.param("pos_embed", SMALL_NORMAL, (1, cfg.horizon, cfg.width))
         self.t_embedder = TimestepMLP(cfg.width, dtype=dtype)
-        self.cond_obs_emb = nn.Dense(cfg.width, dtype=dtype)
+        self.cond_obs_emb = nn.Dense(cfg.width, dtype=dtype, kernel_init=SMALL_NORMAL)
         self.blocks = [ScaleDPBlock(cfg.width, cfg.num_heads, cfg.mlp_ratio, dtype=dtype) for _ in range(cfg.depth)]
         self.final_layer = FinalLayer(cfg.width, cfg.action_dim, dtype=dtype)
         if cfg.inject_blocks:
@@ -307,9 +318,9 @@ class CombineMLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: Float[Array, "B I"]) -> Float[Array, "B C"]:
-        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="fc_0")(x))
-        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="fc_1")(x))
-        return nn.Dense(self.out_dim, dtype=self.dtype, name="fc_2")(x)
+        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, kernel_init=XAVIER, name="fc_0")(x))
+        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, kernel_init=XAVIER, name="fc_1")(x))
+        return nn.Dense(self.out_dim, dtype=self.dtype, kernel_init=XAVIER, name="fc_2")(x)
 
 
 class TimestepMLP(nn.Module):
@@ -320,8 +331,8 @@ class TimestepMLP(nn.Module):
 
     @nn.compact
     def __call__(self, embedding: Float[Array, "... F"]) -> Float[Array, "... D"]:
-        x = nn.silu(nn.Dense(self.width, dtype=self.dtype, name="fc_0")(embedding))
-        return nn.Dense(self.width, dtype=self.dtype, name="fc_1")(x)
+        x = nn.silu(nn.Dense(self.width, dtype=self.dtype, kernel_init=SMALL_NORMAL, name="fc_0")(embedding))
+        return nn.Dense(self.width, dtype=self.dtype, kernel_init=SMALL_NORMAL, name="fc_1")(x)
 
 
 def point_injector(config: ScaleDPConfig) -> PointInjector:
@@ -368,7 +379,7 @@ def check_expert_points(config: ScaleDPConfig, points, points_mask) -> None:
 
 
 def init_scaledp(config: ScaleDPConfig, rng: jax.Array, batch_size: int = 1, num_points: int = 16) -> dict:
-    """Random parameters of the expert (and injector, when configured), float32."""
+    """Fresh parameters of the expert (DiT / adaLN-Zero init, module docstring) and injector, float32."""
     model = ScaleDP(config)
     noisy = jnp.zeros((batch_size, config.horizon, config.action_dim), jnp.float32)
     points = jnp.zeros((batch_size, num_points, config.point_dim), jnp.float32) if config.inject_blocks else None
