@@ -43,12 +43,22 @@ from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW
 CAMERAS = ("top", "left_wrist", "right_wrist")
 
 
+OPTIONS = ("top", "bf16", "smoke")
+
+
 def get_config(arg=None):
-    """`configs/sim_2d.py` is the recipe above; `configs/sim_2d.py:smoke` its CI-sized variant
-    (tests/test_sim_smoke.py): the top camera alone at 48x64, a 2-block 64-wide expert, chunk 10,
-    batch 2, for make_demos data made with `--cameras top --image-size 48 64 --num-points 256`."""
-    if arg not in (None, "", "smoke"):
-        raise ValueError(f"configs/sim_2d.py takes no argument or 'smoke', got {arg!r}")
+    """`configs/sim_2d.py` is the recipe above; `configs/sim_2d.py:OPTIONS` (comma-separated) varies it:
+
+      top    the top camera alone (images, policy and simulator), the 3-camera demos still usable
+      bf16   bfloat16 compute in the VLM and the expert (float32 master weights)
+      smoke  the CI-sized variant (tests/test_sim_smoke.py): the top camera alone at 48x64, a 2-block
+             64-wide expert, chunk 10, batch 2, 3 steps, one 20-step episode; for make_demos data made
+             with `--cameras top --image-size 48 64 --num-points 256`
+    """
+    options = [option for option in (arg or "").split(",") if option]
+    unknown = sorted(set(options) - set(OPTIONS))
+    if unknown:
+        raise ValueError(f"configs/sim_2d.py: unknown options {unknown}; known: {OPTIONS} (comma-separated)")
     config = tiny.get_config()
     config.workdir = "/tmp/pointvla_sim_2d"
     config.num_steps = 3500  # 32 min on 2 cores (docs/sim_experiment.md)
@@ -106,7 +116,13 @@ def get_config(arg=None):
     config.eval.sim.platform_heights = (0.052,)
     config.eval.sim.execution = "chunk"
     config.eval.sim.execute_steps = 25  # 16 queries per 400-step episode
-    if arg == "smoke":
+    if "top" in options or "smoke" in options:
+        config.processor.camera_sizes = ml_collections.ConfigDict({"top": (84, 112)})
+        config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top"})
+    if "bf16" in options:
+        config.model.vlm_dtype = "bfloat16"
+        config.model.expert.dtype = "bfloat16"
+    if "smoke" in options:
         _shrink_for_smoke_test(config)
     return config
 
@@ -122,7 +138,6 @@ def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
     expert.depth, expert.width, expert.num_heads, expert.horizon = 2, 64, 4, 10
     expert.combine_hidden_dim = 64
     config.processor.camera_sizes = ml_collections.ConfigDict({"top": (56, 56)})
-    config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top"})
     config.eval.sim.image_size = (48, 64)
     config.eval.sim.tasks = ("transfer_cube",)
     config.eval.sim.variants = ("standard",)
