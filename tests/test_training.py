@@ -100,7 +100,7 @@ def test_pointvla_from_2d_export_keeps_the_frozen_expert(runs):
     source = runs["root"] / "full" / "export"
     runs["train"]("pointvla", f"--config.init_checkpoint={source}", "--config.model.expert.inject_blocks=(2,)",
                   "--config.freeze=pointvla", "--config.stop_after_steps=0")
-    from pointvla_jax.convert.dexvla import load_pointvla
+    from pointvla_jax.policy import load_pointvla
 
     _, before = load_pointvla(str(source))
     _, after = load_pointvla(str(runs["root"] / "pointvla" / "export"))

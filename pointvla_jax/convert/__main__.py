@@ -21,10 +21,10 @@ import dataclasses
 import sys
 import time
 
-from pointvla_jax.convert.params_io import save_params
 from pointvla_jax.convert.scaledp import scaledp_config_from_torch, scaledp_params_from_torch
 from pointvla_jax.convert.torch_io import CheckpointError, load_state_dict
-from pointvla_jax.training.optimizer import count_parameters
+from pointvla_jax.models.parameters import parameter_count
+from pointvla_jax.policy.checkpoint import save_params
 
 
 def _block_list(text: str) -> tuple[int, ...]:
@@ -42,18 +42,19 @@ def convert_scaledp(args: argparse.Namespace) -> None:
     out = save_params(args.out, params, config, source=args.checkpoint, prefix=args.prefix)
     sizes = ", ".join(f"{f}={getattr(config, f)}" for f in ("depth", "width", "num_heads", "horizon", "action_dim",
                                                               "state_dim", "cond_dim", "inject_blocks"))
-    print(f"wrote {count_parameters(params)['total']:,} parameters ({sizes}) to {out} "
+    print(f"wrote {parameter_count(params):,} parameters ({sizes}) to {out} "
           f"in {time.perf_counter() - start:.1f}s total")
 
 
 def convert_dexvla(args: argparse.Namespace) -> None:
-    from pointvla_jax.convert.dexvla import load_dexvla, save_pointvla
+    from pointvla_jax.convert.dexvla import load_dexvla
+    from pointvla_jax.policy.checkpoint import save_pointvla
 
     start = time.perf_counter()
     policy, params = load_dexvla(args.checkpoint, inject_blocks=args.inject_blocks, point_dim=args.point_dim,
                                  num_heads=args.num_heads, injector_seed=args.injector_seed)
     out = save_pointvla(args.out, policy, params, source=args.checkpoint)
-    counts = {part: count_parameters(tree)["total"] for part, tree in params.items()}
+    counts = {part: parameter_count(tree) for part, tree in params.items()}
     print(f"wrote {sum(counts.values()):,} parameters ({', '.join(f'{k}={v:,}' for k, v in counts.items())}) "
           f"to {out} in {time.perf_counter() - start:.1f}s")
 

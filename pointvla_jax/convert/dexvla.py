@@ -2,8 +2,8 @@
 
     python -m pointvla_jax.convert dexvla --checkpoint DEXVLA_DIR --out OUT_DIR [--inject-blocks 11,12,13,14,15]
 
-writes the converted params (orbax) and a config.json from which `load_pointvla(OUT_DIR)`
-rebuilds the model. The point injector is not in DexVLA checkpoints: with `inject_blocks`
+writes the converted params (orbax) and a config.json in the project's checkpoint format
+(`pointvla_jax.policy.checkpoint`), from which `load_pointvla(OUT_DIR)` rebuilds the model. The point injector is not in DexVLA checkpoints: with `inject_blocks`
 it starts fresh, zero-initialised, so the converted policy computes what DexVLA did.
 """
 
@@ -14,12 +14,12 @@ import json
 from pathlib import Path
 
 from pointvla_jax.convert.fusion import fusion_params_from_torch
-from pointvla_jax.convert.params_io import load_params, save_params
 from pointvla_jax.convert.qwen2_vl import DEXVLA_EXTRA_PREFIXES, qwen2_vl_params_from_torch
 from pointvla_jax.convert.scaledp import scaledp_config_from_torch, scaledp_params_from_torch
 from pointvla_jax.convert.torch_io import CheckpointError, load_state_dict
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
+from pointvla_jax.models.tokens import QWEN2_VL_EOS_TOKEN_ID, QWEN2_VL_PAD_TOKEN_ID
 
 _POLICY_PREFIX = "policy_head."
 
@@ -52,24 +52,6 @@ def load_dexvla(path: str | Path, *, inject_blocks: tuple[int, ...] = (), point_
     expert_params = scaledp_params_from_torch(state, expert, prefix=_POLICY_PREFIX, injector_seed=injector_seed)
     config = PointVLAConfig(vlm=vlm, expert=expert, using_film=using_film,
                             llm_loss_weight=float(cfg.get("llm_loss_weight", 1.0)),
-                            eos_token_id=_token_id(cfg, "eos_token_id", 151645),
-                            pad_token_id=_token_id(cfg, "pad_token_id", 151643))
+                            eos_token_id=_token_id(cfg, "eos_token_id", QWEN2_VL_EOS_TOKEN_ID),
+                            pad_token_id=_token_id(cfg, "pad_token_id", QWEN2_VL_PAD_TOKEN_ID))
     return PointVLA(config), {"vlm": vlm_params, "fusion": fusion_params, "expert": expert_params}
-
-
-def save_pointvla(out: str | Path, policy: PointVLA, params: dict, **metadata) -> str:
-    cfg = policy.config
-    description = dict(qwen2_vl=dataclasses.asdict(cfg.vlm),
-                       pointvla={f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
-                                 if f.name not in ("vlm", "expert")})
-    return save_params(str(out), params, cfg.expert, **description, **metadata)
-
-
-def load_pointvla(directory: str | Path) -> tuple[PointVLA, dict]:
-    """The policy and params of a directory written by `save_pointvla` (the `dexvla` CLI)."""
-    params, expert, description = load_params(str(directory))
-    if "qwen2_vl" not in description:
-        raise CheckpointError(f"{directory} is a converted expert only, not a whole PointVLA policy")
-    config = PointVLAConfig(vlm=Qwen2VLConfig.from_hf(description["qwen2_vl"]), expert=expert,
-                            **description["pointvla"])
-    return PointVLA(config), params

@@ -19,7 +19,8 @@ import jax
 import numpy as np
 
 from pointvla_jax.convert.torch_io import CheckpointError, as_numpy_state_dict
-from pointvla_jax.models.scaledp import SCALEDP_SIZES, ScaleDPConfig, init_injector, init_scaledp
+from pointvla_jax.models.parameters import reconcile_injector
+from pointvla_jax.models.scaledp import SCALEDP_SIZES, ScaleDPConfig, init_scaledp
 
 # torch module path (without .weight/.bias) → Flax module path, for the parts outside the blocks.
 _FIXED_MODULES = {
@@ -151,11 +152,7 @@ def scaledp_params_from_torch(state_dict: Mapping, cfg: ScaleDPConfig, prefix: s
     if problems:
         raise CheckpointError("DexVLA ScaleDP checkpoint does not match the model; " + "; ".join(problems))
 
-    tree = _unflatten(params)
-    if cfg.inject_blocks:
-        fresh = init_injector(cfg, jax.random.PRNGKey(injector_seed))
-        tree["injector"] = jax.tree_util.tree_map(np.asarray, fresh)
-    return tree
+    return reconcile_injector(cfg, _unflatten(params), injector_seed)
 
 
 def _torch_name(path: tuple[str, ...]) -> str:

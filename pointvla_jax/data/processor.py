@@ -22,13 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-IGNORE_INDEX = -100
-IMAGE_TOKEN = "<|image_pad|>"
+from pointvla_jax.models.tokens import EOS_TOKEN, IGNORE_INDEX, IMAGE_TOKEN
 
 
 def dexvla_answer(reasoning: str | None) -> str:
     """The assistant answer DexVLA trains on (`use_reasoning` = reasoning is not None)."""
-    return ("" if reasoning is None else reasoning + "Next action:") + "<|im_end|>"
+    return ("" if reasoning is None else reasoning + "Next action:") + EOS_TOKEN
 
 
 class VLAProcessor:

@@ -1,7 +1,7 @@
 """Evaluation of exported checkpoints: offline action error, closed-loop simulation, skip-block analysis.
 
 Modules: `config` (the eval keys of a config and the scenes they describe; no MuJoCo, no
-TensorFlow), `policy` (an export loaded for inference and the closed-loop `Policy` adapter),
+TensorFlow), `policy` (the config's `pointvla_jax.policy.Policy` and the closed-loop adapter over it),
 `offline` (action error on held-out RLDS episodes; TensorFlow), `closed_loop` (episodes in the
 simulator; MuJoCo), `skip_blocks` (the analysis CLI), `compare`
 (several models' sim results side by side). TensorFlow and MuJoCo's EGL renderer crash

@@ -87,8 +87,7 @@ def evaluate_sim(config) -> dict:
     loaded = load_for_eval(config)
     scenes = sim_scenes(config, loaded.use_points)  # checks tasks, variants, cameras before any rendering
     ev = config.eval
-    policy = VLAPolicy(loaded, camera_map(config), dataset=ev.dataset, reasoning=ev.reasoning,
-                       max_new_tokens=ev.max_new_tokens, seed=ev.seed)
+    policy = VLAPolicy(loaded, camera_map(config))
     os.makedirs(config.output_dir, exist_ok=True)
     video_dir = os.path.join(config.output_dir, "videos") if ev.sim.video else None
     header = {"mode": "sim", "checkpoint": os.path.abspath(config.checkpoint), "reasoning": bool(ev.reasoning),

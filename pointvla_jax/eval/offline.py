@@ -24,11 +24,11 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from pointvla_jax.action_sampling import sample_action_chunk
 from pointvla_jax.data.normalization import normalization_methods, unnormalize
 from pointvla_jax.models.pointvla import fused_condition
+from pointvla_jax.models.sampling import sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDPConfig
-from pointvla_jax.training.batches import flatten_images, policy_batch
+from pointvla_jax.policy.batches import flatten_images, policy_batch
 
 OFFLINE_FILE = "offline.json"
 OFFLINE_PLOT = "offline_errors.png"
@@ -89,7 +89,7 @@ def prepare_offline_data(loaded, config, reasoning: bool | None = None) -> list[
     """Runs the processor and the VLM over the config's held-out split (`config.eval.offline`).
 
     Args:
-      loaded: `policy.LoadedPolicy`.
+      loaded: the `pointvla_jax.policy.Policy` evaluated (its model, params, processor, statistics).
       config: a training config with the eval keys (its `data` section reads the episodes).
       reasoning: greedy reasoning before fusing (None: `config.eval.reasoning`).
     """

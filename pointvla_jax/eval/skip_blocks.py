@@ -162,8 +162,7 @@ def sim_score(loaded, config) -> Callable[[tuple[int, ...]], dict]:
     ev = config.eval
 
     def score(blocks):
-        policy = VLAPolicy(loaded.with_expert(skip_blocks=blocks), camera_map(config), dataset=ev.dataset,
-                           reasoning=ev.reasoning, max_new_tokens=ev.max_new_tokens, seed=ev.seed)
+        policy = VLAPolicy(loaded.with_expert(skip_blocks=blocks), camera_map(config))
         results = run_scenes(policy, scenes, config.num_episodes, ev.sim, progress=False)
         success = float(np.mean([r["success_rate"] for r in results.values()]))
         if not blocks and success == 0.0:

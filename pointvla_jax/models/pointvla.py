@@ -28,14 +28,13 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.action_sampling import sample_action_chunk
 from pointvla_jax.diffusion import Scheduler, dexvla_scheduler, masked_epsilon_mse
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
+from pointvla_jax.models.sampling import sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig
-
-IGNORE_INDEX = -100
+from pointvla_jax.models.tokens import IGNORE_INDEX, QWEN2_VL_EOS_TOKEN_ID, QWEN2_VL_PAD_TOKEN_ID
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,8 +44,8 @@ class PointVLAConfig:
     using_film: bool = True
     llm_loss_weight: float = 1.0
     max_reasoning_tokens: int = 60  # DexVLA's evaluate generates up to 60 tokens
-    eos_token_id: int = 151645  # <|im_end|>
-    pad_token_id: int = 151643  # <|endoftext|>
+    eos_token_id: int = QWEN2_VL_EOS_TOKEN_ID  # <|im_end|>
+    pad_token_id: int = QWEN2_VL_PAD_TOKEN_ID  # <|endoftext|>
     vlm_dtype: str = "float32"
     vision_per_row: bool = False  # see Qwen2VL.vision_per_row
 
@@ -69,13 +68,27 @@ class PointVLA(nn.Module):
         self.fusion = DexVLAFusion(cfg.vlm.text_config.hidden_size, cfg.using_film)
         self.expert = ScaleDP(cfg.expert)
 
+    # The condition: read by the training forward (`__call__`) and by `fused_condition` at inference.
+    # Neither touches the expert, so they run with the {"vlm", "fusion"} subtrees alone.
+    def fuse(self, hidden: Float[Array, "B L D"], prompt_mask: Bool[Array, "B L"],
+             reasoning_mask: Bool[Array, "B L"]) -> Float[Array, "B D"]:
+        """DexVLA's fused condition (B, D) float32 of VLM hidden states split into prompt and reasoning."""
+        return self.fusion(hidden, prompt_mask, reasoning_mask).astype(jnp.float32)
+
     def condition(self, input_ids: Int[Array, "B L"], attention_mask: Int[Array, "B L"],
-                  pixel_values: Float[Array, "P C"], image_grid_thw: Int[Array, "I 3"], labels: Int[Array, "B L"]
-                  ) -> tuple[Float[Array, "B D"], Float[Array, "B L V"]]:
-        """The fused condition (B, D) float32 and the LM logits (B, L, V) of a teacher-forced sequence."""
+                  pixel_values: Float[Array, "P C"], image_grid_thw: Int[Array, "I 3"],
+                  labels: Int[Array, "B L"] | None) -> tuple[Float[Array, "B D"], Float[Array, "B L V"]]:
+        """The fused condition (B, D) float32 and the LM logits (B, L, V) of a teacher-forced sequence.
+
+        `labels` mark the answer (reasoning) tokens; None: the whole sequence is the prompt (no reasoning,
+        whose projector then sees a zero mean).
+        """
         hidden = self.vlm(input_ids, attention_mask, pixel_values, image_grid_thw)
-        prompt, reasoning = prompt_reasoning_masks(labels, attention_mask)
-        return self.fusion(hidden, prompt, reasoning).astype(jnp.float32), self.vlm.head(hidden)
+        if labels is None:
+            prompt, reasoning = attention_mask.astype(bool), jnp.zeros(attention_mask.shape, bool)
+        else:
+            prompt, reasoning = prompt_reasoning_masks(labels, attention_mask)
+        return self.fuse(hidden, prompt, reasoning), self.vlm.head(hidden)
 
     def __call__(self, input_ids, attention_mask, pixel_values, image_grid_thw, labels,
                  noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, "B"], state: Float[Array, "B S"],
@@ -141,21 +154,25 @@ class PolicyOutput(NamedTuple):
     num_reasoning_tokens: Int[Array, "B"] | None
 
 
+def _condition_config(config: PointVLAConfig) -> PointVLAConfig:
+    # The condition does not depend on the expert: one key (and compilation) for every expert variant.
+    return dataclasses.replace(config, expert=dataclasses.replace(config.expert, inject_blocks=(), skip_blocks=()),
+                               llm_loss_weight=0.0)
+
+
 @functools.lru_cache(maxsize=16)
-def _condition_fn(vlm: Qwen2VL, hidden_size: int, using_film: bool):
-    # Keyed on the VLM and the fusion only: expert variants (skip-block analysis) share one compilation.
-    fusion = DexVLAFusion(hidden_size, using_film)
+def _condition_functions(config: PointVLAConfig):
+    """Jitted (fuse, teacher_forced) of `PointVLA(config)` over {"vlm", "fusion"} params."""
+    model = PointVLA(config)
 
     @jax.jit
     def fuse(params, hidden, prompt_mask, reasoning_mask):
-        return fusion.apply({"params": params["fusion"]}, hidden, prompt_mask, reasoning_mask).astype(jnp.float32)
+        return model.apply({"params": params}, hidden, prompt_mask, reasoning_mask, method=PointVLA.fuse)
 
     @jax.jit
     def teacher_forced(params, ids, mask, pixels, grid, labels):
-        hidden = vlm.apply({"params": params["vlm"]}, ids, mask, pixels, grid)
-        if labels is None:  # all prompt, no reasoning (its projector then sees a zero mean)
-            return fuse(params, hidden, mask.astype(bool), jnp.zeros(mask.shape, bool))
-        return fuse(params, hidden, *prompt_reasoning_masks(labels, mask))
+        cond, _ = model.apply({"params": params}, ids, mask, pixels, grid, labels, method=PointVLA.condition)
+        return cond  # the logits are dead code: XLA drops the LM head
 
     return fuse, teacher_forced
 
@@ -170,16 +187,17 @@ def fused_condition(model: PointVLA, params, batch: dict, *, reasoning: bool = T
     VLM and the fusion only, so one condition serves every variant of the expert.
     """
     cfg = model.config
-    fuse, teacher_forced = _condition_fn(cfg.vlm_module, cfg.vlm.text_config.hidden_size, cfg.using_film)
+    fuse, teacher_forced = _condition_functions(_condition_config(cfg))
+    condition_params = {"vlm": params["vlm"], "fusion": params["fusion"]}
     ids, mask = batch["input_ids"], batch["attention_mask"]
     if not reasoning:
-        return teacher_forced(params, ids, mask, batch["pixel_values"], batch["image_grid_thw"],
+        return teacher_forced(condition_params, ids, mask, batch["pixel_values"], batch["image_grid_thw"],
                               batch.get("labels")), None, None
     steps = max_new_tokens or cfg.max_reasoning_tokens
     out = greedy_generate(cfg.vlm_module, params["vlm"], ids, mask, batch["pixel_values"], batch["image_grid_thw"],
                           max_new_tokens=steps, eos_token_id=cfg.eos_token_id, pad_token_id=cfg.pad_token_id)
     hidden = jnp.concatenate([out.prompt_hidden, out.hidden], axis=1)
-    return fuse(params, hidden, *generation_masks(mask, out.num_tokens, steps)), out.tokens, out.num_tokens
+    return fuse(condition_params, hidden, *generation_masks(mask, out.num_tokens, steps)), out.tokens, out.num_tokens
 
 
 def sample_actions(model: PointVLA, params, rng: jax.Array, batch: dict, *, reasoning: bool = True,

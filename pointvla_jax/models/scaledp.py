@@ -205,6 +205,11 @@ class DenoiseContext:
     point_embedding: Array | None
     has_points: Array | None
 
+    def step(self, index) -> "DenoiseContext":
+        """The context of step `index` of a schedule's context (leading step axis S dropped)."""
+        return DenoiseContext(tuple(m[index] for m in self.block_modulations), self.final_modulation[index],
+                              self.point_embedding, self.has_points)
+
 
 jax.tree_util.register_dataclass(
     DenoiseContext, data_fields=["block_modulations", "final_modulation", "point_embedding", "has_points"],
@@ -261,6 +266,23 @@ class ScaleDP(nn.Module):
         check_expert_points(self.config, points, points_mask)
         return self.injector.encode(points, points_mask)
 
+    def context(self, timesteps: Int[Array, "B"] | Int[Array, "S 1"], cond: Float[Array, "B C"],
+                state: Float[Array, "B S"], points: Float[Array, "B N P"] | None = None,
+                points_mask: Bool[Array, "B N"] | None = None) -> DenoiseContext:
+        """Everything but the noisy sample: c = t_emb(t) + cond_obs_emb(combine([cond, state])), its adaLN
+        modulations, and the point embedding. The training forward passes one timestep per row, (B,); a
+        sampler passes its whole schedule, (S, 1), and gets every step's modulations with a leading S axis.
+        """
+        width = self.config.width
+        t_emb = self.embed_timesteps(timesteps.reshape(-1)).reshape(timesteps.shape + (width,))
+        c = t_emb + self.encode_condition(cond, state)
+        block_modulations, final_modulation = self.modulations(c)
+        point_embedding = has_points = None
+        require_points(self.config, points)
+        if self.config.inject_blocks:
+            point_embedding, has_points = self.encode_points(points, points_mask)
+        return DenoiseContext(block_modulations, final_modulation, point_embedding, has_points)
+
     # -- the network ---------------------------------------------------------------------------
     def denoise(self, noisy_actions: Float[Array, "B T A"], context: DenoiseContext) -> Float[Array, "B T A"]:
         """ε̂ for one step given that step's precomputed modulations and point features."""
@@ -282,20 +304,10 @@ class ScaleDP(nn.Module):
         whose mask has no valid point gets no injection (a 2D-only sample).
         """
         check_expert_inputs(self.config, noisy_actions, timesteps, cond, state)
-        c = self.embed_timesteps(timesteps) + self.encode_condition(cond, state)
-        block_modulations, final_modulation = self.modulations(c)
-        point_embedding = has_points = None
-        if self.config.inject_blocks:
-            if points is None:
-                if not self.is_initializing():
-                    raise ValueError(f"this expert injects points into blocks {self.config.inject_blocks}: "
-                                     "pass `points`, or build it with inject_blocks=() for 2D inputs")
-                points = jnp.zeros((noisy_actions.shape[0], 1, self.config.point_dim), jnp.float32)
-            point_embedding, has_points = self.encode_points(points, points_mask)
-        elif points is not None:
-            raise ValueError("points were given to an expert with inject_blocks=(): it has no point branch")
-        context = DenoiseContext(block_modulations, final_modulation, point_embedding, has_points)
-        return self.denoise(noisy_actions, context)
+        if points is None and self.config.inject_blocks and self.is_initializing():
+            # init without a cloud: a dummy one builds the point branch's parameters
+            points = jnp.zeros((noisy_actions.shape[0], 1, self.config.point_dim), jnp.float32)
+        return self.denoise(noisy_actions, self.context(timesteps, cond, state, points, points_mask))
 
 
 class CombineMLP(nn.Module):
@@ -354,6 +366,25 @@ def check_expert_inputs(config: ScaleDPConfig, noisy_actions, timesteps, cond, s
                              "(batch, and horizon / action_dim / cond_dim / state_dim of the ScaleDPConfig)")
     if not jnp.issubdtype(timesteps.dtype, jnp.integer):
         raise ValueError(f"timesteps must be integers, got dtype {timesteps.dtype}")
+
+
+def require_points(config: ScaleDPConfig, points) -> None:
+    """Points exactly when the expert has a point branch."""
+    if config.inject_blocks and points is None:
+        raise ValueError(f"this expert injects points into blocks {config.inject_blocks}: "
+                         "pass `points`, or build it with inject_blocks=() for 2D inputs")
+    if not config.inject_blocks and points is not None:
+        raise ValueError("points were given to an expert with inject_blocks=(): it has no point branch")
+
+
+def check_expert_arguments(config: ScaleDPConfig, noisy_actions, timesteps, cond, state, points=None,
+                           points_mask=None) -> None:
+    """Every check of a forward pass, for callers that validate eagerly before a compiled call (the sampler):
+    shapes and dtypes, points present iff injected, and (on concrete arrays) finite, non-empty clouds."""
+    check_expert_inputs(config, noisy_actions, timesteps, cond, state)
+    require_points(config, points)
+    if points is not None:
+        check_expert_points(config, points, points_mask)
 
 
 def check_expert_points(config: ScaleDPConfig, points, points_mask) -> None:

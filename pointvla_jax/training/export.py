@@ -1,44 +1,22 @@
-"""Inference-ready exports: params only (frozen parts included, no optimizer), optionally bfloat16.
-
-An export directory holds what `eval.py` and deployment need and nothing else:
-  params/ + config.json          `convert.dexvla.save_pointvla` layout (loads with `load_pointvla`)
-  dataset_statistics.json        normalisation of state and actions
-  processor/                     tokenizer, chat template and image-processor config
+"""The export at the end of training: params only (frozen parts included, no optimizer), optionally bfloat16,
+in the policy package's export format (`pointvla_jax.policy.export`), with the preprocessing of `config`.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
+import ml_collections
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from pointvla_jax.convert.dexvla import load_pointvla, save_pointvla
-from pointvla_jax.data.normalization import load_statistics, save_statistics
-
-STATISTICS_FILE = "dataset_statistics.json"
-PROCESSOR_DIR = "processor"
+from pointvla_jax.policy.export import read_export, spec_from_config, write_export
 
 
-def export_policy(directory: str, policy, params, statistics: dict, processor_dir: str, dtype: str = "float32",
-                  **metadata) -> str:
-    """Writes an export of `params` (cast to `dtype`: "float32" or "bfloat16"); returns the directory."""
-    if dtype not in ("float32", "bfloat16"):
-        raise ValueError(f"export dtype must be 'float32' or 'bfloat16', got {dtype!r}")
-    cast = jax.tree_util.tree_map(lambda x: np.asarray(jnp.asarray(x, dtype)), jax.device_get(params))
-    directory = save_pointvla(directory, policy, cast, export_dtype=dtype, **metadata)
-    save_statistics(statistics, os.path.join(directory, STATISTICS_FILE))
-    target = os.path.join(directory, PROCESSOR_DIR)
-    if os.path.abspath(processor_dir) != os.path.abspath(target):
-        shutil.copytree(processor_dir, target, dirs_exist_ok=True)
-    return directory
+def export_policy(directory: str, policy, params, statistics: dict, processor_dir: str, dtype: str = "float32", *,
+                  config: ml_collections.ConfigDict, **metadata) -> str:
+    """Writes an export of `params` (cast to `dtype`: "float32" or "bfloat16") that `Policy.load` reads alone."""
+    spec = spec_from_config(config, bool(policy.config.expert.inject_blocks))
+    return write_export(directory, policy, params, statistics, processor_dir, spec, dtype, **metadata)
 
 
 def load_exported_policy(directory: str):
-    """(policy, float32 params, statistics, processor directory) of an export."""
-    policy, params = load_pointvla(directory)
-    params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
-    statistics = load_statistics(os.path.join(directory, STATISTICS_FILE))
-    return policy, params, statistics, os.path.join(directory, PROCESSOR_DIR)
+    """(policy module, float32 params, statistics, processor directory) of an export."""
+    model, params, statistics, processor_dir, _ = read_export(directory)
+    return model, params, statistics, processor_dir

@@ -229,7 +229,7 @@ def train(config: ml_collections.ConfigDict) -> dict:
     export_dir = None
     if step == config.num_steps and config.export.enabled and is_main:
         export_dir = export_policy(os.path.join(workdir, "export"), model, host_state(state).params, statistics,
-                                   processor_dir, dtype=config.export.dtype, step=step)
+                                   processor_dir, dtype=config.export.dtype, config=config, step=step)
         logger.info("exported inference params to %s", export_dir)
     if is_main and os.path.exists(log.path):
         plot_metrics(workdir)

@@ -18,18 +18,18 @@ import os
 
 import jax
 import ml_collections
-import numpy as np
 
-from pointvla_jax.convert.dexvla import load_pointvla
 from pointvla_jax.data.processor import VLAProcessor
+from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig, Qwen2VLTextConfig, Qwen2VLVisionConfig
-from pointvla_jax.models.scaledp import ScaleDPConfig, init_injector
+from pointvla_jax.models.scaledp import ScaleDPConfig
+from pointvla_jax.models.tokens import EOS_TOKEN, VISION_TOKEN_FIELDS
+from pointvla_jax.policy.checkpoint import load_pointvla
+from pointvla_jax.policy.export import spec_from_config
 from pointvla_jax.training.optimizer import freeze_labels, pointvla_freeze_labels
 
 logger = logging.getLogger(__name__)
-
-TOKEN_FIELDS = ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id")
 
 
 def _fields(cls, values: ml_collections.ConfigDict, where: str) -> dict:
@@ -53,8 +53,9 @@ def ensure_processor_dir(config: ml_collections.ConfigDict, workdir: str, texts)
 
 
 def make_processor(config: ml_collections.ConfigDict, path: str) -> VLAProcessor:
-    sizes = {name: tuple(size) if size else None for name, size in config.processor.camera_sizes.items()}
-    return VLAProcessor(path, sizes, max_length=config.processor.max_length, pad_to_max_length=True)
+    """The processor of the config's `processor` section, the one its export's `Policy` rebuilds."""
+    spec = spec_from_config(config, injects_points=False)
+    return VLAProcessor(path, spec.cameras, max_length=spec.max_length, pad_to_max_length=True)
 
 
 def policy_config(config: ml_collections.ConfigDict, processor: VLAProcessor) -> PointVLAConfig:
@@ -64,14 +65,13 @@ def policy_config(config: ml_collections.ConfigDict, processor: VLAProcessor) ->
     text.setdefault("vocab_size", len(tokenizer))
     vision = _fields(Qwen2VLVisionConfig, config.model.vlm.vision, "config.model.vlm.vision")
     vision["hidden_size"] = text["hidden_size"]
-    ids = {name: tokenizer.convert_tokens_to_ids(token) for name, token in
-           zip(TOKEN_FIELDS, ("<|image_pad|>", "<|video_pad|>", "<|vision_start|>", "<|vision_end|>"))}
+    ids = {name: tokenizer.convert_tokens_to_ids(token) for name, token in VISION_TOKEN_FIELDS.items()}
     vlm = Qwen2VLConfig(text_config=Qwen2VLTextConfig(**text), vision_config=Qwen2VLVisionConfig(**vision),
                         tie_word_embeddings=config.model.vlm.tie_word_embeddings, **ids)
     expert = ScaleDPConfig(**_fields(ScaleDPConfig, config.model.expert, "config.model.expert"),
                            cond_dim=text["hidden_size"])
     return PointVLAConfig(vlm=vlm, expert=expert, **_policy_options(config),
-                          eos_token_id=tokenizer.convert_tokens_to_ids("<|im_end|>"),
+                          eos_token_id=tokenizer.convert_tokens_to_ids(EOS_TOKEN),
                           pad_token_id=processor.pad_token_id)
 
 
@@ -96,11 +96,7 @@ def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, r
     if has_injector and loaded.config.expert.inject_blocks != expert.inject_blocks:
         raise ValueError(f"{config.init_checkpoint} injects into blocks {loaded.config.expert.inject_blocks}, "
                          f"config.model.expert.inject_blocks is {expert.inject_blocks}")
-    params = dict(params, expert=dict(params["expert"]))
-    if expert.inject_blocks and not has_injector:
-        params["expert"]["injector"] = jax.tree_util.tree_map(np.asarray, init_injector(expert, rng))
-    elif not expert.inject_blocks:
-        params["expert"].pop("injector", None)
+    params = dict(params, expert=reconcile_injector(expert, params["expert"], rng, source=config.init_checkpoint))
     policy_cfg = dataclasses.replace(loaded.config, expert=expert, **_policy_options(config))
     logger.info("initialised from %s (injector %s)", config.init_checkpoint,
                 "kept" if has_injector else ("fresh" if expert.inject_blocks else "none"))

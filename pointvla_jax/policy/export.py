@@ -1,0 +1,146 @@
+"""A policy export: everything inference needs, in one directory, readable without the training config.
+
+Layout:
+  params/ + config.json        the model (`pointvla_jax.policy.checkpoint`: `load_pointvla` reads it)
+  dataset_statistics.json      normalisation of state and actions, per dataset
+  processor/                   tokenizer, chat template and image-processor config
+  policy.json                  `PolicySpec`: how an observation becomes model inputs
+
+Exports written before policy.json existed still load when the training config they came from
+supplies the spec (`spec_from_config`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from pointvla_jax.data.normalization import load_statistics, save_statistics
+from pointvla_jax.models.pointvla import PointVLA
+from pointvla_jax.policy.checkpoint import CheckpointFormatError, load_pointvla, save_pointvla
+
+STATISTICS_FILE = "dataset_statistics.json"
+PROCESSOR_DIR = "processor"
+SPEC_FILE = "policy.json"
+SPEC_FORMAT = "pointvla_jax.policy/1"
+EXPORT_DTYPES = ("float32", "bfloat16")
+
+
+@dataclasses.dataclass(frozen=True)
+class PointCloudSpec:
+    """The training pipeline's point preprocessing: crop to [crop_low, crop_high], sample to num_points."""
+
+    point_dim: int
+    num_points: int
+    crop_low: tuple[float, float, float]
+    crop_high: tuple[float, float, float]
+    sampling: str = "uniform"  # or "farthest" (data.pointcloud.SAMPLING_METHODS)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """How observations reach the model, as in training.
+
+    cameras: camera → (H, W) the processor resizes to, or None (the image processor's own resize);
+      in the order the prompt shows them.
+    image_size: (H, W) the data pipeline resized images to before the processor, or None (stored size).
+    max_length: the processor's sequence length (every batch is padded to it: one compilation).
+    point_cloud: the point preprocessing, or None for a 2D policy.
+    datasets: names of the training datasets (keys of the statistics).
+    reasoning: whether the model was trained to generate its reasoning before the actions.
+    """
+
+    cameras: dict[str, tuple[int, int] | None]
+    max_length: int
+    image_size: tuple[int, int] | None = None
+    point_cloud: PointCloudSpec | None = None
+    datasets: tuple[str, ...] = ()
+    reasoning: bool = True
+
+    def to_json(self) -> dict:
+        return {"format": SPEC_FORMAT, **dataclasses.asdict(self)}
+
+    @classmethod
+    def from_json(cls, values: dict, where: str = SPEC_FILE) -> "PolicySpec":
+        if values.get("format") != SPEC_FORMAT:
+            raise CheckpointFormatError(f"{where}: format {values.get('format')!r}, expected {SPEC_FORMAT!r}")
+        values = {k: v for k, v in values.items() if k != "format"}
+        points = values.get("point_cloud")
+        return cls(cameras={k: tuple(v) if v else None for k, v in values["cameras"].items()},
+                   max_length=int(values["max_length"]),
+                   image_size=tuple(values["image_size"]) if values.get("image_size") else None,
+                   point_cloud=None if points is None else PointCloudSpec(
+                       int(points["point_dim"]), int(points["num_points"]), tuple(points["crop_low"]),
+                       tuple(points["crop_high"]), points.get("sampling", "uniform")),
+                   datasets=tuple(values.get("datasets", ())), reasoning=bool(values.get("reasoning", True)))
+
+
+def spec_from_config(config: ml_collections.ConfigDict, injects_points: bool) -> PolicySpec:
+    """The spec of a training config (its `processor` and `data` sections): what the pipeline did."""
+    points = config.data.point_cloud
+    return PolicySpec(
+        cameras={name: tuple(size) if size else None for name, size in config.processor.camera_sizes.items()},
+        max_length=int(config.processor.max_length),
+        image_size=tuple(config.data.image_size) or None,
+        point_cloud=PointCloudSpec(int(points.point_dim), int(points.num_points), tuple(points.crop_low),
+                                   tuple(points.crop_high), str(points.sampling)) if injects_points else None,
+        datasets=tuple(config.data.datasets.keys()),
+        reasoning=bool(config.get("use_reasoning", True)))
+
+
+def cast_params(params, dtype: str):
+    """`params` as host numpy arrays of `dtype` ("float32" or "bfloat16")."""
+    if dtype not in EXPORT_DTYPES:
+        raise ValueError(f"export dtype must be one of {EXPORT_DTYPES}, got {dtype!r}")
+    return jax.tree_util.tree_map(lambda x: np.asarray(jnp.asarray(x, dtype)), jax.device_get(params))
+
+
+def write_export(directory: str, model: PointVLA, params, statistics: dict, processor_dir: str, spec: PolicySpec,
+                 dtype: str = "float32", **metadata) -> str:
+    """Writes an export of `params` (cast to `dtype`); returns the directory."""
+    directory = save_pointvla(directory, model, cast_params(params, dtype), export_dtype=dtype, **metadata)
+    save_statistics(statistics, os.path.join(directory, STATISTICS_FILE))
+    target = os.path.join(directory, PROCESSOR_DIR)
+    if os.path.abspath(processor_dir) != os.path.abspath(target):
+        shutil.copytree(processor_dir, target, dirs_exist_ok=True)
+    with open(os.path.join(directory, SPEC_FILE), "w") as handle:
+        json.dump(spec.to_json(), handle, indent=2)
+    return directory
+
+
+def read_export(directory: str, config: ml_collections.ConfigDict | None = None
+                ) -> tuple[PointVLA, dict, dict, str, PolicySpec]:
+    """(model, float32 params, statistics, processor directory, spec) of an export.
+
+    `config` (the training config) supplies the spec of an export without policy.json; it is not
+    read when the export has one.
+    """
+    directory = os.path.abspath(directory)
+    if not os.path.isdir(directory):
+        raise ValueError(f"export directory {directory!r} does not exist")
+    missing = [name for name in (STATISTICS_FILE, PROCESSOR_DIR) if not os.path.exists(os.path.join(directory, name))]
+    if missing:
+        raise CheckpointFormatError(f"{directory} is not a policy export: it lacks {missing} (a converted checkpoint "
+                                    f"is a training starting point, `init_checkpoint`, not a policy)")
+    model, params = load_pointvla(directory)
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
+    statistics = load_statistics(os.path.join(directory, STATISTICS_FILE))
+    spec_path = os.path.join(directory, SPEC_FILE)
+    if os.path.isfile(spec_path):
+        with open(spec_path) as handle:
+            spec = PolicySpec.from_json(json.load(handle), spec_path)
+    elif config is not None:
+        spec = spec_from_config(config, bool(model.config.expert.inject_blocks))
+    else:
+        raise CheckpointFormatError(
+            f"{directory} has no {SPEC_FILE} (exported before exports described their preprocessing): the "
+            f"camera sizes, max_length and point-cloud settings must come from its training config: "
+            f"Policy.load(directory, config=training_config), or re-export it with Policy.save")
+    return model, params, statistics, os.path.join(directory, PROCESSOR_DIR), spec

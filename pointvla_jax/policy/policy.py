@@ -1,0 +1,209 @@
+"""`Policy`: an exported PointVLA as one object — observations in, action chunks in robot units out.
+
+    from pointvla_jax.policy import Policy
+    policy = Policy.load(export_dir, dataset="", reasoning=None, seed=0)
+    policy.warmup(batch_size=1)                       # compile before the first real call
+    actions = policy.sample(observation)              # float32 (horizon, action_dim), robot units
+    actions = policy.sample_batch([obs, ...])         # float32 (B, horizon, action_dim)
+    policy.save(directory)                            # an export that Policy.load reads back identically
+
+The object owns the module, params, normalisation statistics, processor and the point
+preprocessing of its export. Input transforms (observation checks, the processor's prompt and
+pixels, the state normalised with the training statistics, the point cloud cropped and sampled
+by the pipeline's own function) and output transforms (un-normalise) run on the host; the model
+runs in two compiled pieces, condition and chunk sampler, each compiled once per batch size (the
+processor pads to max_length).
+
+Randomness is explicit: `rng` (a jax PRNG key) draws the diffusion noise, and the point sampling
+is seeded from it. With `rng=None` the policy uses its own stream, fold_in(PRNGKey(seed), call).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from pointvla_jax.data.normalization import normalization_methods, normalize, unnormalize
+from pointvla_jax.data.processor import VLAProcessor
+from pointvla_jax.models.parameters import reconcile_injector
+from pointvla_jax.models.pointvla import PointVLA, sample_actions
+from pointvla_jax.policy.batches import flatten_images, policy_batch
+from pointvla_jax.policy.export import PolicySpec, read_export, write_export
+from pointvla_jax.policy.observation import observation_row
+
+_POINT_STREAM = 1  # fold_in tag of the point-sampling seed, apart from the diffusion noise's key
+
+
+def select_statistics(statistics: dict, name: str = "") -> tuple[str, dict]:
+    """(name, {"state": ..., "action": ...}) of dataset `name` in an export's statistics ("" = the only one)."""
+    datasets = statistics["datasets"]
+    if not name:
+        if len(datasets) != 1:
+            raise ValueError(f"the export has statistics of several datasets {sorted(datasets)}: "
+                             f"choose one (dataset=NAME)")
+        name = next(iter(datasets))
+    if name not in datasets:
+        raise ValueError(f"dataset {name!r}: the export has statistics of {sorted(datasets)} only")
+    return name, datasets[name]
+
+
+class Policy:
+    """See the module docstring. Build with `Policy.load`; the constructor takes what an export holds.
+
+    Attributes:
+      model: the PointVLA module; params: its float32 param tree {"vlm", "fusion", "expert"}.
+      statistics: the export's dataset statistics; processor: the VLAProcessor of its tokenizer files.
+      spec: the `PolicySpec` (cameras, max_length, point preprocessing, datasets).
+      dataset: whose statistics (un)normalise; reasoning / max_new_tokens: greedy reasoning first.
+      last_reasoning: (N,) int32 token ids of the last call's first row, when reasoning was generated.
+    """
+
+    def __init__(self, model: PointVLA, params: dict, statistics: dict, processor_dir: str, spec: PolicySpec, *,
+                 dataset: str = "", reasoning: bool | None = None, max_new_tokens: int | None = None,
+                 seed: int = 0, processor: VLAProcessor | None = None):
+        expert = model.config.expert
+        if bool(expert.inject_blocks) != (spec.point_cloud is not None):
+            raise ValueError(f"the expert {'injects' if expert.inject_blocks else 'does not inject'} points "
+                             f"(inject_blocks={expert.inject_blocks}) but the spec's point_cloud is {spec.point_cloud}")
+        if spec.point_cloud is not None and spec.point_cloud.point_dim != expert.point_dim:
+            raise ValueError(f"the spec's point_dim {spec.point_cloud.point_dim} differs from the expert's "
+                             f"{expert.point_dim}")
+        self.model, self.params, self.statistics, self.spec = model, params, statistics, spec
+        self.processor_dir = processor_dir
+        self.processor = processor or VLAProcessor(processor_dir, spec.cameras, max_length=spec.max_length,
+                                                   pad_to_max_length=True)
+        self.dataset, stats = select_statistics(statistics, dataset)
+        self._state_stats, self._action_stats = stats["state"], stats["action"]
+        self._methods = normalization_methods(statistics["normalization"])
+        self.reasoning = spec.reasoning if reasoning is None else bool(reasoning)
+        self.max_new_tokens = max_new_tokens or None
+        self.seed = seed
+        self._base_key = jax.random.PRNGKey(seed)
+        self._calls = 0
+        self.last_reasoning = None
+
+    # -- construction ------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, export_dir: str, dataset: str = "", reasoning: bool | None = None, seed: int = 0, *,
+             config: ml_collections.ConfigDict | None = None, max_new_tokens: int | None = None) -> "Policy":
+        """The policy of an export. `config` (its training config) is read only for an export without
+        policy.json; `reasoning=None` keeps what the model was trained for."""
+        model, params, statistics, processor_dir, spec = read_export(export_dir, config)
+        return cls(model, params, statistics, processor_dir, spec, dataset=dataset, reasoning=reasoning,
+                   max_new_tokens=max_new_tokens, seed=seed)
+
+    def save(self, directory: str, dtype: str = "float32", **metadata) -> str:
+        """Writes this policy as an export (params cast to `dtype`); returns the directory."""
+        return write_export(directory, self.model, self.params, self.statistics, self.processor_dir, self.spec,
+                            dtype, **metadata)
+
+    def with_expert(self, **changes) -> "Policy":
+        """The same policy with its expert config changed (e.g. `skip_blocks`, or `inject_blocks=()` for the
+        2D expert: the injector is dropped and observations need no point cloud); same params otherwise."""
+        cfg = self.model.config
+        expert = dataclasses.replace(cfg.expert, **changes)
+        params = dict(self.params, expert=reconcile_injector(expert, self.params["expert"], source="the policy"))
+        spec = self.spec if expert.inject_blocks else dataclasses.replace(self.spec, point_cloud=None)
+        return Policy(PointVLA(dataclasses.replace(cfg, expert=expert)), params, self.statistics, self.processor_dir,
+                      spec, dataset=self.dataset, reasoning=self.reasoning, max_new_tokens=self.max_new_tokens,
+                      seed=self.seed, processor=self.processor)
+
+    # -- description -------------------------------------------------------------------------------
+    @property
+    def use_points(self) -> bool:
+        return self.spec.point_cloud is not None
+
+    @property
+    def metadata(self) -> dict:
+        """What a client needs to build observations (the websocket server sends it on connect)."""
+        expert, points = self.model.config.expert, self.spec.point_cloud
+        return {
+            "cameras": {name: list(size) if size else (list(self.spec.image_size) if self.spec.image_size else None)
+                        for name, size in self.spec.cameras.items()},
+            "state_dim": expert.state_dim, "action_dim": expert.action_dim, "action_horizon": expert.horizon,
+            "point_cloud": None if points is None else {
+                "point_dim": points.point_dim, "num_points": points.num_points, "crop_low": list(points.crop_low),
+                "crop_high": list(points.crop_high), "sampling": points.sampling},
+            "dataset": self.dataset, "datasets": list(self.statistics["datasets"]), "reasoning": self.reasoning,
+            "max_length": self.spec.max_length,
+        }
+
+    # -- transforms --------------------------------------------------------------------------------
+    def model_inputs(self, observations: Sequence[Mapping], rng: jax.Array) -> dict:
+        """The batch `sample_actions` reads, for these observations (module docstring of `observation`)."""
+        if not observations:
+            raise ValueError("sample_batch: no observations")
+        point_key = jax.random.fold_in(rng, _POINT_STREAM)
+        rows = []
+        for index, observation in enumerate(observations):
+            seed = np.asarray(jax.random.key_data(jax.random.fold_in(point_key, index))).tolist()
+            try:
+                rows.append(observation_row(observation, self.spec, self.model.config.expert.state_dim, seed))
+            except ValueError as error:
+                raise ValueError(f"observation {index}: {error}" if len(observations) > 1 else str(error)) from None
+        raw = {"images": {c: np.stack([r["images"][c] for r in rows]) for c in self.spec.cameras},
+               "language_instruction": [r["language_instruction"] for r in rows],
+               "state": normalize(np.stack([r["state"] for r in rows]), self._state_stats,
+                                  self._methods["state"]).astype(np.float32)}
+        if self.use_points:
+            raw["point_cloud"] = np.stack([r["point_cloud"] for r in rows])
+            raw["point_mask"] = np.stack([r["point_mask"] for r in rows])
+        try:
+            return flatten_images(policy_batch(raw, self.processor, train=False, use_points=self.use_points))
+        except ValueError as error:
+            raise ValueError(f"observation['prompt']: {error}") from None
+
+    def unnormalize_actions(self, actions) -> np.ndarray:
+        """(..., action_dim) network actions → robot units, float32."""
+        return np.asarray(unnormalize(np.asarray(actions, np.float32), self._action_stats, self._methods["action"]),
+                          np.float32)
+
+    # -- inference ---------------------------------------------------------------------------------
+    def _next_key(self, rng: jax.Array | None) -> jax.Array:
+        if rng is not None:
+            return rng
+        key = jax.random.fold_in(self._base_key, self._calls)
+        self._calls += 1
+        return key
+
+    def sample_batch(self, observations: Sequence[Mapping], rng: jax.Array | None = None) -> np.ndarray:
+        """float32 (B, horizon, action_dim) action chunks in robot units, row b for observations[b]."""
+        key = self._next_key(rng)
+        batch = self.model_inputs(list(observations), key)
+        out = sample_actions(self.model, self.params, key, batch, reasoning=self.reasoning,
+                             max_new_tokens=self.max_new_tokens)
+        if out.reasoning is not None:
+            self.last_reasoning = np.asarray(out.reasoning[0, :int(out.num_reasoning_tokens[0])])
+        return self.unnormalize_actions(out.actions)
+
+    def sample(self, observation: Mapping, rng: jax.Array | None = None) -> np.ndarray:
+        """float32 (horizon, action_dim) action chunk in robot units for one observation."""
+        return self.sample_batch([observation], rng)[0]
+
+    def example_observation(self) -> dict:
+        """A valid observation of this policy's shapes (black images, zero state, points inside the crop box)."""
+        sizes = self.metadata["cameras"]
+        if any(size is None for size in sizes.values()):
+            raise ValueError(f"cameras without a fixed size {sizes}: the export leaves image sizes open, so "
+                             f"there is no single shape to compile for")
+        observation = {"state": np.asarray(self._state_stats["mean"], np.float32),
+                       "images": {c: np.zeros((*size, 3), np.uint8) for c, size in sizes.items()}, "prompt": ""}
+        if self.use_points:
+            points = self.spec.point_cloud
+            low, high = np.asarray(points.crop_low, np.float32), np.asarray(points.crop_high, np.float32)
+            unit = np.random.default_rng(0).random((points.num_points, points.point_dim), dtype=np.float32)
+            unit[:, :3] = low + unit[:, :3] * (high - low)
+            observation["point_cloud"] = unit
+        return observation
+
+    def warmup(self, batch_size: int = 1) -> None:
+        """Compiles for `batch_size` rows (condition, reasoning and sampler), so the first real call is not
+        slower than the rest. Does not advance the policy's own rng stream."""
+        jax.block_until_ready(jnp.asarray(
+            self.sample_batch([self.example_observation()] * batch_size, jax.random.PRNGKey(0))))
+        self.last_reasoning = None

@@ -1,0 +1,190 @@
+"""The Policy object without training: a tiny random PointVLA saved, loaded, sampled, and refusing bad input."""
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from configs.tiny import get_config
+from pointvla_jax.data import synthetic
+from pointvla_jax.data.normalization import normalize, unnormalize
+from pointvla_jax.data.tokenizer import build_tiny_processor_dir
+from pointvla_jax.models.parameters import reconcile_injector
+from pointvla_jax.models.pointvla import sample_actions
+from pointvla_jax.policy import Policy
+from pointvla_jax.policy.batches import flatten_images, policy_batch
+from pointvla_jax.policy.export import SPEC_FILE, spec_from_config
+from pointvla_jax.training.policy_setup import initial_policy, make_processor
+
+NUM_REAL_POINTS = 40  # fewer than the tiny config's 256: every real point is kept, the rest masked repeats
+
+
+def _statistics(rng):
+    def summary(dim):
+        low = rng.uniform(-1.0, 0.0, dim).astype(np.float32)
+        return {"mean": rng.normal(size=dim).astype(np.float32), "std": rng.uniform(0.5, 2, dim).astype(np.float32),
+                "min": low, "max": (low + rng.uniform(0.5, 2, dim)).astype(np.float32)}
+
+    return {"normalization": {"state": "mean_std", "action": "min_max"},
+            "datasets": {"main": {"state": summary(14), "action": summary(14)}}}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    config = get_config()
+    processor_dir = str(tmp_path_factory.mktemp("processor"))
+    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING], vocab_size=256)
+    config.processor.path = processor_dir
+    processor = make_processor(config, processor_dir)
+    model, params = initial_policy(config, processor, jax.random.PRNGKey(0))
+    # The injector's last layer starts at zero (points change nothing): perturb it so the tests see the points.
+    params = jax.tree_util.tree_map(np.asarray, params)
+    noise = np.random.default_rng(0)
+    params["expert"]["injector"] = jax.tree_util.tree_map(
+        lambda x: (x + 0.05 * noise.standard_normal(x.shape)).astype(np.float32), params["expert"]["injector"])
+    policy = Policy(model, params, _statistics(noise), processor_dir, spec_from_config(config, True), reasoning=False)
+    return dict(config=config, policy=policy, root=tmp_path_factory.mktemp("exports"))
+
+
+def _observation(seed=0, **changes):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.4, 0.4, (NUM_REAL_POINTS, 3)).astype(np.float32)
+    points[:, 2] = rng.uniform(0.0, 0.4, NUM_REAL_POINTS)
+    observation = {"state": rng.normal(size=14).astype(np.float32),
+                   "images": {"top": rng.integers(0, 256, (56, 56, 3), np.uint8),
+                              "wrist": rng.integers(0, 256, (56, 56, 3), np.uint8)},
+                   "prompt": synthetic.INSTRUCTION, "point_cloud": points}
+    observation.update(changes)
+    return observation
+
+
+def test_metadata_describes_the_inputs(tiny):
+    meta = tiny["policy"].metadata
+    assert meta["cameras"] == {"top": [56, 56], "wrist": [28, 28]}
+    assert (meta["state_dim"], meta["action_dim"], meta["action_horizon"]) == (14, 14, 16)
+    assert meta["point_cloud"] == {"point_dim": 3, "num_points": 256, "crop_low": [-0.6, -0.6, -0.05],
+                                   "crop_high": [0.6, 0.6, 0.5], "sampling": "uniform"}
+
+
+def test_save_load_round_trip_gives_the_same_actions(tiny):
+    policy = tiny["policy"]
+    directory = policy.save(str(tiny["root"] / "round_trip"))
+    loaded = Policy.load(directory, reasoning=False)  # no training config: the export describes itself
+    assert loaded.metadata == policy.metadata and loaded.spec == policy.spec
+    assert loaded.model.config == policy.model.config
+    jax.tree_util.tree_map(np.testing.assert_array_equal, loaded.params, policy.params)
+    key = jax.random.PRNGKey(3)
+    actions = policy.sample(_observation(), rng=key)
+    assert actions.dtype == np.float32 and actions.shape == (16, 14)
+    np.testing.assert_array_equal(loaded.sample(_observation(), rng=key), actions)
+    # The same seed gives the same stream of calls; the stream moves on between calls.
+    first = Policy.load(directory, reasoning=False, seed=5)
+    second = Policy.load(directory, reasoning=False, seed=5)
+    a, b = first.sample(_observation()), first.sample(_observation())
+    assert not np.allclose(a, b)
+    np.testing.assert_array_equal(second.sample(_observation()), a)
+
+
+def test_sample_is_the_low_level_sampler_in_robot_units(tiny):
+    policy = tiny["policy"]
+    observation = _observation(seed=1)
+    key = jax.random.PRNGKey(11)
+    stats = policy.statistics["datasets"]["main"]
+    num_points = policy.spec.point_cloud.num_points
+    points = np.zeros((1, num_points, 3), np.float32)
+    points[0, :NUM_REAL_POINTS] = observation["point_cloud"]
+    raw = {"images": {c: image[None] for c, image in observation["images"].items()},
+           "language_instruction": [observation["prompt"]],
+           "state": normalize(observation["state"][None], stats["state"], "mean_std").astype(np.float32),
+           "point_cloud": points, "point_mask": np.arange(num_points)[None] < NUM_REAL_POINTS}
+    batch = flatten_images(policy_batch(raw, policy.processor, train=False, use_points=True))
+    low_level = sample_actions(policy.model, policy.params, key, batch, reasoning=False).actions
+    expected = unnormalize(np.asarray(low_level[0]), stats["action"], "min_max")
+    np.testing.assert_allclose(policy.sample(observation, rng=key), expected, rtol=1e-6, atol=1e-6)
+    # Points matter (the perturbed injector), and a batch has one chunk per observation.
+    moved = _observation(seed=1, point_cloud=observation["point_cloud"] * 0.5)
+    assert not np.allclose(policy.sample(moved, rng=key), expected)
+    assert policy.sample_batch([observation, moved], rng=key).shape == (2, 16, 14)
+
+
+def test_point_mask_drops_entries_before_the_crop(tiny):
+    policy, key = tiny["policy"], jax.random.PRNGKey(2)
+    observation = _observation(seed=4)
+    padded = np.concatenate([observation["point_cloud"], np.full((10, 3), 0.1, np.float32)])
+    masked = _observation(seed=4, point_cloud=padded, point_mask=np.arange(len(padded)) < NUM_REAL_POINTS)
+    np.testing.assert_array_equal(policy.sample(masked, rng=key), policy.sample(observation, rng=key))
+
+
+BAD_OBSERVATIONS = {
+    "missing state": (lambda o: {k: v for k, v in o.items() if k != "state"}, r"missing key\(s\) \['state'\]"),
+    "state shape": (lambda o: dict(o, state=np.zeros(7, np.float32)), r"observation\['state'\].*\(14,\)"),
+    "state nan": (lambda o: dict(o, state=np.full(14, np.nan, np.float32)), r"observation\['state'\].*finite"),
+    "missing camera": (lambda o: dict(o, images={"top": o["images"]["top"]}), r"images.*missing \['wrist'\]"),
+    "unknown camera": (lambda o: dict(o, images=dict(o["images"], belly=o["images"]["top"])),
+                       r"images.*unknown \['belly'\]"),
+    "image dtype": (lambda o: dict(o, images=dict(o["images"], top=o["images"]["top"].astype(np.float32))),
+                    r"images.top.*uint8"),
+    "prompt type": (lambda o: dict(o, prompt=3), r"observation\['prompt'\]: expected a str"),
+    "no points": (lambda o: {k: v for k, v in o.items() if k != "point_cloud"}, r"observation\['point_cloud'\]: missing"),
+    "points shape": (lambda o: dict(o, point_cloud=np.zeros((5, 4), np.float32)), r"point_cloud.*\(N, 3\) or \(N, 6\)"),
+    "points nan": (lambda o: dict(o, point_cloud=np.full((5, 3), np.nan, np.float32)), r"point_cloud.*NaN"),
+    "empty after crop": (lambda o: dict(o, point_cloud=np.full((5, 3), 9.0, np.float32)),
+                         r"point_cloud.*empty after the crop"),
+    "mask shape": (lambda o: dict(o, point_mask=np.ones(3, bool)), r"observation\['point_mask'\]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_OBSERVATIONS))
+def test_bad_observations_are_refused(tiny, case):
+    change, message = BAD_OBSERVATIONS[case]
+    with pytest.raises(ValueError, match=message):
+        tiny["policy"].sample(change(_observation()), rng=jax.random.PRNGKey(0))
+
+
+def test_old_export_loads_with_its_training_config(tiny):
+    policy = tiny["policy"]
+    directory = policy.save(str(tiny["root"] / "old"))
+    os.remove(os.path.join(directory, SPEC_FILE))
+    with pytest.raises(ValueError, match="has no policy.json.*config=training_config"):
+        Policy.load(directory)
+    loaded = Policy.load(directory, reasoning=False, config=tiny["config"])
+    assert loaded.spec == policy.spec
+    key = jax.random.PRNGKey(1)
+    np.testing.assert_array_equal(loaded.sample(_observation(), rng=key), policy.sample(_observation(), rng=key))
+    with pytest.raises(ValueError, match="not a policy export"):
+        Policy.load(str(tiny["root"]))
+
+
+def test_with_expert_skips_blocks_and_drops_the_point_branch(tiny):
+    policy, key = tiny["policy"], jax.random.PRNGKey(4)
+    full = policy.sample(_observation(), rng=key)
+    skipped = policy.with_expert(skip_blocks=(1,))
+    assert skipped.params["vlm"] is policy.params["vlm"]
+    assert not np.allclose(skipped.sample(_observation(), rng=key), full)
+    flat = policy.with_expert(inject_blocks=())
+    assert flat.metadata["point_cloud"] is None and "injector" not in flat.params["expert"]
+    no_points = {k: v for k, v in _observation().items() if k != "point_cloud"}
+    assert flat.sample(no_points, rng=key).shape == (16, 14)
+
+
+def test_warmup_does_not_move_the_rng_stream(tiny):
+    policy = tiny["policy"]
+    warmed = Policy(policy.model, policy.params, policy.statistics, policy.processor_dir, policy.spec,
+                    reasoning=False, seed=9, processor=policy.processor)
+    fresh = Policy(policy.model, policy.params, policy.statistics, policy.processor_dir, policy.spec,
+                   reasoning=False, seed=9, processor=policy.processor)
+    warmed.warmup(batch_size=1)
+    np.testing.assert_array_equal(warmed.sample(_observation()), fresh.sample(_observation()))
+
+
+def test_reconcile_injector_adds_keeps_checks_and_drops(tiny):
+    expert = tiny["policy"].model.config.expert
+    params = tiny["policy"].params["expert"]
+    vanilla = {k: v for k, v in params.items() if k != "injector"}
+    assert "injector" in reconcile_injector(expert, vanilla, 0)
+    assert reconcile_injector(expert, params)["injector"] is params["injector"]
+    assert "injector" not in reconcile_injector(dataclasses.replace(expert, inject_blocks=()), params)
+    with pytest.raises(ValueError, match="DIR: its point injector does not fit inject_blocks=\\(1,\\)"):
+        reconcile_injector(dataclasses.replace(expert, inject_blocks=(1,)), params, source="DIR")
