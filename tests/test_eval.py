@@ -152,7 +152,7 @@ def _tiny(**eval_sim):
 
 def test_bad_evaluation_inputs(tmp_path):
     from pointvla_jax.eval.config import camera_map, sim_scenes, validate_eval_config
-    from pointvla_jax.eval.policy import LoadedPolicy, VLAPolicy
+    from pointvla_jax.eval.policy import VLAPolicy
 
     with pytest.raises(ValueError, match="unknown tasks \\['fold_towel'\\]"):
         sim_scenes(_tiny(tasks=("fold_towel",)), use_points=True)
@@ -177,13 +177,12 @@ def test_bad_evaluation_inputs(tmp_path):
     with pytest.raises(ValueError, match="config.eval.offline: unknown keys \\['stride'\\]"):
         validate_eval_config(config)
     # An observation without one of the policy's cameras.
-    stats = {k: np.zeros(14, np.float32) for k in ("mean", "std", "min", "max")}
-    loaded = LoadedPolicy(model=None, params=None, processor=types.SimpleNamespace(cameras={"top": None, "wrist": None}),
-                          statistics={"normalization": "mean_std", "datasets": {"main": {"state": stats, "action": stats}}})
-    policy = VLAPolicy(loaded, camera_map(_tiny()))
+    policy = types.SimpleNamespace(spec=types.SimpleNamespace(cameras={"top": None, "wrist": None}), seed=0,
+                                   use_points=False)
+    adapter = VLAPolicy(policy, camera_map(_tiny()))
     observation = types.SimpleNamespace(images={"top": np.zeros((8, 8, 3), np.uint8)}, state=np.zeros(14, np.float32),
                                         instruction="x", point_cloud=None, point_mask=None, step=0)
     with pytest.raises(ValueError, match="observation camera 'left_wrist', which the observation lacks"):
-        policy.batch(observation)
-    with pytest.raises(ValueError, match="no statistics for 'other'"):
-        VLAPolicy(loaded, camera_map(_tiny()), dataset="other")
+        adapter.observation(observation)
+    with pytest.raises(ValueError, match="no observation camera for the policy's camera\\(s\\) \\['wrist'\\]"):
+        VLAPolicy(policy, {"top": "top"})
