@@ -16,6 +16,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from pointvla_jax.models.tokens import IGNORE_INDEX
+
 
 def masked_mean(x: Float[Array, "B L D"], mask: Bool[Array, "B L"]) -> Float[Array, "B D"]:
     """Mean over the masked tokens of each row; an empty row gives zeros (torch would give NaN)."""
@@ -24,7 +26,7 @@ def masked_mean(x: Float[Array, "B L D"], mask: Bool[Array, "B L"]) -> Float[Arr
 
 
 def prompt_reasoning_masks(
-    labels: Int[Array, "B L"], attention_mask: Bool[Array, "B L"], ignore_index: int = -100
+    labels: Int[Array, "B L"], attention_mask: Bool[Array, "B L"], ignore_index: int = IGNORE_INDEX
 ) -> tuple[Bool[Array, "B L"], Bool[Array, "B L"]]:
     """DexVLA's split of a training sequence: the prompt ends where labels first switch
     between `ignore_index` and real targets; the answer (reasoning) is everything after.
