@@ -79,6 +79,11 @@ def test_save_load_round_trip_gives_the_same_actions(tiny):
     actions = policy.sample(_observation(), rng=key)
     assert actions.dtype == np.float32 and actions.shape == (16, 14)
     np.testing.assert_array_equal(loaded.sample(_observation(), rng=key), actions)
+    # An export is replaced only on request, whole, even by the policy loaded from it.
+    with pytest.raises(ValueError, match="exists; pass --overwrite"):
+        loaded.save(directory)
+    loaded.save(directory, overwrite=True)
+    np.testing.assert_array_equal(Policy.load(directory, reasoning=False).sample(_observation(), rng=key), actions)
     # The same seed gives the same stream of calls; the stream moves on between calls.
     first = Policy.load(directory, reasoning=False, seed=5)
     second = Policy.load(directory, reasoning=False, seed=5)

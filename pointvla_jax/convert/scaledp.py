@@ -18,7 +18,7 @@ from typing import Mapping
 import jax
 import numpy as np
 
-from pointvla_jax.convert.torch_io import CheckpointError, as_numpy_state_dict
+from pointvla_jax.convert.torch_io import CheckpointError, as_numpy_state_dict, check_finite
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.scaledp import SCALEDP_SIZES, ScaleDPConfig, init_scaledp
 
@@ -151,6 +151,7 @@ def scaledp_params_from_torch(state_dict: Mapping, cfg: ScaleDPConfig, prefix: s
         problems.append(f"mis-shaped {len(misshaped)}: {misshaped}")
     if problems:
         raise CheckpointError("DexVLA ScaleDP checkpoint does not match the model; " + "; ".join(problems))
+    check_finite({prefix + name: value for name, value in tensors.items()}, "DexVLA ScaleDP checkpoint")
 
     return reconcile_injector(cfg, _unflatten(params), injector_seed)
 

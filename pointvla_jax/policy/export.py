@@ -23,8 +23,10 @@ import ml_collections
 import numpy as np
 
 from pointvla_jax.data.normalization import load_statistics, save_statistics
+from pointvla_jax.errors import CheckpointError
 from pointvla_jax.models.pointvla import PointVLA
-from pointvla_jax.policy.checkpoint import CheckpointFormatError, load_pointvla, save_pointvla
+from pointvla_jax.policy.checkpoint import check_output_dir, load_pointvla, save_pointvla
+from pointvla_jax.staging import make_staging_dir, replace_directory
 
 STATISTICS_FILE = "dataset_statistics.json"
 PROCESSOR_DIR = "processor"
@@ -70,7 +72,7 @@ class PolicySpec:
     @classmethod
     def from_json(cls, values: dict, where: str = SPEC_FILE) -> "PolicySpec":
         if values.get("format") != SPEC_FORMAT:
-            raise CheckpointFormatError(f"{where}: format {values.get('format')!r}, expected {SPEC_FORMAT!r}")
+            raise CheckpointError(f"{where}: format {values.get('format')!r}, expected {SPEC_FORMAT!r}")
         values = {k: v for k, v in values.items() if k != "format"}
         points = values.get("point_cloud")
         return cls(cameras={k: tuple(v) if v else None for k, v in values["cameras"].items()},
@@ -103,15 +105,26 @@ def cast_params(params, dtype: str):
 
 
 def write_export(directory: str, model: PointVLA, params, statistics: dict, processor_dir: str, spec: PolicySpec,
-                 dtype: str = "float32", **metadata) -> str:
-    """Writes an export of `params` (cast to `dtype`); returns the directory."""
-    directory = save_pointvla(directory, model, cast_params(params, dtype), export_dtype=dtype, **metadata)
-    save_statistics(statistics, os.path.join(directory, STATISTICS_FILE))
-    target = os.path.join(directory, PROCESSOR_DIR)
-    if os.path.abspath(processor_dir) != os.path.abspath(target):
-        shutil.copytree(processor_dir, target, dirs_exist_ok=True)
-    with open(os.path.join(directory, SPEC_FILE), "w") as handle:
-        json.dump(spec.to_json(), handle, indent=2)
+                 dtype: str = "float32", overwrite: bool = False, **metadata) -> str:
+    """Writes an export of `params` (cast to `dtype`); returns the directory.
+
+    All or nothing: the export is assembled in a staging folder beside `directory` and swapped in when
+    complete, so an existing export stays whole until then (and may even be the one `processor_dir` is
+    read from). An existing `directory` needs `overwrite=True`, and must be a checkpoint of this format.
+    """
+    directory = check_output_dir(directory, overwrite)
+    parent, name = os.path.split(directory)
+    staging = make_staging_dir(parent, name, "export")
+    try:
+        staged = save_pointvla(os.path.join(staging, name), model, cast_params(params, dtype), export_dtype=dtype,
+                               **metadata)
+        save_statistics(statistics, os.path.join(staged, STATISTICS_FILE))
+        shutil.copytree(processor_dir, os.path.join(staged, PROCESSOR_DIR))
+        with open(os.path.join(staged, SPEC_FILE), "w") as handle:
+            json.dump(spec.to_json(), handle, indent=2)
+        replace_directory(staged, directory)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     return directory
 
 
@@ -127,7 +140,7 @@ def read_export(directory: str, config: ml_collections.ConfigDict | None = None
         raise ValueError(f"export directory {directory!r} does not exist")
     missing = [name for name in (STATISTICS_FILE, PROCESSOR_DIR) if not os.path.exists(os.path.join(directory, name))]
     if missing:
-        raise CheckpointFormatError(f"{directory} is not a policy export: it lacks {missing} (a converted checkpoint "
+        raise CheckpointError(f"{directory} is not a policy export: it lacks {missing} (a converted checkpoint "
                                     f"is a training starting point, `init_checkpoint`, not a policy)")
     model, params = load_pointvla(directory)
     params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
@@ -139,7 +152,7 @@ def read_export(directory: str, config: ml_collections.ConfigDict | None = None
     elif config is not None:
         spec = spec_from_config(config, bool(model.config.expert.inject_blocks))
     else:
-        raise CheckpointFormatError(
+        raise CheckpointError(
             f"{directory} has no {SPEC_FILE} (exported before exports described their preprocessing): the "
             f"camera sizes, max_length and point-cloud settings must come from its training config: "
             f"Policy.load(directory, config=training_config), or re-export it with Policy.save")

@@ -97,10 +97,11 @@ class Policy:
         return cls(model, params, statistics, processor_dir, spec, dataset=dataset, reasoning=reasoning,
                    max_new_tokens=max_new_tokens, seed=seed)
 
-    def save(self, directory: str, dtype: str = "float32", **metadata) -> str:
-        """Writes this policy as an export (params cast to `dtype`); returns the directory."""
+    def save(self, directory: str, dtype: str = "float32", overwrite: bool = False, **metadata) -> str:
+        """Writes this policy as an export (params cast to `dtype`; an existing export is replaced only with
+        `overwrite`); returns the directory."""
         return write_export(directory, self.model, self.params, self.statistics, self.processor_dir, self.spec,
-                            dtype, **metadata)
+                            dtype, overwrite, **metadata)
 
     def with_expert(self, **changes) -> "Policy":
         """The same policy with its expert config changed (e.g. `skip_blocks`, or `inject_blocks=()` for the

@@ -10,10 +10,11 @@ from pointvla_jax.policy.export import read_export, spec_from_config, write_expo
 
 
 def export_policy(directory: str, policy, params, statistics: dict, processor_dir: str, dtype: str = "float32", *,
-                  config: ml_collections.ConfigDict, **metadata) -> str:
-    """Writes an export of `params` (cast to `dtype`: "float32" or "bfloat16") that `Policy.load` reads alone."""
+                  config: ml_collections.ConfigDict, overwrite: bool = False, **metadata) -> str:
+    """Writes an export of `params` (cast to `dtype`: "float32" or "bfloat16") that `Policy.load` reads alone;
+    an existing export is replaced only with `overwrite`."""
     spec = spec_from_config(config, bool(policy.config.expert.inject_blocks))
-    return write_export(directory, policy, params, statistics, processor_dir, spec, dtype, **metadata)
+    return write_export(directory, policy, params, statistics, processor_dir, spec, dtype, overwrite, **metadata)
 
 
 def load_exported_policy(directory: str):
