@@ -91,7 +91,7 @@ class PointVLA(nn.Module):
         return self.fuse(hidden, prompt, reasoning), self.vlm.head(hidden)
 
     def __call__(self, input_ids, attention_mask, pixel_values, image_grid_thw, labels,
-                 noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, "B"], state: Float[Array, "B S"],
+                 noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, " B"], state: Float[Array, "B S"],
                  points: Float[Array, "B N C"] | None = None, points_mask: Bool[Array, "B N"] | None = None):
         """ε̂ (B, T, A) float32 and the LM logits (B, L, V)."""
         cond, logits = self.condition(input_ids, attention_mask, pixel_values, image_grid_thw, labels)
@@ -151,7 +151,7 @@ class PolicyOutput(NamedTuple):
 
     actions: Float[Array, "B T A"]
     reasoning: Int[Array, "B N"] | None
-    num_reasoning_tokens: Int[Array, "B"] | None
+    num_reasoning_tokens: Int[Array, " B"] | None
 
 
 def _condition_config(config: PointVLAConfig) -> PointVLAConfig:
