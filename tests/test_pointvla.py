@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 import qwen_tiny as qt
 
 torch = pytest.importorskip("torch")
@@ -22,9 +21,9 @@ from torch_scaledp import TorchScaleDP, randomize_  # noqa: E402
 from pointvla_jax.convert import load_state_dict  # noqa: E402
 from pointvla_jax.convert.__main__ import main as convert_main  # noqa: E402
 from pointvla_jax.convert.dexvla import load_dexvla  # noqa: E402
-from pointvla_jax.policy import load_pointvla  # noqa: E402
 from pointvla_jax.models.pointvla import lm_cross_entropy, pointvla_loss, sample_actions  # noqa: E402
 from pointvla_jax.models.qwen2_vl import greedy_generate  # noqa: E402
+from pointvla_jax.policy import load_pointvla  # noqa: E402
 from pointvla_jax.training.optimizer import count_parameters, pointvla_freeze_labels  # noqa: E402
 
 HEAD = dict(depth=3, width=32, num_heads=4, action_dim=14, state_dim=14, cond_dim=64, horizon=6, combine_hidden=40)

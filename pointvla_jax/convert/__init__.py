@@ -1,8 +1,7 @@
 """PyTorch / safetensors checkpoints (DexVLA, Hugging Face layouts) → Flax parameter trees."""
 
 from pointvla_jax.convert.qwen2_vl import load_qwen2_vl
-from pointvla_jax.convert.scaledp import (scaledp_config_from_torch, scaledp_params_from_torch,
-                                          scaledp_params_to_torch)
+from pointvla_jax.convert.scaledp import scaledp_config_from_torch, scaledp_params_from_torch, scaledp_params_to_torch
 from pointvla_jax.convert.torch_io import CheckpointError, load_state_dict
 from pointvla_jax.policy.checkpoint import load_params, save_params  # the format the converters write
 

@@ -3,7 +3,8 @@
     python -m pointvla_jax.convert dexvla --checkpoint DEXVLA_DIR --out OUT_DIR [--inject-blocks 11,12,13,14,15]
 
 writes the converted params (orbax) and a config.json in the project's checkpoint format
-(`pointvla_jax.policy.checkpoint`), from which `load_pointvla(OUT_DIR)` rebuilds the model. The point injector is not in DexVLA checkpoints: with `inject_blocks`
+(`pointvla_jax.policy.checkpoint`), from which `load_pointvla(OUT_DIR)` rebuilds the model.
+The point injector is not in DexVLA checkpoints: with `inject_blocks`
 it starts fresh, zero-initialised, so the converted policy computes what DexVLA did.
 """
 
@@ -33,7 +34,8 @@ def _token_id(cfg: dict, name: str, default: int) -> int:
 
 def load_dexvla(path: str | Path, *, inject_blocks: tuple[int, ...] = (), point_dim: int = 3,
                 num_heads: int | None = None, injector_seed: int = 0) -> tuple[PointVLA, dict]:
-    """`policy, params = load_dexvla(dir)`: config.json + safetensors of DexVLA's `Qwen2VLForConditionalGenerationForVLA`."""
+    """`policy, params = load_dexvla(dir)`: config.json + safetensors of DexVLA's
+    `Qwen2VLForConditionalGenerationForVLA`."""
     path = Path(path)
     if not (path / "config.json").is_file():
         raise CheckpointError(f"{path} has no config.json")

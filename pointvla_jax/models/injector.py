@@ -13,7 +13,7 @@ Axes: B batch, T action tokens, D expert width, R bottleneck width per token.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp

@@ -2,8 +2,9 @@
 
 All images of a batch are packed into one sequence of patches (as transformers'
 processor emits them); each image (each temporal frame of it) attends only to
-itself, through a block-diagonal mask (optionally per group of images, see `groups`). The per-patch layout is computed from
-`image_grid_thw` inside the graph, so images of any size go through one jit.
+itself, through a block-diagonal mask (optionally per group of images, see `groups`).
+The per-patch layout is computed from `image_grid_thw` inside the graph, so images of
+any size go through one jit.
 
 Einsum axes: G groups of images, P patches, E vision width, N heads, H head dim (see attention.py).
 """

@@ -266,12 +266,12 @@ class ScaleDP(nn.Module):
         check_expert_points(self.config, points, points_mask)
         return self.injector.encode(points, points_mask)
 
-    def context(self, timesteps: Int[Array, "B"] | Int[Array, "S 1"], cond: Float[Array, "B C"],
+    def context(self, timesteps: Int[Array, " B"] | Int[Array, "steps 1"], cond: Float[Array, "B C"],
                 state: Float[Array, "B S"], points: Float[Array, "B N P"] | None = None,
                 points_mask: Bool[Array, "B N"] | None = None) -> DenoiseContext:
         """Everything but the noisy sample: c = t_emb(t) + cond_obs_emb(combine([cond, state])), its adaLN
         modulations, and the point embedding. The training forward passes one timestep per row, (B,); a
-        sampler passes its whole schedule, (S, 1), and gets every step's modulations with a leading S axis.
+        sampler passes its whole schedule, (steps, 1), and gets every step's modulations with a leading steps axis.
         """
         width = self.config.width
         t_emb = self.embed_timesteps(timesteps.reshape(-1)).reshape(timesteps.shape + (width,))

@@ -52,7 +52,8 @@ def policy_batch(batch: Mapping[str, object], processor: VLAProcessor, *, train:
         out.update(labels=inputs["labels"], actions=np.asarray(batch["actions"], np.float32),
                    is_pad=np.asarray(batch["is_pad"], bool))
     if use_points:
-        out.update(points=np.asarray(batch["point_cloud"], np.float32), points_mask=np.asarray(batch["point_mask"], bool))
+        out.update(points=np.asarray(batch["point_cloud"], np.float32),
+                   points_mask=np.asarray(batch["point_mask"], bool))
     return out
 
 

@@ -110,5 +110,6 @@ def make_freeze_labels(config: ml_collections.ConfigDict, params) -> dict:
     if freeze == "none":
         return freeze_labels(params)
     if isinstance(freeze, ml_collections.ConfigDict):
-        return freeze_labels(params, frozen=tuple(freeze.get("frozen", ())), trainable=tuple(freeze.get("trainable", ())))
+        return freeze_labels(params, frozen=tuple(freeze.get("frozen", ())),
+                             trainable=tuple(freeze.get("trainable", ())))
     raise ValueError(f"config.freeze must be 'pointvla', 'none' or {{frozen: [...], trainable: [...]}}, got {freeze!r}")
