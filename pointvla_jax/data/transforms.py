@@ -24,7 +24,7 @@ import numpy as np
 import tensorflow as tf
 
 from pointvla_jax.data.normalization import normalize
-from pointvla_jax.data.pointcloud import preprocess_point_cloud
+from pointvla_jax.points import preprocess_point_cloud
 
 
 def restructure_episode(episode: dict, keys, cameras) -> dict:
@@ -132,6 +132,10 @@ def process_point_cloud(
     seed: tf.Tensor,
 ) -> dict:
     """Decodes the stored point cloud, crops it to the workspace box, samples a fixed count.
+
+    The crop and sampling are `pointvla_jax.points.preprocess_point_cloud`, the
+    function inference and simulation call too, run through `tf.numpy_function`:
+    its farthest-point kernel releases the GIL, so parallel map calls overlap.
 
     Args:
       frame: with point_cloud string () (serialised float32 (N, C)).

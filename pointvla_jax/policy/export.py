@@ -42,7 +42,7 @@ class PointCloudSpec:
     num_points: int
     crop_low: tuple[float, float, float]
     crop_high: tuple[float, float, float]
-    sampling: str = "uniform"  # or "farthest" (data.pointcloud.SAMPLING_METHODS)
+    sampling: str = "uniform"  # or "farthest" (points.SAMPLING_METHODS)
 
 
 @dataclasses.dataclass(frozen=True)

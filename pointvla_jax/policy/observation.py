@@ -17,7 +17,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from pointvla_jax.data.pointcloud import preprocess_point_cloud
+from pointvla_jax.points import preprocess_point_cloud
 from pointvla_jax.policy.export import PolicySpec
 
 
