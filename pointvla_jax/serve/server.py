@@ -1,0 +1,187 @@
+"""A websocket policy server speaking openpi's protocol, over any object with the `Policy` interface.
+
+    server = PolicyServer(Policy.load(export_dir), camera_map={"cam_high": "top"}, default_prompt="fold")
+    server.run(host="0.0.0.0", port=8000)            # blocks; compiles (warmup) before listening
+    with server.running(port=0) as url: ...          # in a background thread (tests, benchmarks)
+
+Per connection: one binary frame with the metadata (msgpack), then for each binary msgpack
+observation one binary msgpack reply {"actions": float32 (horizon, action_dim) in robot units,
+"server_timing": {"infer_ms", "queue_ms", "prev_total_ms" (from the second reply on)}}.
+`GET /healthz` on the same port answers 200 "OK". A bad request (not msgpack, a missing or
+unknown key, a wrong shape or dtype, NaN, an unknown camera: any `ValueError` of the request
+adapter or the policy) gets a text frame naming the problem and close code 1011; so does an
+internal error (with its traceback in the log). Other connections and the process live on.
+
+Inference runs in one worker thread fed in arrival order (a FIFO queue): the event loop keeps
+answering /healthz, handshakes and decoding while a chunk is sampled, no request waits behind
+more than the requests that arrived before it, and the policy sees one observation at a time
+(batch 1, the size compiled at start, each with its own rng). `queue_ms` is how long a request
+waited for the worker.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import http
+import logging
+import statistics
+import threading
+import time
+import traceback
+
+import numpy as np
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
+
+from pointvla_jax.serve.msgpack_numpy import packb, unpackb
+from pointvla_jax.serve.observation import RNG_KEY, RequestAdapter
+
+log = logging.getLogger("pointvla_jax.serve")
+HEALTH_PATH = "/healthz"
+
+
+class PolicyServer:
+    """Serves `policy` (`metadata`, `warmup(batch_size)`, `sample(observation, rng=None)`) over websockets."""
+
+    def __init__(self, policy, *, camera_map: dict[str, str] | None = None, default_prompt: str | None = None):
+        self.policy = policy
+        self.adapter = RequestAdapter(policy.metadata, camera_map, default_prompt)
+        self.metadata = {**policy.metadata, "server": "pointvla_jax.serve", "client_cameras": self.adapter.client_cameras(),
+                         "default_prompt": self.adapter.default_prompt, "rng_key": RNG_KEY}
+        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
+        self._warm = False
+        self.requests_served = 0
+
+    def warmup(self) -> None:
+        """Compiles the policy for batch 1 (once), so the first request is as fast as the rest."""
+        if not self._warm:
+            started = time.monotonic()
+            self.policy.warmup(batch_size=1)
+            self._warm = True
+            log.info("policy compiled in %.1f s", time.monotonic() - started)
+
+    # --- inference (worker thread) -----------------------------------------------------------------
+
+    def _infer(self, observation: dict, rng: np.ndarray | None, enqueued: float) -> tuple[np.ndarray, float, float]:
+        started = time.monotonic()
+        actions = self.policy.sample(observation) if rng is None else self.policy.sample(observation, rng=rng)
+        actions = np.asarray(actions, np.float32)
+        return actions, (time.monotonic() - started) * 1e3, (started - enqueued) * 1e3
+
+    # --- websocket side (event loop) ---------------------------------------------------------------
+
+    @staticmethod
+    def _health(connection: ServerConnection, request):
+        if request.path == HEALTH_PATH:
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        return None  # go on with the websocket handshake
+
+    @staticmethod
+    async def _refuse(connection: ServerConnection, text: str, reason: str) -> None:
+        with contextlib.suppress(ConnectionClosed):
+            await connection.send(text)  # a str is sent as a text frame: openpi's clients raise on it
+            await connection.close(code=CloseCode.INTERNAL_ERROR, reason=reason)
+
+    async def _handle(self, connection: ServerConnection) -> None:
+        peer = connection.remote_address
+        log.info("connection from %s", peer)
+        loop = asyncio.get_running_loop()
+        latencies = []
+        prev_total_ms = None
+        try:
+            await connection.send(packb(self.metadata))
+            while True:
+                message = await connection.recv()
+                received = time.monotonic()
+                try:
+                    if isinstance(message, str):
+                        raise ValueError("expected a binary msgpack frame, got a text frame")
+                    observation, rng = self.adapter(unpackb(message))
+                    actions, infer_ms, queue_ms = await loop.run_in_executor(
+                        self._worker, self._infer, observation, rng, time.monotonic())
+                except ValueError as error:
+                    log.warning("bad request from %s: %s", peer, error)
+                    await self._refuse(connection, f"bad request: {error}", "bad request")
+                    return
+                except Exception as error:  # the policy failed: report it, keep the process serving
+                    log.error("inference failed for %s:\n%s", peer, traceback.format_exc())
+                    await self._refuse(connection, f"internal server error: {type(error).__name__}: {error}\n"
+                                                   f"{traceback.format_exc()}", "internal server error")
+                    return
+                timing = {"infer_ms": infer_ms, "queue_ms": queue_ms}
+                if prev_total_ms is not None:
+                    timing["prev_total_ms"] = prev_total_ms
+                await connection.send(packb({"actions": actions, "server_timing": timing}))
+                prev_total_ms = (time.monotonic() - received) * 1e3
+                latencies.append(prev_total_ms)
+                self.requests_served += 1
+        except ConnectionClosed:
+            pass
+        finally:
+            if latencies:
+                log.info("%s closed after %d requests, median %.1f ms per request", peer, len(latencies),
+                         statistics.median(latencies))
+            else:
+                log.info("%s closed", peer)
+
+    async def serve(self, host: str, port: int, *, started=None, stop: asyncio.Future | None = None) -> None:
+        """Listens until `stop` resolves (forever if None); calls `started(port)` once listening."""
+        async with serve(self._handle, host, port, compression=None, max_size=None,
+                         process_request=self._health) as server:
+            bound = server.sockets[0].getsockname()[1]
+            log.info("serving on ws://%s:%d (health: http://%s:%d%s)", host, bound, host, bound, HEALTH_PATH)
+            if started is not None:
+                started(bound)
+            await (stop if stop is not None else asyncio.get_running_loop().create_future())
+
+    def run(self, host: str = "0.0.0.0", port: int = 8000) -> None:
+        """Compiles, then serves until interrupted (Ctrl-C / SIGTERM)."""
+        self.warmup()
+        try:
+            asyncio.run(self._serve_until_signal(host, port))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self._worker.shutdown(wait=False, cancel_futures=True)
+            log.info("stopped after %d requests", self.requests_served)
+
+    async def _serve_until_signal(self, host: str, port: int) -> None:
+        import signal
+
+        loop = asyncio.get_running_loop()
+        stop = loop.create_future()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
+        await self.serve(host, port, stop=stop)
+
+    @contextlib.contextmanager
+    def running(self, host: str = "127.0.0.1", port: int = 0, timeout: float = 30.0):
+        """Compiles, serves in a daemon thread, yields "ws://HOST:PORT", stops on exit."""
+        self.warmup()
+        loop = asyncio.new_event_loop()
+        stop = loop.create_future()
+        bound = concurrent.futures.Future()
+        errors = []
+
+        def main():
+            try:
+                loop.run_until_complete(self.serve(host, port, started=bound.set_result, stop=stop))
+            except BaseException as error:  # surfaced to the caller below
+                errors.append(error)
+                if not bound.done():
+                    bound.set_exception(error)
+            finally:
+                loop.close()
+
+        thread = threading.Thread(target=main, name="policy-server", daemon=True)
+        thread.start()
+        try:
+            yield f"ws://{host}:{bound.result(timeout=timeout)}"
+        finally:
+            loop.call_soon_threadsafe(lambda: stop.done() or stop.set_result(None))
+            thread.join(timeout=timeout)
+            if errors:
+                raise errors[0]

@@ -1,0 +1,338 @@
+"""The policy server over loopback: openpi's protocol from a client written here against its facts,
+bad requests, /healthz, several clients at once, the CLI, and `PolicyClient`.
+
+The server runs in a thread of this process (`PolicyServer.running`, a free port) over a fake
+policy with the `Policy` interface whose actions are a known function of the observation and
+rng, so every test is fast and its expected answer exact. Every receive has a timeout.
+"""
+
+import threading
+import time
+import urllib.request
+
+import msgpack
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from pointvla_jax.serve.client import PolicyClient
+from pointvla_jax.serve.msgpack_numpy import CodecError, packb, unpackb
+from pointvla_jax.serve.observation import parse_camera_map
+from pointvla_jax.serve.server import PolicyServer
+
+TIMEOUT = 30.0
+HORIZON, ACTION_DIM, STATE_DIM = 6, 14, 14
+
+
+class FakePolicy:
+    """The `Policy` interface: checks its observation like the real one, answers a known function of it."""
+
+    metadata = {"cameras": {"top": [28, 28], "wrist": [28, 28]}, "state_dim": STATE_DIM, "action_dim": ACTION_DIM,
+                "action_horizon": HORIZON, "point_cloud": None}
+
+    def __init__(self):
+        self.calls = []  # ("warmup", batch) / ("sample", prompt, rng or None)
+        self.delay = 0.0
+        self.fail_with = None
+
+    def warmup(self, batch_size=1):
+        self.calls.append(("warmup", batch_size))
+
+    def sample(self, observation, rng=None):
+        self.calls.append(("sample", observation["prompt"], None if rng is None else tuple(np.asarray(rng).tolist())))
+        if self.fail_with is not None:
+            raise self.fail_with
+        state = observation.get("state")
+        if state is None:
+            raise ValueError("observation key 'state' is missing")
+        if state.shape != (STATE_DIM,) or state.dtype != np.float32:
+            raise ValueError(f"'state': expected float32 ({STATE_DIM},), got {state.dtype} {state.shape}")
+        if not np.all(np.isfinite(state)):
+            raise ValueError("'state' contains NaN or inf")
+        time.sleep(self.delay)
+        return expected_actions(observation["images"], state, rng)
+
+
+def expected_actions(images, state, rng=None):
+    """What FakePolicy answers: depends on every camera's pixels (in HWC), the state and the rng."""
+    pixels = sum(float(np.asarray(images[c], np.float64)[..., 0].mean() + images[c][0, 0, 2]) for c in sorted(images))
+    noise = 0.0 if rng is None else float(np.asarray(rng, np.uint64).sum() % 1000)
+    base = np.arange(HORIZON * ACTION_DIM, dtype=np.float32).reshape(HORIZON, ACTION_DIM)
+    return (base + state[None, :] + np.float32(pixels + noise)).astype(np.float32)
+
+
+def pack_like_openpi(obj) -> bytes:
+    """The protocol's msgpack-numpy encoding written independently of the package's codec (design §8)."""
+    def default(value):
+        if isinstance(value, np.ndarray):
+            return {b"__ndarray__": True, b"data": value.tobytes(), b"dtype": value.dtype.str, b"shape": value.shape}
+        if isinstance(value, np.generic):
+            return {b"__npgeneric__": True, b"data": value.item(), b"dtype": value.dtype.str}
+        raise TypeError(type(value))
+    return msgpack.packb(obj, default=default, use_bin_type=True)
+
+
+def unpack_like_openpi(payload: bytes):
+    def hook(obj):
+        if b"__ndarray__" in obj:
+            return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
+        if b"__npgeneric__" in obj:
+            return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+        return obj
+    return msgpack.unpackb(payload, object_hook=hook, raw=False)
+
+
+def observation(seed=0, layout="hwc"):
+    rng = np.random.default_rng(seed)
+    images = {c: rng.integers(0, 256, (20, 24, 3), dtype=np.uint8) for c in ("top", "wrist")}
+    state = rng.standard_normal(STATE_DIM).astype(np.float32)
+    sent = images
+    if layout == "chw":
+        sent = {c: np.ascontiguousarray(np.moveaxis(i, -1, 0)) for c, i in images.items()}
+    elif layout == "float":
+        sent = {c: (i / np.float32(255.0)).astype(np.float32) for c, i in images.items()}
+    return {"state": state, "images": sent, "prompt": "lift the box"}, images
+
+
+@pytest.fixture(scope="module")
+def served():
+    policy = FakePolicy()
+    server = PolicyServer(policy, camera_map={"cam_high": "top", "cam_left_wrist": "wrist", "cam_low": ""},
+                          default_prompt="do the task")
+    with server.running() as url:
+        yield dict(policy=policy, server=server, url=url, http=url.replace("ws://", "http://"))
+
+
+@pytest.fixture(autouse=True)
+def fresh_policy_settings(served):
+    served["policy"].delay, served["policy"].fail_with = 0.0, None
+
+
+def open_connection(url):
+    connection = connect(url, compression=None, max_size=None, open_timeout=TIMEOUT, legacy=True)
+    metadata = unpack_like_openpi(connection.recv(timeout=TIMEOUT))
+    return connection, metadata
+
+
+def ask(connection, obs):
+    connection.send(pack_like_openpi(obs))
+    reply = connection.recv(timeout=TIMEOUT)
+    assert isinstance(reply, bytes), reply
+    return unpack_like_openpi(reply)
+
+
+def expect_refusal(url, payload, *words):
+    """Sends `payload` (bytes or str); the server must answer a text frame with `words`, then close 1011."""
+    connection, _ = open_connection(url)
+    with connection:
+        connection.send(payload)
+        text = connection.recv(timeout=TIMEOUT)
+        assert isinstance(text, str), "expected a text frame"
+        for word in words:
+            assert word in text, (word, text)
+        with pytest.raises(ConnectionClosed):
+            connection.recv(timeout=TIMEOUT)
+        assert connection.close_code == 1011
+    return text
+
+
+def test_codec_round_trip_and_read_only_views():
+    values = {"f": np.arange(6, dtype=np.float32).reshape(2, 3), "u8": np.zeros((2, 1, 3), np.uint8),
+              "b": np.array([True, False]), "i64": np.array([-1, 2 ** 40]), "e": np.zeros((0, 4), np.float16),
+              "strided": np.arange(10.0)[::3], "s": np.float32(1.5), "i": np.int16(-3), "text": "x", "n": None,
+              "nested": [{"a": np.ones(2, np.float64)}]}
+    decoded = unpackb(packb(values))
+    for key in ("f", "u8", "b", "i64", "e", "strided"):
+        np.testing.assert_array_equal(decoded[key], values[key])
+        assert decoded[key].dtype == values[key].dtype and not decoded[key].flags.writeable
+    assert decoded["s"] == np.float32(1.5) and decoded["s"].dtype == np.float32 and decoded["i"].dtype == np.int16
+    assert decoded["text"] == "x" and decoded["n"] is None
+    np.testing.assert_array_equal(decoded["nested"][0]["a"], np.ones(2))
+    # Interoperates with the protocol's encoding written independently.
+    np.testing.assert_array_equal(unpackb(pack_like_openpi(values))["f"], values["f"])
+    np.testing.assert_array_equal(unpack_like_openpi(packb(values))["i64"], values["i64"])
+
+
+@pytest.mark.parametrize("value", [np.zeros(2, np.complex64), np.array([object()], dtype=object),
+                                   np.zeros(2, dtype=[("a", "<f4")])])
+def test_codec_refuses_complex_object_and_structured(value):
+    with pytest.raises(CodecError, match="refused"):
+        packb({"x": value})
+
+
+@pytest.mark.parametrize("tampered, words", [
+    ({b"__ndarray__": True, b"data": b"\0" * 7, b"dtype": "<f4", b"shape": [2]}, "needs 8 bytes"),
+    ({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "<c8", b"shape": [1]}, "refused"),
+    ({b"__ndarray__": True, b"data": b"", b"dtype": "nonsense", b"shape": [0]}, "unknown dtype"),
+    ({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]}, "non-negative"),
+])
+def test_codec_refuses_malformed_arrays(tampered, words):
+    with pytest.raises(CodecError, match=words):
+        unpackb(msgpack.packb({"x": tampered}, use_bin_type=True))
+    with pytest.raises(CodecError, match="not valid msgpack"):
+        unpackb(b"\xc1 definitely not msgpack")
+
+
+def test_metadata_on_connect_then_round_trip(served):
+    connection, metadata = open_connection(served["url"])
+    with connection:
+        for key, value in FakePolicy.metadata.items():
+            assert metadata[key] == value
+        assert metadata["client_cameras"] == {"top": "top", "wrist": "wrist", "cam_high": "top",
+                                              "cam_left_wrist": "wrist", "cam_low": ""}
+        obs, images = observation(1)
+        first = ask(connection, obs)
+        assert first["actions"].dtype == np.float32 and first["actions"].shape == (HORIZON, ACTION_DIM)
+        np.testing.assert_array_equal(first["actions"], expected_actions(images, obs["state"]))
+        assert set(first["server_timing"]) == {"infer_ms", "queue_ms"}
+        second = ask(connection, observation(2)[0])
+        assert set(second["server_timing"]) == {"infer_ms", "queue_ms", "prev_total_ms"}
+        assert second["server_timing"]["prev_total_ms"] >= first["server_timing"]["infer_ms"]
+
+
+def test_compiled_before_the_first_request(served):
+    calls = served["policy"].calls
+    assert calls[0] == ("warmup", 1) and [c for c in calls if c[0] == "warmup"] == [("warmup", 1)]
+
+
+@pytest.mark.parametrize("layout", ["chw", "float"])
+def test_chw_and_float_images_reach_the_policy_as_uint8_hwc(served, layout):
+    obs, images = observation(3, layout)
+    connection, _ = open_connection(served["url"])
+    with connection:
+        np.testing.assert_array_equal(ask(connection, obs)["actions"], expected_actions(images, obs["state"]))
+
+
+def test_openpi_camera_names_default_prompt_and_rng(served):
+    obs, images = observation(4, "chw")
+    openpi_obs = {"state": obs["state"], "images": {"cam_high": obs["images"]["top"],
+                                                    "cam_left_wrist": obs["images"]["wrist"],
+                                                    "cam_low": np.zeros((3, 8, 8), np.uint8)}}
+    rng = np.array([7, 11], np.uint32)
+    connection, _ = open_connection(served["url"])
+    with connection:
+        reply = ask(connection, {**openpi_obs, "rng": rng})
+    np.testing.assert_array_equal(reply["actions"], expected_actions(images, obs["state"], rng))
+    assert served["policy"].calls[-1] == ("sample", "do the task", (7, 11))
+
+
+def valid(**changes):
+    obs = observation(5)[0]
+    obs.update(changes)
+    return {k: v for k, v in obs.items() if v is not None}
+
+
+BAD_REQUESTS = {
+    "not msgpack": (b"\xc1\xc1 not msgpack", ["not valid msgpack"]),
+    "text frame": ("hello", ["binary"]),
+    "not a map": (pack_like_openpi([1, 2]), ["map"]),
+    "missing state": (pack_like_openpi(valid(state=None)), ["'state'", "missing"]),
+    "missing images": (pack_like_openpi(valid(images=None)), ["'images'", "missing"]),
+    "wrong state shape": (pack_like_openpi(valid(state=np.zeros(3, np.float32))), ["'state'", "(3,)"]),
+    "wrong state dtype": (pack_like_openpi(valid(state=np.zeros(14, np.float64))), ["'state'", "float64"]),
+    "NaN state": (pack_like_openpi(valid(state=np.full(14, np.nan, np.float32))), ["'state'", "NaN"]),
+    "unknown camera": (pack_like_openpi(valid(images={"side": np.zeros((4, 4, 3), np.uint8)})),
+                       ["unknown camera", "'side'"]),
+    "missing camera": (pack_like_openpi(valid(images={"top": np.zeros((4, 4, 3), np.uint8)})), ["'wrist'"]),
+    "bad image shape": (pack_like_openpi(valid(images={"top": np.zeros((4, 4), np.uint8),
+                                                       "wrist": np.zeros((4, 4, 3), np.uint8)})), ["'top'", "shape"]),
+    "float image out of range": (pack_like_openpi(valid(images={"top": np.full((4, 4, 3), 2.0, np.float32),
+                                                                "wrist": np.zeros((4, 4, 3), np.uint8)})), ["[0, 1]"]),
+    "NaN image": (pack_like_openpi(valid(images={"top": np.full((4, 4, 3), np.nan, np.float32),
+                                                 "wrist": np.zeros((4, 4, 3), np.uint8)})), ["'top'", "NaN"]),
+    "unknown key": (pack_like_openpi(valid(stat=np.zeros(14, np.float32))), ["'stat'"]),
+    "bad rng": (pack_like_openpi(valid(rng=np.zeros(3, np.int64))), ["'rng'"]),
+    "bad prompt": (pack_like_openpi(valid(prompt=3)), ["'prompt'"]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_REQUESTS))
+def test_bad_request_is_named_then_closed_and_the_server_serves_on(served, name):
+    payload, words = BAD_REQUESTS[name]
+    bystander, _ = open_connection(served["url"])  # an unrelated client, connected throughout
+    with bystander:
+        text = expect_refusal(served["url"], payload, "bad request", *words)
+        assert "Traceback" not in text
+        obs, images = observation(6)
+        np.testing.assert_array_equal(ask(bystander, obs)["actions"], expected_actions(images, obs["state"]))
+    fresh, _ = open_connection(served["url"])
+    with fresh:
+        assert ask(fresh, observation(7)[0])["actions"].shape == (HORIZON, ACTION_DIM)
+
+
+def test_internal_error_is_reported_and_the_server_serves_on(served):
+    served["policy"].fail_with = RuntimeError("device lost")
+    expect_refusal(served["url"], pack_like_openpi(observation(8)[0]), "internal server error", "device lost")
+    served["policy"].fail_with = None
+    connection, _ = open_connection(served["url"])
+    with connection:
+        assert ask(connection, observation(9)[0])["actions"].shape == (HORIZON, ACTION_DIM)
+
+
+def test_healthz_answers_while_a_request_is_being_served(served):
+    with urllib.request.urlopen(served["http"] + "/healthz", timeout=TIMEOUT) as response:
+        assert response.status == 200 and response.read().strip() == b"OK"
+    served["policy"].delay = 1.0
+    connection, _ = open_connection(served["url"])
+    with connection:
+        connection.send(pack_like_openpi(observation(10)[0]))
+        time.sleep(0.2)  # the worker is now inside the 1 s sample
+        started = time.monotonic()
+        with urllib.request.urlopen(served["http"] + "/healthz", timeout=TIMEOUT) as response:
+            assert response.status == 200
+        other, metadata = open_connection(served["url"])  # a new connection's handshake and metadata, too
+        other.close()
+        assert time.monotonic() - started < 0.8 and metadata["action_horizon"] == HORIZON
+        assert isinstance(connection.recv(timeout=TIMEOUT), bytes)
+
+
+def test_two_clients_at_once_are_both_served_in_turn(served):
+    served["policy"].delay = 0.3
+    replies, errors = {}, []
+
+    def client(index):
+        try:
+            connection, _ = open_connection(served["url"])
+            with connection:
+                obs, images = observation(20 + index)
+                replies[index] = [(ask(connection, obs), expected_actions(images, obs["state"])) for _ in range(2)]
+        except Exception as error:  # reported by the main thread
+            errors.append(error)
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=TIMEOUT)
+    assert not errors and sorted(replies) == [0, 1]
+    for pairs in replies.values():
+        for reply, expected in pairs:
+            np.testing.assert_array_equal(reply["actions"], expected)
+    waits = [reply["server_timing"]["queue_ms"] for pairs in replies.values() for reply, _ in pairs]
+    assert max(waits) > 100  # one request waited for the other's 300 ms: queued, not lost or blocked
+
+
+def test_policy_client_has_the_policy_interface(served):
+    obs, images = observation(11)
+    import jax
+
+    key = jax.random.PRNGKey(3)
+    with PolicyClient(served["url"]) as client:
+        assert client.metadata["cameras"] == FakePolicy.metadata["cameras"]
+        client.warmup()
+        np.testing.assert_array_equal(client.sample(obs, rng=key), expected_actions(images, obs["state"], key))
+        batch = client.sample_batch([obs, obs], rng=key)
+        assert batch.shape == (2, HORIZON, ACTION_DIM)
+        np.testing.assert_array_equal(batch[1], expected_actions(images, obs["state"], jax.random.fold_in(key, 1)))
+        with pytest.raises(RuntimeError, match="'state'"):
+            client.sample(valid(state=np.zeros(2, np.float32)))
+        np.testing.assert_array_equal(client.sample(obs), expected_actions(images, obs["state"]))  # reconnected
+
+
+def test_camera_map_flag_and_errors():
+    assert parse_camera_map("cam_high=top, cam_low=") == {"cam_high": "top", "cam_low": ""}
+    with pytest.raises(ValueError, match="CLIENT_CAMERA=POLICY_CAMERA"):
+        parse_camera_map("cam_high")
+    with pytest.raises(ValueError, match="policy camera"):
+        PolicyServer(FakePolicy(), camera_map={"cam_high": "front"})
