@@ -193,7 +193,9 @@ def test_metadata_on_connect_then_round_trip(served):
 
 def test_compiled_before_the_first_request(served):
     calls = served["policy"].calls
-    assert calls[0] == ("warmup", 1) and [c for c in calls if c[0] == "warmup"] == [("warmup", 1)]
+    # policy.warmup, then one example request through the adapter with an explicit rng, before any client.
+    assert calls[:2] == [("warmup", 1), ("sample", "do the task", (0, 0))]
+    assert [c for c in calls if c[0] == "warmup"] == [("warmup", 1)]
 
 
 @pytest.mark.parametrize("layout", ["chw", "float"])

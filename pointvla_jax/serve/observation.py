@@ -62,6 +62,22 @@ def to_policy_image(image, name: str) -> np.ndarray:
     return np.round(image * 255.0).astype(np.uint8)
 
 
+def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up the object") -> dict:
+    """A plausible observation for a policy's `metadata` (warm-up, benchmarks): random uint8 (H, W, 3)
+    images at the camera sizes, a float32 state in [-0.5, 0.5], and, when the policy reads one, a
+    float32 (2 * num_points, point_dim) cloud inside the crop box (colours in [0, 1])."""
+    rng = np.random.default_rng(seed)
+    obs = {"images": {c: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for c, (h, w) in metadata["cameras"].items()},
+           "state": rng.uniform(-0.5, 0.5, metadata["state_dim"]).astype(np.float32), "prompt": prompt}
+    points = metadata.get("point_cloud")
+    if points is not None:
+        xyz = rng.uniform(np.asarray(points["crop_low"]), np.asarray(points["crop_high"]),
+                          (2 * int(points["num_points"]), 3))
+        colours = rng.uniform(0.0, 1.0, (xyz.shape[0], int(points["point_dim"]) - 3))
+        obs["point_cloud"] = np.concatenate([xyz, colours], -1).astype(np.float32)
+    return obs
+
+
 class RequestAdapter:
     """Turns decoded requests into policy observations for one policy's metadata (see module docstring)."""
 

@@ -31,13 +31,14 @@ import threading
 import time
 import traceback
 
+import jax
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 
 from pointvla_jax.serve.msgpack_numpy import packb, unpackb
-from pointvla_jax.serve.observation import RNG_KEY, RequestAdapter
+from pointvla_jax.serve.observation import RNG_KEY, RequestAdapter, example_observation
 
 log = logging.getLogger("pointvla_jax.serve")
 HEALTH_PATH = "/healthz"
@@ -56,10 +57,18 @@ class PolicyServer:
         self.requests_served = 0
 
     def warmup(self) -> None:
-        """Compiles the policy for batch 1 (once), so the first request is as fast as the rest."""
+        """Compiles the policy for batch 1 (once), so the first request is as fast as the rest.
+
+        `policy.warmup`, then one request's whole path (adapter, an explicit rng, sampling) on an
+        example observation, all on the worker thread: the first call with a request's rng otherwise
+        costs ~3x a steady one on the tiny policy (a jit cache entry of its own).
+        """
         if not self._warm:
             started = time.monotonic()
-            self.policy.warmup(batch_size=1)
+            self._worker.submit(self.policy.warmup, batch_size=1).result()
+            example = example_observation(self.policy.metadata, prompt=self.adapter.default_prompt or "warm up")
+            observation, rng = self.adapter({**example, RNG_KEY: np.zeros(2, np.uint32)})
+            self._worker.submit(self._infer, observation, rng, time.monotonic()).result()
             self._warm = True
             log.info("policy compiled in %.1f s", time.monotonic() - started)
 
@@ -67,7 +76,10 @@ class PolicyServer:
 
     def _infer(self, observation: dict, rng: np.ndarray | None, enqueued: float) -> tuple[np.ndarray, float, float]:
         started = time.monotonic()
-        actions = self.policy.sample(observation) if rng is None else self.policy.sample(observation, rng=rng)
+        if rng is None:
+            actions = self.policy.sample(observation)
+        else:  # as a jax array: numpy key data would compile a jit cache entry of its own on first use
+            actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng))
         actions = np.asarray(actions, np.float32)
         return actions, (time.monotonic() - started) * 1e3, (started - enqueued) * 1e3
 

@@ -1,0 +1,144 @@
+"""Benchmark: round-trip latency through the policy server vs the same policy in-process.
+
+    python bench/serve.py --export tiny=/tmp/pointvla_tiny/export [--export sim_2d=/tmp/pointvla_sim_2d/export] \
+        [--runs 20] [--clients 2]
+
+For each export: `Policy.load`, `warmup`, then `--runs` chunks alternating in-process
+`policy.sample(obs, rng)` and `PolicyClient.sample(obs, rng)` through a `PolicyServer` on a
+loopback port in this process (alternating, so load from other processes hits both alike).
+The observation is what a robot would send (uint8 HWC images at the policy's camera sizes,
+a state, a point cloud inside the crop box when the policy needs one). Reported per export:
+median in-process ms, median round trip ms, the server's median infer_ms, the overhead
+(round trip − in-process), the first request's round trip (compiled at start: it should be
+like the rest), and with `--clients N` the median round trip and requests/s of N clients
+sending at once (queued FIFO on one worker). The CPU model is printed beside the numbers;
+JSON goes to bench/results/serve.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import threading
+import time
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from pointvla_jax.policy import Policy
+from pointvla_jax.serve.client import PolicyClient
+from pointvla_jax.serve.observation import example_observation
+from pointvla_jax.serve.server import PolicyServer
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def cpu_model() -> str:
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return "unknown"
+
+
+def concurrent_round_trips(url: str, obs: dict, clients: int, per_client: int) -> tuple[list[float], float]:
+    """`clients` connections each sending `per_client` requests at once: (round trips ms, requests/s)."""
+    latencies, errors, lock = [], [], threading.Lock()
+
+    def run(index):
+        try:
+            with PolicyClient(url) as client:
+                for query in range(per_client):
+                    started = time.perf_counter()
+                    client.sample(obs, rng=jax.random.PRNGKey(1000 * index + query))
+                    with lock:
+                        latencies.append((time.perf_counter() - started) * 1e3)
+        except Exception as error:  # reported below
+            errors.append(error)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    started = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    if errors:
+        raise errors[0]
+    return latencies, clients * per_client / (time.perf_counter() - started)
+
+
+def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
+    policy = Policy.load(directory)
+    started = time.perf_counter()
+    server = PolicyServer(policy)
+    server.warmup()
+    compile_s = time.perf_counter() - started
+    obs = example_observation(policy.metadata, prompt="lift the box")
+    local, remote, infer = [], [], []
+    with server.running() as url, PolicyClient(url) as client:
+        first_started = time.perf_counter()
+        first = client.infer({**obs, "rng": np.asarray(jax.random.PRNGKey(0))})
+        first_ms = (time.perf_counter() - first_started) * 1e3
+        for run in tqdm(range(runs), desc=name, unit="pair"):
+            key = jax.random.PRNGKey(run + 1)
+            started = time.perf_counter()
+            expected = policy.sample(obs, rng=key)
+            local.append((time.perf_counter() - started) * 1e3)
+            started = time.perf_counter()
+            reply = client.infer({**obs, "rng": np.asarray(key)})
+            remote.append((time.perf_counter() - started) * 1e3)
+            infer.append(reply["server_timing"]["infer_ms"])
+            if not np.array_equal(reply["actions"], expected):
+                raise AssertionError(f"{name}: the server's actions differ from in-process ones for the same rng")
+        many, rate = concurrent_round_trips(url, obs, clients, max(2, runs // 2)) if clients > 1 else ([], 0.0)
+    result = {"export": directory, "metadata": {k: policy.metadata[k] for k in ("cameras", "action_horizon",
+                                                                                  "action_dim", "point_cloud")},
+              "compile_s": compile_s, "first_round_trip_ms": first_ms,
+              "first_infer_ms": first["server_timing"]["infer_ms"], "in_process_ms": statistics.median(local),
+              "round_trip_ms": statistics.median(remote), "server_infer_ms": statistics.median(infer),
+              "runs": runs}
+    result["overhead_ms"] = result["round_trip_ms"] - result["in_process_ms"]
+    if many:
+        result.update(clients=clients, concurrent_round_trip_ms=statistics.median(many),
+                      concurrent_requests_per_s=rate, sequential_requests_per_s=1e3 / result["round_trip_ms"])
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--export", action="append", required=True, metavar="NAME=DIR",
+                        help="an export to serve (repeatable)")
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--clients", type=int, default=2, help="clients at once in the concurrency phase (1: skip)")
+    parser.add_argument("--output", default=os.path.join(REPO, "bench", "results", "serve.json"))
+    args = parser.parse_args()
+    cpu = cpu_model()
+    print(f"CPU: {cpu} ({os.cpu_count()} cores), jax {jax.__version__}, backend {jax.default_backend()}")
+    results = {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "exports": {}}
+    for item in args.export:
+        name, sep, directory = item.partition("=")
+        if not sep:
+            parser.error(f"--export: expected NAME=DIR, got {item!r}")
+        results["exports"][name] = bench_export(name, directory, args.runs, args.clients)
+    print(f"\n| export | in-process | round trip | server infer | overhead | first round trip | "
+          f"{args.clients} clients: round trip, req/s (1 client req/s) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, r in results["exports"].items():
+        concurrent = (f"{r['concurrent_round_trip_ms']:.1f} ms, {r['concurrent_requests_per_s']:.2f} "
+                      f"({r['sequential_requests_per_s']:.2f})" if "clients" in r else "–")
+        print(f"| {name} | {r['in_process_ms']:.1f} ms | {r['round_trip_ms']:.1f} ms | {r['server_infer_ms']:.1f} ms | "
+              f"{r['overhead_ms']:+.1f} ms | {r['first_round_trip_ms']:.1f} ms | {concurrent} |")
+    os.makedirs(os.path.dirname(args.output), exist_ok=True)
+    with open(args.output, "w") as handle:
+        json.dump(results, handle, indent=1)
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
