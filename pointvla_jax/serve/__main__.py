@@ -2,7 +2,8 @@
 
     python -m pointvla_jax.serve --checkpoint /tmp/pointvla_tiny/export --port 8000 \
         [--host 0.0.0.0] [--default_prompt "lift the box"] \
-        [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] [--reasoning true|false] [--seed 0]
+        [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] \
+        [--reasoning true|false] [--max_new_tokens N] [--seed 0]
 
 `--camera_map` renames the cameras clients send (openpi's ALOHA names cam_high, cam_low,
 cam_left_wrist, cam_right_wrist) to the policy's; `NAME=` drops a camera the policy does not use.
@@ -28,6 +29,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--dataset", default="", help="whose statistics (un)normalise ('' = the only one)")
     parser.add_argument("--reasoning", choices=("true", "false"), default=None,
                         help="generate reasoning before the actions (default: as the export says)")
+    parser.add_argument("--max_new_tokens", type=int, default=0, help="reasoning length limit (0: the model's)")
     parser.add_argument("--seed", type=int, default=0, help="the server's own noise sequence (requests without rng)")
     return parser.parse_args(argv)
 
@@ -39,7 +41,8 @@ def main(argv=None) -> None:
     from pointvla_jax.serve.server import PolicyServer
 
     reasoning = None if args.reasoning is None else args.reasoning == "true"
-    policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed)
+    policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
+                         max_new_tokens=args.max_new_tokens or None)
     server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt)
     server.run(host=args.host, port=args.port)
 

@@ -64,10 +64,12 @@ def to_policy_image(image, name: str) -> np.ndarray:
 
 def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up the object") -> dict:
     """A plausible observation for a policy's `metadata` (warm-up, benchmarks): random uint8 (H, W, 3)
-    images at the camera sizes, a float32 state in [-0.5, 0.5], and, when the policy reads one, a
-    float32 (2 * num_points, point_dim) cloud inside the crop box (colours in [0, 1])."""
+    images at the camera sizes (224 x 224 where the policy leaves a size open: it resizes), a float32
+    state in [-0.5, 0.5], and, when the policy reads one, a float32 (2 * num_points, point_dim) cloud
+    inside the crop box (colours in [0, 1])."""
     rng = np.random.default_rng(seed)
-    obs = {"images": {c: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for c, (h, w) in metadata["cameras"].items()},
+    sizes = {c: tuple(size) if size else (224, 224) for c, size in metadata["cameras"].items()}
+    obs = {"images": {c: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for c, size in sizes.items()},
            "state": rng.uniform(-0.5, 0.5, metadata["state_dim"]).astype(np.float32), "prompt": prompt}
     points = metadata.get("point_cloud")
     if points is not None:
