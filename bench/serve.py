@@ -11,7 +11,8 @@ a state, a point cloud inside the crop box when the policy needs one). Reported 
 median in-process ms, median round trip ms, the server's median infer_ms, the overhead
 (round trip − in-process), the first request's round trip (compiled at start: it should be
 like the rest), and with `--clients N` the median round trip and requests/s of N clients
-sending at once (queued FIFO on one worker). The CPU model is printed beside the numbers;
+sending at once (queued FIFO on one worker), beside the samples/s of in-process
+`sample_batch` of N (what batching them instead would give). The CPU model is printed beside the numbers;
 JSON goes to bench/results/serve.json.
 """
 
@@ -97,6 +98,13 @@ def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
             if not np.array_equal(reply["actions"], expected):
                 raise AssertionError(f"{name}: the server's actions differ from in-process ones for the same rng")
         many, rate = concurrent_round_trips(url, obs, clients, max(2, runs // 2)) if clients > 1 else ([], 0.0)
+    batched = []
+    if clients > 1:  # what batching the clients' requests would give instead of queueing them
+        policy.warmup(batch_size=clients)
+        for run in range(max(2, runs // 2)):
+            started = time.perf_counter()
+            policy.sample_batch([obs] * clients, rng=jax.random.PRNGKey(run))
+            batched.append((time.perf_counter() - started) * 1e3)
     result = {"export": directory, "metadata": {k: policy.metadata[k] for k in ("cameras", "action_horizon",
                                                                                   "action_dim", "point_cloud")},
               "compile_s": compile_s, "first_round_trip_ms": first_ms,
@@ -106,7 +114,9 @@ def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
     result["overhead_ms"] = result["round_trip_ms"] - result["in_process_ms"]
     if many:
         result.update(clients=clients, concurrent_round_trip_ms=statistics.median(many),
-                      concurrent_requests_per_s=rate, sequential_requests_per_s=1e3 / result["round_trip_ms"])
+                      concurrent_requests_per_s=rate, sequential_requests_per_s=1e3 / result["round_trip_ms"],
+                      in_process_batch_ms=statistics.median(batched),
+                      in_process_batch_samples_per_s=clients * 1e3 / statistics.median(batched))
     return result
 
 
@@ -127,13 +137,14 @@ def main() -> None:
             parser.error(f"--export: expected NAME=DIR, got {item!r}")
         results["exports"][name] = bench_export(name, directory, args.runs, args.clients)
     print(f"\n| export | in-process | round trip | server infer | overhead | first round trip | "
-          f"{args.clients} clients: round trip, req/s (1 client req/s) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+          f"{args.clients} clients: round trip, req/s (1 client req/s) | in-process batch {args.clients}: samples/s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, r in results["exports"].items():
         concurrent = (f"{r['concurrent_round_trip_ms']:.1f} ms, {r['concurrent_requests_per_s']:.2f} "
                       f"({r['sequential_requests_per_s']:.2f})" if "clients" in r else "–")
+        batch = f"{r['in_process_batch_samples_per_s']:.2f}" if "clients" in r else "–"
         print(f"| {name} | {r['in_process_ms']:.1f} ms | {r['round_trip_ms']:.1f} ms | {r['server_infer_ms']:.1f} ms | "
-              f"{r['overhead_ms']:+.1f} ms | {r['first_round_trip_ms']:.1f} ms | {concurrent} |")
+              f"{r['overhead_ms']:+.1f} ms | {r['first_round_trip_ms']:.1f} ms | {concurrent} | {batch} |")
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
     with open(args.output, "w") as handle:
         json.dump(results, handle, indent=1)

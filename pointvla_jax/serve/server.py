@@ -50,8 +50,8 @@ class PolicyServer:
     def __init__(self, policy, *, camera_map: dict[str, str] | None = None, default_prompt: str | None = None):
         self.policy = policy
         self.adapter = RequestAdapter(policy.metadata, camera_map, default_prompt)
-        self.metadata = {**policy.metadata, "server": "pointvla_jax.serve", "client_cameras": self.adapter.client_cameras(),
-                         "default_prompt": self.adapter.default_prompt, "rng_key": RNG_KEY}
+        self.metadata = {**policy.metadata, "server": "pointvla_jax.serve", "rng_key": RNG_KEY,
+                         "client_cameras": self.adapter.client_cameras(), "default_prompt": self.adapter.default_prompt}
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
         self._warm = False
         self.requests_served = 0
