@@ -46,12 +46,12 @@ class FakePolicy:
         state = observation.get("state")
         if state is None:
             raise ValueError("observation key 'state' is missing")
-        if state.shape != (STATE_DIM,) or state.dtype != np.float32:
-            raise ValueError(f"'state': expected float32 ({STATE_DIM},), got {state.dtype} {state.shape}")
+        if state.shape != (STATE_DIM,) or not np.issubdtype(state.dtype, np.floating):
+            raise ValueError(f"'state': expected float ({STATE_DIM},), got {state.dtype} {state.shape}")
         if not np.all(np.isfinite(state)):
             raise ValueError("'state' contains NaN or inf")
         time.sleep(self.delay)
-        return expected_actions(observation["images"], state, rng)
+        return expected_actions(observation["images"], state.astype(np.float32), rng)
 
 
 def expected_actions(images, state, rng=None):
@@ -232,7 +232,7 @@ BAD_REQUESTS = {
     "missing state": (pack_like_openpi(valid(state=None)), ["'state'", "missing"]),
     "missing images": (pack_like_openpi(valid(images=None)), ["'images'", "missing"]),
     "wrong state shape": (pack_like_openpi(valid(state=np.zeros(3, np.float32))), ["'state'", "(3,)"]),
-    "wrong state dtype": (pack_like_openpi(valid(state=np.zeros(14, np.float64))), ["'state'", "float64"]),
+    "wrong state dtype": (pack_like_openpi(valid(state=np.zeros(14, np.int8) > 0)), ["'state'", "bool"]),
     "NaN state": (pack_like_openpi(valid(state=np.full(14, np.nan, np.float32))), ["'state'", "NaN"]),
     "unknown camera": (pack_like_openpi(valid(images={"side": np.zeros((4, 4, 3), np.uint8)})),
                        ["unknown camera", "'side'"]),
