@@ -51,15 +51,18 @@ class FakePolicy:
         if not np.all(np.isfinite(state)):
             raise ValueError("'state' contains NaN or inf")
         time.sleep(self.delay)
-        return expected_actions(observation["images"], state.astype(np.float32), rng)
+        return expected_actions(observation["images"], state.astype(np.float32))
+
+    def last_key(self):
+        return self.calls[-1][2]
 
 
-def expected_actions(images, state, rng=None):
-    """What FakePolicy answers: depends on every camera's pixels (in HWC), the state and the rng."""
+def expected_actions(images, state):
+    """What FakePolicy answers: depends on every camera's pixels (in HWC) and the state (the rng it got is
+    in `calls`)."""
     pixels = sum(float(np.asarray(images[c], np.float64)[..., 0].mean() + images[c][0, 0, 2]) for c in sorted(images))
-    noise = 0.0 if rng is None else float(np.asarray(rng, np.uint64).sum() % 1000)
     base = np.arange(HORIZON * ACTION_DIM, dtype=np.float32).reshape(HORIZON, ACTION_DIM)
-    return (base + state[None, :] + np.float32(pixels + noise)).astype(np.float32)
+    return (base + state[None, :] + np.float32(pixels)).astype(np.float32)
 
 
 def pack_like_openpi(obj) -> bytes:
@@ -81,6 +84,13 @@ def unpack_like_openpi(payload: bytes):
             return np.dtype(obj[b"dtype"]).type(obj[b"data"])
         return obj
     return msgpack.unpackb(payload, object_hook=hook, raw=False)
+
+
+def server_key(n, seed=0):
+    """The key data the server uses for its n-th request without rng."""
+    import jax
+
+    return tuple(np.asarray(jax.random.fold_in(jax.random.PRNGKey(seed), n)).tolist())
 
 
 def observation(seed=0, layout="hwc"):
@@ -193,8 +203,8 @@ def test_metadata_on_connect_then_round_trip(served):
 
 def test_compiled_before_the_first_request(served):
     calls = served["policy"].calls
-    # policy.warmup, then one example request through the adapter with an explicit rng, before any client.
-    assert calls[:2] == [("warmup", 1), ("sample", "do the task", (0, 0))]
+    # policy.warmup, then one example request through the adapter and the server's key, before any client.
+    assert calls[:2] == [("warmup", 1), ("sample", "do the task", server_key(0))]
     assert [c for c in calls if c[0] == "warmup"] == [("warmup", 1)]
 
 
@@ -215,8 +225,22 @@ def test_openpi_camera_names_default_prompt_and_rng(served):
     connection, _ = open_connection(served["url"])
     with connection:
         reply = ask(connection, {**openpi_obs, "rng": rng})
-    np.testing.assert_array_equal(reply["actions"], expected_actions(images, obs["state"], rng))
+    np.testing.assert_array_equal(reply["actions"], expected_actions(images, obs["state"]))
     assert served["policy"].calls[-1] == ("sample", "do the task", (7, 11))
+
+
+def test_requests_without_rng_get_the_servers_key_sequence():
+    policy = FakePolicy()
+    with PolicyServer(policy, seed=5).running() as url:
+        connection, _ = open_connection(url)
+        with connection:
+            for _ in range(2):
+                ask(connection, observation(12)[0])
+            ask(connection, {**observation(12)[0], "rng": np.array([1, 2], np.uint32)})
+            ask(connection, observation(12)[0])
+    # warm-up's key is not taken from the sequence; an explicit rng does not advance it.
+    assert [c[2] for c in policy.calls if c[0] == "sample"] == [server_key(0, 5), server_key(0, 5), server_key(1, 5),
+                                                                (1, 2), server_key(2, 5)]
 
 
 def valid(**changes):
@@ -323,10 +347,12 @@ def test_policy_client_has_the_policy_interface(served):
     with PolicyClient(served["url"]) as client:
         assert client.metadata["cameras"] == FakePolicy.metadata["cameras"]
         client.warmup()
-        np.testing.assert_array_equal(client.sample(obs, rng=key), expected_actions(images, obs["state"], key))
+        np.testing.assert_array_equal(client.sample(obs, rng=key), expected_actions(images, obs["state"]))
+        assert served["policy"].last_key() == tuple(np.asarray(key).tolist())
         batch = client.sample_batch([obs, obs], rng=key)
         assert batch.shape == (2, HORIZON, ACTION_DIM)
-        np.testing.assert_array_equal(batch[1], expected_actions(images, obs["state"], jax.random.fold_in(key, 1)))
+        np.testing.assert_array_equal(batch[1], expected_actions(images, obs["state"]))
+        assert served["policy"].last_key() == tuple(np.asarray(jax.random.fold_in(key, 1)).tolist())
         with pytest.raises(RuntimeError, match="'state'"):
             client.sample(valid(state=np.zeros(2, np.float32)))
         np.testing.assert_array_equal(client.sample(obs), expected_actions(images, obs["state"]))  # reconnected

@@ -30,20 +30,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--reasoning", choices=("true", "false"), default=None,
                         help="generate reasoning before the actions (default: as the export says)")
     parser.add_argument("--max_new_tokens", type=int, default=0, help="reasoning length limit (0: the model's)")
-    parser.add_argument("--seed", type=int, default=0, help="the server's own noise sequence (requests without rng)")
+    parser.add_argument("--seed", type=int, default=0, help="the server's key sequence for requests without rng")
     return parser.parse_args(argv)
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)  # not a line per /healthz probe
     from pointvla_jax.policy import Policy
     from pointvla_jax.serve.server import PolicyServer
 
     reasoning = None if args.reasoning is None else args.reasoning == "true"
     policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
                          max_new_tokens=args.max_new_tokens or None)
-    server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt)
+    server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed)
     server.run(host=args.host, port=args.port)
 
 

@@ -14,7 +14,7 @@ preprocessing stay the policy's, exactly as in-process evaluation:
 * `state`, `point_cloud`, `point_mask`: passed on as numpy arrays; the policy checks them.
 * `rng` (optional, an extension of openpi's protocol): uint32 (2,) raw key data of a
   `jax.random.PRNGKey`; the policy samples with exactly this key, so a remote rollout repeats an
-  in-process one. Without it (openpi's clients) the policy draws from its own sequence.
+  in-process one. Without it (openpi's clients) the server draws from its own sequence.
 Any other key is refused: a misspelt key must not be silently ignored.
 """
 

@@ -45,10 +45,18 @@ HEALTH_PATH = "/healthz"
 
 
 class PolicyServer:
-    """Serves `policy` (`metadata`, `warmup(batch_size)`, `sample(observation, rng=None)`) over websockets."""
+    """Serves `policy` (`metadata`, `warmup(batch_size)`, `sample(observation, rng)`) over websockets.
 
-    def __init__(self, policy, *, camera_map: dict[str, str] | None = None, default_prompt: str | None = None):
+    `seed`: the key of a request without "rng" is fold_in(PRNGKey(seed), n), n counting such requests.
+    """
+
+    def __init__(self, policy, *, camera_map: dict[str, str] | None = None, default_prompt: str | None = None,
+                 seed: int = 0):
         self.policy = policy
+        # Requests without an rng (openpi's clients) get fold_in(PRNGKey(seed), n) for the n-th of them:
+        # the policy is always called with an explicit key, one code path, warmed up once.
+        self._base_key = jax.random.PRNGKey(seed)
+        self._unkeyed_requests = 0
         self.adapter = RequestAdapter(policy.metadata, camera_map, default_prompt)
         self.metadata = {**policy.metadata, "server": "pointvla_jax.serve", "rng_key": RNG_KEY,
                          "client_cameras": self.adapter.client_cameras(), "default_prompt": self.adapter.default_prompt}
@@ -59,16 +67,17 @@ class PolicyServer:
     def warmup(self) -> None:
         """Compiles the policy for batch 1 (once), so the first request is as fast as the rest.
 
-        `policy.warmup`, then one request's whole path (adapter, an explicit rng, sampling) on an
-        example observation, all on the worker thread: the first call with a request's rng otherwise
-        costs ~3x a steady one on the tiny policy (a jit cache entry of its own).
+        `policy.warmup`, then one request's whole path (adapter, the server's key, sampling) on an
+        example observation, all on the worker thread: a first call with a key made differently
+        from warmup's otherwise costs ~3x a steady one on the tiny policy (jit cache entries of its own).
         """
         if not self._warm:
             started = time.monotonic()
             self._worker.submit(self.policy.warmup, batch_size=1).result()
             example = example_observation(self.policy.metadata, prompt=self.adapter.default_prompt or "warm up")
-            observation, rng = self.adapter({**example, RNG_KEY: np.zeros(2, np.uint32)})
+            observation, rng = self.adapter(example)
             self._worker.submit(self._infer, observation, rng, time.monotonic()).result()
+            self._unkeyed_requests = 0  # the warm-up's key is not taken from the clients' sequence
             self._warm = True
             log.info("policy compiled in %.1f s", time.monotonic() - started)
 
@@ -76,10 +85,12 @@ class PolicyServer:
 
     def _infer(self, observation: dict, rng: np.ndarray | None, enqueued: float) -> tuple[np.ndarray, float, float]:
         started = time.monotonic()
-        if rng is None:
-            actions = self.policy.sample(observation)
-        else:  # as a jax array: numpy key data would compile a jit cache entry of its own on first use
-            actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng))
+        if rng is None:  # only this worker thread counts, so no lock
+            key = jax.random.fold_in(self._base_key, self._unkeyed_requests)
+            self._unkeyed_requests += 1
+        else:  # a jax array, as the server's own keys: numpy key data would compile cache entries of its own
+            key = jax.numpy.asarray(rng)
+        actions = self.policy.sample(observation, rng=key)
         actions = np.asarray(actions, np.float32)
         return actions, (time.monotonic() - started) * 1e3, (started - enqueued) * 1e3
 
