@@ -69,7 +69,7 @@ class PolicyServer:
 
         `policy.warmup`, then one request's whole path (adapter, the server's key, sampling) on an
         example observation, all on the worker thread: a first call with a key made differently
-        from warmup's otherwise costs ~3x a steady one on the tiny policy (jit cache entries of its own).
+        from warmup's otherwise costs 3-5x a steady one on the tiny policy (jit cache entries of its own).
         """
         if not self._warm:
             started = time.monotonic()
@@ -86,11 +86,11 @@ class PolicyServer:
     def _infer(self, observation: dict, rng: np.ndarray | None, enqueued: float) -> tuple[np.ndarray, float, float]:
         started = time.monotonic()
         if rng is None:  # only this worker thread counts, so no lock
-            key = jax.random.fold_in(self._base_key, self._unkeyed_requests)
+            rng = np.asarray(jax.random.fold_in(self._base_key, self._unkeyed_requests))
             self._unkeyed_requests += 1
-        else:  # a jax array, as the server's own keys: numpy key data would compile cache entries of its own
-            key = jax.numpy.asarray(rng)
-        actions = self.policy.sample(observation, rng=key)
+        # Both kinds of key reach the policy made alike (a jax array from numpy key data): a key made
+        # otherwise (e.g. a jit output) gets jit cache entries of its own, compiled on its first use.
+        actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng))
         actions = np.asarray(actions, np.float32)
         return actions, (time.monotonic() - started) * 1e3, (started - enqueued) * 1e3
 
