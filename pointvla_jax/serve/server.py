@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import gc
 import http
 import logging
 import statistics
@@ -78,6 +79,10 @@ class PolicyServer:
             observation, rng = self.adapter(example)
             self._worker.submit(self._infer, observation, rng, time.monotonic()).result()
             self._unkeyed_requests = 0  # the warm-up's key is not taken from the clients' sequence
+            # Collect the loading and compilation garbage now, and keep what is left out of later
+            # collections, so that no early request pays for a full collection of it.
+            gc.collect()
+            gc.freeze()
             self._warm = True
             log.info("policy compiled in %.1f s", time.monotonic() - started)
 
