@@ -2,10 +2,12 @@
 
     python bench/serve.py --export tiny=/tmp/pointvla_tiny/export [--export sim_2d=/tmp/pointvla_sim_2d/export] \
         [--runs 20] [--clients 2]
+    python bench/serve.py --random tiny=configs/tiny.py --random sim_2d=configs/sim_2d.py  # random-init
 
-For each export: `Policy.load`, `warmup`, then `--runs` chunks alternating in-process
-`policy.sample(obs, rng)` and `PolicyClient.sample(obs, rng)` through a `PolicyServer` on a
-loopback port in this process (alternating, so load from other processes hits both alike).
+`--random NAME=CONFIG` writes a random-init export of a config first (no training: the
+latency does not depend on the weights). For each export: `Policy.load`, `warmup`, then
+`--runs` chunks alternating in-process `policy.sample(obs, rng)` and
+`PolicyClient.sample(obs, rng)` through a `PolicyServer` on a loopback port in this process (alternating, so load from other processes hits both alike).
 The observation is what a robot would send (uint8 HWC images at the policy's camera sizes,
 a state, a point cloud inside the crop box when the policy needs one). Reported per export:
 median in-process ms, median round trip ms, the server's median infer_ms, the overhead
@@ -19,10 +21,13 @@ JSON goes to bench/results/serve.json.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
 import subprocess
+import sys
+import tempfile
 import threading
 import time
 
@@ -36,6 +41,17 @@ from pointvla_jax.serve.observation import example_observation
 from pointvla_jax.serve.server import PolicyServer
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO, "tests"))  # the random-init export helper lives with the tests
+
+
+def random_export(config_path: str, directory: str) -> str:
+    """A random-init export of the config file at `config_path` (tests/serve_helpers.py)."""
+    from serve_helpers import write_random_export
+
+    spec = importlib.util.spec_from_file_location("bench_config", config_path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return write_random_export(module.get_config(), directory)
 
 
 def cpu_model() -> str:
@@ -86,6 +102,8 @@ def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
         first_started = time.perf_counter()
         first = client.infer({**obs, "rng": np.asarray(jax.random.PRNGKey(0))})
         first_ms = (time.perf_counter() - first_started) * 1e3
+        following = [client.infer({**obs, "rng": np.asarray(jax.random.PRNGKey(0))})["server_timing"]["infer_ms"]
+                     for _ in range(3)]
         for run in tqdm(range(runs), desc=name, unit="pair"):
             key = jax.random.PRNGKey(run + 1)
             started = time.perf_counter()
@@ -108,7 +126,8 @@ def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
     result = {"export": directory, "metadata": {k: policy.metadata[k] for k in ("cameras", "action_horizon",
                                                                                   "action_dim", "point_cloud")},
               "compile_s": compile_s, "first_round_trip_ms": first_ms,
-              "first_infer_ms": first["server_timing"]["infer_ms"], "in_process_ms": statistics.median(local),
+              "first_infer_ms": first["server_timing"]["infer_ms"], "next_three_infer_ms": following,
+              "in_process_ms": statistics.median(local),
               "round_trip_ms": statistics.median(remote), "server_infer_ms": statistics.median(infer),
               "runs": runs}
     result["overhead_ms"] = result["round_trip_ms"] - result["in_process_ms"]
@@ -122,8 +141,10 @@ def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--export", action="append", required=True, metavar="NAME=DIR",
+    parser.add_argument("--export", action="append", default=[], metavar="NAME=DIR",
                         help="an export to serve (repeatable)")
+    parser.add_argument("--random", action="append", default=[], metavar="NAME=CONFIG",
+                        help="serve a random-init export of this config file (repeatable)")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--clients", type=int, default=2, help="clients at once in the concurrency phase (1: skip)")
     parser.add_argument("--output", default=os.path.join(REPO, "bench", "results", "serve.json"))
@@ -131,11 +152,16 @@ def main() -> None:
     cpu = cpu_model()
     print(f"CPU: {cpu} ({os.cpu_count()} cores), jax {jax.__version__}, backend {jax.default_backend()}")
     results = {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "exports": {}}
-    for item in args.export:
-        name, sep, directory = item.partition("=")
-        if not sep:
-            parser.error(f"--export: expected NAME=DIR, got {item!r}")
-        results["exports"][name] = bench_export(name, directory, args.runs, args.clients)
+    if not args.export and not args.random:
+        parser.error("give at least one --export NAME=DIR or --random NAME=CONFIG")
+    scratch = tempfile.mkdtemp(prefix="bench_serve_")
+    for flag, items in (("--export", args.export), ("--random", args.random)):
+        for item in items:
+            name, sep, path = item.partition("=")
+            if not sep:
+                parser.error(f"{flag}: expected NAME=PATH, got {item!r}")
+            directory = path if flag == "--export" else random_export(path, os.path.join(scratch, name))
+            results["exports"][name] = bench_export(name, directory, args.runs, args.clients)
     print(f"\n| export | in-process | round trip | server infer | overhead | first round trip | "
           f"{args.clients} clients: round trip, req/s (1 client req/s) | in-process batch {args.clients}: samples/s |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")

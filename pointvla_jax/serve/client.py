@@ -88,14 +88,14 @@ class PolicyClient:
             import jax
 
             keys = [jax.random.fold_in(rng, i) for i in range(len(observations))]
-        return np.stack([self.sample(o, rng=k) for o, k in zip(observations, keys)])
+        return np.stack([self.sample(o, rng=k) for o, k in zip(observations, keys, strict=True)])
 
     def close(self) -> None:
         if self._connection is not None:
             self._connection.close()
             self._connection = None
 
-    def __enter__(self) -> "PolicyClient":
+    def __enter__(self) -> PolicyClient:
         return self
 
     def __exit__(self, *exc) -> None:

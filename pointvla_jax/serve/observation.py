@@ -20,7 +20,7 @@ Any other key is refused: a misspelt key must not be silently ignored.
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
