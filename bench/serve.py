@@ -7,7 +7,8 @@
 `--random NAME=CONFIG` writes a random-init export of a config first (no training: the
 latency does not depend on the weights). For each export: `Policy.load`, `warmup`, then
 `--runs` chunks alternating in-process `policy.sample(obs, rng)` and
-`PolicyClient.sample(obs, rng)` through a `PolicyServer` on a loopback port in this process (alternating, so load from other processes hits both alike).
+`PolicyClient.sample(obs, rng)` through a `PolicyServer` on a loopback port in this process
+(alternating, so load from other processes hits both alike).
 The observation is what a robot would send (uint8 HWC images at the policy's camera sizes,
 a state, a point cloud inside the crop box when the policy needs one). Reported per export:
 median in-process ms, median round trip ms, the server's median infer_ms, the overhead
