@@ -42,9 +42,12 @@ def main(argv=None) -> None:
     from pointvla_jax.serve.server import PolicyServer
 
     reasoning = None if args.reasoning is None else args.reasoning == "true"
-    policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
-                         max_new_tokens=args.max_new_tokens or None)
-    server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed)
+    try:
+        policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
+                             max_new_tokens=args.max_new_tokens or None)
+        server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed)
+    except (ValueError, OSError) as error:  # a wrong directory, export or flag: say so, no traceback
+        raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
     server.run(host=args.host, port=args.port)
 
 
