@@ -11,8 +11,8 @@ latency does not depend on the weights). For each export: `Policy.load`, `warmup
 (alternating, so load from other processes hits both alike).
 The observation is what a robot would send (uint8 HWC images at the policy's camera sizes,
 a state, a point cloud inside the crop box when the policy needs one). Reported per export:
-median in-process ms, median round trip ms, the server's median infer_ms, the overhead
-(round trip − in-process), the first request's round trip (compiled at start: it should be
+median in-process ms, median round trip ms, the server's median infer_ms, the transport
+(median of round trip − that request's infer_ms: client, codec, loopback), the first request's round trip (compiled at start: it should be
 like the rest), and with `--clients N` the median round trip and requests/s of N clients
 sending at once (queued FIFO on one worker), beside the samples/s of in-process
 `sample_batch` of N (what batching them instead would give). The CPU model is printed beside the numbers;
@@ -132,6 +132,8 @@ def bench_export(name: str, directory: str, runs: int, clients: int) -> dict:
               "round_trip_ms": statistics.median(remote), "server_infer_ms": statistics.median(infer),
               "runs": runs}
     result["overhead_ms"] = result["round_trip_ms"] - result["in_process_ms"]
+    # Client + codec + loopback: robust to load, unlike the difference of two separately timed medians.
+    result["transport_ms"] = statistics.median(r - i for r, i in zip(remote, infer, strict=True))
     if many:
         result.update(clients=clients, concurrent_round_trip_ms=statistics.median(many),
                       concurrent_requests_per_s=rate, sequential_requests_per_s=1e3 / result["round_trip_ms"],
@@ -163,7 +165,7 @@ def main() -> None:
                 parser.error(f"{flag}: expected NAME=PATH, got {item!r}")
             directory = path if flag == "--export" else random_export(path, os.path.join(scratch, name))
             results["exports"][name] = bench_export(name, directory, args.runs, args.clients)
-    print(f"\n| export | in-process | round trip | server infer | overhead | first round trip | "
+    print(f"\n| export | in-process | round trip | server infer | transport | first round trip | "
           f"{args.clients} clients: round trip, req/s (1 client req/s) | in-process batch {args.clients}: samples/s |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, r in results["exports"].items():
@@ -171,7 +173,7 @@ def main() -> None:
                       f"({r['sequential_requests_per_s']:.2f})" if "clients" in r else "–")
         batch = f"{r['in_process_batch_samples_per_s']:.2f}" if "clients" in r else "–"
         print(f"| {name} | {r['in_process_ms']:.1f} ms | {r['round_trip_ms']:.1f} ms | {r['server_infer_ms']:.1f} ms | "
-              f"{r['overhead_ms']:+.1f} ms | {r['first_round_trip_ms']:.1f} ms | {concurrent} | {batch} |")
+              f"{r['transport_ms']:.1f} ms | {r['first_round_trip_ms']:.1f} ms | {concurrent} | {batch} |")
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
     with open(args.output, "w") as handle:
         json.dump(results, handle, indent=1)
