@@ -12,10 +12,11 @@ latency does not depend on the weights). For each export: `Policy.load`, `warmup
 The observation is what a robot would send (uint8 HWC images at the policy's camera sizes,
 a state, a point cloud inside the crop box when the policy needs one). Reported per export:
 median in-process ms, median round trip ms, the server's median infer_ms, the transport
-(median of round trip − that request's infer_ms: client, codec, loopback), the first request's round trip (compiled at start: it should be
-like the rest), and with `--clients N` the median round trip and requests/s of N clients
-sending at once (queued FIFO on one worker), beside the samples/s of in-process
-`sample_batch` of N (what batching them instead would give). The CPU model is printed beside the numbers;
+(median of round trip − that request's infer_ms: client, codec, loopback), the first
+request's round trip (compiled at start: it should be like the rest), and with `--clients N`
+the median round trip and requests/s of N clients sending at once (queued FIFO on one
+worker), beside the samples/s of in-process `sample_batch` of N (what batching them instead
+would give). The CPU model is printed beside the numbers;
 JSON goes to bench/results/serve.json.
 """
 
