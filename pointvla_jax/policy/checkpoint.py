@@ -1,0 +1,146 @@
+"""The project's checkpoint format: a parameter tree on disk plus a JSON description of the model.
+
+    save_pointvla(directory, model, params, **metadata)   # a whole PointVLA (VLM + fusion + expert)
+    model, params = load_pointvla(directory)
+    save_params(directory, expert_params, scaledp_config, **metadata)   # a converted expert alone
+    params, scaledp_config, description = load_params(directory)
+
+Layout of such a directory:
+  params/       orbax StandardCheckpointer tree of numpy arrays
+  config.json   {"scaledp": {ScaleDPConfig fields}, "qwen2_vl": {...}, "pointvla": {PointVLAConfig options},
+                 "source": ..., any metadata}  ("qwen2_vl"/"pointvla" only for a whole policy)
+
+`convert` writes it, training starts from it (`init_checkpoint`) and exports it, and a policy
+export (`pointvla_jax.policy.export`) is this plus what inference needs around the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+
+import orbax.checkpoint as ocp
+
+from pointvla_jax.errors import CheckpointError
+from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
+from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
+from pointvla_jax.models.scaledp import ScaleDPConfig
+from pointvla_jax.staging import make_staging_dir, replace_directory
+
+CONFIG_FILE = "config.json"
+PARAMS_DIR = "params"
+
+
+def is_converted_checkpoint(directory: str) -> bool:
+    """Whether `directory` looks like a `save_params` output (config.json and params/)."""
+    return os.path.isfile(os.path.join(directory, CONFIG_FILE)) and os.path.isdir(os.path.join(directory, PARAMS_DIR))
+
+
+def check_output_dir(directory: str, overwrite: bool) -> str:
+    """The absolute destination, or CheckpointError when `save_params` would refuse it (call it before slow work)."""
+    directory = os.path.abspath(directory)
+    if os.path.exists(directory):
+        if not overwrite:
+            raise CheckpointError(f"--out {directory} exists; pass --overwrite to replace it (the new checkpoint "
+                                  "is written beside it and swapped in only when complete)")
+        if not is_converted_checkpoint(directory) and (not os.path.isdir(directory) or os.listdir(directory)):
+            raise CheckpointError(f"--out {directory} exists and is not a converted checkpoint (no config.json "
+                                  "and params/): refusing to replace it; choose another --out")
+    return directory
+
+
+def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite: bool = False, **metadata) -> str:
+    """Writes `params` and the config to `directory`, all or nothing.
+
+    Everything is written to a staging folder beside `directory` and moved into place when
+    complete (`pointvla_jax.staging`), so a killed conversion leaves no half checkpoint and an
+    existing one stays whole until the new one replaces it.
+
+    Args:
+      directory: the destination (created).
+      params: the param tree (numpy or jax arrays).
+      scaledp_config: stored in config.json.
+      overwrite: replace an existing converted checkpoint; without it an existing `directory`
+        is an error. A directory that is not a converted checkpoint (nor empty) is never replaced.
+      metadata: more config.json entries.
+    Raises:
+      CheckpointError: `directory` exists (without overwrite), or is something else.
+    """
+    directory = check_output_dir(directory, overwrite)
+    parent, name = os.path.split(directory)
+    staging = make_staging_dir(parent, name, "convert")
+    try:
+        checkpointer = ocp.StandardCheckpointer()
+        checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
+        checkpointer.wait_until_finished()
+        description = {"scaledp": dataclasses.asdict(scaledp_config), **metadata}
+        with open(os.path.join(staging, CONFIG_FILE), "w") as handle:
+            json.dump(description, handle, indent=2, default=list)
+        replace_directory(staging, directory)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return directory
+
+
+def read_description(directory: str) -> dict:
+    """The config.json of a checkpoint directory (checked to be one of this format)."""
+    directory = os.path.abspath(directory)
+    config_path = os.path.join(directory, CONFIG_FILE)
+    if not os.path.isfile(config_path):
+        hint = ""
+        if os.path.isdir(os.path.join(directory, "export")):
+            hint = f"; it looks like a training workdir: its export is {os.path.join(directory, 'export')}"
+        raise FileNotFoundError(f"{directory} is not a converted checkpoint: no {CONFIG_FILE}{hint}")
+    with open(config_path) as handle:
+        description = json.load(handle)
+    if "scaledp" not in description or not os.path.isdir(os.path.join(directory, PARAMS_DIR)):
+        raise CheckpointError(
+            f"{directory} is not a converted checkpoint (its {CONFIG_FILE} has no 'scaledp' entry or there is no "
+            f"{PARAMS_DIR}/): a DexVLA or Hugging Face checkpoint must be converted first with "
+            "python -m pointvla_jax.convert dexvla --checkpoint DIR --out OUT")
+    return description
+
+
+def _scaledp_config(fields: dict) -> ScaleDPConfig:
+    fields = dict(fields)
+    for name in ("inject_blocks", "skip_blocks"):
+        fields[name] = tuple(fields.get(name, ()))
+    return ScaleDPConfig(**fields)
+
+
+def load_params(directory: str) -> tuple[dict, ScaleDPConfig, dict]:
+    """(params as numpy arrays, ScaleDPConfig, the whole config.json) of a directory from `save_params`."""
+    description = read_description(directory)
+    config = _scaledp_config(description["scaledp"])
+    params = ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(directory), PARAMS_DIR))
+    return params, config, description
+
+
+def describe_pointvla(config: PointVLAConfig) -> dict:
+    """The config.json entries of a whole policy (`pointvla_config_from_description` reads them back)."""
+    return dict(qwen2_vl=dataclasses.asdict(config.vlm),
+                pointvla={f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+                          if f.name not in ("vlm", "expert")})
+
+
+def pointvla_config_from_description(description: dict, directory: str = "") -> PointVLAConfig:
+    if "qwen2_vl" not in description:
+        raise CheckpointError(f"{directory} is a converted expert only, not a whole PointVLA policy")
+    return PointVLAConfig(vlm=Qwen2VLConfig.from_hf(description["qwen2_vl"]),
+                          expert=_scaledp_config(description["scaledp"]), **description["pointvla"])
+
+
+def save_pointvla(out: str | Path, model: PointVLA, params: dict, **metadata) -> str:
+    """Writes a whole policy's params (as given: cast them first for another dtype) and its config."""
+    return save_params(str(out), params, model.config.expert, **describe_pointvla(model.config), **metadata)
+
+
+def load_pointvla(directory: str | Path) -> tuple[PointVLA, dict]:
+    """The model and params of a directory written by `save_pointvla` (the `dexvla` CLI, an export)."""
+    description = read_description(str(directory))
+    config = pointvla_config_from_description(description, str(directory))
+    params = ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(str(directory)), PARAMS_DIR))
+    return PointVLA(config), params
