@@ -177,8 +177,7 @@ def test_bad_evaluation_inputs(tmp_path):
     with pytest.raises(ValueError, match="config.eval.offline: unknown keys \\['stride'\\]"):
         validate_eval_config(config)
     # An observation without one of the policy's cameras.
-    policy = types.SimpleNamespace(spec=types.SimpleNamespace(cameras={"top": None, "wrist": None}), seed=0,
-                                   use_points=False)
+    policy = types.SimpleNamespace(metadata={"cameras": {"top": None, "wrist": None}}, seed=0, use_points=False)
     adapter = VLAPolicy(policy, camera_map(_tiny()))
     observation = types.SimpleNamespace(images={"top": np.zeros((8, 8, 3), np.uint8)}, state=np.zeros(14, np.float32),
                                         instruction="x", point_cloud=None, point_mask=None, step=0)

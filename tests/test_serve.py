@@ -6,6 +6,12 @@ policy with the `Policy` interface whose actions are a known function of the obs
 rng, so every test is fast and its expected answer exact. Every receive has a timeout.
 """
 
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
 import urllib.request
@@ -18,7 +24,7 @@ from websockets.sync.client import connect
 
 from pointvla_jax.serve.client import PolicyClient
 from pointvla_jax.serve.msgpack_numpy import CodecError, packb, unpackb
-from pointvla_jax.serve.observation import parse_camera_map
+from pointvla_jax.serve.observation import example_observation, parse_camera_map
 from pointvla_jax.serve.server import PolicyServer
 
 TIMEOUT = 30.0
@@ -364,3 +370,126 @@ def test_camera_map_flag_and_errors():
         parse_camera_map("cam_high")
     with pytest.raises(ValueError, match="policy camera"):
         PolicyServer(FakePolicy(), camera_map={"cam_high": "front"})
+
+
+# --- a real (random-init, train-free) tiny export -------------------------------------------------------------
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = os.path.join(REPO, "configs", "tiny.py")
+
+
+@pytest.fixture(scope="module")
+def real(tmp_path_factory):
+    from serve_helpers import write_random_export
+
+    from configs import tiny
+    from pointvla_jax.policy import Policy
+
+    directory = write_random_export(tiny.get_config(), str(tmp_path_factory.mktemp("serve_export") / "export"))
+    return dict(dir=directory, policy=Policy.load(directory, reasoning=False), root=tmp_path_factory.mktemp("runs"))
+
+
+def test_real_policy_through_the_server_equals_in_process(real):
+    import types
+
+    import jax
+
+    from pointvla_jax.eval.policy import VLAPolicy
+
+    policy = real["policy"]
+    obs = example_observation(policy.metadata, seed=1, prompt="lift the red box")
+    key = jax.random.PRNGKey(4)
+    expected = policy.sample(obs, rng=key)
+    with PolicyServer(policy, camera_map={"cam_high": "top"}).running() as url, PolicyClient(url) as client:
+        assert client.metadata["point_cloud"] == policy.metadata["point_cloud"] and client.use_points
+        np.testing.assert_array_equal(client.sample(obs, rng=key), expected)
+        openpi_style = dict(obs, images={"cam_high": np.moveaxis(obs["images"]["top"], -1, 0),
+                                         "wrist": obs["images"]["wrist"] / np.float32(255)})
+        np.testing.assert_array_equal(client.sample(openpi_style, rng=key), expected)
+        # The closed-loop adapter over the client repeats the in-process one, query by query.
+        cameras = {c: c for c in policy.metadata["cameras"]}
+        local, remote = VLAPolicy(policy, cameras), VLAPolicy(client, cameras)
+        sim_obs = types.SimpleNamespace(images=obs["images"], state=obs["state"], instruction=obs["prompt"],
+                                        point_cloud=obs["point_cloud"], point_mask=None)
+        for adapter in (local, remote):
+            adapter.reset(900_000)
+        for _ in range(2):
+            np.testing.assert_array_equal(remote.act(sim_obs), local.act(sim_obs))
+        with pytest.raises(RuntimeError, match="point_cloud"):
+            client.sample({k: v for k, v in obs.items() if k != "point_cloud"})
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_cli_server_and_eval_through_it_give_the_in_process_numbers(real):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
+    env.pop("XLA_FLAGS", None)
+    port = free_port()
+    log_path = real["root"] / "server.log"
+    with open(log_path, "w") as log:
+        server = subprocess.Popen([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", real["dir"], "--port",
+                                   str(port), "--host", "127.0.0.1", "--reasoning", "false"],
+                                  stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 300
+        while True:
+            assert server.poll() is None, log_path.read_text()[-3000:]
+            assert time.monotonic() < deadline, "server did not answer /healthz in 300 s"
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5) as response:
+                    if response.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.5)
+        results = {}
+        for name, extra in (("local", []), ("served", [f"--config.eval.policy_server=ws://127.0.0.1:{port}"])):
+            out = real["root"] / name
+            run = subprocess.run([sys.executable, "eval.py", "--config", TINY, f"--config.checkpoint={real['dir']}",
+                                  "--config.num_episodes=1", f"--config.output_dir={out}",
+                                  "--config.eval.reasoning=false", "--config.eval.sim.tasks=('transfer_cube',)",
+                                  "--config.eval.sim.max_steps=6", "--config.eval.sim.execute_steps=3", *extra],
+                                 capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
+            assert run.returncode == 0, run.stderr[-4000:]
+            results[name] = json.loads((out / "sim.json").read_text())
+        assert results["served"]["policy_server"] == f"ws://127.0.0.1:{port}"
+        assert results["served"]["scenes"] == results["local"]["scenes"]
+        assert results["served"]["scenes"]["transfer_cube/standard"]["episodes"][0]["num_queries"] == 2
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=60)
+    assert "stopped after 2 requests" in log_path.read_text()
+
+
+def test_eval_policy_server_key_is_checked(real):
+    from configs import tiny
+    from pointvla_jax.eval.config import validate_eval_config
+    from pointvla_jax.eval.policy import policy_for_eval
+
+    config = tiny.get_config()
+    config.eval.policy_server = "localhost:8000"
+    with pytest.raises(ValueError, match="expected ws://HOST:PORT"):
+        validate_eval_config(config)
+    config.eval.policy_server, config.eval.mode = "ws://localhost:8000", "offline"
+    with pytest.raises(ValueError, match="only the closed loop"):
+        validate_eval_config(config)
+    config.eval.mode = "sim"
+    validate_eval_config(config)  # no checkpoint needed: the server has it
+    with PolicyServer(real["policy"]).running() as url:  # serves without reasoning
+        config.eval.policy_server, config.eval.reasoning = url, True
+        with pytest.raises(ValueError, match="--reasoning true"):
+            policy_for_eval(config)
+        config.eval.reasoning = False
+        with policy_for_eval(config) as client:
+            assert client.metadata["cameras"] == real["policy"].metadata["cameras"]
+
+
+def test_cli_refuses_a_missing_checkpoint_in_one_line(tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
+    run = subprocess.run([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", str(tmp_path / "missing")],
+                         capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    assert run.returncode == 1 and "Traceback" not in run.stderr
+    assert "python -m pointvla_jax.serve:" in run.stderr and "missing" in run.stderr

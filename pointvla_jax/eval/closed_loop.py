@@ -82,15 +82,17 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
 
 def evaluate_sim(config) -> dict:
     """Closed-loop evaluation of `config.checkpoint`; writes OUTPUT_DIR/sim.json (and videos)."""
-    from pointvla_jax.eval.policy import VLAPolicy, load_for_eval
+    from pointvla_jax.eval.policy import VLAPolicy, policy_for_eval
 
-    loaded = load_for_eval(config)
+    loaded = policy_for_eval(config)  # in process, or a client of config.eval.policy_server
     scenes = sim_scenes(config, loaded.use_points)  # checks tasks, variants, cameras before any rendering
     ev = config.eval
     policy = VLAPolicy(loaded, camera_map(config))
     os.makedirs(config.output_dir, exist_ok=True)
     video_dir = os.path.join(config.output_dir, "videos") if ev.sim.video else None
-    header = {"mode": "sim", "checkpoint": os.path.abspath(config.checkpoint), "reasoning": bool(ev.reasoning),
+    checkpoint = os.path.abspath(config.checkpoint) if config.checkpoint else ""
+    header = {"mode": "sim", "checkpoint": checkpoint, "policy_server": ev.policy_server,
+              "reasoning": bool(ev.reasoning),
               "num_episodes": int(config.num_episodes), "uses_point_cloud": loaded.use_points,
               "execution": ev.sim.execution, "seeds": [int(ev.sim.first_seed) + i for i in range(config.num_episodes)]}
     path = os.path.join(config.output_dir, SIM_FILE)

@@ -11,6 +11,8 @@ its `processor` and `data` sections say how observations reach the model.
   eval.seed         diffusion noise; closed-loop episode seeds are eval.sim.first_seed + i
   eval.reasoning, eval.max_new_tokens   greedy reasoning before the actions (0: the model's limit)
   eval.dataset      which dataset's statistics normalise the simulator's states ("": the only one)
+  eval.policy_server  ws://HOST:PORT of a policy server (pointvla_jax.serve) to run the closed loop
+                    through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
   eval.sim.*        tasks, variants, platform_heights, cameras, image_size, point_cloud_cameras,
                     max_steps, execution, execute_steps, query_every, decay, first_seed, video, ...
@@ -43,6 +45,7 @@ def get_eval_config() -> ml_collections.ConfigDict:
         reasoning=True,
         max_new_tokens=0,
         dataset="",
+        policy_server="",  # ws://HOST:PORT: the closed loop queries a running `python -m pointvla_jax.serve`
         offline=dict(split="val", max_batches=0, frame_stride=1),
         sim=dict(
             tasks=("transfer_cube", "insertion"),
@@ -79,11 +82,16 @@ def validate_eval_config(config: ml_collections.ConfigDict) -> None:
     check_config_keys(ev, get_eval_config(), "config.eval", skip=("cameras",))
     if ev.mode not in MODES:
         raise ValueError(f"config.eval.mode: expected one of {MODES}, got {ev.mode!r}")
-    if not config.checkpoint:
+    if ev.policy_server:  # the server holds the checkpoint
+        if not ev.policy_server.startswith(("ws://", "wss://")):
+            raise ValueError(f"config.eval.policy_server: expected ws://HOST:PORT, got {ev.policy_server!r}")
+        if ev.mode != "sim":
+            raise ValueError("config.eval.policy_server: only the closed loop (eval.mode=sim) runs through a server")
+    elif not config.checkpoint:
         raise ValueError("config.checkpoint: empty; set it to an export directory (train.py writes WORKDIR/export)")
-    if not os.path.isdir(config.checkpoint):
+    elif not os.path.isdir(config.checkpoint):
         raise ValueError(f"config.checkpoint: directory {config.checkpoint!r} does not exist")
-    if not os.path.isfile(os.path.join(config.checkpoint, "config.json")):
+    elif not os.path.isfile(os.path.join(config.checkpoint, "config.json")):
         raise ValueError(f"config.checkpoint: {config.checkpoint!r} has no config.json; pass an export "
                          f"directory (WORKDIR/export)")
     if config.num_episodes < 1:

@@ -1,6 +1,7 @@
 """The policy of an evaluation config, and the closed-loop adapter that feeds it simulator observations.
 
     policy = load_for_eval(config)                   # a `pointvla_jax.policy.Policy`
+    policy = policy_for_eval(config)                 # the same, or a PolicyClient of eval.policy_server
     sim_policy = VLAPolicy(policy, camera_map(config))
     sim_policy.reset(episode_seed)
     chunk = sim_policy.act(observation)              # (T, 14) float32, raw (un-normalised) joint targets
@@ -30,6 +31,28 @@ def load_for_eval(config: ml_collections.ConfigDict) -> Policy:
                        max_new_tokens=ev.max_new_tokens or None)
 
 
+def policy_for_eval(config: ml_collections.ConfigDict):
+    """`load_for_eval(config)`, or with `config.eval.policy_server` a `PolicyClient` of that server: the same
+    interface, and the adapter's keys travel with each query, so a rollout repeats the in-process one."""
+    ev = config.eval
+    if not ev.policy_server:
+        return load_for_eval(config)
+    from pointvla_jax.serve.client import PolicyClient
+
+    client = PolicyClient(ev.policy_server, seed=ev.seed)
+    served = client.metadata
+    if served.get("reasoning") is not None and bool(served["reasoning"]) != bool(ev.reasoning):
+        client.close()
+        raise ValueError(f"config.eval.reasoning is {bool(ev.reasoning)} but the server at {ev.policy_server} "
+                         f"{'generates' if served['reasoning'] else 'skips'} reasoning: start it with "
+                         f"--reasoning {str(bool(ev.reasoning)).lower()} or set config.eval.reasoning")
+    if ev.dataset and served.get("dataset") not in (None, ev.dataset):
+        client.close()
+        raise ValueError(f"config.eval.dataset is {ev.dataset!r} but the server at {ev.policy_server} normalises "
+                         f"with {served['dataset']!r}: start it with --dataset {ev.dataset}")
+    return client
+
+
 class VLAPolicy:
     """A `pointvla_jax.sim.rollout.Policy` over a `Policy`: simulator observation → policy observation.
 
@@ -41,7 +64,7 @@ class VLAPolicy:
     def __init__(self, policy: Policy, cameras: dict[str, str]):
         self.policy = policy
         self.cameras = dict(cameras)  # policy camera → observation camera
-        missing = [c for c in policy.spec.cameras if c not in self.cameras]
+        missing = [c for c in policy.metadata["cameras"] if c not in self.cameras]
         if missing:
             raise ValueError(f"no observation camera for the policy's camera(s) {missing}")
         self._base_key = jax.random.PRNGKey(policy.seed)

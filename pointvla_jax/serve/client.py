@@ -36,12 +36,15 @@ def key_data(rng) -> np.ndarray:
 
 
 class PolicyClient:
-    """`metadata`, `warmup`, `sample`, `sample_batch` over a websocket connection (see module docstring)."""
+    """`metadata`, `use_points`, `seed`, `warmup`, `sample`, `sample_batch` over a websocket connection (see
+    module docstring)."""
 
-    def __init__(self, url: str, *, open_timeout: float = 30.0, timeout: float | None = 600.0):
+    def __init__(self, url: str, *, seed: int = 0, open_timeout: float = 30.0, timeout: float | None = 600.0):
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"policy server address must start with ws:// or wss://, got {url!r}")
         self.url = url
+        self.seed = seed  # as `Policy.seed`: the base of the keys an adapter derives (eval's VLAPolicy)
+        self.last_reasoning = None  # the protocol's replies carry no reasoning tokens
         self.open_timeout = open_timeout
         self.timeout = timeout
         self._connection: ClientConnection | None = None
@@ -69,6 +72,10 @@ class PolicyClient:
             self.metadata = self._connect()
             self._connection.send(packb(observation))
         return unpackb(self._receive())
+
+    @property
+    def use_points(self) -> bool:
+        return self.metadata.get("point_cloud") is not None
 
     def warmup(self, batch_size: int = 1) -> None:
         """Nothing to do: the server compiles before it listens."""

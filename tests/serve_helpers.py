@@ -1,0 +1,31 @@
+"""A random-init export of a training config, written without training (serving tests, bench/serve.py)."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+
+from pointvla_jax.data import synthetic
+from pointvla_jax.data.tokenizer import build_tiny_processor_dir
+from pointvla_jax.policy import Policy
+from pointvla_jax.policy.export import spec_from_config
+from pointvla_jax.training.policy_setup import initial_policy, make_processor
+
+
+def write_random_export(config, directory: str, seed: int = 0) -> str:
+    """Random params of `config` (a training ConfigDict), a tiny tokenizer and unit statistics
+    (state mean 0 / std 1, actions in [-1, 1]) saved with `Policy.save`; returns the export directory."""
+    processor_dir = os.path.join(directory + "_processor")
+    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING],
+                             vocab_size=int(config.processor.get("tiny_vocab_size", 256)))
+    model, params = initial_policy(config, make_processor(config, processor_dir), jax.random.PRNGKey(seed))
+    expert = model.config.expert
+    unit = {"mean": np.zeros(expert.state_dim, np.float32), "std": np.ones(expert.state_dim, np.float32),
+            "min": -np.ones(expert.state_dim, np.float32), "max": np.ones(expert.state_dim, np.float32)}
+    statistics = {"normalization": {"state": "mean_std", "action": "min_max"},
+                  "datasets": {"main": {"state": unit, "action": dict(unit)}}}
+    policy = Policy(model, jax.tree_util.tree_map(np.asarray, params), statistics, processor_dir,
+                    spec_from_config(config, bool(expert.inject_blocks)), reasoning=False)
+    return policy.save(directory)
