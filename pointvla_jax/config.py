@@ -310,8 +310,8 @@ def check_prompts_fit(config) -> None:
     import numpy as np
 
     from pointvla_jax.data.processor import VLAProcessor
+    from pointvla_jax.policy.export import PROCESSOR_DIR
     from pointvla_jax.sim.tasks import TASKS
-    from pointvla_jax.training.export import PROCESSOR_DIR
 
     tokenizer_dir = os.path.join(config.checkpoint, PROCESSOR_DIR)
     if not os.path.isdir(tokenizer_dir):
