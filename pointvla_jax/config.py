@@ -158,7 +158,7 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
         validate_eval_config(config)
         if config.eval.mode == "offline":
             _check_data(config.data, process_count, check_paths)
-        else:
+        elif not config.eval.policy_server:  # a server's policy checks its prompts itself
             check_prompts_fit(config)
 
 
@@ -310,8 +310,8 @@ def check_prompts_fit(config) -> None:
     import numpy as np
 
     from pointvla_jax.data.processor import VLAProcessor
+    from pointvla_jax.policy.export import PROCESSOR_DIR
     from pointvla_jax.sim.tasks import TASKS
-    from pointvla_jax.training.export import PROCESSOR_DIR
 
     tokenizer_dir = os.path.join(config.checkpoint, PROCESSOR_DIR)
     if not os.path.isdir(tokenizer_dir):

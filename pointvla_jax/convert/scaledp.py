@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import numpy as np
 
 from pointvla_jax.convert.torch_io import CheckpointError, as_numpy_state_dict, check_finite
-from pointvla_jax.models.scaledp import SCALEDP_SIZES, ScaleDPConfig, init_injector, init_scaledp
+from pointvla_jax.models.parameters import reconcile_injector
+from pointvla_jax.models.scaledp import SCALEDP_SIZES, ScaleDPConfig, init_scaledp
 
 # torch module path (without .weight/.bias) → Flax module path, for the parts outside the blocks.
 _FIXED_MODULES = {
@@ -152,11 +153,7 @@ def scaledp_params_from_torch(state_dict: Mapping, cfg: ScaleDPConfig, prefix: s
         raise CheckpointError("DexVLA ScaleDP checkpoint does not match the model; " + "; ".join(problems))
     check_finite({prefix + name: value for name, value in tensors.items()}, "DexVLA ScaleDP checkpoint")
 
-    tree = _unflatten(params)
-    if cfg.inject_blocks:
-        fresh = init_injector(cfg, jax.random.PRNGKey(injector_seed))
-        tree["injector"] = jax.tree_util.tree_map(np.asarray, fresh)
-    return tree
+    return reconcile_injector(cfg, _unflatten(params), injector_seed)
 
 
 def _torch_name(path: tuple[str, ...]) -> str:

@@ -12,19 +12,17 @@ from __future__ import annotations
 import json
 import os
 import struct
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import ml_dtypes
 import numpy as np
+
+from pointvla_jax.errors import CheckpointError
 
 _SAFETENSORS_DTYPES = {
     "F64": np.float64, "F32": np.float32, "F16": np.float16, "BF16": ml_dtypes.bfloat16,
     "I64": np.int64, "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_,
 }
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read or does not match the model: the message names what is wrong."""
 
 
 def read_safetensors(path: str, keep=lambda name: True) -> dict[str, np.ndarray]:
