@@ -1,4 +1,4 @@
-"""eval.py and the skip-block tool end to end on a 2-step tiny export, plus their rules and input checks.
+"""eval.py and the skip-block tool end to end on a 4-step tiny export, plus their rules and input checks.
 
 The closed-loop run renders with MuJoCo: like every evaluation it runs in its own process
 (here a subprocess), which must not import TensorFlow (the pytest process does).
@@ -21,7 +21,10 @@ TINY = os.path.join(REPO, "configs", "tiny.py")
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    """A tiny PointVLA (points injected into block 2) trained for 2 steps; its export and a runner."""
+    """A tiny PointVLA (points injected into block 2) trained for 4 steps; its export and a runner.
+
+    4, not 2: from the adaLN-Zero init only the expert's output layer learns at first, and skipping a
+    block changes the actions only once the blocks have moved (step 3 on)."""
     root = tmp_path_factory.mktemp("eval")
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=6, steps=20, num_points=128)
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(root / "jax_cache"),
@@ -36,8 +39,8 @@ def export(tmp_path_factory):
         return result
 
     data_flag = f"--config.data.datasets.main.path={dataset}"
-    run("train.py", "--config", TINY, f"--config.workdir={root / 'train'}", data_flag, "--config.num_steps=2",
-        "--config.batch_size=2", "--config.log_every=1", "--config.checkpoint_every=2", "--config.eval_every=0")
+    run("train.py", "--config", TINY, f"--config.workdir={root / 'train'}", data_flag, "--config.num_steps=4",
+        "--config.batch_size=2", "--config.log_every=1", "--config.checkpoint_every=4", "--config.eval_every=0")
     return dict(root=root, dir=str(root / "train" / "export"), run=run, data_flag=data_flag)
 
 

@@ -39,11 +39,12 @@ def tiny(tmp_path_factory):
     config.processor.path = processor_dir
     processor = make_processor(config, processor_dir)
     model, params = initial_policy(config, processor, jax.random.PRNGKey(0))
-    # The injector's last layer starts at zero (points change nothing): perturb it so the tests see the points.
+    # A fresh expert predicts zero noise (adaLN-Zero init) and a fresh injector changes nothing: perturb the
+    # whole expert so the tests see its blocks and the points.
     params = jax.tree_util.tree_map(np.asarray, params)
     noise = np.random.default_rng(0)
-    params["expert"]["injector"] = jax.tree_util.tree_map(
-        lambda x: (x + 0.05 * noise.standard_normal(x.shape)).astype(np.float32), params["expert"]["injector"])
+    params["expert"] = jax.tree_util.tree_map(
+        lambda x: (x + 0.05 * noise.standard_normal(x.shape)).astype(np.float32), params["expert"])
     policy = Policy(model, params, _statistics(noise), processor_dir, spec_from_config(config, True), reasoning=False)
     return dict(config=config, policy=policy, root=tmp_path_factory.mktemp("exports"))
 
