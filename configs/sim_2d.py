@@ -33,6 +33,32 @@ patches each), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP, chunk 50 (3.4
 sim_pointvla's injector).
 Measured on 2 cores with the 40 demos: this config's 3500 steps in 32 min (~30 samples/s), 120
 closed-loop episodes of 400 steps (6 scenes x 20) in 3.3 min.
+
+The recipe proposed for the next session's learning curve (docs/sim_experiment.md, "Defect hunt
+(session 3)"; not yet trained), with the reasons:
+
+    python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 50 --cameras top \
+        --output /tmp/sim_demos_top            # free: <= 13 s a demo (614 s for 48 with 3 cameras)
+    python train.py --config configs/sim_2d.py:top --config.batch_size=32 --config.num_steps=4000 \
+        --config.checkpoint_every=500 --config.data.datasets.main.path=/tmp/sim_demos_top/aloha_sim_fewshot/1.0.0
+    # eval.py on every checkpoint: --config.eval.sim.tasks="('transfer_cube',)" --config.num_episodes=50,
+    # chunk mode and --config.eval.sim.execution=temporal_ensemble --config.eval.sim.query_every=5
+
+  * the top camera alone (`:top`): TransferCube's cube and both grippers are in the top view; the two
+    wrist cameras triple the vision tokens (3 x 12 merged patches) for views the first stage (reach,
+    grasp) hardly needs. The resolution stays 84x112 (untested lower).
+  * 50 demos of TransferCube first (ACT's scripted sim sets have 50), Insertion once it works.
+  * batch 32, 4000 steps = 128k samples: more than ACT's sim recipe (its utils.py EpisodicDataset
+    draws one random frame per training episode, 40 of 50, and its README trains 2000 epochs of
+    batch 8: 80k samples); the earlier run saw 56k.
+  * float32: bf16 (`:bf16`) was not faster on these CPUs (below); try it on a GPU.
+  * frame subsampling (a stride over the observations, chunks at full rate) would halve the near-duplicate
+    frames per epoch, but the pipeline has no such option yet; the random shuffle buffer (2000) already
+    decorrelates a batch.
+  Step rates measured here with short runs (40 steps on one 3-camera demo, 2 cores under a load average
+  of 4-8 from other jobs, so upper bounds on time; steps 20-40, samples/s): 3 cameras batch 16: 8.9-15.1;
+  top batch 16: 8.0-10.7; top batch 32: 13.7-27.1; top + bf16 batch 32: 8.7-11.9. The quiet-machine rate
+  of 3 cameras batch 16 is ~30 samples/s (above); 4000 steps of 32 at that rate take ~70 min.
 """
 
 import ml_collections

@@ -12,6 +12,14 @@ experiment's commands are in configs/sim_2d.py. `inject_blocks` defaults to (6,)
 `python -m pointvla_jax.eval.skip_blocks` recommended for the 2D expert that configs/sim_2d.py
 trained in docs/sim_experiment.md (blocks 0-5 critical, only block 6 skippable within the
 tolerance); pass what it recommends for your own 2D expert.
+
+Before this config is retrained (issue 12; docs/sim_experiment.md, "Defect hunt (session 3)"): it
+needs a 2D export that succeeds first (configs/sim_2d.py's proposed recipe); the skip-block choice on
+a validation split that is not the reporting split (--config.data.val_fraction episodes for the
+tool, other seeds for the report); and an equal-budget 2D control: the same num_steps of the same
+trainable parts (the VLM and the expert's final layer) from the same 2D export with
+`inject_blocks=()`, so the points are the only difference (check that `freeze` gives that set
+without an injector).
 """
 
 from configs import sim_2d
