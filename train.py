@@ -8,10 +8,12 @@ have is an error naming it. Checkpoints, statistics, logs, TensorBoard events an
 final export go to config.workdir; a run restarted on the same workdir resumes.
 """
 
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from pointvla_jax.training.loop import train
+from pointvla_jax.training import distributed
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
 
@@ -20,6 +22,17 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    try:  # before anything touches a device; bad JAX_* variables stop here
+        distributed.initialize_from_environment()
+    except ValueError as error:
+        sys.exit(f"train.py: {error}")
+    if _CONFIG.value.dry_run:
+        from pointvla_jax.training.dry_run import dry_run
+
+        dry_run(_CONFIG.value)
+        return
+    from pointvla_jax.training.loop import train
+
     result = train(_CONFIG.value)
     logging.info("done at step %d; workdir %s; export %s", result["step"], result["workdir"], result["export"])
 

@@ -16,6 +16,7 @@ on kernels (ScaleDP's configure_optimizers).
 import ml_collections
 
 from configs import tiny
+from pointvla_jax.data.processor import length_buckets_by
 
 
 def get_config(arg=None):
@@ -32,7 +33,7 @@ def get_config(arg=None):
     horizon = ml_collections.FieldReference(50)
     config.model.vlm.text = dict(hidden_size=1536, intermediate_size=8960, num_hidden_layers=28,
                                  num_attention_heads=12, num_key_value_heads=2, mrope_section=(16, 24, 24),
-                                 rope_theta=1_000_000.0, max_position_embeddings=32768)
+                                 rope_theta=1_000_000.0, max_position_embeddings=32768, vocab_size=151936)
     config.model.vlm.vision = dict(depth=32, embed_dim=1280, num_heads=16, mlp_ratio=4.0)
     config.model.expert = ml_collections.ConfigDict(dict(
         depth=32, width=1280, num_heads=16, action_dim=14, state_dim=14, horizon=horizon, inject_blocks=(),
@@ -44,7 +45,10 @@ def get_config(arg=None):
     # DexVLA's 320x240 images, rounded to the 28-pixel grid of Qwen2-VL's merged patches.
     config.processor.path = ""  # set to the checkpoint's tokenizer directory
     config.processor.camera_sizes = {camera: (252, 336) for camera in cameras}
-    config.processor.max_length = 2048
+    # A DexVLA-size sample is ~380 tokens: 3 cameras x 108 image tokens (252/14 * 336/14 / 4), the
+    # chat template, instruction and reasoning answer. Batches pad to the smallest bucket that fits.
+    config.processor.max_length = 512
+    config.processor.length_buckets = length_buckets_by(128, 512)
     config.data.cameras = cameras
     config.data.image_size = (252, 336)
     config.data.chunk_size = horizon

@@ -36,6 +36,7 @@ def get_config(arg=None):
     config.init_checkpoint = ""  # a converted DexVLA or exported directory (convert/dexvla.py layout)
     config.use_reasoning = True  # train the LM on "<reasoning>Next action:" answers
     config.stop_after_steps = 0  # stop (with a checkpoint) after this many steps in this process; 0: never
+    config.dry_run = False  # compile the step from shapes, write WORKDIR/dry_run.json, exit (training/dry_run.py)
 
     horizon = ml_collections.FieldReference(16)
     config.model = ml_collections.ConfigDict()
@@ -57,7 +58,8 @@ def get_config(arg=None):
     config.processor = ml_collections.ConfigDict(dict(
         path="",  # "" trains a tiny tokenizer on the datasets' texts into workdir/processor
         camera_sizes={"top": (56, 56), "wrist": (28, 28)},
-        max_length=160, tiny_vocab_size=256))
+        max_length=160, tiny_vocab_size=256,
+        length_buckets=()))  # () pads every batch to max_length; see configs/dexvla_2d.py
 
     config.data = get_data_config()
     config.data.cameras = ("top", "wrist")

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("transformers")
 pytest.importorskip("tokenizers")
 
-from pointvla_jax.data.processor import VLAProcessor  # noqa: E402
+from pointvla_jax.data.processor import VLAProcessor, length_buckets_by  # noqa: E402
 from pointvla_jax.data.tokenizer import build_tiny_processor_dir  # noqa: E402
 
 INSTRUCTIONS = ["pick up the red cube", "fold the towel and put it in the basket"]
@@ -70,6 +70,27 @@ def test_pad_to_max_length_gives_static_shapes(tiny_dir):
     proc = VLAProcessor(path, CAMERAS, max_length=96, pad_to_max_length=True)
     out = proc([_images(np.random.default_rng(2))], INSTRUCTIONS[:1])
     assert out["input_ids"].shape == (1, 96)
+
+
+def test_length_buckets_pad_to_the_smallest_that_fits(tiny_dir):
+    path, _ = tiny_dir
+    rng = np.random.default_rng(2)
+    proc = VLAProcessor(path, CAMERAS, max_length=160, length_buckets=length_buckets_by(32, 160))
+    assert proc.length_buckets == (32, 64, 96, 128, 160)
+    longest = max(int(m.sum()) for m in VLAProcessor(path, CAMERAS)([_images(rng)] * 2, INSTRUCTIONS)["attention_mask"])
+    out = proc([_images(rng)] * 2, INSTRUCTIONS)
+    assert out["input_ids"].shape[1] == next(b for b in proc.length_buckets if b >= longest)
+    assert out["input_ids"].shape[1] - 32 < longest <= out["input_ids"].shape[1]
+    with pytest.raises(ValueError, match="longer than max_length=32"):
+        VLAProcessor(path, CAMERAS, max_length=32, length_buckets=(16, 32))([_images(rng)], INSTRUCTIONS[:1])
+
+
+@pytest.mark.parametrize("buckets, match", [((128, 256), "must end at processor.max_length=512"),
+                                            ((256, 128, 512), "positive and increasing"),
+                                            ((0, 512), "positive and increasing")])
+def test_bad_length_buckets_name_the_setting(tiny_dir, buckets, match):
+    with pytest.raises(ValueError, match=r"processor.length_buckets .*" + match):
+        VLAProcessor(tiny_dir[0], CAMERAS, max_length=512, length_buckets=buckets)
 
 
 def test_processor_output_runs_through_our_model_like_transformers(tiny_dir):

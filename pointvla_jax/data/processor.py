@@ -43,10 +43,14 @@ class VLAProcessor:
       max_length: longest allowed sequence (prompt + answer); longer raises.
       pad_to_max_length: pad every batch to `max_length` (static shapes for jit) instead of
         to its longest row.
+      length_buckets: increasing sequence lengths ending at `max_length` (e.g. 128, 256, ...,
+        max_length): each batch is padded to the smallest that fits its longest row, so a jitted
+        step compiles once per bucket instead of running every batch at `max_length`. Takes the
+        place of `pad_to_max_length` (which is the single bucket `(max_length,)`).
     """
 
     def __init__(self, path: str | Path, cameras: Mapping[str, tuple[int, int] | None], *, max_length: int = 512,
-                 pad_to_max_length: bool = False):
+                 pad_to_max_length: bool = False, length_buckets: Sequence[int] = ()):
         from transformers import AutoTokenizer
         from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
@@ -63,10 +67,17 @@ class VLAProcessor:
         self.cameras = dict(cameras)
         self.max_length = max_length
         self.pad_to_max_length = pad_to_max_length
+        self.length_buckets = check_length_buckets(length_buckets, max_length)
         self.image_token_id = self.tokenizer.convert_tokens_to_ids(IMAGE_TOKEN)
         if self.image_token_id is None or self.image_token_id == self.tokenizer.unk_token_id:
             raise ValueError(f"the tokenizer in {path} has no {IMAGE_TOKEN} token")
         self.pad_token_id = self.tokenizer.pad_token_id
+
+    def padded_length(self, longest: int) -> int:
+        """The sequence length a batch whose longest row has `longest` tokens is padded to."""
+        if self.length_buckets:
+            return next(bucket for bucket in self.length_buckets if bucket >= longest)
+        return self.max_length if self.pad_to_max_length else longest
 
     def prompt_text(self, instruction: str) -> str:
         content = [{"type": "image"} for _ in self.cameras] + [{"type": "text", "text": instruction}]
@@ -131,7 +142,7 @@ class VLAProcessor:
             row_labels.append(labels)
             pixels.append(enc["pixel_values"])
             grids.append(enc["image_grid_thw"])
-        length = self.max_length if self.pad_to_max_length else max(map(len, rows))
+        length = self.padded_length(max(map(len, rows)))
         batch = len(rows)
         input_ids = np.full((batch, length), self.pad_token_id, np.int32)
         attention_mask = np.zeros((batch, length), np.int32)
@@ -146,6 +157,27 @@ class VLAProcessor:
         if train:
             out["labels"] = labels
         return out
+
+
+def check_length_buckets(buckets: Sequence[int], max_length: int) -> tuple[int, ...]:
+    """`buckets` as a tuple after checking they increase and end at `max_length` (the setting is
+    `processor.length_buckets` in a training config); () stays ()."""
+    buckets = tuple(int(b) for b in buckets)
+    if not buckets:
+        return ()
+    if any(b <= 0 for b in buckets) or any(a >= b for a, b in zip(buckets, buckets[1:])):
+        raise ValueError(f"processor.length_buckets {list(buckets)} must be positive and increasing")
+    if buckets[-1] != max_length:
+        raise ValueError(f"processor.length_buckets {list(buckets)} must end at processor.max_length={max_length} "
+                         f"(the longest a batch is padded to); add {max_length} or change max_length")
+    return buckets
+
+
+def length_buckets_by(step: int, max_length: int) -> tuple[int, ...]:
+    """Multiples of `step` up to `max_length`, and `max_length` itself: (128, 256, 384, 400) for 128 and 400."""
+    if step <= 0:
+        raise ValueError(f"bucket step {step} must be positive")
+    return tuple(range(step, max_length, step)) + (max_length,)
 
 
 def _chat_template(path: Path, tokenizer) -> str:

@@ -54,7 +54,8 @@ def ensure_processor_dir(config: ml_collections.ConfigDict, workdir: str, texts)
 
 def make_processor(config: ml_collections.ConfigDict, path: str) -> VLAProcessor:
     sizes = {name: tuple(size) if size else None for name, size in config.processor.camera_sizes.items()}
-    return VLAProcessor(path, sizes, max_length=config.processor.max_length, pad_to_max_length=True)
+    return VLAProcessor(path, sizes, max_length=config.processor.max_length, pad_to_max_length=True,
+                        length_buckets=config.processor.length_buckets)
 
 
 def policy_config(config: ml_collections.ConfigDict, processor: VLAProcessor) -> PointVLAConfig:

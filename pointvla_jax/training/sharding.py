@@ -9,35 +9,19 @@ run the same step: only the mesh changes.
 
 from __future__ import annotations
 
-import logging
-import os
-
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from pointvla_jax.training import distributed
+
 DATA_AXIS, FSDP_AXIS = "data", "fsdp"
 BATCH_AXES = (DATA_AXIS, FSDP_AXIS)
 
-logger = logging.getLogger(__name__)
-
 
 def initialize_distributed() -> bool:
-    """Calls `jax.distributed.initialize()` when the environment describes a multi-process job.
-
-    Cloud TPU pod slices and SLURM / Open MPI launches are detected by JAX itself;
-    elsewhere set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID.
-    Returns whether a multi-process runtime was started.
-    """
-    markers = ("JAX_COORDINATOR_ADDRESS", "TPU_WORKER_HOSTNAMES", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")
-    if not any(os.environ.get(name) for name in markers):
-        return False
-    if os.environ.get("SLURM_NTASKS") == "1" or os.environ.get("OMPI_COMM_WORLD_SIZE") == "1":
-        return False
-    jax.distributed.initialize()
-    logger.info("distributed: process %d of %d, %d local / %d global devices", jax.process_index(),
-                jax.process_count(), jax.local_device_count(), jax.device_count())
-    return True
+    """Starts a multi-process runtime when the environment describes one (see `training/distributed.py`)."""
+    return distributed.initialize_from_environment()
 
 
 def make_mesh(fsdp: int = 1, devices=None) -> Mesh:

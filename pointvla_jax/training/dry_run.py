@@ -1,0 +1,230 @@
+"""Size a training run without running it: the train step compiled from shapes alone, with XLA's memory and FLOPs.
+
+    python train.py --config configs/pointvla.py --config.dry_run=true --config.parallel.fsdp=8
+
+builds the train state abstractly (`jax.eval_shape`: nothing is materialised), takes
+every batch shape from the config (the sequence at `processor.max_length`, the longest
+a batch can be padded to; images at `processor.camera_sizes`), compiles the real train
+step (`train_step.make_train_step`, the shardings of `sharding.state_shardings`) for
+the current devices and mesh, and writes WORKDIR/dry_run.json:
+
+  devices            number of devices of the mesh (or of pmap)
+  mesh               {"data": ..., "fsdp": ...} (jit) or {"devices": ...} (pmap)
+  global_batch, seq_len
+  params, trainable_params
+  per_device_bytes   {arguments, outputs, temp, aliased, total}; total = arguments + outputs + temp - aliased
+  flops_per_step     XLA's count for the whole step over all devices (per device x devices)
+  flops_per_device
+
+No dataset, tokenizer or checkpoint is read. The text vocabulary is
+`model.vlm.text.vocab_size` when the config names it (the paper configs: Qwen2-VL's
+151936), else `processor.tiny_vocab_size` (the tiny tokenizer a run without
+`processor.path` trains). Forced host devices size an accelerator run from a CPU host:
+`XLA_FLAGS=--xla_force_host_platform_device_count=8 JAX_PLATFORMS=cpu`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from pointvla_jax.data.processor import check_length_buckets
+from pointvla_jax.data.tokenizer import SPECIAL_TOKENS
+from pointvla_jax.diffusion import dexvla_scheduler
+from pointvla_jax.models.pointvla import PointVLA, init_pointvla, pointvla_loss
+from pointvla_jax.training import sharding
+from pointvla_jax.training.batches import flatten_images
+from pointvla_jax.training.optimizer import count_parameters, learning_rate_schedule, make_optimizer
+from pointvla_jax.training.policy_setup import make_freeze_labels, policy_config
+from pointvla_jax.training.train_step import init_train_state, jit_step, make_train_step, pmap_step
+
+logger = logging.getLogger(__name__)
+
+DRY_RUN_FILE = "dry_run.json"
+# Qwen2-VL's own ids of the special tokens (tokenizer.json of Qwen2-VL-2B), for a vocabulary that large.
+QWEN2_VL_VOCAB_SIZE = 151936
+QWEN2_VL_SPECIAL_IDS = {token: 151643 + i for i, token in enumerate(SPECIAL_TOKENS)}
+# Qwen2-VL patches: 14 pixels, 2 frames (a still image is repeated), 3 channels, 2x2 merged.
+PATCH, TEMPORAL_PATCH, CHANNELS = 14, 2, 3
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigVocabulary:
+    """What `policy_config` reads of a tokenizer, from the config alone: its size and the special-token ids.
+
+    The ids are those of Qwen2-VL's tokenizer for its full vocabulary and those of the tiny
+    tokenizer (special tokens first) otherwise; no shape depends on them.
+    """
+
+    size: int
+
+    def __len__(self) -> int:
+        return self.size
+
+    def convert_tokens_to_ids(self, token: str) -> int:
+        if token not in SPECIAL_TOKENS:
+            raise KeyError(f"{token!r} is not a special token of Qwen2-VL")
+        if self.size >= QWEN2_VL_VOCAB_SIZE:
+            return QWEN2_VL_SPECIAL_IDS[token]
+        return SPECIAL_TOKENS.index(token)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigProcessor:
+    """The processor attributes `policy_config` reads, without tokenizer files."""
+
+    tokenizer: ConfigVocabulary
+
+    @property
+    def pad_token_id(self) -> int:
+        return self.tokenizer.convert_tokens_to_ids("<|endoftext|>")
+
+
+def config_vocab_size(config: ml_collections.ConfigDict) -> int:
+    text = config.model.vlm.text
+    size = text.get("vocab_size") or (0 if config.processor.path else config.processor.tiny_vocab_size)
+    if not size:
+        raise ValueError("dry run: the vocabulary size is not in the config; set --config.model.vlm.text.vocab_size "
+                         f"(Qwen2-VL: {QWEN2_VL_VOCAB_SIZE}) or leave config.processor.path empty (tiny tokenizer of "
+                         "config.processor.tiny_vocab_size)")
+    if size < len(SPECIAL_TOKENS):
+        raise ValueError(f"dry run: vocabulary of {size} tokens is smaller than Qwen2-VL's {len(SPECIAL_TOKENS)} "
+                         "special tokens (config.model.vlm.text.vocab_size / config.processor.tiny_vocab_size)")
+    return int(size)
+
+
+def image_patches(config: ml_collections.ConfigDict) -> list[tuple[int, int, int]]:
+    """The (t, h, w) patch grid of every camera, in `processor.camera_sizes` order, as the processor makes it."""
+    grids = []
+    for camera, size in config.processor.camera_sizes.items():
+        if not size:
+            raise ValueError(f"dry run: config.processor.camera_sizes.{camera} is unset; give it (height, width) "
+                             "so the image size does not depend on the data")
+        height, width = size
+        grids.append((1, height // PATCH, width // PATCH))
+    return grids
+
+
+def abstract_batch(config: ml_collections.ConfigDict, batch_size: int, seq_len: int) -> dict[str, jax.ShapeDtypeStruct]:
+    """The shapes and dtypes of a training batch as the loop feeds it to the step (`policy_batch` + noise).
+
+    input_ids, attention_mask, labels (B, L) int32; pixel_values (B, P, 1176) f32;
+    image_grid_thw (B, cameras, 3) int32; state (B, S) f32; actions (B, T, A) f32;
+    is_pad (B, T) bool; noise (B, T, A) f32; timesteps (B,) int32; with injection blocks
+    points (B, N, point_dim) f32 and points_mask (B, N) bool.
+    """
+    expert = config.model.expert
+    grids = image_patches(config)
+    patches = sum(t * h * w for t, h, w in grids)
+    spec = jax.ShapeDtypeStruct
+    chunk = (batch_size, expert.horizon, expert.action_dim)
+    batch = dict(input_ids=spec((batch_size, seq_len), jnp.int32), attention_mask=spec((batch_size, seq_len), jnp.int32),
+                 labels=spec((batch_size, seq_len), jnp.int32),
+                 pixel_values=spec((batch_size, patches, CHANNELS * TEMPORAL_PATCH * PATCH * PATCH), jnp.float32),
+                 image_grid_thw=spec((batch_size, len(grids), 3), jnp.int32),
+                 state=spec((batch_size, expert.state_dim), jnp.float32), actions=spec(chunk, jnp.float32),
+                 is_pad=spec(chunk[:2], jnp.bool_), noise=spec(chunk, jnp.float32),
+                 timesteps=spec((batch_size,), jnp.int32))
+    if expert.inject_blocks:
+        points = config.data.point_cloud.num_points
+        batch.update(points=spec((batch_size, points, expert.point_dim), jnp.float32),
+                     points_mask=spec((batch_size, points), jnp.bool_))
+    return batch
+
+
+def _with_sharding(tree, shardings):
+    return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+
+
+def _stacked(tree, devices: int, split: bool):
+    """pmap's view: a leading device axis; `split` divides the batch axis over it, otherwise leaves are replicated."""
+    def stack(x):
+        if split:
+            if x.shape[0] % devices:
+                raise ValueError(f"batch_size={x.shape[0]} is not divisible by the {devices} pmap devices")
+            return jax.ShapeDtypeStruct((devices, x.shape[0] // devices, *x.shape[1:]), x.dtype)
+        return jax.ShapeDtypeStruct((devices, *x.shape), x.dtype)
+    return jax.tree_util.tree_map(stack, tree)
+
+
+def _flops(compiled) -> float:
+    costs = compiled.cost_analysis()
+    if isinstance(costs, (list, tuple)):  # older jax: one dict per program
+        costs = costs[0] if costs else {}
+    return float((costs or {}).get("flops", 0.0))
+
+
+def dry_run(config: ml_collections.ConfigDict) -> dict:
+    """Compiles the config's train step from shapes and writes WORKDIR/dry_run.json; returns its contents."""
+    start = time.perf_counter()
+    if config.init_checkpoint:
+        logger.warning("dry run: sizes come from config.model, not from init_checkpoint %s (not read)",
+                       config.init_checkpoint)
+    policy_cfg = policy_config(config, ConfigProcessor(ConfigVocabulary(config_vocab_size(config))))
+    model = PointVLA(policy_cfg)
+    params = jax.eval_shape(lambda rng: init_pointvla(policy_cfg, rng), jax.random.PRNGKey(0))
+    labels = make_freeze_labels(config, params)
+    counts = count_parameters(params, labels)
+    opt = config.optimizer
+    schedule = learning_rate_schedule(opt.learning_rate, config.num_steps, opt.warmup_steps, opt.decay)
+    optimizer = make_optimizer(labels, schedule, opt.b1, opt.b2, opt.weight_decay, opt.clip_grad_norm or None)
+    scheduler = dexvla_scheduler()
+    state = jax.eval_shape(lambda p: init_train_state(p, optimizer, config.seed), params)
+    loss_fn = lambda p, batch: pointvla_loss(model, p, None, flatten_images(batch), scheduler)
+    # The longest a batch is padded to: processor.max_length, the last of its length buckets.
+    seq_len = config.processor.max_length
+    check_length_buckets(config.processor.get("length_buckets", ()), seq_len)
+    batch = abstract_batch(config, config.batch_size, seq_len)
+    parallel = config.parallel
+
+    if parallel.mode == "jit":
+        mesh = sharding.make_mesh(fsdp=parallel.fsdp)
+        sharding.check_global_batch(config.batch_size, mesh)
+        shardings = sharding.state_shardings(state, mesh)
+        step = jit_step(make_train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps),
+                        shardings, mesh)
+        args = (_with_sharding(state, shardings),
+                _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch)))
+        devices, layout = mesh.size, {axis: int(n) for axis, n in mesh.shape.items()}
+    elif parallel.mode == "pmap":
+        devices = jax.local_device_count()
+        step = pmap_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
+        args = (_stacked(state, devices, split=False), _stacked(batch, devices, split=True))
+        layout = {"devices": devices}
+    else:
+        raise ValueError(f"config.parallel.mode must be 'jit' or 'pmap', got {parallel.mode!r}")
+    logger.info("dry run: compiling the train step (%s params, batch %d, sequence %d) for %d devices %s",
+                f"{counts['total']:,}", config.batch_size, seq_len, devices, layout)
+    compiled = step.lower(*args).compile()
+    memory = compiled.memory_analysis()
+    sizes = dict(arguments=int(memory.argument_size_in_bytes), outputs=int(memory.output_size_in_bytes),
+                 temp=int(memory.temp_size_in_bytes), aliased=int(memory.alias_size_in_bytes))
+    sizes["total"] = sizes["arguments"] + sizes["outputs"] + sizes["temp"] - sizes["aliased"]
+    # jit (SPMD) and pmap both compile one device's program: XLA's count is per device.
+    per_device = _flops(compiled)
+    report = dict(mode=parallel.mode, devices=devices, mesh=layout,
+                  platform=jax.devices()[0].platform, global_batch=config.batch_size, seq_len=seq_len,
+                  grad_accum_steps=parallel.grad_accum_steps, params=counts["total"],
+                  trainable_params=counts["trainable"], per_device_bytes=sizes,
+                  flops_per_step=per_device * devices, flops_per_device=per_device,
+                  compile_seconds=round(time.perf_counter() - start, 1))
+    if jax.process_index() == 0:
+        workdir = os.path.abspath(config.workdir)
+        os.makedirs(workdir, exist_ok=True)
+        with open(os.path.join(workdir, DRY_RUN_FILE), "w") as handle:
+            json.dump(report, handle, indent=2)
+        print(json.dumps(report, indent=2))
+        gib = 1 << 30
+        logger.info("dry run: %.2f GiB per device (arguments %.2f, outputs %.2f, temp %.2f, aliased %.2f), "
+                    "%.3g FLOPs per step; written to %s", sizes["total"] / gib, sizes["arguments"] / gib,
+                    sizes["outputs"] / gib, sizes["temp"] / gib, sizes["aliased"] / gib, report["flops_per_step"],
+                    os.path.join(workdir, DRY_RUN_FILE))
+    return report
+

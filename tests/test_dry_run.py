@@ -1,0 +1,86 @@
+"""The dry run: the tiny config's train step compiled from shapes on 8 virtual devices, no data touched."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from configs import tiny
+from pointvla_jax.data.processor import VLAProcessor
+from pointvla_jax.data.tokenizer import build_tiny_processor_dir
+from pointvla_jax.training.batches import policy_batch
+from pointvla_jax.training.dry_run import DRY_RUN_FILE, abstract_batch, config_vocab_size, dry_run
+from pointvla_jax.training.train_step import diffusion_inputs
+
+KEYS = {"devices", "global_batch", "seq_len", "params", "trainable_params", "per_device_bytes", "flops_per_step"}
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    assert jax.device_count() == 8, "conftest forces 8 host devices"
+    workdir = tmp_path_factory.mktemp("dry_run")
+    config = tiny.get_config()
+    config.workdir = str(workdir)
+    # Paths that do not exist: the dry run must not need them.
+    config.data.datasets.main.path = str(workdir / "no_such_dataset")
+    config.parallel.fsdp = 2
+    config.freeze = "pointvla"
+    return dry_run(config), workdir
+
+
+def test_writes_the_design_keys_with_sane_values(report):
+    result, workdir = report
+    assert json.loads((workdir / DRY_RUN_FILE).read_text()) == result
+    assert KEYS <= set(result)
+    assert result["devices"] == 8 and result["mesh"] == {"data": 4, "fsdp": 2}
+    assert result["global_batch"] == 8 and result["seq_len"] == 160
+    assert 0 < result["trainable_params"] < result["params"]  # the expert is frozen but its final layer
+    sizes = result["per_device_bytes"]
+    assert sizes["total"] == sizes["arguments"] + sizes["outputs"] + sizes["temp"] - sizes["aliased"]
+    # Arguments hold at least this device's share of params and two Adam moments (float32).
+    assert sizes["arguments"] >= 3 * 4 * result["params"] / 2 * 0.9
+    assert min(sizes.values()) > 0
+    assert result["flops_per_step"] == pytest.approx(result["flops_per_device"] * 8)
+    # At least the forward and backward matmuls of the trained parameters on every token of the batch.
+    assert result["flops_per_step"] > 2 * result["trainable_params"] * result["global_batch"] * result["seq_len"]
+
+
+def test_touches_no_dataset_tokenizer_or_checkpoint(report):
+    _, workdir = report
+    assert sorted(os.listdir(workdir)) == [DRY_RUN_FILE]
+
+
+def test_abstract_batch_is_what_the_loop_feeds(tmp_path):
+    config = tiny.get_config()
+    config.model.expert.inject_blocks = (1,)
+    config.data.point_cloud.num_points = 32
+    path = tmp_path / "processor"
+    build_tiny_processor_dir(path, ["lift the box", "the box is red"], vocab_size=config.processor.tiny_vocab_size)
+    sizes = {camera: tuple(size) for camera, size in config.processor.camera_sizes.items()}
+    processor = VLAProcessor(path, sizes, max_length=config.processor.max_length, pad_to_max_length=True)
+    rows, expert = 2, config.model.expert
+    rng = np.random.default_rng(0)
+    raw = dict(images={camera: rng.integers(0, 255, (rows, 64, 48, 3), np.uint8) for camera in sizes},
+               language_instruction=np.array([b"lift the box"] * rows), reasoning=np.array([b"the box is red", b""]),
+               state=np.zeros((rows, expert.state_dim), np.float32),
+               actions=np.zeros((rows, expert.horizon, expert.action_dim), np.float32),
+               is_pad=np.zeros((rows, expert.horizon), bool),
+               point_cloud=np.zeros((rows, 32, expert.point_dim), np.float32), point_mask=np.ones((rows, 32), bool))
+    real = policy_batch(raw, processor, train=True, use_points=True)
+    real.update(diffusion_inputs(jax.random.PRNGKey(0), 0, rows, expert.horizon, expert.action_dim, 100))
+    shapes = {k: (tuple(np.shape(v)), np.asarray(v).dtype) for k, v in real.items()}
+    expected = {k: (v.shape, np.dtype(v.dtype)) for k, v in abstract_batch(config, rows, 160).items()}
+    assert shapes == expected
+
+
+def test_vocabulary_from_the_config():
+    config = tiny.get_config()
+    assert config_vocab_size(config) == config.processor.tiny_vocab_size
+    config.processor.path = "/some/tokenizer"
+    with pytest.raises(ValueError, match="vocab_size"):
+        config_vocab_size(config)
+    from configs import pointvla
+
+    assert config_vocab_size(pointvla.get_config()) == 151936
