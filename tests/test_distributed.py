@@ -1,10 +1,12 @@
 """Multi-process launch: the JAX_* variables checked, and two processes x 4 CPU devices training the tiny config."""
 
+import json
 import os
 import socket
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from pointvla_jax.training.distributed import ProcessGroup, explicit_process_group, platform_launcher
@@ -50,63 +52,85 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """The same tiny run as 1 process x 8 devices and as 2 processes x 4 devices (STEPS steps each)."""
-    from pointvla_jax.data.synthetic import write_synthetic_dataset
+def _clean_env(root, devices: int) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+               JAX_COMPILATION_CACHE_DIR=str(root / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               PYTHONPATH=os.pathsep.join(filter(None, [REPO, os.environ.get("PYTHONPATH")])))
+    return env
 
-    root = tmp_path_factory.mktemp("distributed")
-    dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
-    base = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    base.update(JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4",
-                JAX_COMPILATION_CACHE_DIR=str(root / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
 
-    def command(name):
-        return [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "tiny.py"),
-                f"--config.workdir={root / name}", f"--config.data.datasets.main.path={dataset}",
-                f"--config.num_steps={STEPS}", "--config.batch_size=8", "--config.log_every=1",
-                f"--config.checkpoint_every={STEPS}", "--config.eval_every=0", "--config.export.enabled=false",
-                "--config.model.expert.inject_blocks=()"]
-
-    single = subprocess.run(command("single"), capture_output=True, text=True, cwd=REPO, timeout=600,
-                            env=dict(base, XLA_FLAGS="--xla_force_host_platform_device_count=8"))
-    assert single.returncode == 0, single.stderr[-4000:]
+def _two_processes(command, root) -> list[str]:
+    """Runs `command` as processes 0 and 1 of a localhost job (4 CPU devices each); returns their stderr."""
     port = _free_port()
-    processes = [subprocess.Popen(command("multi"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  cwd=REPO, env=dict(base, **launch(coordinator_address=f"127.0.0.1:{port}",
-                                                                    num_processes="2", process_id=str(i))))
+    processes = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                                  env=dict(_clean_env(root, 4), **launch(coordinator_address=f"127.0.0.1:{port}",
+                                                                         num_processes="2", process_id=str(i))))
                  for i in range(2)]
     outputs = []
     try:
         for process in processes:
-            outputs.append(process.communicate(timeout=600))
+            outputs.append(process.communicate(timeout=600)[1])
     finally:
         for process in processes:
             if process.poll() is None:
                 process.kill()
-    for process, (_, stderr) in zip(processes, outputs):
+    for process, stderr in zip(processes, outputs):
         assert process.returncode == 0, stderr[-4000:]
-    return root, [stderr for _, stderr in outputs]
+    return outputs
 
 
-def _losses(workdir) -> dict[int, float]:
+def test_step_over_two_processes_equals_one_device(tmp_path):
+    """The real FSDP step over 2 processes x 4 devices, each feeding its own rows (of different reasoning
+    lengths), gives the losses and gradient norms of one device running the whole batch."""
+    from pointvla_jax.data.tokenizer import build_tiny_processor_dir
+
+    processor_dir = tmp_path / "processor"
+    build_tiny_processor_dir(processor_dir, ["lift the red box", "grasp the box and lift it up now"],
+                             vocab_size=256)
+    out = tmp_path / "losses.json"
+    _two_processes([sys.executable, os.path.join(REPO, "tests", "distributed_worker.py"), str(processor_dir),
+                    str(out)], tmp_path)
+    result = json.loads(out.read_text())
+    assert result["devices"] == 8 and result["processes"] == 2
+    (multi_loss, multi_norm), (single_loss, single_norm) = result["multi"], result["single"]
+    np.testing.assert_allclose(multi_loss, single_loss, rtol=2e-5)
+    np.testing.assert_allclose(multi_norm, single_norm, rtol=2e-5)
+    assert len(set(np.round(single_loss, 4))) == len(single_loss)  # the steps did change the model
+
+
+@pytest.fixture(scope="module")
+def train_run(tmp_path_factory):
+    """train.py on the tiny config as 2 processes x 4 devices (STEPS steps): the documented launch."""
+    from pointvla_jax.data.synthetic import write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("distributed")
+    dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
+    command = [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "tiny.py"),
+               f"--config.workdir={root / 'multi'}", f"--config.data.datasets.main.path={dataset}",
+               f"--config.num_steps={STEPS}", "--config.batch_size=8", "--config.log_every=1",
+               f"--config.checkpoint_every={STEPS}", "--config.eval_every=0", "--config.export.enabled=false",
+               "--config.model.expert.inject_blocks=()"]
+    return root / "multi", _two_processes(command, root)
+
+
+def test_train_py_runs_as_two_processes(train_run):
     from pointvla_jax.training.loop import read_metrics
 
-    return {r["step"]: r["loss"] for r in read_metrics(str(workdir)) if r["split"] == "train"}
-
-
-def test_two_processes_share_eight_devices(runs):
-    _, logs = runs
+    workdir, logs = train_run
     for index, log in enumerate(logs):
         assert f"process {index} of 2, 4 local / 8 global devices" in log
+    losses = {r["step"]: r["loss"] for r in read_metrics(str(workdir)) if r["split"] == "train"}
+    assert sorted(losses) == list(range(1, STEPS + 1)) and all(np.isfinite(list(losses.values())))
+    assert os.listdir(workdir / "checkpoints") == [str(STEPS)]
 
 
-def test_two_processes_train_like_one(runs):
-    root, _ = runs
-    single, multi = _losses(root / "single"), _losses(root / "multi")
-    assert sorted(multi) == sorted(single) == list(range(1, STEPS + 1))
-    # Each process reads its own half of the episodes, so the batches (not the model, the noise or the
-    # update) differ from the single process's: the losses agree closely, not exactly.
-    for step in single:
-        assert multi[step] == pytest.approx(single[step], rel=0.1), (step, single, multi)
-    assert os.listdir(root / "multi" / "checkpoints") == [str(STEPS)]
+def test_train_py_stops_on_bad_variables_before_any_work(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    env.update(JAX_PLATFORMS="cpu", **launch(num_processes="2", process_id="1"))
+    result = subprocess.run([sys.executable, os.path.join(REPO, "train.py"), "--config",
+                             os.path.join(REPO, "configs", "tiny.py"), f"--config.workdir={tmp_path / 'run'}"],
+                            capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
+    assert result.returncode == 1
+    assert "JAX_COORDINATOR_ADDRESS missing" in result.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "run").exists()

@@ -34,6 +34,7 @@ import time
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from pointvla_jax.data.processor import check_length_buckets
 from pointvla_jax.data.tokenizer import SPECIAL_TOKENS
@@ -125,8 +126,9 @@ def abstract_batch(config: ml_collections.ConfigDict, batch_size: int, seq_len: 
     patches = sum(t * h * w for t, h, w in grids)
     spec = jax.ShapeDtypeStruct
     chunk = (batch_size, expert.horizon, expert.action_dim)
-    batch = dict(input_ids=spec((batch_size, seq_len), jnp.int32), attention_mask=spec((batch_size, seq_len), jnp.int32),
-                 labels=spec((batch_size, seq_len), jnp.int32),
+    tokens = (batch_size, seq_len)
+    batch = dict(input_ids=spec(tokens, jnp.int32), attention_mask=spec(tokens, jnp.int32),
+                 labels=spec(tokens, jnp.int32),
                  pixel_values=spec((batch_size, patches, CHANNELS * TEMPORAL_PATCH * PATCH * PATCH), jnp.float32),
                  image_grid_thw=spec((batch_size, len(grids), 3), jnp.int32),
                  state=spec((batch_size, expert.state_dim), jnp.float32), actions=spec(chunk, jnp.float32),
@@ -137,6 +139,48 @@ def abstract_batch(config: ml_collections.ConfigDict, batch_size: int, seq_len: 
         batch.update(points=spec((batch_size, points, expert.point_dim), jnp.float32),
                      points_mask=spec((batch_size, points), jnp.bool_))
     return batch
+
+
+# Parameter paths applied once per sample, not per token (their input is a per-sample vector).
+PER_SAMPLE_PATHS = ("fusion/", "expert/combine/", "expert/t_embedder/", "expert/cond_obs_emb/", "adaLN_modulation",
+                    "expert/injector/point_proj/")
+# No matmul: looked up or added.
+NO_MATMUL_PATHS = ("expert/pos_embed",)
+
+
+def tokens_per_sample(path: str, config: ml_collections.ConfigDict, seq_len: int) -> int:
+    """How many input vectors a parameter multiplies, per sample: patches, text tokens, action or point tokens."""
+    if any(p in path for p in NO_MATMUL_PATHS):
+        return 0
+    if path == "vlm/model/embed_tokens/embedding" and not config.model.vlm.tie_word_embeddings:
+        return 0  # a lookup; the untied lm_head is counted on its own
+    if any(p in path for p in PER_SAMPLE_PATHS):
+        return 1
+    patches = sum(t * h * w for t, h, w in image_patches(config))
+    if path.startswith("vlm/visual/merger/"):
+        return patches // 4  # the 2x2 merge runs on merged tokens
+    if path.startswith("vlm/visual/"):
+        return patches
+    if path.startswith("vlm/"):
+        return seq_len  # LM layers and the (tied) head on every position
+    if path.startswith("expert/injector/point_encoder/"):
+        return config.data.point_cloud.num_points
+    return config.model.expert.horizon
+
+
+def analytic_flops(config: ml_collections.ConfigDict, params, labels, batch_size: int, seq_len: int) -> float:
+    """6 N tokens for trained parameters (forward + both backward matmuls), 4 N tokens for frozen ones (forward +
+    the backward through activations, which the trained VLM upstream needs); attention scores not included."""
+    from pointvla_jax.training.optimizer import FROZEN, param_paths
+
+    paths = jax.tree_util.tree_leaves(param_paths(params))
+    leaves = jax.tree_util.tree_leaves(params)
+    flat_labels = jax.tree_util.tree_leaves(labels)
+    total = 0.0
+    for path, leaf, label in zip(paths, leaves, flat_labels):
+        size = float(np.prod(leaf.shape))
+        total += (4 if label == FROZEN else 6) * size * tokens_per_sample(path, config, seq_len)
+    return total * batch_size
 
 
 def _with_sharding(tree, shardings):
@@ -214,6 +258,7 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
                   grad_accum_steps=parallel.grad_accum_steps, params=counts["total"],
                   trainable_params=counts["trainable"], per_device_bytes=sizes,
                   flops_per_step=per_device * devices, flops_per_device=per_device,
+                  analytic_flops_per_step=analytic_flops(config, params, labels, config.batch_size, seq_len),
                   compile_seconds=round(time.perf_counter() - start, 1))
     if jax.process_index() == 0:
         workdir = os.path.abspath(config.workdir)
