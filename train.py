@@ -53,7 +53,7 @@ def main(argv):
         sys.exit(f"train.py: {error}")
     if config.dry_run:  # shapes only: no dataset is read or written
         try:
-            validate_config(config, "train", num_devices=jax.device_count(), check_paths=False)
+            validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
         except ValueError as error:
             sys.exit(f"train.py: bad config: {error}")
         from pointvla_jax.training.dry_run import dry_run

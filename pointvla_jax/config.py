@@ -136,7 +136,7 @@ def _reference_config() -> ml_collections.ConfigDict:
 
 
 def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, num_devices: int | None = None,
-                    process_count: int = 1, check_paths: bool = True) -> None:
+                    process_count: int = 1, check_paths: bool = True, check_data: bool = True) -> None:
     """Raises ValueError naming the first bad key of a training (`mode="train"`) or evaluation config.
 
     Args:
@@ -147,6 +147,7 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
       process_count: the number of JAX processes (hosts) the global batch is divided among.
       check_paths: whether the datasets must exist already (train.py makes the quick start's
         synthetic dataset after a first check).
+      check_data: False skips the data section (a dry run reads no data).
     """
     if mode not in MODES:
         raise ValueError(f"validate_config mode: expected one of {MODES}, got {mode!r}")
@@ -156,7 +157,8 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
     _check_tied_keys(config)
     if mode == "train":
         _check_run(config, num_devices)
-        _check_data(config.data, process_count, check_paths)
+        if check_data:
+            _check_data(config.data, process_count, check_paths)
     else:
         from pointvla_jax.eval.config import validate_eval_config
 

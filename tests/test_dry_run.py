@@ -84,3 +84,15 @@ def test_vocabulary_from_the_config():
     from configs import pointvla
 
     assert config_vocab_size(pointvla.get_config()) == 151936
+
+
+def test_config_refuses_buckets_that_do_not_end_at_max_length():
+    from configs import pointvla
+    from pointvla_jax.config import validate_config
+
+    config = pointvla.get_config()
+    assert config.processor.length_buckets == (128, 256, 384, 512) and config.processor.max_length == 512
+    config.processor.max_length = 1024
+    with pytest.raises(ValueError, match=r"processor.length_buckets \[128, 256, 384, 512\] must end at "
+                                         r"processor.max_length=1024"):
+        validate_config(config, "train", check_paths=False)
