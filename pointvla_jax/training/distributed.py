@@ -106,3 +106,17 @@ def initialize_from_environment(environ: Mapping[str, str] | None = None) -> boo
     logger.info("distributed (%s): process %d of %d, %d local / %d global devices", launcher or "JAX_* variables",
                 jax.process_index(), jax.process_count(), jax.local_device_count(), jax.device_count())
     return True
+
+
+def wait_for_all_processes(name: str, timeout_s: int = 1800) -> None:
+    """Blocks until every process reached the barrier `name` (no-op for one process).
+
+    Goes through the coordination service, not a device collective: gloo gives the processes only
+    30 s to meet at their first collective, less than process 0 may spend alone (training the tiny
+    tokenizer, writing statistics) while the others wait. Call it after such single-process work.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed as jax_distributed  # the public API has no service-level barrier
+
+    jax_distributed.global_state.client.wait_at_barrier(name, timeout_s * 1000)

@@ -23,7 +23,7 @@ from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
-from pointvla_jax.training import sharding
+from pointvla_jax.training import distributed, sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, abstract_like
 from pointvla_jax.training.export import export_policy
@@ -122,6 +122,7 @@ def train(config: ml_collections.ConfigDict) -> dict:
     statistics = pipeline.load_or_compute_statistics(data_config, workdir)
     processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if not config.processor.path
                                          else ())
+    distributed.wait_for_all_processes("processor_ready")  # process 0 trained the tiny tokenizer alone
     processor = make_processor(config, processor_dir)
     model, params = initial_policy(config, processor, jax.random.PRNGKey(config.seed))
     expert = model.config.expert
@@ -139,6 +140,7 @@ def train(config: ml_collections.ConfigDict) -> dict:
     local_batch = sharding.check_global_batch(config.batch_size, mesh)
     if parallel.mode == "jit":
         shardings = sharding.state_shardings(state, mesh)
+        distributed.wait_for_all_processes("state_ready")  # the first cross-process transfer follows
         state = jax.device_put(state, shardings)
         step_fn = jit_step(make_train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps),
                            shardings, mesh)
