@@ -16,6 +16,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from pointvla_jax.compilation_cache import enable_compilation_cache
 from pointvla_jax.config import validate_config
 from pointvla_jax.eval import evaluate
 
@@ -26,6 +27,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     try:
         validate_config(_CONFIG.value, "eval")
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback

@@ -14,11 +14,11 @@ pointvla_jax/data/synthetic.py, which it writes to WORKDIR/synthetic_data first 
 import os
 import sys
 
+import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-import jax
-
+from pointvla_jax.compilation_cache import enable_compilation_cache
 from pointvla_jax.config import validate_config
 from pointvla_jax.training import distributed
 
@@ -46,6 +46,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = _CONFIG.value
     try:  # before anything touches a device; bad JAX_* variables stop here
         distributed.initialize_from_environment()
