@@ -15,6 +15,8 @@ the current devices and mesh, and writes WORKDIR/dry_run.json:
   per_device_bytes   {arguments, outputs, temp, aliased, total}; total = arguments + outputs + temp - aliased
   flops_per_step     XLA's count for the whole step over all devices (per device x devices)
   flops_per_device
+  analytic_flops_per_step  6 N tokens for trained, 4 N tokens for frozen parameters (`analytic_flops`)
+  compile_seconds, mode, platform, grad_accum_steps
 
 No dataset, tokenizer or checkpoint is read. The text vocabulary is
 `model.vlm.text.vocab_size` when the config names it (the paper configs: Qwen2-VL's
