@@ -125,7 +125,8 @@ class VLAProcessor:
             text = self.prompt_text(instruction)
             pieces = text.split(IMAGE_TOKEN)
             if len(pieces) != len(self.cameras) + 1:
-                raise ValueError(f"the chat template made {len(pieces) - 1} image slots for {len(self.cameras)} cameras")
+                raise ValueError(f"the chat template made {len(pieces) - 1} image slots for "
+                                 f"{len(self.cameras)} cameras")
             counts = (enc["image_grid_thw"].prod(-1) // merge**2).tolist()
             text = pieces[0] + "".join(IMAGE_TOKEN * n + p for n, p in zip(counts, pieces[1:]))
             ids = self.tokenizer(text, add_special_tokens=False)["input_ids"]
