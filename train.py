@@ -14,11 +14,13 @@ pointvla_jax/data/synthetic.py, which it writes to WORKDIR/synthetic_data first 
 import os
 import sys
 
+import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
 from pointvla_jax.compilation_cache import enable_compilation_cache
 from pointvla_jax.config import validate_config
+from pointvla_jax.training import distributed
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
 SYNTHETIC_DIR = "synthetic_data"
@@ -46,6 +48,19 @@ def main(argv):
     logging.set_verbosity(logging.INFO)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = _CONFIG.value
+    try:  # before anything touches a device; bad JAX_* variables stop here
+        distributed.initialize_from_environment()
+    except ValueError as error:
+        sys.exit(f"train.py: {error}")
+    if config.dry_run:  # shapes only: no dataset is read or written
+        try:
+            validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
+        except ValueError as error:
+            sys.exit(f"train.py: bad config: {error}")
+        from pointvla_jax.training.dry_run import dry_run
+
+        dry_run(config)
+        return
     try:
         synthetic = synthetic_dataset_path(config)
     except ValueError as error:

@@ -32,6 +32,7 @@ import ml_collections
 
 from pointvla_jax.config import get_model_config, get_training_config, tie_config_keys
 from pointvla_jax.data.pipeline import get_data_config
+from pointvla_jax.data.processor import length_buckets_by
 from pointvla_jax.eval.config import add_eval_keys
 
 CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
@@ -57,7 +58,7 @@ def get_config(arg=None):
     model = config.model
     model.vlm.text = dict(hidden_size=1536, intermediate_size=8960, num_hidden_layers=28, num_attention_heads=12,
                           num_key_value_heads=2, mrope_section=(16, 24, 24), rope_theta=1_000_000.0,
-                          max_position_embeddings=32768)
+                          max_position_embeddings=32768, vocab_size=151936)
     model.vlm.vision = dict(depth=32, embed_dim=1280, num_heads=16, mlp_ratio=4.0)
     model.vlm.tie_word_embeddings = True
     model.expert = dict(depth=32, width=1280, num_heads=16, action_dim=14, state_dim=14, horizon=50,
@@ -72,7 +73,10 @@ def get_config(arg=None):
     # DexVLA's 320x240 images, rounded to the 28-pixel grid of Qwen2-VL's merged patches.
     config.processor.path = ""  # set to the checkpoint's tokenizer directory ("": a tiny one trained on the data)
     config.processor.camera_sizes = ml_collections.ConfigDict({camera: (252, 336) for camera in CAMERAS})
-    config.processor.max_length = 2048
+    # A DexVLA-size sample is ~380 tokens: 3 cameras x 108 image tokens ((252/14)(336/14)/4), the chat
+    # template, the instruction and the reasoning answer. Each batch pads to the smallest bucket that fits.
+    config.processor.max_length = 512
+    config.processor.length_buckets = length_buckets_by(128, 512)
     config.processor.tiny_vocab_size = 256
 
     config.data = get_data_config()

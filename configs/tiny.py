@@ -54,6 +54,7 @@ def get_config(arg=None):
     config.processor.path = ""  # a tiny tokenizer trained on the datasets' texts into workdir/processor
     config.processor.camera_sizes = ml_collections.ConfigDict({"top": (56, 56), "wrist": (28, 28)})
     config.processor.max_length = 160
+    config.processor.length_buckets = ()  # every batch padded to max_length
 
     config.data.datasets.main.path = ""  # "": train.py makes the synthetic dataset under the workdir
     config.data.image_size = (56, 56)

@@ -29,6 +29,7 @@ import ml_collections
 from ml_collections.config_dict.config_dict import _Op
 
 from pointvla_jax.data.pipeline import check_config_keys, get_data_config, validate_data_config
+from pointvla_jax.data.processor import check_length_buckets
 
 MODES = ("train", "eval")
 PARALLEL_MODES = ("jit", "pmap")
@@ -85,6 +86,7 @@ def get_training_config() -> ml_collections.ConfigDict:
       init_checkpoint    a converted DexVLA or an export to start from; "": random
       use_reasoning      train the LM on "<reasoning>Next action:" answers
       stop_after_steps   stop (with a checkpoint) after this many steps in this process; 0: never
+      dry_run            compile the train step from shapes, write WORKDIR/dry_run.json and exit
       optimizer.*        AdamW and its schedule: learning_rate, warmup_steps, decay (cosine, linear,
                          constant), b1, b2, weight_decay (kernels only), clip_grad_norm (0: none)
       freeze             "pointvla" (the expert frozen but its final layer), "none", or
@@ -95,6 +97,7 @@ def get_training_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         workdir="/tmp/pointvla", num_steps=1000, batch_size=8, seed=0, checkpoint_every=1000, keep_checkpoints=3,
         log_every=50, eval_every=0, val_batches=1, init_checkpoint="", use_reasoning=True, stop_after_steps=0,
+        dry_run=False,
         optimizer=dict(learning_rate=1e-4, warmup_steps=0, decay="cosine", b1=0.9, b2=0.95, weight_decay=1e-3,
                        clip_grad_norm=1.0),
         freeze="none",
@@ -111,13 +114,15 @@ def get_model_config() -> ml_collections.ConfigDict:
       model.*                    fusion and loss options of PointVLAConfig
       processor.path             tokenizer directory; "": a tiny tokenizer trained on the datasets' texts
       processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides)
-      processor.max_length       prompt + answer tokens, every batch padded to it
+      processor.max_length       prompt + answer tokens, the longest a batch is padded to
+      processor.length_buckets   increasing lengths ending at max_length: a batch pads to the smallest that
+                                 fits its longest row; (): every batch padded to max_length
       processor.tiny_vocab_size  vocabulary of that tiny tokenizer
     """
     return ml_collections.ConfigDict(dict(
         model=dict(vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True,
                    llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False),
-        processor=dict(path="", camera_sizes={}, max_length=512, tiny_vocab_size=256),
+        processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=256),
     ))
 
 
@@ -131,7 +136,7 @@ def _reference_config() -> ml_collections.ConfigDict:
 
 
 def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, num_devices: int | None = None,
-                    process_count: int = 1, check_paths: bool = True) -> None:
+                    process_count: int = 1, check_paths: bool = True, check_data: bool = True) -> None:
     """Raises ValueError naming the first bad key of a training (`mode="train"`) or evaluation config.
 
     Args:
@@ -142,6 +147,7 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
       process_count: the number of JAX processes (hosts) the global batch is divided among.
       check_paths: whether the datasets must exist already (train.py makes the quick start's
         synthetic dataset after a first check).
+      check_data: False skips the data section (a dry run reads no data).
     """
     if mode not in MODES:
         raise ValueError(f"validate_config mode: expected one of {MODES}, got {mode!r}")
@@ -151,7 +157,8 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
     _check_tied_keys(config)
     if mode == "train":
         _check_run(config, num_devices)
-        _check_data(config.data, process_count, check_paths)
+        if check_data:
+            _check_data(config.data, process_count, check_paths)
     else:
         from pointvla_jax.eval.config import validate_eval_config
 
@@ -273,6 +280,7 @@ def _check_processor(config) -> None:
     if isinstance(processor.max_length, bool) or not isinstance(processor.max_length, int) \
             or processor.max_length < 1:
         raise ValueError(f"config.processor.max_length={processor.max_length!r}: must be a positive integer")
+    check_length_buckets(processor.length_buckets, processor.max_length)
     if processor.path and not os.path.isdir(processor.path):
         raise ValueError(f"config.processor.path: {processor.path!r} is not a directory; pass the tokenizer "
                          f"directory of the checkpoint, or \"\" to train a tiny tokenizer on the datasets")

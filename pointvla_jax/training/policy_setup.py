@@ -53,9 +53,11 @@ def ensure_processor_dir(config: ml_collections.ConfigDict, workdir: str, texts)
 
 
 def make_processor(config: ml_collections.ConfigDict, path: str) -> VLAProcessor:
-    """The processor of the config's `processor` section, the one its export's `Policy` rebuilds."""
+    """The processor of the config's `processor` section, the one its export's `Policy` rebuilds; training pads
+    each batch to the smallest of `processor.length_buckets` that fits (the policy pads to max_length)."""
     spec = spec_from_config(config, injects_points=False)
-    return VLAProcessor(path, spec.cameras, max_length=spec.max_length, pad_to_max_length=True)
+    return VLAProcessor(path, spec.cameras, max_length=spec.max_length, pad_to_max_length=True,
+                        length_buckets=config.processor.length_buckets)
 
 
 def policy_config(config: ml_collections.ConfigDict, processor: VLAProcessor) -> PointVLAConfig:
