@@ -22,9 +22,10 @@ DexVLA's scripts/stage2_train.sh, learning rate 2e-5, constant after a 1% warm-u
 (`--warmup_ratio 0.01 --lr_scheduler_type constant`), weight decay 0 (`--weight_decay 0.`), bfloat16,
 12 samples per device on 8 GPUs (a global batch of 96; here 32, pass --config.batch_size=96 to match);
 AdamW betas 0.9/0.98 from the TrainingArguments defaults of its train_vla.py (its eps 1e-7 against
-optax's 1e-8 is the one difference left) and gradient clipping at 1.0 (the HF Trainer's default).
+optax's 1e-8 and the batch are what differs) and gradient clipping at 1.0 (the HF Trainer's default).
 ScaleDP's own configure_optimizers (betas 0.9/0.95, weight decay 1e-3) is not what DexVLA's trainer
-calls. Stage 3 (scripts/stage3_train.sh) differs only by a cosine decay after a 0.1% warm-up. `processor.path` is the directory with the checkpoint's tokenizer files
+calls. Stage 3 (scripts/stage3_train.sh) differs only by a cosine decay after a 0.1% warm-up.
+`processor.path` is the directory with the checkpoint's tokenizer files
 (tokenizer.json, chat template, preprocessor_config.json).
 """
 

@@ -32,7 +32,8 @@ def test_demos_train_and_one_closed_loop_episode(tmp_path):
     run("eval.py", "--config", SMOKE, f"--config.checkpoint={export}", f"--config.output_dir={tmp_path / 'eval'}")
 
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())
-    assert result["complete"] and not result["uses_point_cloud"] and list(result["scenes"]) == ["transfer_cube/standard"]
+    assert result["complete"] and not result["uses_point_cloud"]
+    assert list(result["scenes"]) == ["transfer_cube/standard"]
     episode, = result["scenes"]["transfer_cube/standard"]["episodes"]
     assert episode["length"] == 20 and episode["num_queries"] == 2  # 20 steps, 10 executed per chunk
     assert 0 <= episode["stages_completed"] <= 4

@@ -150,7 +150,8 @@ class SelfAttention(nn.Module):
         qkv = nn.Dense(3 * self.width, dtype=self.dtype, kernel_init=XAVIER, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(batch, length, 3, self.num_heads, head_dim), 3, axis=2)
         out = dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0])
-        return nn.Dense(self.width, dtype=self.dtype, kernel_init=XAVIER, name="proj")(out.reshape(batch, length, self.width))
+        out = out.reshape(batch, length, self.width)
+        return nn.Dense(self.width, dtype=self.dtype, kernel_init=XAVIER, name="proj")(out)
 
 
 class Mlp(nn.Module):
