@@ -1,7 +1,8 @@
 """CI smoke test of the sim experiment's commands: scripted demos → train.py → one closed-loop episode.
 
 configs/sim_2d.py:smoke is the fast sim config shrunk to CI size; this checks the commands of
-docs/sim_experiment.md run end to end on it (about 1.5 minutes of CPU), not that the policy succeeds.
+docs/sim_experiment.md run end to end on it (~50 s on 2 lightly loaded cores), not that the policy
+succeeds.
 Every step runs in its own process, as the commands do (MuJoCo and TensorFlow never share one).
 """
 
