@@ -13,8 +13,8 @@ from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.optimizer import freeze_labels, make_optimizer
 from pointvla_jax.training.policy_setup import initial_policy, make_processor
-from pointvla_jax.training.train_step import (diffusion_inputs, init_train_state, jit_step, make_train_step,
-                                              pmap_step, replicate_for_pmap, split_for_pmap)
+from pointvla_jax.training.parallel import JitPlacement, PmapPlacement, make_placement
+from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
 
 BATCH = 8
 
@@ -54,17 +54,19 @@ def fresh_state(setup):
     return init_train_state(params, setup["optimizer"], seed=0)
 
 
-def run_jit(setup, mesh, grad_accum_steps=1, min_shard_bytes=1 << 20):
-    state = fresh_state(setup)
-    shardings = sharding.state_shardings(state, mesh, min_shard_bytes)
-    state = jax.device_put(state, shardings)
-    step = jit_step(make_train_step(setup["loss_fn"], setup["optimizer"], setup["labels"], 1e-3, grad_accum_steps),
-                    shardings, mesh)
+def run(setup, placement, grad_accum_steps=1):
+    """Two steps through `placement` as the training loop drives it: (losses, params of one replica)."""
+    state = placement.put_state(fresh_state(setup))
+    step = placement.train_step(setup["loss_fn"], setup["optimizer"], setup["labels"], 1e-3, grad_accum_steps)
     losses = []
     for batch in setup["batches"]:
-        state, metrics = step(state, sharding.shard_batch(batch, mesh))
-        losses.append(float(metrics["loss"]))
-    return losses, jax.device_get(state.params)
+        state, metrics = step(state, placement.put_batch(batch))
+        losses.append(placement.fetch(metrics)["loss"])
+    return losses, jax.tree_util.tree_map(np.asarray, jax.device_get(placement.first_replica(state).params))
+
+
+def run_jit(setup, mesh, grad_accum_steps=1, min_shard_bytes=1 << 20):
+    return run(setup, JitPlacement(mesh, fresh_state(setup), min_shard_bytes), grad_accum_steps)
 
 
 @pytest.fixture(scope="module")
@@ -90,14 +92,23 @@ def test_fsdp_matches_single_device(setup, single_device):
 
 
 def test_pmap_matches_single_device(setup, single_device):
-    devices = jax.local_devices()
-    state = replicate_for_pmap(fresh_state(setup), devices)
-    step = pmap_step(setup["loss_fn"], setup["optimizer"], setup["labels"], 1e-3)
-    losses = []
-    for batch in setup["batches"]:
-        state, metrics = step(state, split_for_pmap(batch, len(devices)))
-        losses.append(float(metrics["loss"][0]))
-    assert_same_run((losses, jax.tree_util.tree_map(lambda x: np.asarray(x[0]), state.params)), single_device)
+    assert_same_run(run(setup, PmapPlacement(jax.local_devices())), single_device)
+
+
+def test_placement_eval_step_agrees_across_modes(setup):
+    batch = setup["batches"][0]
+    results = []
+    for placement in (JitPlacement(sharding.make_mesh(), fresh_state(setup)), PmapPlacement()):
+        evaluate = placement.eval_step(setup["loss_fn"])
+        state = placement.put_state(fresh_state(setup))
+        results.append(placement.fetch(evaluate(state.params, placement.put_batch(batch))))
+    assert results[0].keys() == results[1].keys() and "loss" in results[0]
+    np.testing.assert_allclose([results[1][k] for k in results[0]], list(results[0].values()), rtol=1e-5)
+
+
+def test_unknown_parallel_mode_is_an_error(setup):
+    with pytest.raises(ValueError, match="parallel.mode must be one of"):
+        make_placement("shard_map", sharding.make_mesh(), fresh_state(setup))
 
 
 def test_gradient_accumulation_matches_one_big_batch(setup, single_device):

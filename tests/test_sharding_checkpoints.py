@@ -1,17 +1,22 @@
-"""Mesh/sharding rules on 8 CPU devices, and orbax checkpoints that restore exactly."""
+"""Mesh/sharding rules on 8 CPU devices, orbax checkpoints that restore exactly, and what a workdir accepts."""
 
+import json
 import os
 import signal
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 from jax.sharding import PartitionSpec
 
-from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, abstract_like
+from pointvla_jax.training.checkpoints import Checkpointer, CheckpointMismatchError, PreemptionGuard, abstract_like
+from pointvla_jax.training.export import replace_directory
+from pointvla_jax.training.loop import truncate_metrics
 from pointvla_jax.training.sharding import (FSDP_AXIS, batch_sharding, check_global_batch, leaf_spec, make_mesh,
                                             shard_batch, state_shardings)
+from pointvla_jax.training.workdir import WorkdirMismatchError, config_differences, prepare_workdir
 
 
 def test_mesh_shapes():
@@ -70,3 +75,100 @@ def test_preemption_guard_catches_sigterm():
         assert not guard.should_stop(0)
         os.kill(os.getpid(), signal.SIGTERM)
         assert guard.should_stop(1)
+
+
+def test_restore_of_another_shape_names_the_parameter_and_both_shapes(tmp_path):
+    checkpointer = Checkpointer(str(tmp_path), save_every=1, async_save=False)
+    checkpointer.save(1, {"params": {"w": jnp.zeros((2, 3)), "b": jnp.zeros((3,))}}, {"step": 1})
+    checkpointer.wait()
+    other = {"params": {"w": jax.ShapeDtypeStruct((4, 3), jnp.float32), "b": jax.ShapeDtypeStruct((3,), jnp.float32),
+                        "extra": jax.ShapeDtypeStruct((1,), jnp.float32)}}
+    with pytest.raises(CheckpointMismatchError) as error:
+        checkpointer.restore(other)
+    message = str(error.value)
+    assert "params/w: checkpoint (2, 3), this run (4, 3)" in message
+    assert "params/extra: only in this run" in message and "params/b" not in message
+    assert "strict" not in message
+    checkpointer.close()
+
+
+def test_replace_directory_swaps_whole_directories(tmp_path):
+    target = str(tmp_path / "export")
+
+    def writer(marker):
+        def write(staging):
+            os.makedirs(staging)
+            with open(os.path.join(staging, "marker"), "w") as handle:
+                handle.write(marker)
+        return write
+
+    replace_directory(target, writer("one"))
+    replace_directory(target, writer("two"))
+    assert open(os.path.join(target, "marker")).read() == "two"
+
+    def failing(staging):
+        writer("three")(staging)
+        raise RuntimeError("killed mid-export")
+
+    with pytest.raises(RuntimeError):
+        replace_directory(target, failing)
+    assert open(os.path.join(target, "marker")).read() == "two"  # never half-written
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(".export")]  # the failed staging is removed
+    # A run killed mid-swap: the old export set aside and the final path missing (put back, then
+    # replaced), and a killed writer's staging directory (removed).
+    os.rename(target, str(tmp_path / ".export.old-1"))
+    os.makedirs(str(tmp_path / ".export.staging-1"))
+    replace_directory(target, writer("four"))
+    assert open(os.path.join(target, "marker")).read() == "four"
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(".export")]
+
+
+def tiny_run_config(workdir, **changes):
+    config = ml_collections.ConfigDict(dict(
+        workdir=str(workdir), num_steps=3, log_every=1, seed=0,
+        model=dict(expert=dict(num_heads=4, width=64)),
+        data=dict(datasets=dict(main=dict(path="/data/a/1.0.0")), num_threads=2),
+        optimizer=dict(learning_rate=1e-3)))
+    for key, value in changes.items():
+        node = config
+        *parents, leaf = key.split(".")
+        for parent in parents:
+            node = node[parent]
+        node[leaf] = value
+    return config
+
+
+def test_resume_refuses_another_architecture_or_dataset_and_allows_run_keys(tmp_path):
+    assert not prepare_workdir(str(tmp_path), tiny_run_config(tmp_path))
+    (tmp_path / "checkpoints" / "3").mkdir(parents=True)
+    assert prepare_workdir(str(tmp_path), tiny_run_config(tmp_path, num_steps=5, log_every=2,
+                                                          **{"data.num_threads": 4}))
+    changed = tiny_run_config(tmp_path, **{"model.expert.num_heads": 2, "data.datasets.main.path": "/data/b/1.0.0"})
+    with pytest.raises(WorkdirMismatchError) as error:
+        prepare_workdir(str(tmp_path), changed)
+    message = str(error.value)
+    assert "model.expert.num_heads: 4 → 2" in message
+    assert "data.datasets.main.path: '/data/a/1.0.0' → '/data/b/1.0.0'" in message
+    assert "--config.workdir=" in message
+    assert json.loads((tmp_path / "config.json").read_text())["num_steps"] == 5  # not overwritten by the refused run
+
+
+def test_a_workdir_without_checkpoint_starts_afresh_on_a_new_dataset(tmp_path):
+    prepare_workdir(str(tmp_path), tiny_run_config(tmp_path))
+    (tmp_path / "dataset_statistics.json").write_text("{}")
+    (tmp_path / "processor").mkdir()
+    prepare_workdir(str(tmp_path), tiny_run_config(tmp_path, **{"data.datasets.main.path": "/data/b/1.0.0"}))
+    assert not (tmp_path / "dataset_statistics.json").exists() and not (tmp_path / "processor").exists()
+    assert json.loads((tmp_path / "config.json").read_text())["data"]["datasets"]["main"]["path"] == "/data/b/1.0.0"
+
+
+def test_config_differences_name_added_and_removed_keys():
+    differences = config_differences({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "d": 3}})
+    assert differences == [("a.c", 2, "<absent>"), ("a.d", "<absent>", 3)]
+
+
+def test_truncate_metrics_drops_records_past_the_restored_step(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("".join(json.dumps({"step": s, "split": "train", "loss": 1.0}) + "\n" for s in (1, 2, 3, 4)))
+    truncate_metrics(str(path), 2)
+    assert [json.loads(line)["step"] for line in path.read_text().splitlines()] == [1, 2]

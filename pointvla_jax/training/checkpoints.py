@@ -17,6 +17,7 @@ import threading
 
 import jax
 import orbax.checkpoint as ocp
+from etils import epath
 
 logger = logging.getLogger(__name__)
 
@@ -49,9 +50,26 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.manager.directory}")
+        self.check_structure(abstract_state, step)
         restored = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore()))
         return restored["state"], restored["meta"]
+
+    def check_structure(self, abstract_state, step: int) -> None:
+        """Raises CheckpointMismatchError naming every parameter whose path or shape differs from `abstract_state`."""
+        directory = os.path.join(str(self.manager.directory), str(step), "state")
+        stored = _shapes(ocp.StandardCheckpointHandler().metadata(epath.Path(directory)).tree)
+        expected = _shapes(abstract_state)
+        problems = [f"  {path}: checkpoint {stored[path]}, this run {expected[path]}"
+                    for path in sorted(set(stored) & set(expected)) if stored[path] != expected[path]]
+        problems += [f"  {path}: only in the checkpoint" for path in sorted(set(stored) - set(expected))]
+        problems += [f"  {path}: only in this run" for path in sorted(set(expected) - set(stored))]
+        if problems:
+            shown = "\n".join(problems[:20]) + (f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else "")
+            raise CheckpointMismatchError(
+                f"the checkpoint of step {step} in {self.manager.directory} does not fit the model of this config "
+                f"({len(problems)} differences):\n{shown}\nIt was written by a run of another architecture or "
+                "optimizer: resume with that run's config, or start this one in another workdir.")
 
     def write_json(self, name: str, value: dict) -> str:
         """Writes `directory/name` (e.g. config.json, dataset_statistics.json) from process 0 only."""
@@ -69,6 +87,23 @@ class Checkpointer:
     def close(self) -> None:
         self.manager.wait_until_finished()
         self.manager.close()
+
+
+class CheckpointMismatchError(ValueError):
+    """A checkpoint's parameter paths or shapes differ from what the resuming run builds."""
+
+
+def _key_name(key) -> str:
+    for attribute in ("key", "name", "idx"):
+        if hasattr(key, attribute):
+            return str(getattr(key, attribute))
+    return str(key)
+
+
+def _shapes(tree) -> dict[str, tuple[int, ...]]:
+    """{"params/blocks_0/attn/qkv/kernel": shape, ...}: NamedTuple fields and dict keys named alike."""
+    return {"/".join(_key_name(k) for k in path): tuple(leaf.shape)
+            for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def abstract_like(tree):
@@ -95,6 +130,11 @@ class PreemptionGuard:
     def _handle(self, signum, frame):
         logger.warning("received signal %d: saving a checkpoint and stopping", signum)
         self._flag.set()
+
+    @property
+    def requested(self) -> bool:
+        """Whether this process received the signal (no multi-host agreement asked)."""
+        return self._flag.is_set()
 
     def should_stop(self, step: int) -> bool:
         if self._flag.is_set():

@@ -28,12 +28,34 @@ from pointvla_jax.training.export import export_policy
 from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts, make_optimizer
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_freeze_labels, \
     make_processor
-from pointvla_jax.training.train_step import (PMAP_AXIS, diffusion_inputs, init_train_state, jit_step,
-                                              make_eval_step, make_train_step, pmap_step, replicate_for_pmap,
-                                              split_for_pmap)
+from pointvla_jax.training.parallel import make_placement
+from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
+from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
 
 logger = logging.getLogger(__name__)
 METRICS_FILE = "metrics.jsonl"
+# A run stopped by SIGTERM (checkpoint saved, not finished) exits with 128 + 15, as a shell reports a
+# process ended by that signal: schedulers requeue it, and the rerun resumes.
+PREEMPTED_EXIT_CODE = 143
+# Libraries that log every file they touch at INFO; the console keeps them at WARNING unless verbose.
+CHATTY_LOGGERS = ("absl", "orbax", "tensorflow", "tensorflow_datasets", "jax")
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A train step produced a NaN or infinite loss or gradient; the run stops before saving it."""
+
+
+def configure_logging(verbose: bool = False) -> None:
+    """The console: this project's INFO lines and the progress bar; libraries at WARNING unless `verbose`.
+
+    Call it after absl has set up logging (inside `app.run`'s main).
+    """
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.INFO if verbose else absl_logging.WARNING)
+    for name in CHATTY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
+    logging.getLogger("pointvla_jax").setLevel(logging.INFO)
 
 
 def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
@@ -52,11 +74,13 @@ def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
 class MetricsLog:
     """Console lines, TensorBoard scalars and a JSON-lines file (process 0 only)."""
 
-    def __init__(self, workdir: str, enabled: bool):
+    def __init__(self, workdir: str, enabled: bool, last_step: int = 0):
+        """Records past `last_step` (left by a run killed after its last checkpoint) are dropped first."""
         self.enabled = enabled
         self.path = os.path.join(workdir, METRICS_FILE)
         self.writer = None
         if enabled:
+            truncate_metrics(self.path, last_step)
             import tensorflow as tf
 
             self.writer = tf.summary.create_file_writer(os.path.join(workdir, "tensorboard"))
@@ -73,6 +97,22 @@ class MetricsLog:
             for key, value in metrics.items():
                 tf.summary.scalar(f"{split}/{key}", float(value), step=step)
         self.writer.flush()
+
+
+def truncate_metrics(path: str, last_step: int) -> None:
+    """Keeps the records of steps <= `last_step` in the JSON-lines file at `path` (atomically rewritten)."""
+    if not os.path.exists(path):
+        return
+    with open(path) as handle:
+        lines = [line for line in handle if line.strip()]
+    kept = [line for line in lines if json.loads(line)["step"] <= last_step]
+    if len(kept) == len(lines):
+        return
+    with open(path + ".tmp", "w") as handle:
+        handle.writelines(kept)
+    os.replace(path + ".tmp", path)
+    logger.info("metrics.jsonl: dropped %d records past step %d (written after the last checkpoint)",
+                len(lines) - len(kept), last_step)
 
 
 def read_metrics(workdir: str) -> list[dict]:
@@ -111,11 +151,29 @@ def _progress(total: int, initial: int, enabled: bool):
 
 
 def train(config: ml_collections.ConfigDict) -> dict:
-    """Runs the training the config describes; returns {"step": last step, "workdir": ..., "export": path or None}."""
+    """Runs (or resumes, or extends) the training the config describes.
+
+    Returns:
+      {"step": last step, "workdir": ..., "export": path or None, "status": "finished" (num_steps
+      reached), "preempted" (SIGTERM: checkpoint saved, exit with PREEMPTED_EXIT_CODE) or
+      "stopped" (stop_after_steps reached, checkpoint saved)}.
+    Raises:
+      WorkdirMismatchError: the workdir's run has another model, data or optimizer config.
+      NonFiniteLossError: a step's loss or gradient norm is NaN or infinite (nothing after the
+        last finite step is saved).
+    """
     sharding.initialize_distributed()
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
-    os.makedirs(workdir, exist_ok=True)
+    data_config = config.data
+    with PreemptionGuard() as guard:
+        resumes = prepare_workdir(workdir, config, write=is_main)
+        if is_main:
+            check_stored_statistics(workdir, data_config, resumes)
+        return _train(config, workdir, is_main, guard)
+
+
+def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard: PreemptionGuard) -> dict:
     data_config = config.data
     statistics = pipeline.load_or_compute_statistics(data_config, workdir)
     processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if not config.processor.path
@@ -135,44 +193,30 @@ def train(config: ml_collections.ConfigDict) -> dict:
     parallel = config.parallel
     mesh = sharding.make_mesh(fsdp=parallel.fsdp)
     local_batch = sharding.check_global_batch(config.batch_size, mesh)
-    if parallel.mode == "jit":
-        shardings = sharding.state_shardings(state, mesh)
-        state = jax.device_put(state, shardings)
-        step_fn = jit_step(make_train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps),
-                           shardings, mesh)
-        eval_fn = jax.jit(make_eval_step(loss_fn), in_shardings=(shardings.params, sharding.batch_sharding(mesh)))
-        to_device = lambda batch: sharding.shard_batch(batch, mesh)
-        host_state = lambda s: s
-    elif parallel.mode == "pmap":
-        devices = jax.local_devices()
-        step_fn = pmap_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
-        eval_fn = jax.pmap(make_eval_step(loss_fn, PMAP_AXIS), axis_name=PMAP_AXIS)
-        state = replicate_for_pmap(state, devices)
-        to_device = lambda batch: split_for_pmap(batch, len(devices))
-        host_state = lambda s: jax.tree_util.tree_map(lambda x: x[0], s)
-    else:
-        raise ValueError(f"config.parallel.mode must be 'jit' or 'pmap', got {parallel.mode!r}")
+    placement = make_placement(parallel.mode, mesh, state)
+    state = placement.put_state(state)
+    step_fn = placement.train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
+    eval_fn = placement.eval_step(loss_fn)
 
     checkpointer = Checkpointer(workdir, save_every=config.checkpoint_every, max_to_keep=config.keep_checkpoints)
-    checkpointer.write_json("config.json", json.loads(config.to_json_best_effort()))
     start_step, consumed = 0, 0
     if checkpointer.latest_step() is not None:
-        restored, meta = checkpointer.restore(abstract_like(host_state(state)))
-        state = jax.device_put(restored, shardings) if parallel.mode == "jit" else \
-            replicate_for_pmap(restored, jax.local_devices())
+        restored, meta = checkpointer.restore(abstract_like(placement.first_replica(state)))
+        state = placement.put_state(restored)
         start_step, consumed = int(meta["step"]), int(meta["batches_consumed"])
         logger.info("resumed from step %d (%d batches consumed)", start_step, consumed)
+        _check_run_length(config, meta, start_step, workdir)
 
     use_points = bool(expert.inject_blocks)
     train_batches = pipeline.numpy_batches(
         pipeline.make_dataset(data_config, "train", statistics).skip(consumed))
-    log = MetricsLog(workdir, is_main)
+    log = MetricsLog(workdir, is_main, last_step=start_step)
     if is_main:
         logger.info("training %s params (%s frozen) for %d steps, batch %d on %d devices (%s, fsdp=%d)",
                     f"{counts['trainable']:,}", f"{counts['frozen']:,}", config.num_steps, config.batch_size,
                     mesh.size, parallel.mode, parallel.fsdp)
 
-    base_rng = np.asarray(jax.device_get(state.rng if parallel.mode == "jit" else state.rng[0]))
+    base_rng = np.asarray(jax.device_get(placement.first_replica(state).rng))
 
     def prepare(raw: dict, key: jax.Array, index: int) -> dict:
         batch = policy_batch(raw, processor, train=True, use_points=use_points, use_reasoning=config.use_reasoning)
@@ -181,7 +225,7 @@ def train(config: ml_collections.ConfigDict) -> dict:
         # Every process draws the global noise and keeps its own rows.
         rows = slice(jax.process_index() * local_batch, (jax.process_index() + 1) * local_batch)
         batch.update({k: np.asarray(v)[rows] for k, v in noise.items()})
-        return to_device(batch)
+        return placement.put_batch(batch)
 
     def validate(step: int) -> None:
         if not config.eval_every or data_config.val_fraction == 0:
@@ -191,46 +235,91 @@ def train(config: ml_collections.ConfigDict) -> dict:
         for index, raw in enumerate(pipeline.numpy_batches(pipeline.make_dataset(data_config, "val", statistics))):
             if index >= config.val_batches or len(raw["state"]) != local_batch:
                 break  # an incomplete last batch would not split over the devices
-            metrics = jax.device_get(eval_fn(state.params, prepare(raw, val_key, index)))
-            metrics = host_state(metrics) if parallel.mode == "pmap" else metrics
-            totals = {k: totals.get(k, 0.0) + float(v) for k, v in metrics.items()}
+            metrics = placement.fetch(eval_fn(state.params, prepare(raw, val_key, index)))
+            totals = {k: totals.get(k, 0.0) + v for k, v in metrics.items()}
             count += 1
         if count:
             averaged = {k: v / count for k, v in totals.items()}
             log.write(step, "val", averaged)
             logger.info("step %d val %s", step, " ".join(f"{k}={v:.4f}" for k, v in averaged.items()))
 
-    step = start_step
+    def check_finite(step: int, metrics: dict) -> None:
+        """Stops the run at the first non-finite step, before its state can be checkpointed."""
+        values = placement.fetch({k: metrics[k] for k in ("loss", "grad_norm")})
+        bad = {k: v for k, v in values.items() if not np.isfinite(v)}
+        if bad:
+            checkpointer.wait()
+            last = checkpointer.latest_step()
+            saved = f"the last good checkpoint is step {last} in {workdir}" if last is not None else "no checkpoint"
+            raise NonFiniteLossError(
+                f"step {step}: {', '.join(f'{k}={v}' for k, v in bad.items())}: training diverged and was stopped; "
+                f"nothing from step {step} on was saved ({saved}). The same config diverges again on resume: "
+                "lower optimizer.learning_rate, set optimizer.clip_grad_norm, or look for NaN/inf in the data.")
+
+    step, status = start_step, "finished"
     last_time, last_step = time.perf_counter(), step
-    with PreemptionGuard() as guard, _progress(config.num_steps, start_step, is_main) as progress:
-        while step < config.num_steps:
-            batch = prepare(next(train_batches), base_rng, step)
-            state, metrics = step_fn(state, batch)
-            step, consumed = step + 1, consumed + 1
-            progress.update(1)
-            if step % config.log_every == 0 or step == config.num_steps:
-                metrics = jax.device_get(host_state(metrics) if parallel.mode == "pmap" else metrics)
-                now = time.perf_counter()
-                rate = (step - last_step) * config.batch_size / max(now - last_time, 1e-9)
-                last_time, last_step = now, step
-                record = {**{k: float(v) for k, v in metrics.items()}, "samples_per_second": rate}
-                log.write(step, "train", record)
-                progress.set_postfix(loss=f"{record['loss']:.4f}", samples_s=f"{rate:.1f}")
-            if config.eval_every and step % config.eval_every == 0:
-                validate(step)
-            stop = guard.should_stop(step) or (
-                config.stop_after_steps and step - start_step >= config.stop_after_steps)
-            if stop or step == config.num_steps or step % config.checkpoint_every == 0:
-                checkpointer.save(step, host_state(state), {"step": step, "batches_consumed": consumed}, force=True)
-            if stop:
-                logger.warning("stopping at step %d (preemption signal or stop_after_steps)", step)
-                break
-    checkpointer.close()
+    unchecked = None  # (step, metrics) of the step whose loss is checked once the next step is queued
+    with _progress(config.num_steps, start_step, is_main) as progress:
+        try:
+            preempted = guard.requested  # a SIGTERM during setup: nothing new to save
+            while step < config.num_steps and not preempted:
+                batch = prepare(next(train_batches), base_rng, step)
+                state, metrics = step_fn(state, batch)
+                step, consumed = step + 1, consumed + 1
+                if unchecked is not None:
+                    check_finite(*unchecked)
+                unchecked = (step, metrics)
+                progress.update(1)
+                if step % config.log_every == 0 or step == config.num_steps:
+                    now = time.perf_counter()
+                    rate = (step - last_step) * config.batch_size / max(now - last_time, 1e-9)
+                    last_time, last_step = now, step
+                    record = {**placement.fetch(metrics), "samples_per_second": rate}
+                    log.write(step, "train", record)
+                    progress.set_postfix(loss=f"{record['loss']:.4f}", samples_s=f"{rate:.1f}")
+                if config.eval_every and step % config.eval_every == 0:
+                    validate(step)
+                preempted = guard.should_stop(step)
+                stopped = bool(config.stop_after_steps) and step - start_step >= config.stop_after_steps
+                if preempted or stopped or step == config.num_steps or step % config.checkpoint_every == 0:
+                    check_finite(*unchecked)
+                    unchecked = None
+                    checkpointer.save(step, placement.first_replica(state),
+                                      {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps},
+                                      force=True)
+                if preempted or stopped:
+                    break
+            if preempted:
+                status = "preempted"
+            elif step < config.num_steps:
+                status = "stopped"
+        finally:
+            checkpointer.close()
     export_dir = None
-    if step == config.num_steps and config.export.enabled and is_main:
-        export_dir = export_policy(os.path.join(workdir, "export"), model, host_state(state).params, statistics,
-                                   processor_dir, dtype=config.export.dtype, step=step)
-        logger.info("exported inference params to %s", export_dir)
+    if status == "finished" and config.export.enabled and is_main:
+        export_dir = export_policy(os.path.join(workdir, "export"), model, placement.first_replica(state).params,
+                                   statistics, processor_dir, dtype=config.export.dtype, step=step)
     if is_main and os.path.exists(log.path):
         plot_metrics(workdir)
-    return {"step": step, "workdir": workdir, "export": export_dir}
+    if status == "finished":
+        logger.info("done at step %d; workdir %s; export %s", step, workdir, export_dir or "(disabled)")
+    else:
+        logger.warning("stopped at step %d of %d (%s); the checkpoint is saved: rerun the same command to resume",
+                       step, config.num_steps, "SIGTERM" if status == "preempted" else "stop_after_steps")
+    return {"step": step, "workdir": workdir, "export": export_dir, "status": status}
+
+
+def _check_run_length(config: ml_collections.ConfigDict, meta: dict, start_step: int, workdir: str) -> None:
+    """Refuses a num_steps below the checkpoint; says how an extended run's learning-rate schedule changes."""
+    if start_step > config.num_steps:
+        raise ValueError(f"workdir {workdir} holds a checkpoint at step {start_step}, past num_steps="
+                         f"{config.num_steps}: set --config.num_steps={start_step} or more to continue it, "
+                         "or use another workdir")
+    recorded = int(meta.get("num_steps", config.num_steps))
+    if recorded != config.num_steps and start_step < config.num_steps:
+        opt = config.optimizer
+        before = learning_rate_schedule(opt.learning_rate, recorded, opt.warmup_steps, opt.decay)(start_step)
+        after = learning_rate_schedule(opt.learning_rate, config.num_steps, opt.warmup_steps, opt.decay)(start_step)
+        logger.warning("num_steps %d → %d: the learning-rate schedule (%s decay) now spans %d steps; at step %d "
+                       "the learning rate is %.3g (it was %.3g in the %d-step schedule)", recorded, config.num_steps,
+                       opt.decay, config.num_steps, start_step, float(after), float(before), recorded)

@@ -1,9 +1,8 @@
 """The train step: frozen leaves behind stop_gradient, gradient accumulation, optimizer update, metrics.
 
 One pure function `train_step(state, batch) -> (state, metrics)` serves every
-parallel layout: `jit_step` compiles it with shardings over a (data, fsdp)
-mesh, `pmap_step` maps it over local devices with gradients averaged across
-them. The diffusion noise and timesteps of a step are drawn from
+parallel layout (`training/parallel.py` compiles it under jit over a (data, fsdp)
+mesh or under pmap over local devices, with gradients averaged across them). The diffusion noise and timesteps of a step are drawn from
 `fold_in(state.rng, step)` for the whole global batch, before the batch is
 split (`diffusion_inputs`), so every layout trains on the same numbers.
 """
@@ -15,14 +14,11 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from pointvla_jax.training.optimizer import stop_gradient_frozen
-from pointvla_jax.training.sharding import batch_sharding, replicated
 
 LossFn = Callable[[Any, dict], tuple[jax.Array, dict]]
-PMAP_AXIS = "devices"
 
 
 class TrainState(NamedTuple):
@@ -98,34 +94,3 @@ def make_eval_step(loss_fn: LossFn, axis_name: str | None = None):
         metrics = loss_fn(params, batch)[1]
         return metrics if axis_name is None else jax.lax.pmean(metrics, axis_name)
     return eval_step
-
-
-def jit_step(train_step, state_shardings, mesh):
-    """`train_step` compiled over the mesh: state sharded by `state_shardings`, batch over all devices."""
-    return jax.jit(train_step, in_shardings=(state_shardings, batch_sharding(mesh)),
-                   out_shardings=(state_shardings, replicated(mesh)), donate_argnums=0)
-
-
-def pmap_step(loss_fn: LossFn, optimizer, labels, learning_rate, grad_accum_steps: int = 1):
-    """The same step under `jax.pmap` over local devices (state replicated, batch split on axis 0)."""
-    step = make_train_step(loss_fn, optimizer, labels, learning_rate, grad_accum_steps, axis_name=PMAP_AXIS)
-    return jax.pmap(step, axis_name=PMAP_AXIS, donate_argnums=0)
-
-
-def replicate_for_pmap(tree, devices) -> Any:
-    """One copy of every leaf per device, stacked on a new leading axis, as `pmap` takes a replicated state."""
-    mesh = jax.sharding.Mesh(np.asarray(devices), (PMAP_AXIS,))
-    stacked = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(PMAP_AXIS))
-    return jax.tree_util.tree_map(
-        lambda x: jax.device_put(np.broadcast_to(np.asarray(x), (len(devices), *np.shape(x))), stacked), tree)
-
-
-def split_for_pmap(batch: dict, num_devices: int) -> dict:
-    """(B, ...) host arrays → (devices, B / devices, ...)."""
-    def split(x):
-        x = np.asarray(x)
-        if x.shape[0] % num_devices:
-            raise ValueError(f"batch of {x.shape[0]} rows does not split over {num_devices} devices")
-        return x.reshape(num_devices, x.shape[0] // num_devices, *x.shape[1:])
-    return jax.tree_util.tree_map(split, batch)
-

@@ -1,0 +1,214 @@
+"""What a workdir remembers of its run, and what a run started on it must agree with.
+
+A workdir holds one run: `config.json` (the config it was started with),
+`dataset_statistics.json` and `processor/` (derived from its datasets),
+`checkpoints/` and `metrics.jsonl`. A run started on a workdir with a
+checkpoint resumes it, so before anything is overwritten the new config is
+compared with `config.json` and the statistics with the datasets:
+
+* keys under `RESUME_FIXED` (the model, the data and what the optimizer
+  state depends on) may not change: the error names each differing key,
+  old → new, and how to go on (another workdir, or the old values);
+* every other key (run length, cadence, parallel layout, export, eval) may;
+* a dataset whose episode count no longer matches the statistics the run
+  normalised with is refused the same way.
+
+A workdir without a checkpoint has trained nothing: a changed config there
+starts afresh, discarding the derived statistics and tokenizer.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+
+import ml_collections
+
+logger = logging.getLogger(__name__)
+
+CONFIG_FILE = "config.json"
+STATISTICS_FILE = "dataset_statistics.json"
+PROCESSOR_DIR = "processor"
+CHECKPOINT_DIR = "checkpoints"
+
+# Dotted prefixes of the keys a resumed run must share with its workdir.
+RESUME_FIXED = ("model", "processor", "data", "freeze", "optimizer", "seed", "batch_size", "use_reasoning")
+# Keys under those prefixes that only set how fast the input pipeline runs.
+RESUME_FREE = ("data.num_parallel_calls", "data.num_threads", "data.prefetch")
+# The keys whose change makes the stored statistics and tokenizer stale.
+DERIVED_FROM = ("data.datasets", "data.normalization", "processor")
+
+
+class WorkdirMismatchError(ValueError):
+    """The config or datasets of a run disagree with the workdir it resumes."""
+
+
+def config_as_json(config: ml_collections.ConfigDict) -> dict:
+    """The config as `config.json` stores it (tuples as lists, references resolved)."""
+    return json.loads(config.to_json_best_effort())
+
+
+def flatten(tree: dict, prefix: str = "") -> dict:
+    """{"a": {"b": 1}} → {"a.b": 1}; an empty dict is kept as a value, so adding its first key shows."""
+    flat = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            flat.update(flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def _under(key: str, prefixes) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in prefixes)
+
+
+def config_differences(old: dict, new: dict, prefixes=None) -> list[tuple[str, object, object]]:
+    """(dotted key, old value, new value) for every key that differs, restricted to `prefixes` if given.
+
+    A key one side lacks shows as `<absent>` there.
+    """
+    absent = "<absent>"
+    old_flat, new_flat = flatten(old), flatten(new)
+    differences = []
+    for key in sorted(set(old_flat) | set(new_flat)):
+        if prefixes is not None and not _under(key, prefixes):
+            continue
+        before, after = old_flat.get(key, absent), new_flat.get(key, absent)
+        if before != after:
+            differences.append((key, before, after))
+    return differences
+
+
+def fixed_differences(old: dict, new: dict) -> list[tuple[str, object, object]]:
+    """The differences a resume refuses: keys under RESUME_FIXED, except RESUME_FREE."""
+    return [d for d in config_differences(old, new, RESUME_FIXED) if not _under(d[0], RESUME_FREE)]
+
+
+def _describe(differences) -> str:
+    return "\n".join(f"  {key}: {before!r} → {after!r}" for key, before, after in differences)
+
+
+def has_checkpoint(workdir: str) -> bool:
+    """Whether orbax has committed at least one step in workdir/checkpoints (temporary saves do not count)."""
+    directory = os.path.join(workdir, CHECKPOINT_DIR)
+    return os.path.isdir(directory) and any(name.isdigit() for name in os.listdir(directory))
+
+
+def read_config(workdir: str) -> dict | None:
+    path = os.path.join(workdir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as handle:
+        return json.load(handle)
+
+
+def check_writable(workdir: str) -> None:
+    """Creates `workdir` and proves it writable, or raises PermissionError saying what to do."""
+    try:
+        os.makedirs(workdir, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=workdir, prefix=".write_probe_"):
+            pass
+    except OSError as error:
+        raise PermissionError(
+            f"workdir {workdir} is not writable ({error.strerror or error}): checkpoints, logs and the export "
+            "go there; pass a writable directory with --config.workdir=DIR") from error
+
+
+def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, write: bool = True) -> bool:
+    """Checks `config` against the run already in `workdir`, then records it there; returns whether it resumes.
+
+    Only the process that `write`s (process 0) creates files or discards stale ones.
+
+    Raises:
+      WorkdirMismatchError: the workdir holds a checkpoint of a run whose model, data or
+        optimizer keys differ from `config` (each key named, old → new).
+    """
+    if write:
+        check_writable(workdir)
+    new = config_as_json(config)
+    old = read_config(workdir)
+    resumes = has_checkpoint(workdir)
+    if old is not None:
+        differences = fixed_differences(old, new)
+        if differences and resumes:
+            raise WorkdirMismatchError(
+                f"workdir {workdir} holds a checkpoint of a run with another config; these keys may not change "
+                f"on resume:\n{_describe(differences)}\nStart the new run in another workdir "
+                f"(--config.workdir=NEW_DIR; --config.init_checkpoint={os.path.join(workdir, 'export')} starts it "
+                "from this run's export), or resume with the old values.")
+        if differences and write:
+            logger.warning("workdir %s has no checkpoint yet and its config differs:\n%s\nstarting afresh",
+                           workdir, _describe(differences))
+            if any(_under(key, DERIVED_FROM) for key, _, _ in differences):
+                _discard_derived(workdir)
+    elif not resumes and write:
+        _discard_derived(workdir)  # left by a run that died before writing its config
+    if write:
+        _write_json(os.path.join(workdir, CONFIG_FILE), new)
+    return resumes
+
+
+def _discard_derived(workdir: str) -> None:
+    for name in (STATISTICS_FILE, PROCESSOR_DIR):
+        path = os.path.join(workdir, name)
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        elif os.path.exists(path):
+            os.remove(path)
+
+
+def _write_json(path: str, value: dict) -> None:
+    with open(path + ".tmp", "w") as handle:
+        json.dump(value, handle, indent=2, default=str)
+    os.replace(path + ".tmp", path)
+
+
+def check_stored_statistics(workdir: str, data_config: ml_collections.ConfigDict, resumes: bool) -> None:
+    """Refuses (resuming) or discards (starting) stored statistics that do not describe the datasets.
+
+    Compares the path and the number of episodes recorded in workdir's statistics
+    with each dataset's own metadata (cheap: no episode is read).
+
+    Raises:
+      WorkdirMismatchError: `resumes` and a dataset is not the one the run normalised with.
+    """
+    path = os.path.join(workdir, STATISTICS_FILE)
+    if not os.path.isfile(path):
+        return
+    with open(path) as handle:
+        statistics = json.load(handle)
+    problems = _statistics_problems(statistics, data_config)
+    if not problems:
+        return
+    if not resumes:
+        logger.warning("workdir %s: stored statistics do not describe the datasets (%s); recomputing them",
+                       workdir, "; ".join(p.strip() for p in problems))
+        _discard_derived(workdir)
+        return
+    raise WorkdirMismatchError(
+        f"the datasets are not the ones the run in workdir {workdir} was normalised with:\n" + "\n".join(problems)
+        + "\nThe dataset changed since the run started: train on it in another workdir (--config.workdir=NEW_DIR).")
+
+
+def _statistics_problems(statistics: dict, data_config: ml_collections.ConfigDict) -> list[str]:
+    import tensorflow_datasets as tfds
+
+    problems = []
+    for name, entry in data_config.datasets.items():
+        stored = statistics.get("datasets", {}).get(name, {})
+        if stored.get("path") and os.path.abspath(stored["path"]) != os.path.abspath(entry.path):
+            problems.append(f"  dataset {name!r}: statistics of {stored['path']}, config reads {entry.path}")
+            continue
+        if "num_episodes" not in stored or not os.path.isdir(entry.path):
+            continue
+        split = tfds.builder_from_directory(entry.path).info.splits.get("train")
+        episodes = None if split is None else split.num_examples
+        if episodes is not None and episodes != stored["num_episodes"]:
+            problems.append(f"  dataset {name!r} at {entry.path}: {episodes} episodes now, the statistics were "
+                            f"computed over {stored['num_episodes']}")
+    return problems

@@ -1,0 +1,49 @@
+"""train.py with one fault injected at a chosen step, for tests/test_faults.py.
+
+    POINTVLA_FAULT=sigterm_after_step:1 python tests/fault_train.py --config ...   # a scheduler's SIGTERM
+    POINTVLA_FAULT=sigkill_during_save:2 python tests/fault_train.py --config ...  # kill -9 mid-checkpoint
+
+The signals are real (sent to this process by itself), only their timing is
+fixed: SIGTERM right after the step's metrics are logged, SIGKILL right after
+the step's asynchronous checkpoint save has started and before orbax commits it.
+"""
+
+import os
+import runpy
+import signal
+import sys
+
+from pointvla_jax.training import checkpoints, loop
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def inject(kind: str, at_step: int) -> None:
+    if kind == "sigterm_after_step":
+        write = loop.MetricsLog.write
+
+        def write_then_signal(self, step, split, metrics):
+            write(self, step, split, metrics)
+            if step == at_step and split == "train":
+                os.kill(os.getpid(), signal.SIGTERM)
+
+        loop.MetricsLog.write = write_then_signal
+    elif kind == "sigkill_during_save":
+        save = checkpoints.Checkpointer.save
+
+        def save_then_die(self, step, *args, **kwargs):
+            started = save(self, step, *args, **kwargs)
+            if step == at_step:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return started
+
+        checkpoints.Checkpointer.save = save_then_die
+    else:
+        raise ValueError(f"unknown fault {kind!r}")
+
+
+if __name__ == "__main__":
+    fault, step = os.environ["POINTVLA_FAULT"].split(":")
+    inject(fault, int(step))
+    sys.argv = [os.path.join(REPO, "train.py"), *sys.argv[1:]]
+    runpy.run_path(sys.argv[0], run_name="__main__")
