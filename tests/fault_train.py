@@ -2,16 +2,21 @@
 
     POINTVLA_FAULT=sigterm_after_step:1 python tests/fault_train.py --config ...   # a scheduler's SIGTERM
     POINTVLA_FAULT=sigkill_during_save:2 python tests/fault_train.py --config ...  # kill -9 mid-checkpoint
+    POINTVLA_FAULT=nan_state_at_step:2 python tests/fault_train.py --config ...    # NaN in a batch's state
 
 The signals are real (sent to this process by itself), only their timing is
 fixed: SIGTERM right after the step's metrics are logged, SIGKILL right after
 the step's asynchronous checkpoint save has started and before orbax commits it.
+The NaN goes into the robot state of the step's (normalised) batch, as a corrupt
+episode would bring it; the compiled step is the same as a clean run's.
 """
 
 import os
 import runpy
 import signal
 import sys
+
+import numpy as np
 
 from pointvla_jax.training import checkpoints, loop
 
@@ -38,6 +43,17 @@ def inject(kind: str, at_step: int) -> None:
             return started
 
         checkpoints.Checkpointer.save = save_then_die
+    elif kind == "nan_state_at_step":
+        make_batch, calls = loop.policy_batch, []
+
+        def batch_with_nan(raw, *args, **kwargs):
+            batch = make_batch(raw, *args, **kwargs)
+            calls.append(None)
+            if len(calls) == at_step:
+                batch["state"] = np.full_like(batch["state"], np.nan)
+            return batch
+
+        loop.policy_batch = batch_with_nan
     else:
         raise ValueError(f"unknown fault {kind!r}")
 

@@ -11,14 +11,13 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 
 import pytest
+from train_runs import run_train, subprocess_env
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, read_metrics
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 3
 
 
@@ -26,19 +25,12 @@ STEPS = 3
 def harness(tmp_path_factory):
     root = tmp_path_factory.mktemp("faults")
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(root / "jax_cache"),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)  # one CPU device
 
-    def train(name, *overrides, fault=None, prefix=(), timeout=600):
-        script = os.path.join(REPO, "tests", "fault_train.py") if fault else os.path.join(REPO, "train.py")
-        args = [*prefix, sys.executable, script, "--config", os.path.join(REPO, "configs", "tiny.py"),
-                f"--config.workdir={root / name}", f"--config.data.datasets.main.path={dataset}",
-                f"--config.num_steps={STEPS}", "--config.batch_size=4", "--config.log_every=1",
-                "--config.checkpoint_every=1", "--config.eval_every=0", "--config.model.expert.inject_blocks=()",
-                *overrides]
-        run_env = dict(env, POINTVLA_FAULT=fault) if fault else env
-        return subprocess.run(args, capture_output=True, text=True, env=run_env, cwd=REPO, timeout=timeout)
+    def train(name, *overrides, fault=None, prefix=()):
+        env = subprocess_env(root, POINTVLA_FAULT=fault) if fault else subprocess_env(root)
+        return run_train(root / name, dataset, f"--config.num_steps={STEPS}", "--config.checkpoint_every=1",
+                         "--config.eval_every=0", *overrides, env=env, prefix=prefix,
+                         script="tests/fault_train.py" if fault else "train.py", timeout=600)
 
     reference = train("reference")
     assert reference.returncode == 0, reference.stderr[-4000:]
@@ -138,12 +130,10 @@ def test_resume_refuses_another_dataset(harness):
 
 def test_nan_loss_stops_the_run_naming_the_step(harness):
     workdir = harness["root"] / "diverged"
-    # warm-up step 1 has lr 0; step 2 moves every weight by ~1e30, so step 3's loss overflows.
-    diverged = harness["train"]("diverged", "--config.optimizer.learning_rate=1e30",
-                                "--config.optimizer.clip_grad_norm=0")
-    assert diverged.returncode == 1
-    assert "step 3: loss=" in diverged.stderr and "last good checkpoint is step 2" in diverged.stderr
-    assert committed_steps(workdir) == [1, 2] and not (workdir / "export").exists()
+    diverged = harness["train"]("diverged", fault="nan_state_at_step:2")
+    assert diverged.returncode == 1, diverged.stderr[-4000:]
+    assert "error: step 2: loss=nan" in diverged.stderr and "last good checkpoint is step 1" in diverged.stderr
+    assert committed_steps(workdir) == [1] and not (workdir / "export").exists()
 
 
 def read_only_prefix(directory: str):

@@ -151,6 +151,9 @@ def test_resume_refuses_another_architecture_or_dataset_and_allows_run_keys(tmp_
     assert "data.datasets.main.path: '/data/a/1.0.0' → '/data/b/1.0.0'" in message
     assert "--config.workdir=" in message
     assert json.loads((tmp_path / "config.json").read_text())["num_steps"] == 5  # not overwritten by the refused run
+    with pytest.raises(WorkdirMismatchError, match="checkpoint at step 3, past num_steps=2"):
+        prepare_workdir(str(tmp_path), tiny_run_config(tmp_path, num_steps=2))
+    assert json.loads((tmp_path / "config.json").read_text())["num_steps"] == 5
 
 
 def test_a_workdir_without_checkpoint_starts_afresh_on_a_new_dataset(tmp_path):

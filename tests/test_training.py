@@ -2,17 +2,15 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import numpy as np
 import pytest
+from train_runs import run_train, subprocess_env
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 from pointvla_jax.training.loop import read_metrics
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 4
 
 
@@ -20,18 +18,11 @@ STEPS = 4
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("training")
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(root / "jax_cache"),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)  # one CPU device, as a user's laptop
 
     def train(name, *overrides, check=True, devices=1):
-        args = [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "tiny.py"),
-                f"--config.workdir={root / name}", f"--config.data.datasets.main.path={dataset}",
-                f"--config.num_steps={STEPS}", "--config.batch_size=4", "--config.log_every=1",
-                "--config.checkpoint_every=2", "--config.eval_every=4", "--config.val_batches=1",
-                "--config.model.expert.inject_blocks=()", *overrides]
-        run_env = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}") if devices > 1 else env
-        result = subprocess.run(args, capture_output=True, text=True, env=run_env, cwd=REPO, timeout=900)
+        result = run_train(root / name, dataset, f"--config.num_steps={STEPS}", "--config.checkpoint_every=2",
+                           "--config.eval_every=4", "--config.val_batches=1", *overrides,
+                           env=subprocess_env(root, devices))
         if check:
             assert result.returncode == 0, result.stderr[-4000:]
         return result

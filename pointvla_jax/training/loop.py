@@ -165,11 +165,10 @@ def train(config: ml_collections.ConfigDict) -> dict:
     sharding.initialize_distributed()
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
-    data_config = config.data
     with PreemptionGuard() as guard:
         resumes = prepare_workdir(workdir, config, write=is_main)
         if is_main:
-            check_stored_statistics(workdir, data_config, resumes)
+            check_stored_statistics(workdir, config, resumes)
         return _train(config, workdir, is_main, guard)
 
 
@@ -205,7 +204,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
         state = placement.put_state(restored)
         start_step, consumed = int(meta["step"]), int(meta["batches_consumed"])
         logger.info("resumed from step %d (%d batches consumed)", start_step, consumed)
-        _check_run_length(config, meta, start_step, workdir)
+        _log_schedule_change(config, meta, start_step)
 
     use_points = bool(expert.inject_blocks)
     train_batches = pipeline.numpy_batches(
@@ -246,7 +245,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     def check_finite(step: int, metrics: dict) -> None:
         """Stops the run at the first non-finite step, before its state can be checkpointed."""
         values = placement.fetch({k: metrics[k] for k in ("loss", "grad_norm")})
-        bad = {k: v for k, v in values.items() if not np.isfinite(v)}
+        bad = {k: values[k] for k in ("loss", "grad_norm") if not np.isfinite(values[k])}
         if bad:
             checkpointer.wait()
             last = checkpointer.latest_step()
@@ -304,17 +303,14 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     if status == "finished":
         logger.info("done at step %d; workdir %s; export %s", step, workdir, export_dir or "(disabled)")
     else:
-        logger.warning("stopped at step %d of %d (%s); the checkpoint is saved: rerun the same command to resume",
-                       step, config.num_steps, "SIGTERM" if status == "preempted" else "stop_after_steps")
+        saved = "its checkpoint is saved" if step > start_step else "nothing new to save"
+        logger.warning("stopped at step %d of %d (%s); %s: rerun the same command to resume", step,
+                       config.num_steps, "SIGTERM" if status == "preempted" else "stop_after_steps", saved)
     return {"step": step, "workdir": workdir, "export": export_dir, "status": status}
 
 
-def _check_run_length(config: ml_collections.ConfigDict, meta: dict, start_step: int, workdir: str) -> None:
-    """Refuses a num_steps below the checkpoint; says how an extended run's learning-rate schedule changes."""
-    if start_step > config.num_steps:
-        raise ValueError(f"workdir {workdir} holds a checkpoint at step {start_step}, past num_steps="
-                         f"{config.num_steps}: set --config.num_steps={start_step} or more to continue it, "
-                         "or use another workdir")
+def _log_schedule_change(config: ml_collections.ConfigDict, meta: dict, start_step: int) -> None:
+    """Says how the learning-rate schedule of a run resumed with another num_steps changes."""
     recorded = int(meta.get("num_steps", config.num_steps))
     if recorded != config.num_steps and start_step < config.num_steps:
         opt = config.optimizer

@@ -93,10 +93,15 @@ def _describe(differences) -> str:
     return "\n".join(f"  {key}: {before!r} → {after!r}" for key, before, after in differences)
 
 
-def has_checkpoint(workdir: str) -> bool:
-    """Whether orbax has committed at least one step in workdir/checkpoints (temporary saves do not count)."""
+def latest_checkpoint_step(workdir: str) -> int | None:
+    """The last step orbax committed in workdir/checkpoints (its temporary folders do not count), or None."""
     directory = os.path.join(workdir, CHECKPOINT_DIR)
-    return os.path.isdir(directory) and any(name.isdigit() for name in os.listdir(directory))
+    steps = [int(name) for name in os.listdir(directory) if name.isdigit()] if os.path.isdir(directory) else []
+    return max(steps, default=None)
+
+
+def has_checkpoint(workdir: str) -> bool:
+    return latest_checkpoint_step(workdir) is not None
 
 
 def read_config(workdir: str) -> dict | None:
@@ -126,7 +131,8 @@ def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, write: bool
 
     Raises:
       WorkdirMismatchError: the workdir holds a checkpoint of a run whose model, data or
-        optimizer keys differ from `config` (each key named, old → new).
+        optimizer keys differ from `config` (each key named, old → new), or a checkpoint
+        past `config.num_steps`.
     """
     if write:
         check_writable(workdir)
@@ -145,16 +151,21 @@ def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, write: bool
             logger.warning("workdir %s has no checkpoint yet and its config differs:\n%s\nstarting afresh",
                            workdir, _describe(differences))
             if any(_under(key, DERIVED_FROM) for key, _, _ in differences):
-                _discard_derived(workdir)
-    elif not resumes and write:
-        _discard_derived(workdir)  # left by a run that died before writing its config
+                _discard_derived(workdir, config)
+    latest = latest_checkpoint_step(workdir)
+    if latest is not None and latest > config.num_steps:
+        raise WorkdirMismatchError(
+            f"workdir {workdir} holds a checkpoint at step {latest}, past num_steps={config.num_steps}: set "
+            f"--config.num_steps={latest} or more to continue that run, or use another workdir")
     if write:
         _write_json(os.path.join(workdir, CONFIG_FILE), new)
     return resumes
 
 
-def _discard_derived(workdir: str) -> None:
-    for name in (STATISTICS_FILE, PROCESSOR_DIR):
+def _discard_derived(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Removes the statistics, and the tokenizer when the run trains its own (processor.path "")."""
+    generated_processor = not config.get("processor", {}).get("path", "")
+    for name in (STATISTICS_FILE, PROCESSOR_DIR) if generated_processor else (STATISTICS_FILE,):
         path = os.path.join(workdir, name)
         if os.path.isdir(path):
             shutil.rmtree(path)
@@ -168,7 +179,7 @@ def _write_json(path: str, value: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
-def check_stored_statistics(workdir: str, data_config: ml_collections.ConfigDict, resumes: bool) -> None:
+def check_stored_statistics(workdir: str, config: ml_collections.ConfigDict, resumes: bool) -> None:
     """Refuses (resuming) or discards (starting) stored statistics that do not describe the datasets.
 
     Compares the path and the number of episodes recorded in workdir's statistics
@@ -182,13 +193,13 @@ def check_stored_statistics(workdir: str, data_config: ml_collections.ConfigDict
         return
     with open(path) as handle:
         statistics = json.load(handle)
-    problems = _statistics_problems(statistics, data_config)
+    problems = _statistics_problems(statistics, config.data)
     if not problems:
         return
     if not resumes:
         logger.warning("workdir %s: stored statistics do not describe the datasets (%s); recomputing them",
                        workdir, "; ".join(p.strip() for p in problems))
-        _discard_derived(workdir)
+        _discard_derived(workdir, config)
         return
     raise WorkdirMismatchError(
         f"the datasets are not the ones the run in workdir {workdir} was normalised with:\n" + "\n".join(problems)

@@ -1,0 +1,30 @@
+"""train.py in a subprocess, as the end-to-end and fault tests run it: tiny config, a shared compilation cache.
+
+Every run gets the tiny config with batch 4, a log line per step and the 2D expert
+(no injector), plus the caller's overrides (later ones win).
+"""
+
+import os
+import subprocess
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def subprocess_env(root, devices: int = 1, **extra: str) -> dict:
+    """The environment of a run on `devices` virtual CPU devices, caching compilations under root/jax_cache."""
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(os.path.join(root, "jax_cache")),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu", **extra}
+    env.pop("XLA_FLAGS", None)  # one CPU device unless asked, as a user's laptop
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def run_train(workdir, dataset: str, *overrides: str, env: dict, script: str = "train.py", prefix=(),
+              timeout: int = 900) -> subprocess.CompletedProcess:
+    """`[prefix...] python SCRIPT --config configs/tiny.py ...` with stdout and stderr captured."""
+    args = [*prefix, sys.executable, os.path.join(REPO, script), "--config", os.path.join(REPO, "configs", "tiny.py"),
+            f"--config.workdir={workdir}", f"--config.data.datasets.main.path={dataset}", "--config.batch_size=4",
+            "--config.log_every=1", "--config.model.expert.inject_blocks=()", *overrides]
+    return subprocess.run(args, capture_output=True, text=True, env=env, cwd=REPO, timeout=timeout)
