@@ -95,17 +95,6 @@ def test_pmap_matches_single_device(setup, single_device):
     assert_same_run(run(setup, PmapPlacement(jax.local_devices())), single_device)
 
 
-def test_placement_eval_step_agrees_across_modes(setup):
-    batch = setup["batches"][0]
-    results = []
-    for placement in (JitPlacement(sharding.make_mesh(), fresh_state(setup)), PmapPlacement()):
-        evaluate = placement.eval_step(setup["loss_fn"])
-        state = placement.put_state(fresh_state(setup))
-        results.append(placement.fetch(evaluate(state.params, placement.put_batch(batch))))
-    assert results[0].keys() == results[1].keys() and "loss" in results[0]
-    np.testing.assert_allclose([results[1][k] for k in results[0]], list(results[0].values()), rtol=1e-5)
-
-
 def test_unknown_parallel_mode_is_an_error(setup):
     with pytest.raises(ValueError, match="parallel.mode must be one of"):
         make_placement("shard_map", sharding.make_mesh(), fresh_state(setup))

@@ -167,16 +167,17 @@ def train(config: ml_collections.ConfigDict) -> dict:
     is_main = jax.process_index() == 0
     with PreemptionGuard() as guard:
         resumes = prepare_workdir(workdir, config, write=is_main)
-        if is_main:
-            check_stored_statistics(workdir, config, resumes)
+        check_stored_statistics(workdir, config, resumes, write=is_main)
         return _train(config, workdir, is_main, guard)
 
 
 def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard: PreemptionGuard) -> dict:
     data_config = config.data
     statistics = pipeline.load_or_compute_statistics(data_config, workdir)
-    processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if not config.processor.path
-                                         else ())
+    # Reading every instruction costs a pass over the datasets: only for a tokenizer still to train.
+    trains_tokenizer = not config.processor.path and not os.path.isfile(
+        os.path.join(workdir, "processor", "tokenizer_config.json"))
+    processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if trains_tokenizer else ())
     processor = make_processor(config, processor_dir)
     model, params = initial_policy(config, processor, jax.random.PRNGKey(config.seed))
     expert = model.config.expert

@@ -179,8 +179,9 @@ def _write_json(path: str, value: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
-def check_stored_statistics(workdir: str, config: ml_collections.ConfigDict, resumes: bool) -> None:
-    """Refuses (resuming) or discards (starting) stored statistics that do not describe the datasets.
+def check_stored_statistics(workdir: str, config: ml_collections.ConfigDict, resumes: bool,
+                            write: bool = True) -> None:
+    """Refuses (resuming) or discards (starting; by the process that `write`s) stale stored statistics.
 
     Compares the path and the number of episodes recorded in workdir's statistics
     with each dataset's own metadata (cheap: no episode is read).
@@ -197,6 +198,8 @@ def check_stored_statistics(workdir: str, config: ml_collections.ConfigDict, res
     if not problems:
         return
     if not resumes:
+        if not write:
+            return
         logger.warning("workdir %s: stored statistics do not describe the datasets (%s); recomputing them",
                        workdir, "; ".join(p.strip() for p in problems))
         _discard_derived(workdir, config)
