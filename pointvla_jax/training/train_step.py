@@ -1,8 +1,9 @@
 """The train step: frozen leaves behind stop_gradient, gradient accumulation, optimizer update, metrics.
 
 One pure function `train_step(state, batch) -> (state, metrics)` serves every
-parallel layout (`training/parallel.py` compiles it under jit over a (data, fsdp)
-mesh or under pmap over local devices, with gradients averaged across them). The diffusion noise and timesteps of a step are drawn from
+parallel layout: `training/parallel.py` compiles it under jit over a (data,
+fsdp) mesh or under pmap over local devices (gradients averaged across them).
+The diffusion noise and timesteps of a step are drawn from
 `fold_in(state.rng, step)` for the whole global batch, before the batch is
 split (`diffusion_inputs`), so every layout trains on the same numbers.
 """
