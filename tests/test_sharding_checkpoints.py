@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,8 @@ import pytest
 from jax.sharding import PartitionSpec
 
 from pointvla_jax.training.checkpoints import Checkpointer, CheckpointMismatchError, PreemptionGuard, abstract_like
-from pointvla_jax.training.export import replace_directory
+from pointvla_jax.staging import staging_prefix
+from pointvla_jax.training.export import write_replacing
 from pointvla_jax.training.loop import truncate_metrics
 from pointvla_jax.training.sharding import (FSDP_AXIS, batch_sharding, check_global_batch, leaf_spec, make_mesh,
                                             shard_batch, state_shardings)
@@ -92,35 +94,34 @@ def test_restore_of_another_shape_names_the_parameter_and_both_shapes(tmp_path):
     checkpointer.close()
 
 
-def test_replace_directory_swaps_whole_directories(tmp_path):
+def test_export_writes_replace_whole_directories(tmp_path):
     target = str(tmp_path / "export")
 
     def writer(marker):
-        def write(staging):
-            os.makedirs(staging)
-            with open(os.path.join(staging, "marker"), "w") as handle:
+        def write(staged):
+            os.makedirs(staged)
+            with open(os.path.join(staged, "marker"), "w") as handle:
                 handle.write(marker)
         return write
 
-    replace_directory(target, writer("one"))
-    replace_directory(target, writer("two"))
+    write_replacing(target, writer("one"))
+    write_replacing(target, writer("two"))
     assert open(os.path.join(target, "marker")).read() == "two"
 
-    def failing(staging):
-        writer("three")(staging)
+    def failing(staged):
+        writer("three")(staged)
         raise RuntimeError("killed mid-export")
 
     with pytest.raises(RuntimeError):
-        replace_directory(target, failing)
+        write_replacing(target, failing)
     assert open(os.path.join(target, "marker")).read() == "two"  # never half-written
-    assert not [p for p in os.listdir(tmp_path) if p.startswith(".export")]  # the failed staging is removed
-    # A run killed mid-swap: the old export set aside and the final path missing (put back, then
-    # replaced), and a killed writer's staging directory (removed).
-    os.rename(target, str(tmp_path / ".export.old-1"))
-    os.makedirs(str(tmp_path / ".export.staging-1"))
-    replace_directory(target, writer("four"))
+    # A writer killed with -9 leaves its staging folder; the next export removes it.
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    os.makedirs(str(tmp_path / (staging_prefix("export", "export", dead.pid) + "left")))
+    write_replacing(target, writer("four"))
     assert open(os.path.join(target, "marker")).read() == "four"
-    assert not [p for p in os.listdir(tmp_path) if p.startswith(".export")]
+    assert os.listdir(tmp_path) == ["export"]
 
 
 def tiny_run_config(workdir, **changes):

@@ -6,14 +6,12 @@ An export directory holds what `eval.py` and deployment need and nothing else:
   processor/                     tokenizer, chat template and image-processor config
 
 An existing export is replaced whole: the new one is written to a staging
-directory beside it and swapped in by renames, so the final path never holds a
-half-written export (a run killed mid-export leaves the old one, or none).
+folder beside it and swapped in by renames (`pointvla_jax.staging`), so the final
+path never holds a half-written export (a run killed mid-export leaves the old one).
 """
 
 from __future__ import annotations
 
-import glob
-import logging
 import os
 import shutil
 
@@ -23,8 +21,7 @@ import numpy as np
 
 from pointvla_jax.convert.dexvla import load_pointvla, save_pointvla
 from pointvla_jax.data.normalization import load_statistics, save_statistics
-
-logger = logging.getLogger(__name__)
+from pointvla_jax.staging import make_staging_dir, replace_directory
 
 STATISTICS_FILE = "dataset_statistics.json"
 PROCESSOR_DIR = "processor"
@@ -42,40 +39,24 @@ def export_policy(directory: str, policy, params, statistics: dict, processor_di
         save_statistics(statistics, os.path.join(staging, STATISTICS_FILE))
         shutil.copytree(processor_dir, os.path.join(staging, PROCESSOR_DIR))
 
-    return replace_directory(directory, write)
+    return write_replacing(directory, write)
 
 
-def replace_directory(directory: str, write) -> str:
-    """Calls `write(staging)` on a fresh sibling directory, then swaps it in for `directory`; returns `directory`.
+def write_replacing(directory: str, write) -> str:
+    """Calls `write(path)` on a fresh path beside `directory`, then swaps the result in; returns `directory`.
 
-    Leftovers of an earlier interrupted swap are resolved first: a staging
-    directory is removed, and a set-aside old directory is put back when
-    `directory` itself is missing.
+    The staging folder (`pointvla_jax.staging`) is removed whatever happens; ones left
+    by killed writers are removed by the next export.
     """
     directory = os.path.abspath(directory.rstrip("/"))
     parent, name = os.path.split(directory)
-    os.makedirs(parent, exist_ok=True)
-    for leftover in glob.glob(os.path.join(parent, f".{name}.staging-*")):
-        shutil.rmtree(leftover)
-    for leftover in glob.glob(os.path.join(parent, f".{name}.old-*")):
-        if os.path.exists(directory):
-            shutil.rmtree(leftover)
-        else:
-            os.rename(leftover, directory)
-    staging = os.path.join(parent, f".{name}.staging-{os.getpid()}")
+    staging = make_staging_dir(parent, name, "export")
     try:
-        write(staging)
-    except BaseException:
+        staged = os.path.join(staging, name)
+        write(staged)
+        replace_directory(staged, directory)
+    finally:
         shutil.rmtree(staging, ignore_errors=True)
-        raise
-    if os.path.exists(directory):
-        old = os.path.join(parent, f".{name}.old-{os.getpid()}")
-        os.rename(directory, old)
-        os.rename(staging, directory)
-        shutil.rmtree(old)
-        logger.info("replaced the export in %s", directory)
-    else:
-        os.rename(staging, directory)
     return directory
 
 
