@@ -12,8 +12,8 @@ from pointvla_jax.models.pointvla import pointvla_loss
 from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.optimizer import freeze_labels, make_optimizer
-from pointvla_jax.training.policy_setup import initial_policy, make_processor
 from pointvla_jax.training.parallel import JitPlacement, PmapPlacement, make_placement
+from pointvla_jax.training.policy_setup import initial_policy, make_processor
 from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
 
 BATCH = 8

@@ -12,12 +12,19 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec
 
-from pointvla_jax.training.checkpoints import Checkpointer, CheckpointMismatchError, PreemptionGuard, abstract_like
 from pointvla_jax.staging import staging_prefix
+from pointvla_jax.training.checkpoints import Checkpointer, CheckpointMismatchError, PreemptionGuard, abstract_like
 from pointvla_jax.training.export import write_replacing
 from pointvla_jax.training.loop import truncate_metrics
-from pointvla_jax.training.sharding import (FSDP_AXIS, batch_sharding, check_global_batch, leaf_spec, make_mesh,
-                                            shard_batch, state_shardings)
+from pointvla_jax.training.sharding import (
+    FSDP_AXIS,
+    batch_sharding,
+    check_global_batch,
+    leaf_spec,
+    make_mesh,
+    shard_batch,
+    state_shardings,
+)
 from pointvla_jax.training.workdir import WorkdirMismatchError, config_differences, prepare_workdir
 
 

@@ -18,6 +18,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from pointvla_jax.config import validate_config
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.diffusion import dexvla_scheduler
@@ -27,9 +28,8 @@ from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, abstract_like
 from pointvla_jax.training.export import export_policy
 from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts, make_optimizer
-from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_freeze_labels, \
-    make_processor
 from pointvla_jax.training.parallel import make_placement
+from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_freeze_labels, make_processor
 from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
 from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
 
@@ -66,7 +66,7 @@ def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
         builder, dataset_keys = entry_keys(entry, name)  # a key-mapped dataset's language key
         steps = builder.as_dataset(split="train").flat_map(lambda e: e["steps"])
         keys = [k for k in (dataset_keys.language, dataset_keys.reasoning) if k]
-        for step in steps.map(lambda s: {k: s[k] for k in keys}).as_numpy_iterator():
+        for step in steps.map(lambda s, keys=keys: {k: s[k] for k in keys}).as_numpy_iterator():
             texts.update(step[k].decode("utf-8") for k in keys)
     return sorted(t for t in texts if t)
 
@@ -163,6 +163,7 @@ def train(config: ml_collections.ConfigDict) -> dict:
         last finite step is saved).
     """
     sharding.initialize_distributed()
+    validate_config(config, "train", num_devices=jax.device_count(), process_count=jax.process_count())
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
     with PreemptionGuard() as guard:

@@ -11,7 +11,8 @@ split (`diffusion_inputs`), so every layout trains on the same numbers.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
