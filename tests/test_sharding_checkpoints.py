@@ -136,7 +136,7 @@ def tiny_run_config(workdir, **changes):
         workdir=str(workdir), num_steps=3, log_every=1, seed=0,
         model=dict(expert=dict(num_heads=4, width=64)),
         data=dict(datasets=dict(main=dict(path="/data/a/1.0.0")), num_threads=2),
-        optimizer=dict(learning_rate=1e-3)))
+        optimizer=dict(learning_rate=1e-3, warmup_steps=0)))
     for key, value in changes.items():
         node = config
         *parents, leaf = key.split(".")
@@ -149,8 +149,9 @@ def tiny_run_config(workdir, **changes):
 def test_resume_refuses_another_architecture_or_dataset_and_allows_run_keys(tmp_path):
     assert not prepare_workdir(str(tmp_path), tiny_run_config(tmp_path))
     (tmp_path / "checkpoints" / "3").mkdir(parents=True)
+    # configs/pointvla.py derives the warm-up from num_steps: an extended run changes both.
     assert prepare_workdir(str(tmp_path), tiny_run_config(tmp_path, num_steps=5, log_every=2,
-                                                          **{"data.num_threads": 4}))
+                                                          **{"data.num_threads": 4, "optimizer.warmup_steps": 1}))
     changed = tiny_run_config(tmp_path, **{"model.expert.num_heads": 2, "data.datasets.main.path": "/data/b/1.0.0"})
     with pytest.raises(WorkdirMismatchError) as error:
         prepare_workdir(str(tmp_path), changed)

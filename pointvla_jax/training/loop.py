@@ -286,7 +286,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
                     check_finite(*unchecked)
                     unchecked = None
                     checkpointer.save(step, placement.first_replica(state),
-                                      {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps},
+                                      {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps,
+                                       "warmup_steps": config.optimizer.warmup_steps},
                                       force=True)
                 if preempted or stopped:
                     break
@@ -316,7 +317,8 @@ def _log_schedule_change(config: ml_collections.ConfigDict, meta: dict, start_st
     recorded = int(meta.get("num_steps", config.num_steps))
     if recorded != config.num_steps and start_step < config.num_steps:
         opt = config.optimizer
-        before = learning_rate_schedule(opt.learning_rate, recorded, opt.warmup_steps, opt.decay)(start_step)
+        warmup = int(meta.get("warmup_steps", opt.warmup_steps))
+        before = learning_rate_schedule(opt.learning_rate, recorded, warmup, opt.decay)(start_step)
         after = learning_rate_schedule(opt.learning_rate, config.num_steps, opt.warmup_steps, opt.decay)(start_step)
         logger.warning("num_steps %d → %d: the learning-rate schedule (%s decay) now spans %d steps; at step %d "
                        "the learning rate is %.3g (it was %.3g in the %d-step schedule)", recorded, config.num_steps,

@@ -36,8 +36,9 @@ CHECKPOINT_DIR = "checkpoints"
 
 # Dotted prefixes of the keys a resumed run must share with its workdir.
 RESUME_FIXED = ("model", "processor", "data", "freeze", "optimizer", "seed", "batch_size", "use_reasoning")
-# Keys under those prefixes that only set how fast the input pipeline runs.
-RESUME_FREE = ("data.num_parallel_calls", "data.num_threads", "data.prefetch")
+# Keys under those prefixes that may change: how fast the input pipeline runs, and the warm-up,
+# which the paper configs derive from num_steps (the schedule follows num_steps; the loop logs it).
+RESUME_FREE = ("data.num_parallel_calls", "data.num_threads", "data.prefetch", "optimizer.warmup_steps")
 # The keys whose change makes the stored statistics and tokenizer stale.
 DERIVED_FROM = ("data.datasets", "data.normalization", "processor")
 
