@@ -23,6 +23,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # before TensorFlow is first
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
+from pointvla_jax.compilation_cache import enable_compilation_cache  # noqa: E402
 from pointvla_jax.config import validate_config  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -53,6 +54,7 @@ def main(argv):
     from pointvla_jax.training.loop import configure_logging
 
     configure_logging(_VERBOSE.value)
+    enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = _CONFIG.value
     try:
         synthetic = synthetic_dataset_path(config)

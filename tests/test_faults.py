@@ -27,7 +27,7 @@ def harness(tmp_path_factory):
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
 
     def train(name, *overrides, fault=None, prefix=()):
-        env = subprocess_env(root, POINTVLA_FAULT=fault) if fault else subprocess_env(root)
+        env = subprocess_env(POINTVLA_FAULT=fault) if fault else subprocess_env()
         return run_train(root / name, dataset, f"--config.num_steps={STEPS}", "--config.checkpoint_every=1",
                          "--config.eval_every=0", *overrides, env=env, prefix=prefix,
                          script="tests/fault_train.py" if fault else "train.py", timeout=600)

@@ -22,7 +22,7 @@ def runs(tmp_path_factory):
     def train(name, *overrides, check=True, devices=1):
         result = run_train(root / name, dataset, f"--config.num_steps={STEPS}", "--config.checkpoint_every=2",
                            "--config.eval_every=4", "--config.val_batches=1", *overrides,
-                           env=subprocess_env(root, devices))
+                           env=subprocess_env(devices))
         if check:
             assert result.returncode == 0, result.stderr[-4000:]
         return result

@@ -1,4 +1,4 @@
-"""train.py in a subprocess, as the end-to-end and fault tests run it: tiny config, a shared compilation cache.
+"""train.py in a subprocess, as the end-to-end and fault tests run it: tiny config, one CPU device by default.
 
 Every run gets the tiny config with batch 4, a log line per step and the 2D expert
 (no injector), plus the caller's overrides (later ones win).
@@ -11,10 +11,13 @@ import sys
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def subprocess_env(root, devices: int = 1, **extra: str) -> dict:
-    """The environment of a run on `devices` virtual CPU devices, caching compilations under root/jax_cache."""
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(os.path.join(root, "jax_cache")),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu", **extra}
+def subprocess_env(devices: int = 1, **extra: str) -> dict:
+    """The environment of a run on `devices` virtual CPU devices.
+
+    The compilation cache is the test session's ($POINTVLA_JAX_CACHE_DIR, set by conftest.py),
+    so every run of the session shares compilations.
+    """
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", **extra}
     env.pop("XLA_FLAGS", None)  # one CPU device unless asked, as a user's laptop
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
