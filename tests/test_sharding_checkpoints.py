@@ -3,7 +3,6 @@
 import json
 import os
 import signal
-import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -12,9 +11,7 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec
 
-from pointvla_jax.staging import staging_prefix
 from pointvla_jax.training.checkpoints import Checkpointer, CheckpointMismatchError, PreemptionGuard, abstract_like
-from pointvla_jax.training.export import write_replacing
 from pointvla_jax.training.loop import truncate_metrics
 from pointvla_jax.training.sharding import (
     FSDP_AXIS,
@@ -99,36 +96,6 @@ def test_restore_of_another_shape_names_the_parameter_and_both_shapes(tmp_path):
     assert "params/extra: only in this run" in message and "params/b" not in message
     assert "strict" not in message
     checkpointer.close()
-
-
-def test_export_writes_replace_whole_directories(tmp_path):
-    target = str(tmp_path / "export")
-
-    def writer(marker):
-        def write(staged):
-            os.makedirs(staged)
-            with open(os.path.join(staged, "marker"), "w") as handle:
-                handle.write(marker)
-        return write
-
-    write_replacing(target, writer("one"))
-    write_replacing(target, writer("two"))
-    assert open(os.path.join(target, "marker")).read() == "two"
-
-    def failing(staged):
-        writer("three")(staged)
-        raise RuntimeError("killed mid-export")
-
-    with pytest.raises(RuntimeError):
-        write_replacing(target, failing)
-    assert open(os.path.join(target, "marker")).read() == "two"  # never half-written
-    # A writer killed with -9 leaves its staging folder; the next export removes it.
-    dead = subprocess.Popen(["true"])
-    dead.wait()
-    os.makedirs(str(tmp_path / (staging_prefix("export", "export", dead.pid) + "left")))
-    write_replacing(target, writer("four"))
-    assert open(os.path.join(target, "marker")).read() == "four"
-    assert os.listdir(tmp_path) == ["export"]
 
 
 def tiny_run_config(workdir, **changes):

@@ -299,8 +299,10 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
             checkpointer.close()
     export_dir = None
     if status == "finished" and config.export.enabled and is_main:
+        # A re-run or extended run replaces its own export (atomically, in pointvla_jax.policy.export).
         export_dir = export_policy(os.path.join(workdir, "export"), model, placement.first_replica(state).params,
-                                   statistics, processor_dir, dtype=config.export.dtype, step=step)
+                                   statistics, processor_dir, dtype=config.export.dtype, config=config,
+                                   overwrite=True, step=step)
     if is_main and os.path.exists(log.path):
         plot_metrics(workdir)
     if status == "finished":
