@@ -20,11 +20,13 @@ import sys
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # before TensorFlow is first imported
 
+import jax  # noqa: E402
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 from pointvla_jax.compilation_cache import enable_compilation_cache  # noqa: E402
 from pointvla_jax.config import validate_config  # noqa: E402
+from pointvla_jax.training import distributed  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
 _VERBOSE = flags.DEFINE_bool("verbose", False, "Also log the libraries' INFO lines (orbax, tfds, absl).")
@@ -56,6 +58,19 @@ def main(argv):
     configure_logging(_VERBOSE.value)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = _CONFIG.value
+    try:  # before anything touches a device; bad JAX_* variables stop here
+        distributed.initialize_from_environment()
+    except ValueError as error:
+        sys.exit(f"train.py: {error}")
+    if config.dry_run:  # shapes only: no dataset is read or written
+        try:
+            validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
+        except ValueError as error:
+            sys.exit(f"train.py: bad config: {error}")
+        from pointvla_jax.training.dry_run import dry_run
+
+        dry_run(config)
+        return
     try:
         synthetic = synthetic_dataset_path(config)
     except ValueError as error:

@@ -23,7 +23,7 @@ from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
-from pointvla_jax.training import sharding
+from pointvla_jax.training import distributed, sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, abstract_like
 from pointvla_jax.training.export import export_policy
@@ -179,6 +179,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     trains_tokenizer = not config.processor.path and not os.path.isfile(
         os.path.join(workdir, "processor", "tokenizer_config.json"))
     processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if trains_tokenizer else ())
+    distributed.wait_for_all_processes("processor_ready")  # process 0 trained the tiny tokenizer alone
     processor = make_processor(config, processor_dir)
     model, params = initial_policy(config, processor, jax.random.PRNGKey(config.seed))
     expert = model.config.expert
@@ -195,6 +196,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     mesh = sharding.make_mesh(fsdp=parallel.fsdp)
     local_batch = sharding.check_global_batch(config.batch_size, mesh)
     placement = make_placement(parallel.mode, mesh, state)
+    distributed.wait_for_all_processes("state_ready")  # the first cross-process transfer follows
     state = placement.put_state(state)
     step_fn = placement.train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
     eval_fn = placement.eval_step(loss_fn)
