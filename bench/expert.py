@@ -8,9 +8,9 @@ does (the whole head, `combine` included, at each of the 10 DDIM steps, with
 diffusers' DDIMScheduler), ours as one compiled call (`sample_action_chunk`).
 Reported: the median wall time of `--runs` chunks after one warm-up (runs of
 the phases alternate, so load from other processes hits all alike), the ratio
-ours / PyTorch, ours / a straightforward JAX port (full forward every step), the injector's added latency and parameters over the vanilla
-expert (5 blocks from block 11, as PointVLA), and the peak resident memory each
-phase adds. A table is printed and JSON written to bench/results/expert.json.
+ours / PyTorch, ours / a straightforward JAX port (full forward every step), the injector's
+added latency and parameters over the vanilla expert (5 blocks from block 11, as PointVLA), and
+the peak resident memory each phase adds. A table is printed and JSON written to bench/results/expert.json.
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ sys.path.insert(0, os.path.join(REPO, "tests"))  # the PyTorch DexVLA-layout mod
 
 import torch  # noqa: E402
 from diffusers import DDIMScheduler as TorchDDIM  # noqa: E402
+from torch_scaledp import TorchScaleDP  # noqa: E402
 
 from pointvla_jax.action_sampling import sample_action_chunk  # noqa: E402
 from pointvla_jax.convert import scaledp_params_from_torch  # noqa: E402
 from pointvla_jax.diffusion import dexvla_scheduler, sample_loop  # noqa: E402
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_injector  # noqa: E402
 from pointvla_jax.training.optimizer import count_parameters  # noqa: E402
-from torch_scaledp import TorchScaleDP  # noqa: E402
 
 INJECT_BLOCKS = (11, 12, 13, 14, 15)
 NUM_POINTS = 1024
@@ -191,9 +191,11 @@ def main() -> None:
              f"{'ours/naive':>10} {'+injector':>9} {'inj params':>10}"
     log("\n" + header + "\n" + "-" * len(header))
     for row in rows:
+        naive = row['ratio_ours_over_naive_port']
+        naive_ratio = '-' if naive is None else format(naive, '.3f')
         log(f"{row['size']:<10} {row['batch']:>2} {row['torch_f32_ms']:>13.1f} {row['jax_f32_ms']:>12.1f} "
             f"{row['ratio_ours_over_torch_f32']:>10.3f} "
-            f"{'-' if row['ratio_ours_over_naive_port'] is None else format(row['ratio_ours_over_naive_port'], '.3f'):>10} "
+            f"{naive_ratio:>10} "
             f"{row['injector_latency_overhead']:>+9.1%} "
             f"{row['injector_param_overhead']:>10.2%}")
         if "ratio_ours_bf16_over_torch_bf16" in row:

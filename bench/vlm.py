@@ -35,7 +35,8 @@ def _config(args):
     section[0] += head_dim // 2 - sum(section)
     return Qwen2VLConfig(
         text_config=dict(vocab_size=args.vocab, hidden_size=args.hidden, intermediate_size=args.hidden * 11 // 4,
-                         num_hidden_layers=args.layers, num_attention_heads=args.heads, num_key_value_heads=args.kv_heads,
+                         num_hidden_layers=args.layers, num_attention_heads=args.heads,
+                         num_key_value_heads=args.kv_heads,
                          max_position_embeddings=4096, bos_token_id=0, eos_token_id=args.vocab - 5,
                          pad_token_id=0, rope_parameters=dict(rope_type="default", rope_theta=1e6,
                                                                             mrope_section=section)),
@@ -149,7 +150,8 @@ def main(argv=None):
                   torch_threads=torch.get_num_threads(), cpu_count=os.cpu_count())
     print(f"Qwen2-VL bench: {args.layers}L x {args.hidden} LM, {args.vision_layers}L x {args.vision_width} ViT, "
           f"3 images {args.image[0]}x{args.image[1]} ({pixels.shape[0]} patches), prompt {ids.shape[1]} tokens, "
-          f"{n} new tokens, median of {args.runs}; jax on {jax.default_backend()}, torch {torch.get_num_threads()} threads")
+          f"{n} new tokens, median of {args.runs}; jax on {jax.default_backend()}, "
+          f"torch {torch.get_num_threads()} threads")
     print(f"| {'':20} | prefill (ms) | decode (tokens/s) |")
     print(f"|{'-' * 22}|--------------|-------------------|")
     for name, r in results.items():

@@ -25,7 +25,7 @@ TINY_EXPERT = dict(depth=4, width=64, num_heads=4, action_dim=14, state_dim=14, 
                    combine_hidden_dim=96)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jitted_expert(config: ScaleDPConfig):
     """One compiled forward per config, shared by every test that uses it."""
     return jax.jit(lambda params, *args: ScaleDP(config).apply({"params": params}, *args))

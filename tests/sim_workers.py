@@ -27,7 +27,8 @@ def box_point_cloud(seed: int) -> dict:
     near = raw[np.all(np.abs(raw[:, :2] - box[:2]) < 0.03, axis=1) & (raw[:, 2] > 0.005)]
     top = near[near[:, 2] > 0.035]
     return {"box": box, "top_centroid": top.mean(axis=0), "top_count": len(top), "near_max_z": near[:, 2].max(),
-            "cloud": observation.point_cloud, "mask": observation.point_mask, "image": observation.images["top"], "state": observation.state}
+            "cloud": observation.point_cloud, "mask": observation.point_mask, "image": observation.images["top"],
+            "state": observation.state}
 
 
 def scripted_episode(task: str, seed: int) -> dict:

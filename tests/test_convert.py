@@ -9,12 +9,18 @@ import jax
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import save_file
-
 from conftest import jitted_expert
-from pointvla_jax.convert import (CheckpointError, load_params, load_state_dict, scaledp_config_from_torch,
-                                  scaledp_params_from_torch, scaledp_params_to_torch)
+from safetensors.torch import save_file
 from torch_scaledp import TorchScaleDP, randomize_
+
+from pointvla_jax.convert import (
+    CheckpointError,
+    load_params,
+    load_state_dict,
+    scaledp_config_from_torch,
+    scaledp_params_from_torch,
+    scaledp_params_to_torch,
+)
 
 SIZES = dict(depth=3, width=32, num_heads=4, action_dim=14, state_dim=14, cond_dim=24, horizon=6, combine_hidden=40)
 

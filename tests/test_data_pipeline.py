@@ -199,7 +199,8 @@ def test_statistics_are_saved_and_reused(pc_setup, data_root):
     actions = np.concatenate([e["action"] for e in data_root["pc"]["episodes"].values()])
     np.testing.assert_allclose(entry["action"]["mean"], actions.mean(0), rtol=1e-5)
     reloaded = pipeline.load_or_compute_statistics(config, workdir)
-    np.testing.assert_array_equal(reloaded["datasets"]["pc"]["state"]["std"], statistics["datasets"]["pc"]["state"]["std"])
+    np.testing.assert_array_equal(reloaded["datasets"]["pc"]["state"]["std"],
+                                  statistics["datasets"]["pc"]["state"]["std"])
     with pytest.raises(ValueError, match="statistics are for normalization .*'state': 'mean_std'"):
         pipeline.load_or_compute_statistics(small_config({"pc": "x"}, **{"normalization.state": "min_max"}), workdir)
     # A file written before the split (one method for both) still reads, and is checked the same way.
@@ -231,7 +232,8 @@ def test_min_max_normalisation_spans_minus_one_to_one(data_root, tmp_path):
         ({"point_cloud.n_points": 3}, r"config.point_cloud: unknown keys \['n_points'\]"),
         ({"point_cloud.sampling": "random"}, "config.point_cloud.sampling"),
         ({"normalization.state": "zscore"}, "normalization.state: expected one of"),
-        ({"normalization.action": "mean_std"}, r"config.normalization.action: 'mean_std' cannot be sampled back.*clips"),
+        ({"normalization.action": "mean_std"},
+         r"config.normalization.action: 'mean_std' cannot be sampled back.*clips"),
         ({"val_fraction": 1.0}, "config.val_fraction"),
         ({"batch_size": 3}, "multiple of the 2 hosts"),
         ({"datasets.pc.path": ""}, "config.datasets.pc.path: empty"),
@@ -260,7 +262,8 @@ def test_missing_camera_and_too_many_point_channels(data_root, pc_setup):
         pipeline.make_dataset(config, "train", statistics, 0, 1)
     flat = small_config({"flat": data_root["flat"]["dir"]})
     flat_stats = {"normalization": statistics["normalization"], "datasets": {"flat": statistics["datasets"]["pc"]}}
-    assert next(pipeline.numpy_batches(pipeline.make_dataset(flat, "train", flat_stats, 0, 1)))["point_cloud"].shape == (4, 16, 3)
+    first = next(pipeline.numpy_batches(pipeline.make_dataset(flat, "train", flat_stats, 0, 1)))
+    assert first["point_cloud"].shape == (4, 16, 3)
 
 
 def test_split_episodes_is_seeded_and_complete():

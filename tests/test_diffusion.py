@@ -8,8 +8,14 @@ import torch
 from diffusers import DDIMScheduler as TorchDDIM
 from diffusers import DDPMScheduler as TorchDDPM
 
-from pointvla_jax.diffusion import (DDIMScheduler, DDPMScheduler, dexvla_scheduler, make_betas,
-                                    masked_epsilon_mse, sample_loop)
+from pointvla_jax.diffusion import (
+    DDIMScheduler,
+    DDPMScheduler,
+    dexvla_scheduler,
+    make_betas,
+    masked_epsilon_mse,
+    sample_loop,
+)
 
 SETTINGS = [
     dict(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True, prediction_type="epsilon"),

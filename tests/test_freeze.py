@@ -9,9 +9,17 @@ import pytest
 
 from pointvla_jax.diffusion import dexvla_scheduler, masked_epsilon_mse
 from pointvla_jax.models.scaledp import ScaleDP
-from pointvla_jax.training.optimizer import (FROZEN, TRAINABLE, count_parameters, freeze_labels,
-                                             learning_rate_schedule, make_optimizer, param_paths,
-                                             pointvla_freeze_labels, stop_gradient_frozen)
+from pointvla_jax.training.optimizer import (
+    FROZEN,
+    TRAINABLE,
+    count_parameters,
+    freeze_labels,
+    learning_rate_schedule,
+    make_optimizer,
+    param_paths,
+    pointvla_freeze_labels,
+    stop_gradient_frozen,
+)
 
 
 @pytest.fixture(scope="module")

@@ -6,14 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch")
+import torch  # the oracle: a missing torch must fail the suite, not skip it
+from dexvla_torch import random_fusion  # noqa: E402
 
 from pointvla_jax.convert.fusion import fusion_params_from_torch  # noqa: E402
-from pointvla_jax.models.fusion import (  # noqa: E402
-    FiLM, DexVLAFusion, generation_masks, prompt_reasoning_masks)
-
-from dexvla_torch import random_fusion  # noqa: E402
+from pointvla_jax.models.fusion import DexVLAFusion, FiLM, generation_masks, prompt_reasoning_masks  # noqa: E402
 
 D, PAD_ID = 16, 0
 

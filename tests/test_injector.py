@@ -5,8 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import jitted_expert
+
 from pointvla_jax.action_sampling import sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig
 

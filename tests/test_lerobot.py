@@ -4,8 +4,7 @@ import os
 
 import numpy as np
 import pytest
-from lerobot_fixture import (IMAGE_KEY, LENGTHS, POINTS_KEY, TASKS, VIDEO_KEY, decode_all_frames,
-                             write_lerobot_dataset)
+from lerobot_fixture import IMAGE_KEY, LENGTHS, POINTS_KEY, TASKS, VIDEO_KEY, decode_all_frames, write_lerobot_dataset
 
 from pointvla_jax.data.convert_lerobot import main
 

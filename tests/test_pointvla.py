@@ -10,10 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import qwen_tiny as qt
-
-torch = pytest.importorskip("torch")
-pytest.importorskip("transformers")
-
+import torch  # the oracle: a missing torch must fail the suite, not skip it
+import transformers  # noqa: F401  (the oracle; must be installed)
 from dexvla_torch import random_fusion  # noqa: E402
 from safetensors.numpy import save_file  # noqa: E402
 from torch_scaledp import TorchScaleDP, randomize_  # noqa: E402

@@ -5,9 +5,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-
-pytest.importorskip("transformers")
-pytest.importorskip("tokenizers")
+import tokenizers  # noqa: F401
+import transformers  # noqa: F401  (the oracle; must be installed)
 
 from pointvla_jax.data.processor import VLAProcessor, length_buckets_by  # noqa: E402
 from pointvla_jax.data.tokenizer import build_tiny_processor_dir  # noqa: E402
@@ -50,7 +49,8 @@ def test_training_batch_layout(tiny_dir):
     assert decode(out["input_ids"][0][out["labels"][0] != -100]) == "grasp the cube.Next action:<|im_end|>"
     assert decode(out["input_ids"][1][out["labels"][1] != -100]) == "<|im_end|>"
     prompt = decode(out["input_ids"][1][(out["labels"][1] == -100) & (out["attention_mask"][1] == 1)])
-    assert prompt.startswith("<|im_start|>system\n") and prompt.endswith(INSTRUCTIONS[1] + "<|im_end|>\n<|im_start|>assistant\n")
+    assert prompt.startswith("<|im_start|>system\n")
+    assert prompt.endswith(INSTRUCTIONS[1] + "<|im_end|>\n<|im_start|>assistant\n")
     assert "labels" not in proc([_images(rng)], INSTRUCTIONS[:1])
 
 
@@ -94,9 +94,8 @@ def test_bad_length_buckets_name_the_setting(tiny_dir, buckets, match):
 
 
 def test_processor_output_runs_through_our_model_like_transformers(tiny_dir):
-    import torch
-
     import qwen_tiny as qt
+    import torch
     from transformers import Qwen2VLForConditionalGeneration
 
     from pointvla_jax.convert import load_qwen2_vl

@@ -6,11 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 import qwen_tiny as qt
-
-torch = pytest.importorskip("torch")
-pytest.importorskip("transformers")
+import torch  # the oracle: a missing torch must fail the suite, not skip it
+import transformers  # noqa: F401  (the oracle; must be installed)
 
 from pointvla_jax.convert import load_qwen2_vl  # noqa: E402
 from pointvla_jax.models.qwen2_vl import greedy_generate  # noqa: E402

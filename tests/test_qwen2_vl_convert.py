@@ -7,16 +7,14 @@ import json
 import jax
 import numpy as np
 import pytest
-
 import qwen_tiny as qt
-
-torch = pytest.importorskip("torch")
-pytest.importorskip("transformers")
-
+import transformers  # noqa: F401  (the oracle; must be installed)
 from safetensors.numpy import save_file  # noqa: E402
 
-from pointvla_jax.convert import load_qwen2_vl  # noqa: E402
-from pointvla_jax.convert import load_state_dict  # noqa: E402
+from pointvla_jax.convert import (
+    load_qwen2_vl,  # noqa: E402
+    load_state_dict,  # noqa: E402
+)
 from pointvla_jax.convert.qwen2_vl import DEXVLA_EXTRA_PREFIXES  # noqa: E402
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig  # noqa: E402
 
@@ -120,7 +118,8 @@ def test_flat_config_flavour_parses_like_nested(saved):
     flat = {k: v for k, v in nested.items() if k != "text_config"}
     text = dict(nested["text_config"])
     rope = text.pop("rope_parameters")
-    flat.update(text, rope_theta=rope["rope_theta"], rope_scaling={"type": "mrope", "mrope_section": rope["mrope_section"]})
+    flat.update(text, rope_theta=rope["rope_theta"],
+                rope_scaling={"type": "mrope", "mrope_section": rope["mrope_section"]})
     flat["vision_config"] = {("in_chans" if k == "in_channels" else k): v for k, v in nested["vision_config"].items()
                              if k != "rope_parameters"}
     assert Qwen2VLConfig.from_hf(flat) == Qwen2VLConfig.from_hf(nested)

@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-from diffusers import DDIMScheduler as TorchDDIM
-
 from conftest import TINY_EXPERT, jitted_expert
+from diffusers import DDIMScheduler as TorchDDIM
+from torch_scaledp import TorchScaleDP, dexvla_timestep_embedding, randomize_
+
 from pointvla_jax.action_sampling import sample_action_chunk
 from pointvla_jax.convert import scaledp_params_from_torch
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.scaledp import ScaleDPConfig, timestep_frequencies
-from torch_scaledp import TorchScaleDP, dexvla_timestep_embedding, randomize_
 
 TORCH_SIZES = dict(depth=TINY_EXPERT["depth"], width=TINY_EXPERT["width"], num_heads=TINY_EXPERT["num_heads"],
                    action_dim=14, state_dim=14, cond_dim=48, horizon=10, combine_hidden=96)

@@ -13,7 +13,6 @@ import sys
 
 import numpy as np
 import pytest
-
 import sim_workers
 
 os.environ.setdefault("MUJOCO_GL", "egl")

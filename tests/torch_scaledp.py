@@ -132,7 +132,7 @@ def randomize_(module: nn.Module, seed: int, scale: float = 0.3) -> nn.Module:
     """Non-zero random weights everywhere (DexVLA's zero adaLN init would hide bugs)."""
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for name, param in module.named_parameters():
+        for param in module.parameters():
             fan_in = param.shape[-1] if param.ndim > 1 else 16
             param.copy_(torch.randn(param.shape, generator=generator) * scale / math.sqrt(fan_in) * 2)
     return module

@@ -24,8 +24,14 @@ import glob
 import os
 import sys
 
-from pointvla_jax.data.conversion import (ConversionReport, Source, add_output_arguments, convert_sources,
-                                          dataset_name, run_conversion)
+from pointvla_jax.data.conversion import (
+    ConversionReport,
+    Source,
+    add_output_arguments,
+    convert_sources,
+    dataset_name,
+    run_conversion,
+)
 from pointvla_jax.data.hdf5 import read_hdf5_episode, read_hdf5_spec
 
 

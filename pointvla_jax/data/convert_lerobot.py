@@ -21,8 +21,14 @@ import argparse
 import functools
 import sys
 
-from pointvla_jax.data.conversion import (ConversionReport, Source, add_output_arguments, convert_sources,
-                                          dataset_name, run_conversion)
+from pointvla_jax.data.conversion import (
+    ConversionReport,
+    Source,
+    add_output_arguments,
+    convert_sources,
+    dataset_name,
+    run_conversion,
+)
 from pointvla_jax.data.lerobot import DEFAULT_TOLERANCE_S, KeyMapping, LeRobotReader
 
 

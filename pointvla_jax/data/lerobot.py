@@ -250,7 +250,8 @@ class LeRobotReader:
                                    file_index=int(episode[f"videos/{key}/file_index"]))
         return os.path.join(self.root, relative), float(episode[f"videos/{key}/from_timestamp"])
 
-    @functools.lru_cache(maxsize=2)  # consecutive episodes share a data file
+    # Consecutive episodes share a data file; a reader lives for one conversion, so caching on self is bounded.
+    @functools.lru_cache(maxsize=2)  # noqa: B019
     def _table(self, path: str):
         import pyarrow.parquet as pq
 

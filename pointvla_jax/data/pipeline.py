@@ -46,8 +46,8 @@ from pointvla_jax.data.normalization import (
     normalization_methods,
     save_statistics,
 )
-from pointvla_jax.points import SAMPLING_METHODS
 from pointvla_jax.data.writer import SPLIT
+from pointvla_jax.points import SAMPLING_METHODS
 
 SPLITS = ("train", "val", "all")
 

@@ -67,10 +67,10 @@ class EpisodeResult:
                 "return": float(self.rewards.sum()), "photo": self.photo}
 
 
-def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: ExecutionConfig = ExecutionConfig(),
+def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: ExecutionConfig | None = None,
                 max_steps: int | None = None, stop_on_success: bool = True, video_camera: str | None = None,
                 video_size: tuple[int, int] = (240, 320), video_every: int = 1,
-                photo_criterion: PhotoCriterion = PhotoCriterion()) -> EpisodeResult:
+                photo_criterion: PhotoCriterion | None = None) -> EpisodeResult:
     """Runs one closed-loop episode of `policy` in `env`.
 
     Args:
@@ -85,10 +85,10 @@ def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: Executio
         raise ValueError(f"video_every must be positive, got {video_every}")
     max_steps = max_steps or env.config.max_steps
     photo = env.config.variant.kind == "photo"
-    executor = ActionExecutor(execution)
+    executor = ActionExecutor(execution or ExecutionConfig())
     policy.reset(seed)
     env.reset(seed, observe=False)
-    monitor = PhotoMonitor(env.physics, env.task, photo_criterion) if photo else None
+    monitor = PhotoMonitor(env.physics, env.task, photo_criterion or PhotoCriterion()) if photo else None
     rewards, frames, queries = [], [], 0
     for step in range(max_steps):
         if video_camera is not None and step % video_every == 0:

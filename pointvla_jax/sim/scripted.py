@@ -20,8 +20,7 @@ import numpy as np
 from pointvla_jax.sim import scenes
 from pointvla_jax.sim.config import SimConfig
 from pointvla_jax.sim.env import make_environment
-from pointvla_jax.sim.tasks import (ARMS, GRASP_OFFSET, TaskSpec, get_task, grasp_point,
-                                    sample_object_poses)
+from pointvla_jax.sim.tasks import ARMS, GRASP_OFFSET, TaskSpec, get_task, grasp_point, sample_object_poses
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import fnmatch
 import logging
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import numpy as np
@@ -77,7 +77,10 @@ def stop_gradient_frozen(params, labels):
 def count_parameters(params, labels=None) -> dict[str, int]:
     """{"trainable": n, "frozen": m, "total": n + m}; all trainable when `labels` is None."""
     sizes = [int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(params)]
-    flags = [FROZEN == label for label in jax.tree_util.tree_leaves(labels)] if labels is not None else [False] * len(sizes)
+    if labels is None:
+        flags = [False] * len(sizes)
+    else:
+        flags = [FROZEN == label for label in jax.tree_util.tree_leaves(labels)]
     frozen = sum(size for size, is_frozen in zip(sizes, flags) if is_frozen)
     return {TRAINABLE: sum(sizes) - frozen, FROZEN: frozen, "total": sum(sizes)}
 
