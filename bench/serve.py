@@ -47,8 +47,8 @@ sys.path.insert(0, os.path.join(REPO, "tests"))  # the random-init export helper
 
 
 def random_export(config_path: str, directory: str) -> str:
-    """A random-init export of the config file at `config_path` (tests/serve_helpers.py)."""
-    from serve_helpers import write_random_export
+    """A random-init export of the config file at `config_path` (tests/policy_helpers.py)."""
+    from policy_helpers import write_random_export
 
     spec = importlib.util.spec_from_file_location("bench_config", config_path)
     module = importlib.util.module_from_spec(spec)

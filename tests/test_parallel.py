@@ -3,17 +3,16 @@
 import jax
 import numpy as np
 import pytest
+from policy_helpers import random_policy
 
 from configs.tiny import get_config
 from pointvla_jax.data import synthetic
-from pointvla_jax.data.tokenizer import build_tiny_processor_dir
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
 from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.optimizer import freeze_labels, make_optimizer
 from pointvla_jax.training.parallel import JitPlacement, PmapPlacement, make_placement
-from pointvla_jax.training.policy_setup import initial_policy, make_processor
 from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
 
 BATCH = 8
@@ -23,10 +22,8 @@ BATCH = 8
 def setup(tmp_path_factory):
     config = get_config()
     processor_dir = str(tmp_path_factory.mktemp("processor"))
-    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING], vocab_size=256)
     config.processor.path = processor_dir
-    processor = make_processor(config, processor_dir)
-    model, params = initial_policy(config, processor, jax.random.PRNGKey(0))
+    processor, model, params = random_policy(config, processor_dir)
     horizon = model.config.expert.horizon
     episodes = list(synthetic.synthetic_episodes(BATCH, steps=horizon, num_points=64, seed=1))
     raw = dict(images={cam: np.stack([e["images"][cam][0] for e in episodes]) for cam in synthetic.CAMERAS},

@@ -6,17 +6,16 @@ import os
 import jax
 import numpy as np
 import pytest
+from policy_helpers import random_policy
 
 from configs.tiny import get_config
 from pointvla_jax.data import synthetic
 from pointvla_jax.data.normalization import normalize, unnormalize
-from pointvla_jax.data.tokenizer import build_tiny_processor_dir
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import sample_actions
 from pointvla_jax.policy import Policy
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import SPEC_FILE, spec_from_config
-from pointvla_jax.training.policy_setup import initial_policy, make_processor
 
 NUM_REAL_POINTS = 40  # fewer than the tiny config's 256: every real point is kept, the rest masked repeats
 
@@ -35,10 +34,8 @@ def _statistics(rng):
 def tiny(tmp_path_factory):
     config = get_config()
     processor_dir = str(tmp_path_factory.mktemp("processor"))
-    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING], vocab_size=256)
     config.processor.path = processor_dir
-    processor = make_processor(config, processor_dir)
-    model, params = initial_policy(config, processor, jax.random.PRNGKey(0))
+    processor, model, params = random_policy(config, processor_dir)
     # The injector's last layer starts at zero (points change nothing): perturb it so the tests see the points.
     params = jax.tree_util.tree_map(np.asarray, params)
     noise = np.random.default_rng(0)

@@ -380,7 +380,7 @@ TINY = os.path.join(REPO, "configs", "tiny.py")
 
 @pytest.fixture(scope="module")
 def real(tmp_path_factory):
-    from serve_helpers import write_random_export
+    from policy_helpers import write_random_export
 
     from configs import tiny
     from pointvla_jax.policy import Policy

@@ -1,4 +1,4 @@
-"""A random-init export of a training config, written without training (serving tests, bench/serve.py)."""
+"""Random-init policies of a training config, without training (policy, parallel and serving tests, bench/serve.py)."""
 
 from __future__ import annotations
 
@@ -14,13 +14,21 @@ from pointvla_jax.policy.export import spec_from_config
 from pointvla_jax.training.policy_setup import initial_policy, make_processor
 
 
+def random_policy(config, processor_dir: str, seed: int = 0):
+    """(processor, model, float32 params) of `config` (a training ConfigDict) from scratch, with a tiny
+    tokenizer trained on the synthetic task's texts into `processor_dir`."""
+    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING],
+                             vocab_size=int(config.processor.get("tiny_vocab_size", 256)))
+    processor = make_processor(config, processor_dir)
+    model, params = initial_policy(config, processor, jax.random.PRNGKey(seed))
+    return processor, model, params
+
+
 def write_random_export(config, directory: str, seed: int = 0) -> str:
     """Random params of `config` (a training ConfigDict), a tiny tokenizer and unit statistics
     (state mean 0 / std 1, actions in [-1, 1]) saved with `Policy.save`; returns the export directory."""
     processor_dir = os.path.join(directory + "_processor")
-    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING],
-                             vocab_size=int(config.processor.get("tiny_vocab_size", 256)))
-    model, params = initial_policy(config, make_processor(config, processor_dir), jax.random.PRNGKey(seed))
+    _, model, params = random_policy(config, processor_dir, seed)
     expert = model.config.expert
     unit = {"mean": np.zeros(expert.state_dim, np.float32), "std": np.ones(expert.state_dim, np.float32),
             "min": -np.ones(expert.state_dim, np.float32), "max": np.ones(expert.state_dim, np.float32)}
