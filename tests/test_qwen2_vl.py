@@ -48,6 +48,17 @@ def test_hidden_and_logits_match_transformers(tiny):
     assert hidden_err <= 1e-4 and logits_err <= 1e-4
 
 
+
+def test_vision_per_row_matches_transformers(tiny):
+    """vision_per_row (the tiny config's setting, so every end-to-end test's) against the oracle as well:
+    the batch has the same cameras in every row, the case the option is for."""
+    vlm = tiny["vlm"].clone(vision_per_row=True)
+    hidden = np.asarray(jax.jit(lambda p, *x: vlm.apply({"params": p}, *x))(tiny["params"], *tiny["inputs"]))
+    valid = tiny["np_inputs"][1].astype(bool)
+    hidden_err = np.abs(hidden - tiny["hidden"])[valid].max()
+    print(f"vision_per_row: max |hidden - hf| = {hidden_err:.2e}")
+    assert hidden.shape == tiny["hidden"].shape and hidden_err <= 1e-4
+
 MAX_NEW = 10  # one compiled decoder for every test of this file
 
 
