@@ -93,6 +93,13 @@ def test_bad_inputs_raise_clear_errors(tiny_point_params, tiny_point_config, tin
         model.apply(variables, noisy, t, cond, state, bad)
     with pytest.raises(ValueError, match="non-finite"):
         sample_action_chunk(tiny_point_config, tiny_point_params, jax.random.PRNGKey(0), cond, state, bad)
+    for name, value in (("cond", cond), ("state", state)):
+        nan = np.array(value, copy=True)
+        nan[1, 0] = np.nan
+        inputs = dict(cond=cond, state=state) | {name: nan}
+        with pytest.raises(ValueError, match=rf"{name} is non-finite \(NaN or inf\) in rows \[1\]"):
+            sample_action_chunk(tiny_point_config, tiny_point_params, jax.random.PRNGKey(0), inputs["cond"],
+                                inputs["state"], points)
     with pytest.raises(ValueError, match="empty point cloud"):
         model.apply(variables, noisy, t, cond, state, np.zeros((3, 0, 3), np.float32))
 

@@ -382,9 +382,20 @@ def check_expert_arguments(config: ScaleDPConfig, noisy_actions, timesteps, cond
     """Every check of a forward pass, for callers that validate eagerly before a compiled call (the sampler):
     shapes and dtypes, points present iff injected, and (on concrete arrays) finite, non-empty clouds."""
     check_expert_inputs(config, noisy_actions, timesteps, cond, state)
+    for name, value in (("cond", cond), ("state", state)):
+        _check_finite(name, value)
     require_points(config, points)
     if points is not None:
         check_expert_points(config, points, points_mask)
+
+
+def _check_finite(name: str, value) -> None:
+    """A NaN/inf condition or state would come back as a whole chunk of NaN actions: refuse it by row."""
+    if isinstance(value, (jax.core.Tracer, jax.ShapeDtypeStruct)):
+        return
+    finite = np.isfinite(np.asarray(value)).reshape(len(value), -1).all(-1)
+    if not finite.all():
+        raise ValueError(f"{name} is non-finite (NaN or inf) in rows {np.flatnonzero(~finite).tolist()}")
 
 
 def check_expert_points(config: ScaleDPConfig, points, points_mask) -> None:
