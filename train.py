@@ -5,25 +5,33 @@
 Any config key can be overridden with --config.KEY=VALUE; a key the config does not
 have is an error naming it, and the whole config is checked (pointvla_jax/config.py)
 before any data is read. Checkpoints, statistics, logs, TensorBoard events and the
-final export go to config.workdir; a run restarted on the same workdir resumes.
+final export go to config.workdir; a run restarted on the same workdir resumes (or
+extends, with a larger num_steps). Exit status: 0 finished (or stop_after_steps
+reached), 1 an error, 143 stopped by SIGTERM with a checkpoint saved (rerun to resume).
+--verbose also shows the libraries' INFO logs (orbax, tfds, absl).
 
 A config whose one dataset has no path (configs/tiny.py) trains on the synthetic task of
 pointvla_jax/data/synthetic.py, which it writes to WORKDIR/synthetic_data first (once).
 """
 
+import logging
 import os
 import sys
 
-import jax
-from absl import app, flags, logging
-from ml_collections import config_flags
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # before TensorFlow is first imported
 
-from pointvla_jax.compilation_cache import enable_compilation_cache
-from pointvla_jax.config import validate_config
-from pointvla_jax.training import distributed
+import jax  # noqa: E402
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from pointvla_jax.compilation_cache import enable_compilation_cache  # noqa: E402
+from pointvla_jax.config import validate_config  # noqa: E402
+from pointvla_jax.training import distributed  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
+_VERBOSE = flags.DEFINE_bool("verbose", False, "Also log the libraries' INFO lines (orbax, tfds, absl).")
 SYNTHETIC_DIR = "synthetic_data"
+logger = logging.getLogger("pointvla_jax.train")
 
 
 def synthetic_dataset_path(config) -> str | None:
@@ -45,7 +53,9 @@ def synthetic_dataset_path(config) -> str | None:
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    logging.set_verbosity(logging.INFO)
+    from pointvla_jax.training.loop import configure_logging
+
+    configure_logging(_VERBOSE.value)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = _CONFIG.value
     try:  # before anything touches a device; bad JAX_* variables stop here
@@ -76,15 +86,21 @@ def main(argv):
     if synthetic and not os.path.isdir(synthetic):
         from pointvla_jax.data.synthetic import write_synthetic_dataset
 
-        logging.info("no dataset named (config.data.datasets.*.path): writing the synthetic task to %s", synthetic)
+        logger.info("no dataset named (config.data.datasets.*.path): writing the synthetic task to %s", synthetic)
         write_synthetic_dataset(os.path.dirname(os.path.dirname(synthetic)))
     elif synthetic:
-        logging.info("no dataset named: training on the synthetic task in %s", synthetic)
+        logger.info("no dataset named: training on the synthetic task in %s", synthetic)
 
-    from pointvla_jax.training.loop import train
+    from pointvla_jax.training.checkpoints import CheckpointMismatchError
+    from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, NonFiniteLossError, train
+    from pointvla_jax.training.workdir import WorkdirMismatchError
 
-    result = train(config)
-    logging.info("done at step %d; workdir %s; export %s", result["step"], result["workdir"], result["export"])
+    try:
+        result = train(config)
+    except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, PermissionError) as error:
+        sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
+    if result["status"] == "preempted":
+        sys.exit(PREEMPTED_EXIT_CODE)
 
 
 if __name__ == "__main__":

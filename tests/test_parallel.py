@@ -3,18 +3,17 @@
 import jax
 import numpy as np
 import pytest
+from policy_helpers import random_policy
 
 from configs.tiny import get_config
 from pointvla_jax.data import synthetic
-from pointvla_jax.data.tokenizer import build_tiny_processor_dir
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
 from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.optimizer import freeze_labels, make_optimizer
-from pointvla_jax.training.policy_setup import initial_policy, make_processor
-from pointvla_jax.training.train_step import (diffusion_inputs, init_train_state, jit_step, make_train_step,
-                                              pmap_step, replicate_for_pmap, split_for_pmap)
+from pointvla_jax.training.parallel import JitPlacement, PmapPlacement, make_placement
+from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
 
 BATCH = 8
 
@@ -23,10 +22,8 @@ BATCH = 8
 def setup(tmp_path_factory):
     config = get_config()
     processor_dir = str(tmp_path_factory.mktemp("processor"))
-    build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING], vocab_size=256)
     config.processor.path = processor_dir
-    processor = make_processor(config, processor_dir)
-    model, params = initial_policy(config, processor, jax.random.PRNGKey(0))
+    processor, model, params = random_policy(config, processor_dir)
     horizon = model.config.expert.horizon
     episodes = list(synthetic.synthetic_episodes(BATCH, steps=horizon, num_points=64, seed=1))
     raw = dict(images={cam: np.stack([e["images"][cam][0] for e in episodes]) for cam in synthetic.CAMERAS},
@@ -54,17 +51,19 @@ def fresh_state(setup):
     return init_train_state(params, setup["optimizer"], seed=0)
 
 
-def run_jit(setup, mesh, grad_accum_steps=1, min_shard_bytes=1 << 20):
-    state = fresh_state(setup)
-    shardings = sharding.state_shardings(state, mesh, min_shard_bytes)
-    state = jax.device_put(state, shardings)
-    step = jit_step(make_train_step(setup["loss_fn"], setup["optimizer"], setup["labels"], 1e-3, grad_accum_steps),
-                    shardings, mesh)
+def run(setup, placement, grad_accum_steps=1):
+    """Two steps through `placement` as the training loop drives it: (losses, params of one replica)."""
+    state = placement.put_state(fresh_state(setup))
+    step = placement.train_step(setup["loss_fn"], setup["optimizer"], setup["labels"], 1e-3, grad_accum_steps)
     losses = []
     for batch in setup["batches"]:
-        state, metrics = step(state, sharding.shard_batch(batch, mesh))
-        losses.append(float(metrics["loss"]))
-    return losses, jax.device_get(state.params)
+        state, metrics = step(state, placement.put_batch(batch))
+        losses.append(placement.fetch(metrics)["loss"])
+    return losses, jax.tree_util.tree_map(np.asarray, jax.device_get(placement.first_replica(state).params))
+
+
+def run_jit(setup, mesh, grad_accum_steps=1, min_shard_bytes=1 << 20):
+    return run(setup, JitPlacement(mesh, fresh_state(setup), min_shard_bytes), grad_accum_steps)
 
 
 @pytest.fixture(scope="module")
@@ -90,14 +89,12 @@ def test_fsdp_matches_single_device(setup, single_device):
 
 
 def test_pmap_matches_single_device(setup, single_device):
-    devices = jax.local_devices()
-    state = replicate_for_pmap(fresh_state(setup), devices)
-    step = pmap_step(setup["loss_fn"], setup["optimizer"], setup["labels"], 1e-3)
-    losses = []
-    for batch in setup["batches"]:
-        state, metrics = step(state, split_for_pmap(batch, len(devices)))
-        losses.append(float(metrics["loss"][0]))
-    assert_same_run((losses, jax.tree_util.tree_map(lambda x: np.asarray(x[0]), state.params)), single_device)
+    assert_same_run(run(setup, PmapPlacement(jax.local_devices())), single_device)
+
+
+def test_unknown_parallel_mode_is_an_error(setup):
+    with pytest.raises(ValueError, match="parallel.mode must be one of"):
+        make_placement("shard_map", sharding.make_mesh(), fresh_state(setup))
 
 
 def test_gradient_accumulation_matches_one_big_batch(setup, single_device):
