@@ -25,6 +25,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from pointvla_jax.data.features import IMAGE_PREFIX, DatasetSpec
+from pointvla_jax.data.text import as_text
 from pointvla_jax.points import PointCloudError, check_point_cloud, depth_to_points
 
 
@@ -35,11 +36,9 @@ class EpisodeError(ValueError):
 def _per_step_strings(value, length: int, key: str, where: str) -> list[str]:
     if value is None:
         return [""] * length
-    if isinstance(value, (bytes, np.bytes_)):
-        value = value.decode("utf-8")
-    if isinstance(value, str):
-        return [value] * length
-    values = [v.decode("utf-8") if isinstance(v, (bytes, np.bytes_)) else v for v in value]
+    if isinstance(value, (bytes, np.bytes_, str)):
+        return [as_text(value)] * length
+    values = [as_text(v) if isinstance(v, (bytes, np.bytes_)) else v for v in value]
     if len(values) != length:
         raise EpisodeError(f"{where}: {key} has {len(values)} entries for {length} steps")
     if not all(isinstance(v, str) for v in values):

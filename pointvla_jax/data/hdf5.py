@@ -26,6 +26,7 @@ import io
 import numpy as np
 
 from pointvla_jax.data.features import DatasetSpec
+from pointvla_jax.data.text import as_text
 
 
 class HDF5LayoutError(ValueError):
@@ -36,10 +37,6 @@ def _require(group, key: str, path: str):
     if key not in group:
         raise HDF5LayoutError(f"{path}: missing HDF5 key {group.name.rstrip('/')}/{key}")
     return group[key]
-
-
-def _decode_string(value) -> str:
-    return value.decode("utf-8") if isinstance(value, (bytes, np.bytes_)) else str(value)
 
 
 def decode_image_bytes(data: bytes, where: str, error=ValueError) -> np.ndarray:
@@ -102,11 +99,11 @@ def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
             "state": _require(observations, "qpos", path)[()],
             "images": images,
             "language_instruction": (
-                _decode_string(language[0]) if len(language) == 1 else [_decode_string(v) for v in language]
+                as_text(language[0]) if len(language) == 1 else [as_text(v) for v in language]
             ),
         }
         if "substep_reasonings" in root:
-            episode["reasoning"] = [_decode_string(v) for v in np.atleast_1d(root["substep_reasonings"][()])]
+            episode["reasoning"] = [as_text(v) for v in np.atleast_1d(root["substep_reasonings"][()])]
         if point_dim == 0:
             return episode
         if "point_cloud" in observations:
@@ -123,7 +120,7 @@ def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
             episode["depth"] = {cam: depth_group[cam][()] for cam in depth_cameras}
             episode["intrinsics"] = {cam: intrinsics[cam][()] for cam in depth_cameras}
             episode["extrinsics"] = {cam: extrinsics[cam][()] for cam in depth_cameras}
-            episode["camera_convention"] = _decode_string(root.attrs.get("camera_convention", "opencv"))
+            episode["camera_convention"] = as_text(root.attrs.get("camera_convention", "opencv"))
     return episode
 
 

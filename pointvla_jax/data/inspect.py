@@ -19,6 +19,7 @@ import numpy as np
 from pointvla_jax.data.features import IMAGE_PREFIX, spec_from_info
 from pointvla_jax.data.normalization import compute_statistics
 from pointvla_jax.data.paths import open_dataset
+from pointvla_jax.data.text import as_text
 
 
 def describe(builder) -> str:
@@ -88,7 +89,7 @@ def plot_sample(steps: list[dict], step: int, cameras, chunk_size: int, path: st
     axes[index].plot(chunk)
     axes[index].set_title(f"action chunk ({len(chunk)}/{chunk_size} steps)")
     axes[index].set_xlabel("step in chunk")
-    instruction = steps[step]["language_instruction"].decode("utf-8")
+    instruction = as_text(steps[step]["language_instruction"])
     figure.suptitle(f"step {step}: {instruction}", fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=100)

@@ -46,6 +46,7 @@ from pointvla_jax.data.normalization import (
     normalization_methods,
     save_statistics,
 )
+from pointvla_jax.data.text import as_text
 from pointvla_jax.data.writer import SPLIT
 from pointvla_jax.points import SAMPLING_METHODS
 
@@ -374,5 +375,5 @@ def numpy_batches(dataset):
     """Iterates a `make_dataset` dataset as dicts of numpy arrays; strings become str arrays (B,)."""
     for batch in dataset.as_numpy_iterator():
         for key in STRING_KEYS:
-            batch[key] = np.array([s.decode("utf-8") for s in batch[key]], dtype=object)
+            batch[key] = np.array([as_text(s) for s in batch[key]], dtype=object)
         yield batch

@@ -20,10 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pointvla_jax.data.processor import VLAProcessor
-
-
-def _strings(values) -> list[str]:
-    return [v.decode("utf-8") if isinstance(v, (bytes, np.bytes_)) else str(v) for v in values]
+from pointvla_jax.data.text import as_text
 
 
 def policy_batch(batch: Mapping[str, object], processor: VLAProcessor, *, train: bool, use_points: bool,
@@ -41,8 +38,8 @@ def policy_batch(batch: Mapping[str, object], processor: VLAProcessor, *, train:
     samples = [{camera: np.asarray(images[camera][b]) for camera in processor.cameras} for b in range(size)]
     reasonings = None
     if train and use_reasoning and "reasoning" in batch:
-        reasonings = [text or None for text in _strings(batch["reasoning"])]
-    inputs = processor(samples, _strings(batch["language_instruction"]), reasonings, train=train)
+        reasonings = [text or None for text in map(as_text, batch["reasoning"])]
+    inputs = processor(samples, [as_text(v) for v in batch["language_instruction"]], reasonings, train=train)
     cameras = len(processor.cameras)
     out = dict(input_ids=inputs["input_ids"], attention_mask=inputs["attention_mask"],
                pixel_values=inputs["pixel_values"].reshape(size, -1, inputs["pixel_values"].shape[-1]),

@@ -17,6 +17,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from pointvla_jax.data.text import as_text
 from pointvla_jax.points import preprocess_point_cloud
 from pointvla_jax.policy.export import PolicySpec
 
@@ -67,8 +68,8 @@ def check_images(value, spec: PolicySpec) -> dict[str, np.ndarray]:
 
 
 def check_prompt(value) -> str:
-    if isinstance(value, bytes):
-        value = value.decode("utf-8")
+    if isinstance(value, (bytes, np.bytes_)):
+        value = as_text(value)
     if not isinstance(value, str):
         raise _error("prompt", "a str (the instruction)", _describe(value))
     return value

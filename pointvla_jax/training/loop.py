@@ -21,6 +21,7 @@ import numpy as np
 from pointvla_jax.config import validate_config
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
+from pointvla_jax.data.text import as_text
 from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import pointvla_loss
 from pointvla_jax.training import distributed, sharding
@@ -67,7 +68,7 @@ def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
         steps = builder.as_dataset(split="train").flat_map(lambda e: e["steps"])
         keys = [k for k in (dataset_keys.language, dataset_keys.reasoning) if k]
         for step in steps.map(lambda s, keys=keys: {k: s[k] for k in keys}).as_numpy_iterator():
-            texts.update(step[k].decode("utf-8") for k in keys)
+            texts.update(as_text(step[k]) for k in keys)
     return sorted(t for t in texts if t)
 
 
