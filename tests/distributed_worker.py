@@ -26,8 +26,9 @@ from pointvla_jax.models.pointvla import init_pointvla, pointvla_loss  # noqa: E
 from pointvla_jax.training import sharding  # noqa: E402
 from pointvla_jax.training.batches import flatten_images, policy_batch  # noqa: E402
 from pointvla_jax.training.optimizer import make_optimizer  # noqa: E402
+from pointvla_jax.training.parallel import JitPlacement  # noqa: E402
 from pointvla_jax.training.policy_setup import make_freeze_labels, make_processor, policy_config  # noqa: E402
-from pointvla_jax.training.train_step import diffusion_inputs, init_train_state, jit_step, make_train_step  # noqa: E402
+from pointvla_jax.training.train_step import diffusion_inputs, init_train_state  # noqa: E402
 
 STEPS, BATCH = 3, 8
 REASONINGS = [b"", b"grasp", b"grasp the red box", b"", b"lift it up now", b"box", b"", b"grasp the box and lift it"]
@@ -48,14 +49,14 @@ def global_batch(processor, config, index: int) -> dict:
     return batch
 
 
-def run(mesh, rows: slice, step_fn_factory, state, processor, config) -> tuple[list[float], list[float]]:
-    shardings = sharding.state_shardings(state, mesh)
-    step = step_fn_factory(shardings)
-    state = jax.device_put(state, shardings)
+def run(mesh, rows: slice, step_args: tuple, state, processor, config) -> tuple[list[float], list[float]]:
+    placement = JitPlacement(mesh, state)
+    step = placement.train_step(*step_args)
+    state = placement.put_state(state)
     losses, norms = [], []
     for index in range(STEPS):
         batch = {k: np.asarray(v)[rows] for k, v in global_batch(processor, config, index).items()}
-        state, metrics = step(state, sharding.shard_batch(batch, mesh))
+        state, metrics = step(state, placement.put_batch(batch))
         losses.append(float(metrics["loss"]))
         norms.append(float(metrics["grad_norm"]))
     return losses, norms
@@ -75,15 +76,14 @@ def main(processor_dir: str, out_path: str) -> None:
     scheduler = dexvla_scheduler()
     loss_fn = lambda p, batch: pointvla_loss(model, p, None, flatten_images(batch), scheduler)
     state = jax.device_get(init_train_state(params, optimizer, 0))
-    factory = lambda mesh: lambda shardings: jit_step(make_train_step(loss_fn, optimizer, labels, 1e-3),
-                                                      shardings, mesh)
+    step_args = (loss_fn, optimizer, labels, 1e-3)
 
     mesh = sharding.make_mesh(fsdp=2)
     local_rows = BATCH // jax.process_count()
     own = slice(jax.process_index() * local_rows, (jax.process_index() + 1) * local_rows)
-    multi = run(mesh, own, factory(mesh), state, processor, config)
+    multi = run(mesh, own, step_args, state, processor, config)
     one = sharding.make_mesh(devices=jax.local_devices()[:1])
-    single = run(one, slice(None), factory(one), state, processor, config)
+    single = run(one, slice(None), step_args, state, processor, config)
     if jax.process_index() == 0:
         with open(out_path, "w") as handle:
             json.dump(dict(devices=jax.device_count(), processes=jax.process_count(), multi=multi, single=single),

@@ -45,8 +45,9 @@ from pointvla_jax.models.pointvla import PointVLA, init_pointvla, pointvla_loss
 from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images
 from pointvla_jax.training.optimizer import count_parameters, learning_rate_schedule, make_optimizer
+from pointvla_jax.training.parallel import MODES, JitPlacement, PmapPlacement
 from pointvla_jax.training.policy_setup import make_freeze_labels, policy_config
-from pointvla_jax.training.train_step import init_train_state, jit_step, make_train_step, pmap_step
+from pointvla_jax.training.train_step import init_train_state
 
 logger = logging.getLogger(__name__)
 
@@ -233,19 +234,19 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
     if parallel.mode == "jit":
         mesh = sharding.make_mesh(fsdp=parallel.fsdp)
         sharding.check_global_batch(config.batch_size, mesh)
-        shardings = sharding.state_shardings(state, mesh)
-        step = jit_step(make_train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps),
-                        shardings, mesh)
+        placement = JitPlacement(mesh, state)
+        shardings = placement.state_shardings
+        step = placement.train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
         args = (_with_sharding(state, shardings),
                 _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch)))
         devices, layout = mesh.size, {axis: int(n) for axis, n in mesh.shape.items()}
     elif parallel.mode == "pmap":
         devices = jax.local_device_count()
-        step = pmap_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
+        step = PmapPlacement().train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
         args = (_stacked(state, devices, split=False), _stacked(batch, devices, split=True))
         layout = {"devices": devices}
     else:
-        raise ValueError(f"config.parallel.mode must be 'jit' or 'pmap', got {parallel.mode!r}")
+        raise ValueError(f"config.parallel.mode must be one of {MODES}, got {parallel.mode!r}")
     logger.info("dry run: compiling the train step (%s params, batch %d, sequence %d) for %d devices %s",
                 f"{counts['total']:,}", config.batch_size, seq_len, devices, layout)
     compiled = step.lower(*args).compile()
