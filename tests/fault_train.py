@@ -62,4 +62,5 @@ if __name__ == "__main__":
     fault, step = os.environ["POINTVLA_FAULT"].split(":")
     inject(fault, int(step))
     sys.argv = [os.path.join(REPO, "train.py"), *sys.argv[1:]]
+    sys.path[0] = REPO  # as `python train.py` would have it (configs/ is imported from the repository root)
     runpy.run_path(sys.argv[0], run_name="__main__")
