@@ -273,3 +273,13 @@ def test_split_episodes_is_seeded_and_complete():
     np.testing.assert_array_equal(a["val"], pipeline.split_episodes(20, 0.1, seed=3)["val"])
     with pytest.raises(ValueError, match="leaves no training episode"):
         pipeline.split_episodes(1, 0.1, seed=0)
+
+
+def test_statistics_of_another_width_than_the_model_are_named():
+    unit = {"mean": np.zeros(14, np.float32), "std": np.ones(14, np.float32)}
+    statistics = {"normalization": {"state": "mean_std", "action": "min_max"},
+                  "datasets": {"bridge": {"state": dict(unit), "action": {"min": np.zeros(7), "max": np.ones(7)}}}}
+    pipeline.check_statistics_dimensions(statistics, 14, 7)
+    with pytest.raises(ValueError, match=r"'bridge' has action vectors of 7 values, .* expects 14 "
+                                         r"\(config.model.expert.action_dim\)"):
+        pipeline.check_statistics_dimensions(statistics, 14, 14)

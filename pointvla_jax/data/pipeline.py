@@ -244,6 +244,18 @@ def check_statistics(statistics: dict, config: ml_collections.ConfigDict) -> Non
         raise ValueError(f"statistics have no entry for datasets {sorted(missing)}")
 
 
+def check_statistics_dimensions(statistics: dict, state_dim: int, action_dim: int) -> None:
+    """A dataset whose state or action width is not the model's, named with both sides (not a broadcasting
+    error deep inside the first compiled step)."""
+    for name, entry in statistics["datasets"].items():
+        for quantity, expected in (("state", state_dim), ("action", action_dim)):
+            width = len(np.asarray(next(iter(entry[quantity].values()))).reshape(-1))
+            if width != expected:
+                raise ValueError(f"dataset {name!r} has {quantity} vectors of {width} values, the model's expert "
+                                 f"expects {expected} (config.model.expert.{quantity}_dim): set it to {width} or "
+                                 f"map another {quantity} key (config.data.datasets.{name}.key_map.{quantity})")
+
+
 def _frames(name, entry, dataset_index, config, split, statistics, cameras, process_index, process_count):
     """One dataset's frames, decoded and processed (not batched)."""
     import tensorflow as tf

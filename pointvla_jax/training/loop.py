@@ -184,6 +184,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     processor = make_processor(config, processor_dir)
     model, params = initial_policy(config, processor, jax.random.PRNGKey(config.seed))
     expert = model.config.expert
+    pipeline.check_statistics_dimensions(statistics, expert.state_dim, expert.action_dim)
     labels = make_freeze_labels(config, params)
     counts = log_parameter_counts(params, labels, logger)
     opt = config.optimizer
