@@ -27,7 +27,6 @@ import importlib.util
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -35,6 +34,7 @@ import time
 
 import jax
 import numpy as np
+from machine import cpu_model
 from tqdm import tqdm
 
 from pointvla_jax.policy import Policy
@@ -54,16 +54,6 @@ def random_export(config_path: str, directory: str) -> str:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return write_random_export(module.get_config(), directory)
-
-
-def cpu_model() -> str:
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return "unknown"
 
 
 def concurrent_round_trips(url: str, obs: dict, clients: int, per_client: int) -> tuple[list[float], float]:
