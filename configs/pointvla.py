@@ -97,7 +97,7 @@ def get_config(arg=None):
     opt.clip_grad_norm = 1.0
     config.freeze = "pointvla"  # the expert frozen except final_layer; "none": everything trained
     config.parallel = ml_collections.ConfigDict(dict(mode="jit", fsdp=1, grad_accum_steps=1))
-    config.export = ml_collections.ConfigDict(dict(enabled=True, dtype="bfloat16"))
+    config.export = ml_collections.ConfigDict(dict(enabled=True, dtype="bfloat16", every=0))
 
     # Evaluation (eval.py): the keys of pointvla_jax/eval/config.py. In the simulator
     # (--config.eval.mode=sim) the ALOHA cameras render DexVLA's three views.

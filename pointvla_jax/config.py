@@ -92,7 +92,9 @@ def get_training_config() -> ml_collections.ConfigDict:
       freeze             "pointvla" (the expert frozen but its final layer), "none", or
                          {frozen: [globs], trainable: [globs]} over parameter paths
       parallel.*         mode ("jit": one program over a (data, fsdp) mesh; "pmap"), fsdp, grad_accum_steps
-      export.*           enabled, dtype ("float32" or "bfloat16") of WORKDIR/export
+      export.*           enabled, dtype ("float32" or "bfloat16") of WORKDIR/export; every: also export
+                         each checkpoint whose step is a multiple of it to WORKDIR/exports/step_N (0: none;
+                         for learning curves through eval.py)
     """
     return ml_collections.ConfigDict(dict(
         workdir="/tmp/pointvla", num_steps=1000, batch_size=8, seed=0, checkpoint_every=1000, keep_checkpoints=3,
@@ -102,7 +104,7 @@ def get_training_config() -> ml_collections.ConfigDict:
                        clip_grad_norm=1.0),
         freeze="none",
         parallel=dict(mode="jit", fsdp=1, grad_accum_steps=1),
-        export=dict(enabled=True, dtype="float32"),
+        export=dict(enabled=True, dtype="float32", every=0),
     ))
 
 
@@ -236,6 +238,9 @@ def _check_run(config, num_devices: int | None) -> None:
     export = config.export
     if export.dtype not in DTYPES:
         raise ValueError(f"config.export.dtype={export.dtype!r}: expected one of {DTYPES}")
+    if export.every < 0 or (export.every and export.every % config.checkpoint_every):
+        raise ValueError(f"config.export.every={export.every}: expected 0 or a multiple of "
+                         f"config.checkpoint_every={config.checkpoint_every} (exports are written at checkpoints)")
 
 
 def _check_dataclass_keys(section, cls, where: str, exclude: tuple[str, ...] = ()) -> None:

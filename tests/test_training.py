@@ -27,7 +27,7 @@ def runs(tmp_path_factory):
             assert result.returncode == 0, result.stderr[-4000:]
         return result
 
-    train("full")
+    train("full", "--config.export.every=2")
     train("resumed", "--config.stop_after_steps=2")
     interrupted = read_metrics(str(root / "resumed"))
     train("resumed")
@@ -51,6 +51,17 @@ def test_run_writes_checkpoints_logs_and_export(runs):
     for key in ("loss", "action_loss", "llm_loss", "grad_norm", "learning_rate", "samples_per_second"):
         assert np.isfinite(train_record[key]), key
     assert json.loads((full / "config.json").read_text())["num_steps"] == STEPS
+
+
+def test_export_every_keeps_an_export_per_checkpoint_for_learning_curves(runs):
+    from pointvla_jax.policy.export import read_export
+
+    full = runs["root"] / "full"
+    assert sorted(os.listdir(full / "exports")) == ["step_2", "step_4"]
+    final, last, early = (read_export(str(d))[1] for d in (full / "export", full / "exports" / "step_4",
+                                                            full / "exports" / "step_2"))
+    jax.tree.map(np.testing.assert_array_equal, last, final)
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(early), jax.tree.leaves(final)))
 
 
 def test_resumed_run_matches_uninterrupted_run(runs):

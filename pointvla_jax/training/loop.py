@@ -293,6 +293,11 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
                                       {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps,
                                        "warmup_steps": config.optimizer.warmup_steps},
                                       force=True)
+                    if config.export.every and step % config.export.every == 0 and is_main:
+                        # Kept beside the checkpoints (which rotate) so a learning curve can be evaluated later.
+                        export_policy(os.path.join(workdir, "exports", f"step_{step}"), model,
+                                      placement.first_replica(state).params, statistics, processor_dir,
+                                      dtype=config.export.dtype, config=config, overwrite=True, step=step)
                 if preempted or stopped:
                     break
             if preempted:
