@@ -20,7 +20,6 @@ references (ml_collections FieldReferences), so an override of the source
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
 from collections.abc import Callable
@@ -29,15 +28,13 @@ import ml_collections
 from ml_collections.config_dict.config_dict import _Op
 
 from pointvla_jax.data.pipeline import check_config_keys, get_data_config, validate_data_config
-from pointvla_jax.data.processor import check_length_buckets
+from pointvla_jax.data.processor import check_camera_sizes, check_length_buckets
 
 MODES = ("train", "eval")
 PARALLEL_MODES = ("jit", "pmap")
 FREEZE_PRESETS = ("pointvla", "none")
 DTYPES = ("float32", "bfloat16")
 LR_DECAYS = ("cosine", "linear", "constant")
-# Qwen2-VL merges 2x2 patches of 14 pixels: image sides are multiples of 28.
-IMAGE_FACTOR = 28
 # Sections whose keys are free names (datasets, cameras, freeze globs) or dataclass fields
 # (the model sizes, checked against the dataclass itself below).
 _FREE_SECTIONS = ("datasets", "camera_sizes", "cameras", "text", "vision", "expert", "freeze")
@@ -225,15 +222,10 @@ def _check_run(config, num_devices: int | None) -> None:
         raise ValueError(f"config.parallel.fsdp={parallel.fsdp} with parallel.mode='pmap': pmap replicates "
                          f"the parameters on every device; use --config.parallel.mode=jit to shard them")
     if num_devices is not None:
-        if num_devices % parallel.fsdp:
-            raise ValueError(f"config.parallel.fsdp={parallel.fsdp} does not divide the {num_devices} devices; "
-                             f"pick a divisor of {num_devices}")
-        split = num_devices * parallel.grad_accum_steps
-        if config.batch_size % split:
-            raise ValueError(
-                f"config.batch_size={config.batch_size} is not divisible by the {num_devices} devices "
-                f"(data x fsdp={parallel.fsdp}) x config.parallel.grad_accum_steps={parallel.grad_accum_steps} "
-                f"= {split}; use a multiple of {split}")
+        from pointvla_jax.training.sharding import check_batch_split, check_fsdp
+
+        check_fsdp(parallel.fsdp, num_devices)
+        check_batch_split(config.batch_size, num_devices, parallel.fsdp, parallel.grad_accum_steps)
 
     export = config.export
     if export.dtype not in DTYPES:
@@ -243,28 +235,30 @@ def _check_run(config, num_devices: int | None) -> None:
                          f"config.checkpoint_every={config.checkpoint_every} (exports are written at checkpoints)")
 
 
-def _check_dataclass_keys(section, cls, where: str, exclude: tuple[str, ...] = ()) -> None:
-    known = {f.name for f in dataclasses.fields(cls)} - set(exclude)
-    unknown = sorted(set(section.keys()) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; {cls.__name__} has {sorted(known)}")
-
-
-def _check_model(config) -> None:
+def model_dataclass_fields(model: ml_collections.ConfigDict) -> tuple[dict, dict, dict]:
+    """The fields a config's `model` section gives Qwen2VLTextConfig, Qwen2VLVisionConfig and ScaleDPConfig
+    (model.vlm.text, .vlm.vision, .expert), each checked to name only fields of its dataclass; the vision
+    tower's `hidden_size` and the expert's `cond_dim` are the LM width, never set."""
+    from pointvla_jax.models.config_builder import dataclass_kwargs
     from pointvla_jax.models.qwen2_vl_config import Qwen2VLTextConfig, Qwen2VLVisionConfig
     from pointvla_jax.models.scaledp import ScaleDPConfig
 
+    return (dataclass_kwargs(Qwen2VLTextConfig, model.vlm.text, "config.model.vlm.text"),
+            dataclass_kwargs(Qwen2VLVisionConfig, model.vlm.vision, "config.model.vlm.vision",
+                             exclude=("hidden_size",)),
+            dataclass_kwargs(ScaleDPConfig, model.expert, "config.model.expert", exclude=("cond_dim",)))
+
+
+def _check_model(config) -> None:
+    from pointvla_jax.models.config_builder import scaledp_config_from_fields
+
     model = config.model
-    # The LM width is the expert's condition width; the vision tower projects into it.
-    _check_dataclass_keys(model.vlm.text, Qwen2VLTextConfig, "config.model.vlm.text")
-    _check_dataclass_keys(model.vlm.vision, Qwen2VLVisionConfig, "config.model.vlm.vision", exclude=("hidden_size",))
-    _check_dataclass_keys(model.expert, ScaleDPConfig, "config.model.expert", exclude=("cond_dim",))
+    _, _, expert_fields = model_dataclass_fields(model)
+    try:  # ScaleDPConfig's own checks (heads dividing the width, inject/skip blocks inside the expert)
+        scaledp_config_from_fields(expert_fields, "config.model.expert")
+    except ValueError as error:
+        raise ValueError(f"config.model.expert: {error}") from None
     expert = model.expert
-    depth = expert.get("depth", ScaleDPConfig.depth)
-    bad = [b for b in expert.get("inject_blocks", ()) if not 0 <= b < depth]
-    if bad:
-        raise ValueError(f"config.model.expert.inject_blocks: blocks {bad} outside the expert's {depth} blocks "
-                         f"(0..{depth - 1}); `python -m pointvla_jax.eval.skip_blocks` recommends some")
     if expert.get("horizon", 1) < 1:
         raise ValueError(f"config.model.expert.horizon={expert.horizon}: must be >= 1 (the action chunk length)")
     for key, dtype in (("config.model.vlm_dtype", model.vlm_dtype), ("config.model.expert.dtype",
@@ -277,11 +271,7 @@ def _check_processor(config) -> None:
     processor = config.processor
     if not processor.camera_sizes:
         raise ValueError("config.processor.camera_sizes: empty; name each camera with its (H, W) or None")
-    for camera, size in processor.camera_sizes.items():
-        if size is not None and (len(size) != 2 or size[0] % IMAGE_FACTOR or size[1] % IMAGE_FACTOR
-                                 or min(size) <= 0):
-            raise ValueError(f"config.processor.camera_sizes.{camera}={tuple(size)}: expected (H, W), positive "
-                             f"multiples of {IMAGE_FACTOR} (Qwen2-VL's merged patch), or None")
+    check_camera_sizes(processor.camera_sizes, where="config.processor.camera_sizes")
     if isinstance(processor.max_length, bool) or not isinstance(processor.max_length, int) \
             or processor.max_length < 1:
         raise ValueError(f"config.processor.max_length={processor.max_length!r}: must be a positive integer")

@@ -177,7 +177,12 @@ BAD = [
     (dict(export__dtype="float16"), r"config.export.dtype='float16': expected one of \('float32', 'bfloat16'\)"),
     (dict(optimizer__decay="step"), "config.optimizer.decay='step'"),
     (dict(optimizer__warmup_steps=-1), "config.optimizer.warmup_steps=-1"),
-    (dict(model__expert__inject_blocks=(4,)), r"inject_blocks: blocks \[4\] outside the expert's 4 blocks"),
+    (dict(model__expert__inject_blocks=(4,)),
+     r"config.model.expert: inject_blocks \[4\] are outside the expert's blocks 0..3"),
+    (dict(model__expert__num_heads=3), "config.model.expert: width 64 is not divisible by num_heads 3"),
+    (dict(processor__camera_sizes__top=(30, 56)),
+     r"config.processor.camera_sizes: camera 'top': size \(30, 56\) must be \(height, width\), positive multiples "
+     "of 28"),
     (dict(model__vlm_dtype="fp8"), "config.model.vlm_dtype='fp8'"),
     (dict(processor__max_length=0), "config.processor.max_length=0"),
     (dict(init_checkpoint="/nonexistent/ckpt"), "config.init_checkpoint: '/nonexistent/ckpt' is not a directory"),

@@ -55,6 +55,8 @@ def test_fsdp_state_and_batch_placement():
         shard_batch({"x": np.zeros((12, 3))}, mesh)
     with pytest.raises(ValueError, match="not divisible by the 8 devices"):
         check_global_batch(12, mesh)
+    with pytest.raises(ValueError, match=r"x config.parallel.grad_accum_steps=2 = 16; use a multiple of 16"):
+        check_global_batch(8, mesh, grad_accum_steps=2)
 
 
 def test_checkpoint_round_trip_and_retention(tmp_path):

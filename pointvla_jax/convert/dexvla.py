@@ -18,7 +18,8 @@ from pointvla_jax.convert.fusion import fusion_params_from_torch
 from pointvla_jax.convert.qwen2_vl import DEXVLA_EXTRA_PREFIXES, qwen2_vl_params_from_torch
 from pointvla_jax.convert.scaledp import scaledp_config_from_torch, scaledp_params_from_torch
 from pointvla_jax.convert.torch_io import CheckpointError, load_state_dict
-from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
+from pointvla_jax.models.config_builder import build_pointvla_config
+from pointvla_jax.models.pointvla import PointVLA
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.tokens import QWEN2_VL_EOS_TOKEN_ID, QWEN2_VL_PAD_TOKEN_ID
 
@@ -52,8 +53,8 @@ def load_dexvla(path: str | Path, *, inject_blocks: tuple[int, ...] = (), point_
     expert = scaledp_config_from_torch(state, prefix=_POLICY_PREFIX, num_heads=num_heads)
     expert = dataclasses.replace(expert, inject_blocks=tuple(inject_blocks), point_dim=point_dim)
     expert_params = scaledp_params_from_torch(state, expert, prefix=_POLICY_PREFIX, injector_seed=injector_seed)
-    config = PointVLAConfig(vlm=vlm, expert=expert, using_film=using_film,
-                            llm_loss_weight=float(cfg.get("llm_loss_weight", 1.0)),
-                            eos_token_id=_token_id(cfg, "eos_token_id", QWEN2_VL_EOS_TOKEN_ID),
-                            pad_token_id=_token_id(cfg, "pad_token_id", QWEN2_VL_PAD_TOKEN_ID))
+    options = dict(using_film=using_film, llm_loss_weight=float(cfg.get("llm_loss_weight", 1.0)),
+                   eos_token_id=_token_id(cfg, "eos_token_id", QWEN2_VL_EOS_TOKEN_ID),
+                   pad_token_id=_token_id(cfg, "pad_token_id", QWEN2_VL_PAD_TOKEN_ID))
+    config = build_pointvla_config(vlm, expert, options, where=str(path / "config.json"))
     return PointVLA(config), {"vlm": vlm_params, "fusion": fusion_params, "expert": expert_params}

@@ -24,6 +24,25 @@ import numpy as np
 
 from pointvla_jax.models.tokens import EOS_TOKEN, IGNORE_INDEX, IMAGE_TOKEN
 
+# Qwen2-VL merges 2x2 patches of 14 pixels: image sides are multiples of 28 (its image processor's
+# patch_size * merge_size).
+IMAGE_FACTOR = 28
+
+
+def check_camera_sizes(cameras: Mapping[str, Sequence[int] | None], factor: int = IMAGE_FACTOR,
+                       where: str = "processor.camera_sizes") -> None:
+    """Each camera's size is None (the image processor decides) or (height, width), positive multiples of
+    `factor`; otherwise a ValueError naming `where` (the setting), the camera and its size."""
+    for name, size in cameras.items():
+        if size is None:
+            continue
+        pair = isinstance(size, Sequence) and not isinstance(size, str) and len(size) == 2
+        if not (pair and all(isinstance(side, (int, np.integer)) and not isinstance(side, bool) and side > 0
+                             and side % factor == 0 for side in size)):
+            shown = tuple(size) if isinstance(size, (list, tuple)) else size
+            raise ValueError(f"{where}: camera {name!r}: size {shown} must be (height, width), positive multiples "
+                             f"of {factor} (Qwen2-VL's merged patch), or None")
+
 
 def dexvla_answer(reasoning: str | None) -> str:
     """The assistant answer DexVLA trains on (`use_reasoning` = reasoning is not None)."""
@@ -59,10 +78,7 @@ class VLAProcessor:
         self.chat_template = _chat_template(path, self.tokenizer)
         if not cameras:
             raise ValueError("cameras: at least one camera is needed")
-        factor = self.image_processor.patch_size * self.image_processor.merge_size
-        for name, size in cameras.items():
-            if size is not None and (len(size) != 2 or size[0] % factor or size[1] % factor or min(size) <= 0):
-                raise ValueError(f"camera {name!r}: size {size} must be (height, width), multiples of {factor}")
+        check_camera_sizes(cameras, self.image_processor.patch_size * self.image_processor.merge_size)
         self.cameras = dict(cameras)
         self.max_length = max_length
         self.pad_to_max_length = pad_to_max_length

@@ -25,8 +25,8 @@ from pathlib import Path
 import orbax.checkpoint as ocp
 
 from pointvla_jax.errors import CheckpointError
+from pointvla_jax.models.config_builder import build_pointvla_config, scaledp_config_from_fields
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
-from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.staging import make_staging_dir, replace_directory
 
@@ -104,17 +104,13 @@ def read_description(directory: str) -> dict:
     return description
 
 
-def _scaledp_config(fields: dict) -> ScaleDPConfig:
-    fields = dict(fields)
-    for name in ("inject_blocks", "skip_blocks"):
-        fields[name] = tuple(fields.get(name, ()))
-    return ScaleDPConfig(**fields)
-
-
 def load_params(directory: str) -> tuple[dict, ScaleDPConfig, dict]:
     """(params as numpy arrays, ScaleDPConfig, the whole config.json) of a directory from `save_params`."""
     description = read_description(directory)
-    config = _scaledp_config(description["scaledp"])
+    try:
+        config = scaledp_config_from_fields(description["scaledp"], f"{_config_path(directory)} scaledp")
+    except ValueError as error:
+        raise CheckpointError(str(error)) from None
     params = ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(directory), PARAMS_DIR))
     return params, config, description
 
@@ -129,8 +125,15 @@ def describe_pointvla(config: PointVLAConfig) -> dict:
 def pointvla_config_from_description(description: dict, directory: str = "") -> PointVLAConfig:
     if "qwen2_vl" not in description:
         raise CheckpointError(f"{directory} is a converted expert only, not a whole PointVLA policy")
-    return PointVLAConfig(vlm=Qwen2VLConfig.from_hf(description["qwen2_vl"]),
-                          expert=_scaledp_config(description["scaledp"]), **description["pointvla"])
+    try:
+        return build_pointvla_config(description["qwen2_vl"], description["scaledp"], description.get("pointvla"),
+                                     where=_config_path(directory))
+    except ValueError as error:  # a description this version cannot read is a checkpoint error
+        raise CheckpointError(str(error)) from None
+
+
+def _config_path(directory: str) -> str:
+    return os.path.join(os.path.abspath(directory), CONFIG_FILE) if directory else CONFIG_FILE
 
 
 def save_pointvla(out: str | Path, model: PointVLA, params: dict, **metadata) -> str:

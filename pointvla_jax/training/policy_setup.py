@@ -19,25 +19,18 @@ import os
 import jax
 import ml_collections
 
+from pointvla_jax.config import model_dataclass_fields
 from pointvla_jax.data.processor import VLAProcessor
+from pointvla_jax.models.config_builder import OPTION_FIELDS, build_pointvla_config
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig, Qwen2VLTextConfig, Qwen2VLVisionConfig
-from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.models.tokens import EOS_TOKEN, VISION_TOKEN_FIELDS
 from pointvla_jax.policy.checkpoint import load_pointvla
 from pointvla_jax.policy.export import spec_from_config
 from pointvla_jax.training.optimizer import freeze_labels, pointvla_freeze_labels
 
 logger = logging.getLogger(__name__)
-
-
-def _fields(cls, values: ml_collections.ConfigDict, where: str) -> dict:
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values.keys()) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; {cls.__name__} has {sorted(known)}")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.to_dict().items()}
 
 
 def ensure_processor_dir(config: ml_collections.ConfigDict, workdir: str, texts) -> str:
@@ -63,24 +56,21 @@ def make_processor(config: ml_collections.ConfigDict, path: str) -> VLAProcessor
 def policy_config(config: ml_collections.ConfigDict, processor: VLAProcessor) -> PointVLAConfig:
     """A from-scratch PointVLAConfig: VLM sizes from model.vlm, token ids and vocabulary from the tokenizer."""
     tokenizer = processor.tokenizer
-    text = _fields(Qwen2VLTextConfig, config.model.vlm.text, "config.model.vlm.text")
+    text, vision, expert = model_dataclass_fields(config.model)
     text.setdefault("vocab_size", len(tokenizer))
-    vision = _fields(Qwen2VLVisionConfig, config.model.vlm.vision, "config.model.vlm.vision")
-    vision["hidden_size"] = text["hidden_size"]
+    text_config = Qwen2VLTextConfig(**text)
     ids = {name: tokenizer.convert_tokens_to_ids(token) for name, token in VISION_TOKEN_FIELDS.items()}
-    vlm = Qwen2VLConfig(text_config=Qwen2VLTextConfig(**text), vision_config=Qwen2VLVisionConfig(**vision),
+    vlm = Qwen2VLConfig(text_config=text_config,
+                        vision_config=Qwen2VLVisionConfig(**vision, hidden_size=text_config.hidden_size),
                         tie_word_embeddings=config.model.vlm.tie_word_embeddings, **ids)
-    expert = ScaleDPConfig(**_fields(ScaleDPConfig, config.model.expert, "config.model.expert"),
-                           cond_dim=text["hidden_size"])
-    return PointVLAConfig(vlm=vlm, expert=expert, **_policy_options(config),
-                          eos_token_id=tokenizer.convert_tokens_to_ids(EOS_TOKEN),
-                          pad_token_id=processor.pad_token_id)
+    options = dict(policy_options(config), eos_token_id=tokenizer.convert_tokens_to_ids(EOS_TOKEN),
+                   pad_token_id=processor.pad_token_id)
+    return build_pointvla_config(vlm, expert, options, where="config.model")
 
 
-def _policy_options(config) -> dict:
-    return dict(using_film=config.model.using_film, llm_loss_weight=config.model.llm_loss_weight,
-                max_reasoning_tokens=config.model.max_reasoning_tokens, vlm_dtype=config.model.vlm_dtype,
-                vision_per_row=config.model.vision_per_row)
+def policy_options(config: ml_collections.ConfigDict) -> dict:
+    """The PointVLAConfig options (fusion, loss, dtypes) a config's `model` section sets."""
+    return {name: config.model[name] for name in OPTION_FIELDS if name in config.model}
 
 
 def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, rng: jax.Array
@@ -99,7 +89,7 @@ def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, r
         raise ValueError(f"{config.init_checkpoint} injects into blocks {loaded.config.expert.inject_blocks}, "
                          f"config.model.expert.inject_blocks is {expert.inject_blocks}")
     params = dict(params, expert=reconcile_injector(expert, params["expert"], rng, source=config.init_checkpoint))
-    policy_cfg = dataclasses.replace(loaded.config, expert=expert, **_policy_options(config))
+    policy_cfg = dataclasses.replace(loaded.config, expert=expert, **policy_options(config))
     logger.info("initialised from %s (injector %s)", config.init_checkpoint,
                 "kept" if has_injector else ("fresh" if expert.inject_blocks else "none"))
     return PointVLA(policy_cfg), params

@@ -24,11 +24,26 @@ def initialize_distributed() -> bool:
     return distributed.initialize_from_environment()
 
 
+def check_fsdp(fsdp: int, num_devices: int) -> None:
+    """The fsdp axis must divide the devices (the rest is the data axis); the setting is `parallel.fsdp`."""
+    if isinstance(fsdp, bool) or not isinstance(fsdp, int) or fsdp < 1 or num_devices % fsdp:
+        raise ValueError(f"config.parallel.fsdp={fsdp!r} does not divide the {num_devices} devices; "
+                         f"pick a divisor of {num_devices}")
+
+
+def check_batch_split(batch_size: int, num_devices: int, fsdp: int, grad_accum_steps: int = 1) -> None:
+    """A global batch splits into `grad_accum_steps` micro-batches, each over every device of the mesh."""
+    split = num_devices * grad_accum_steps
+    if batch_size % split:
+        raise ValueError(
+            f"config.batch_size={batch_size} is not divisible by the {num_devices} devices (data x fsdp={fsdp}) "
+            f"x config.parallel.grad_accum_steps={grad_accum_steps} = {split}; use a multiple of {split}")
+
+
 def make_mesh(fsdp: int = 1, devices=None) -> Mesh:
     """A (data, fsdp) mesh over `devices` (default: all); data = number of devices / fsdp."""
     devices = list(jax.devices() if devices is None else devices)
-    if fsdp < 1 or len(devices) % fsdp:
-        raise ValueError(f"fsdp={fsdp} does not divide the {len(devices)} devices")
+    check_fsdp(fsdp, len(devices))
     return Mesh(np.asarray(devices).reshape(len(devices) // fsdp, fsdp), BATCH_AXES)
 
 
@@ -84,8 +99,8 @@ def shard_batch(batch, mesh: Mesh):
     return jax.tree_util.tree_map(put, batch)
 
 
-def check_global_batch(global_batch: int, mesh: Mesh) -> int:
-    """The per-process batch size, after checking the global batch splits over processes and devices."""
-    if global_batch % mesh.size:
-        raise ValueError(f"batch_size={global_batch} is not divisible by the {mesh.size} devices of the mesh")
+def check_global_batch(global_batch: int, mesh: Mesh, grad_accum_steps: int = 1) -> int:
+    """The per-process batch size, after checking the global batch splits over the mesh's devices (and so
+    over the processes, which hold equally many) in every micro-batch (`check_batch_split`)."""
+    check_batch_split(global_batch, mesh.size, mesh.shape[FSDP_AXIS], grad_accum_steps)
     return global_batch // jax.process_count()
