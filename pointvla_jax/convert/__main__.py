@@ -22,7 +22,6 @@ naming it (exit status 2).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 
@@ -42,8 +41,8 @@ def convert_scaledp(args: argparse.Namespace) -> None:
     state_dict = load_state_dict(args.checkpoint, prefixes=(args.prefix,))
     print(f"read {len(state_dict)} tensors under {args.prefix!r} from {args.checkpoint} "
           f"in {time.perf_counter() - start:.1f}s", flush=True)
-    config = scaledp_config_from_torch(state_dict, prefix=args.prefix, num_heads=args.num_heads)
-    config = dataclasses.replace(config, inject_blocks=args.inject_blocks, point_dim=args.point_dim)
+    config = scaledp_config_from_torch(state_dict, prefix=args.prefix, num_heads=args.num_heads,
+                                       inject_blocks=args.inject_blocks, point_dim=args.point_dim)
     params = scaledp_params_from_torch(state_dict, config, prefix=args.prefix, injector_seed=args.injector_seed)
     out = save_params(args.out, params, config, overwrite=args.overwrite, source=args.checkpoint, prefix=args.prefix)
     sizes = ", ".join(f"{f}={getattr(config, f)}" for f in ("depth", "width", "num_heads", "horizon", "action_dim",
@@ -66,30 +65,28 @@ def convert_dexvla(args: argparse.Namespace) -> None:
           f"to {out} in {time.perf_counter() - start:.1f}s")
 
 
+def _add_conversion_arguments(parser: argparse.ArgumentParser, checkpoint_help: str) -> None:
+    """The arguments both conversions take: where from and to, and the expert's point branch."""
+    parser.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--num-heads", type=int, default=None, help="expert attention heads (default: by named size)")
+    parser.add_argument("--inject-blocks", type=_block_list, default=(),
+                        help="comma-separated expert blocks to add a fresh point injector to, e.g. 11,12,13,14,15")
+    parser.add_argument("--point-dim", type=int, default=3, choices=(3, 6))
+    parser.add_argument("--injector-seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing converted --out")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pointvla_jax.convert", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     scaledp = commands.add_parser("scaledp", help="DexVLA policy head (ScaleDP) → Flax params")
-    scaledp.add_argument("--checkpoint", required=True, help="checkpoint file or directory")
-    scaledp.add_argument("--out", required=True, help="output directory")
+    _add_conversion_arguments(scaledp, "checkpoint file or directory")
     scaledp.add_argument("--prefix", default="policy_head.", help="name prefix of the head's tensors")
-    scaledp.add_argument("--num-heads", type=int, default=None, help="attention heads (default: by named size)")
-    scaledp.add_argument("--inject-blocks", type=_block_list, default=(),
-                         help="comma-separated blocks to add a fresh point injector to, e.g. 11,12,13,14,15")
-    scaledp.add_argument("--point-dim", type=int, default=3, choices=(3, 6))
-    scaledp.add_argument("--injector-seed", type=int, default=0)
-    scaledp.add_argument("--overwrite", action="store_true", help="replace an existing converted --out")
     scaledp.set_defaults(run=convert_scaledp)
     dexvla = commands.add_parser("dexvla", help="whole DexVLA checkpoint (VLM + fusion + ScaleDP) → PointVLA params")
-    dexvla.add_argument("--checkpoint", required=True, help="DexVLA checkpoint directory (config.json + weights)")
-    dexvla.add_argument("--out", required=True, help="output directory")
-    dexvla.add_argument("--num-heads", type=int, default=None, help="expert attention heads (default: by named size)")
-    dexvla.add_argument("--inject-blocks", type=_block_list, default=(),
-                        help="comma-separated expert blocks to add a fresh point injector to")
-    dexvla.add_argument("--point-dim", type=int, default=3, choices=(3, 6))
-    dexvla.add_argument("--injector-seed", type=int, default=0)
-    dexvla.add_argument("--overwrite", action="store_true", help="replace an existing converted --out")
+    _add_conversion_arguments(dexvla, "DexVLA checkpoint directory (config.json + weights)")
     dexvla.set_defaults(run=convert_dexvla)
     args = parser.parse_args(argv)
     try:

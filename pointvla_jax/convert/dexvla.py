@@ -10,7 +10,6 @@ it starts fresh, zero-initialised, so the converted policy computes what DexVLA 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -50,8 +49,8 @@ def load_dexvla(path: str | Path, *, inject_blocks: tuple[int, ...] = (), point_
     fusion_params = fusion_params_from_torch(state, vlm.text_config.hidden_size, using_film=using_film)
     # The head count is not visible in the tensors; DexVLA's config.json records it.
     num_heads = num_heads or (cfg.get("policy_head_config") or {}).get("num_heads")
-    expert = scaledp_config_from_torch(state, prefix=_POLICY_PREFIX, num_heads=num_heads)
-    expert = dataclasses.replace(expert, inject_blocks=tuple(inject_blocks), point_dim=point_dim)
+    expert = scaledp_config_from_torch(state, prefix=_POLICY_PREFIX, num_heads=num_heads,
+                                       inject_blocks=tuple(inject_blocks), point_dim=point_dim)
     expert_params = scaledp_params_from_torch(state, expert, prefix=_POLICY_PREFIX, injector_seed=injector_seed)
     options = dict(using_film=using_film, llm_loss_weight=float(cfg.get("llm_loss_weight", 1.0)),
                    eos_token_id=_token_id(cfg, "eos_token_id", QWEN2_VL_EOS_TOKEN_ID),
