@@ -65,6 +65,13 @@ def test_a_description_with_unknown_fields_is_a_checkpoint_error(built, entry, k
         pointvla_config_from_description(description, "DIR")
 
 
+def test_a_description_without_policy_options_is_a_checkpoint_error(built):
+    description = stored_description(built[1])
+    del description["pointvla"]  # its defaults (dtypes, token ids) would be a silent guess
+    with pytest.raises(CheckpointError, match="has a 'qwen2_vl' entry but no 'pointvla' one"):
+        pointvla_config_from_description(description, "DIR")
+
+
 def test_a_training_config_with_a_derived_width_set_is_named():
     config = tiny_config()
     config.model.vlm.vision.hidden_size = 32  # follows model.vlm.text.hidden_size, never set

@@ -111,8 +111,11 @@ def load_params(directory: str) -> tuple[dict, ScaleDPConfig, dict]:
         config = scaledp_config_from_fields(description["scaledp"], f"{_config_path(directory)} scaledp")
     except ValueError as error:
         raise CheckpointError(str(error)) from None
-    params = ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(directory), PARAMS_DIR))
-    return params, config, description
+    return _restore_params(directory), config, description
+
+
+def _restore_params(directory: str) -> dict:
+    return ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(directory), PARAMS_DIR))
 
 
 def describe_pointvla(config: PointVLAConfig) -> dict:
@@ -125,8 +128,11 @@ def describe_pointvla(config: PointVLAConfig) -> dict:
 def pointvla_config_from_description(description: dict, directory: str = "") -> PointVLAConfig:
     if "qwen2_vl" not in description:
         raise CheckpointError(f"{directory} is a converted expert only, not a whole PointVLA policy")
+    if "pointvla" not in description:
+        raise CheckpointError(f"{_config_path(directory)} has a 'qwen2_vl' entry but no 'pointvla' one (the policy "
+                              "options): it was not written by save_pointvla")
     try:
-        return build_pointvla_config(description["qwen2_vl"], description["scaledp"], description.get("pointvla"),
+        return build_pointvla_config(description["qwen2_vl"], description["scaledp"], description["pointvla"],
                                      where=_config_path(directory))
     except ValueError as error:  # a description this version cannot read is a checkpoint error
         raise CheckpointError(str(error)) from None
@@ -145,5 +151,4 @@ def load_pointvla(directory: str | Path) -> tuple[PointVLA, dict]:
     """The model and params of a directory written by `save_pointvla` (the `dexvla` CLI, an export)."""
     description = read_description(str(directory))
     config = pointvla_config_from_description(description, str(directory))
-    params = ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(str(directory)), PARAMS_DIR))
-    return PointVLA(config), params
+    return PointVLA(config), _restore_params(str(directory))
