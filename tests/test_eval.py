@@ -188,3 +188,42 @@ def test_bad_evaluation_inputs(tmp_path):
         adapter.observation(observation)
     with pytest.raises(ValueError, match="no observation camera for the policy's camera\\(s\\) \\['wrist'\\]"):
         VLAPolicy(policy, {"top": "top"})
+
+
+def test_learning_curve_evaluates_each_step_export_once(export):
+    import shutil
+
+    exports = export["root"] / "curve_run" / "exports"
+    for step in (2, 4):
+        shutil.copytree(export["dir"], exports / f"step_{step}")
+    (exports / "not_a_step").mkdir()
+    out = export["root"] / "curve"
+    args = ("-m", "pointvla_jax.eval.learning_curve", "--config", TINY, f"--exports={exports}",
+            f"--output_dir={out}", "--config.num_episodes=1", "--config.eval.sim.max_steps=4",
+            "--config.eval.sim.execute_steps=2", "--config.eval.max_new_tokens=2")
+    first = export["run"](*args)
+    result = json.loads((out / "learning_curve.json").read_text())
+    assert result["steps"] == [2, 4] and result["seeds"] == [900_000]
+    (row_2, row_4), = result["scenes"].values()
+    assert row_2 == row_4 and row_2["num_episodes"] == 1  # the same export, the same seed
+    assert os.path.getsize(out / "learning_curve.png") > 0 and "transfer_cube/standard: 2: " in first.stdout
+    stamp = os.path.getmtime(out / "step_4" / "sim.json")
+    second = export["run"](*args)
+    assert os.path.getmtime(out / "step_4" / "sim.json") == stamp and "already complete" in second.stderr
+
+
+def test_learning_curve_refuses_steps_evaluated_on_other_seeds(tmp_path):
+    from pointvla_jax.eval.learning_curve import curve, step_exports
+
+    with pytest.raises(FileNotFoundError, match="no step_N export"):
+        step_exports(str(tmp_path))
+    files = {}
+    for step, seeds in ((1, [0]), (2, [1])):
+        episode = {"success": False, "stages_completed": 1, "length": 4}
+        scene = {"episodes": [episode], "average_stages_completed": 1.0, "average_length": 4.0}
+        files[step] = str(tmp_path / f"{step}.json")
+        with open(files[step], "w") as handle:
+            json.dump({"mode": "sim", "complete": True, "seeds": seeds, "checkpoint": "x",
+                       "scenes": {"transfer_cube/standard": scene}}, handle)
+    with pytest.raises(ValueError, match="step 2 was evaluated on other seeds"):
+        curve(files)
