@@ -313,14 +313,14 @@ def check_prompts_fit(config) -> None:
     import numpy as np
 
     from pointvla_jax.data.processor import VLAProcessor
-    from pointvla_jax.policy.export import PROCESSOR_DIR
+    from pointvla_jax.policy.export import PROCESSOR_DIR, spec_from_config
     from pointvla_jax.sim.tasks import TASKS
 
     tokenizer_dir = os.path.join(config.checkpoint, PROCESSOR_DIR)
     if not os.path.isdir(tokenizer_dir):
         raise ValueError(f"config.checkpoint: {config.checkpoint!r} has no {PROCESSOR_DIR}/ (its tokenizer); "
                          f"pass an export directory (WORKDIR/export)")
-    sizes = {name: tuple(size) if size else None for name, size in config.processor.camera_sizes.items()}
+    sizes = spec_from_config(config, injects_points=False).cameras  # as the export gives them to its processor
     processor = VLAProcessor(tokenizer_dir, sizes, max_length=1 << 30)
     image = np.zeros((*config.eval.sim.image_size, 3), np.uint8)
     for task in config.eval.sim.tasks:
