@@ -78,7 +78,7 @@ def get_config(arg=None):
     # template, the instruction and the reasoning answer. Each batch pads to the smallest bucket that fits.
     config.processor.max_length = 512
     config.processor.length_buckets = length_buckets_by(128, 512)
-    config.processor.tiny_vocab_size = 256
+    config.processor.tiny_vocab_size = 512  # >= 271: the byte alphabet and the special tokens, then merges
 
     config.data = get_data_config()
     tie_config_keys(config)  # data.chunk_size, point_dim, cameras, batch_size, seed follow their sources

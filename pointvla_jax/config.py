@@ -124,7 +124,7 @@ def get_model_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         model=dict(vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True,
                    llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False),
-        processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=256),
+        processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=512),
     ))
 
 

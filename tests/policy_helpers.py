@@ -18,7 +18,7 @@ def random_policy(config, processor_dir: str, seed: int = 0):
     """(processor, model, float32 params) of `config` (a training ConfigDict) from scratch, with a tiny
     tokenizer trained on the synthetic task's texts into `processor_dir`."""
     build_tiny_processor_dir(processor_dir, [synthetic.INSTRUCTION, synthetic.REASONING],
-                             vocab_size=int(config.processor.get("tiny_vocab_size", 256)))
+                             vocab_size=int(config.processor.get("tiny_vocab_size", 512)))
     processor = make_processor(config, processor_dir)
     model, params = initial_policy(config, processor, jax.random.PRNGKey(seed))
     return processor, model, params

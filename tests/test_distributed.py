@@ -87,7 +87,7 @@ def test_step_over_two_processes_equals_one_device(tmp_path):
 
     processor_dir = tmp_path / "processor"
     build_tiny_processor_dir(processor_dir, ["lift the red box", "grasp the box and lift it up now"],
-                             vocab_size=256)
+                             vocab_size=512)
     out = tmp_path / "losses.json"
     _two_processes([sys.executable, os.path.join(REPO, "tests", "distributed_worker.py"), str(processor_dir),
                     str(out)], tmp_path)

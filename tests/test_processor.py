@@ -141,3 +141,16 @@ def test_bad_inputs_raise(tiny_dir, case):
         match = "reasonings need train=True"
     with pytest.raises(ValueError, match=match):
         proc([images], INSTRUCTIONS[:1], **kwargs)
+
+
+def test_tiny_tokenizer_keeps_the_prompt_short_and_refuses_a_vocabulary_without_merges(tiny_dir, tmp_path):
+    from transformers import AutoTokenizer
+
+    path, _ = tiny_dir
+    tokenizer = AutoTokenizer.from_pretrained(str(path))
+    # The template's words and a trained instruction are a few merged tokens, not one per character:
+    # the fused condition is a mean over prompt tokens, where a 12-token image must not drown.
+    assert len(tokenizer("system\nYou are a helpful assistant.")["input_ids"]) <= 8
+    assert len(tokenizer(INSTRUCTIONS[0])["input_ids"]) <= 6
+    with pytest.raises(ValueError, match="vocab_size=256.*no room for merges.*at least 271"):
+        build_tiny_processor_dir(tmp_path, INSTRUCTIONS, vocab_size=256)

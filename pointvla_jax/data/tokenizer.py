@@ -13,6 +13,7 @@ import json
 from collections.abc import Iterable
 from pathlib import Path
 
+BYTE_ALPHABET_SIZE = 256  # byte-level BPE: every byte is a symbol before any merge
 SPECIAL_TOKENS = (
     "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>", "<|box_start|>",
     "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>", "<|vision_end|>", "<|vision_pad|>",
@@ -46,6 +47,13 @@ def build_tiny_processor_dir(out_dir: str | Path, texts: Iterable[str], *, vocab
     `eos_token_id` (<|im_end|>), `pad_token_id` (<|endoftext|>)) and `vocab_size`, to put into a
     matching tiny Qwen2-VL config.
     """
+    smallest = BYTE_ALPHABET_SIZE + len(SPECIAL_TOKENS) + 1
+    if vocab_size < smallest:
+        # BPE's alphabet is the 256 byte symbols: a smaller vocabulary learns no merges at all, and every
+        # character becomes a token (a 12-token image drowned in 100 prompt characters).
+        raise ValueError(f"tiny tokenizer vocab_size={vocab_size}: the 256-byte alphabet and {len(SPECIAL_TOKENS)} "
+                         f"special tokens leave no room for merges; use at least {smallest} (e.g. 512 or 1024; "
+                         "config.processor.tiny_vocab_size)")
     from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
     from transformers import Qwen2Tokenizer
     from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
