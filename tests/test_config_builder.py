@@ -16,7 +16,7 @@ from pointvla_jax.policy.checkpoint import describe_pointvla, pointvla_config_fr
 from pointvla_jax.training.dry_run import ConfigProcessor, ConfigVocabulary
 from pointvla_jax.training.policy_setup import policy_config
 
-VOCABULARY = 256
+VOCABULARY = 512  # the tiny tokenizer's default (config.processor.tiny_vocab_size)
 
 
 def tiny_config():
