@@ -115,7 +115,8 @@ def get_model_config() -> ml_collections.ConfigDict:
       model.expert               fields of ScaleDPConfig but `cond_dim` (the LM width)
       model.*                    fusion and loss options of PointVLAConfig
       processor.path             tokenizer directory; "": a tiny tokenizer trained on the datasets' texts
-      processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides)
+      processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides);
+                                 empty: a prompt without images (a state-only policy)
       processor.max_length       prompt + answer tokens, the longest a batch is padded to
       processor.length_buckets   increasing lengths ending at max_length: a batch pads to the smallest that
                                  fits its longest row; (): every batch padded to max_length
@@ -275,8 +276,7 @@ def _check_model(config) -> None:
 
 def _check_processor(config) -> None:
     processor = config.processor
-    if not processor.camera_sizes:
-        raise ValueError("config.processor.camera_sizes: empty; name each camera with its (H, W) or None")
+    # Empty camera_sizes: a prompt without images (configs/sim_state.py, the state-only reference).
     for camera, size in processor.camera_sizes.items():
         if size is not None and (len(size) != 2 or size[0] % IMAGE_FACTOR or size[1] % IMAGE_FACTOR
                                  or min(size) <= 0):

@@ -8,7 +8,8 @@ merged patch, what `Qwen2VLProcessor` does — is done here, because that class 
 be built without torchvision.
 
 Prompt (DexVLA): one user turn with one image per camera (in the configured order)
-and the instruction, then the generation prompt `<|im_start|>assistant\\n`. For
+and the instruction, then the generation prompt `<|im_start|>assistant\\n`. With no cameras
+(a state-only policy) the turn holds the instruction alone and the batch has zero patches. For
 training the answer `"<reasoning>Next action:<|im_end|>"` (or just `<|im_end|>`
 without reasoning) is tokenised separately and appended; `labels` hold its ids and
 -100 everywhere else.
@@ -38,7 +39,8 @@ class VLAProcessor:
         `chat_template.json` or inside `tokenizer_config.json`) and `preprocessor_config.json`.
       cameras: camera name → (height, width) each image is resized to first, or None to
         leave the size to the image processor (DexVLA resizes only the wrist cameras, to a
-        smaller size). Sizes must be multiples of patch_size * merge_size (28).
+        smaller size). Sizes must be multiples of patch_size * merge_size (28). Empty: a
+        prompt without images (the state-only reference of the sim experiment).
       max_length: longest allowed sequence (prompt + answer); longer raises.
       pad_to_max_length: pad every batch to `max_length` (static shapes for jit) instead of
         to its longest row.
@@ -57,8 +59,6 @@ class VLAProcessor:
         self.tokenizer = AutoTokenizer.from_pretrained(path)
         self.image_processor = Qwen2VLImageProcessorPil.from_pretrained(path)
         self.chat_template = _chat_template(path, self.tokenizer)
-        if not cameras:
-            raise ValueError("cameras: at least one camera is needed")
         factor = self.image_processor.patch_size * self.image_processor.merge_size
         for name, size in cameras.items():
             if size is not None and (len(size) != 2 or size[0] % factor or size[1] % factor or min(size) <= 0):
@@ -71,7 +71,8 @@ class VLAProcessor:
         if self.image_token_id is None or self.image_token_id == self.tokenizer.unk_token_id:
             raise ValueError(f"the tokenizer in {path} has no {IMAGE_TOKEN} token")
         self.pad_token_id = self.tokenizer.pad_token_id
-
+        processor = self.image_processor
+        self.patch_dim = 3 * processor.temporal_patch_size * processor.patch_size**2  # a flattened patch
     def padded_length(self, longest: int) -> int:
         """The sequence length a batch whose longest row has `longest` tokens is padded to."""
         if self.length_buckets:
@@ -105,14 +106,23 @@ class VLAProcessor:
             out.append(image)
         return out
 
+    def _encode_images(self, index: int, images: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """One sample's pixel_values (patches, patch_dim) and image_grid_thw (cameras, 3); zero rows of each
+        without cameras."""
+        if not self.cameras:
+            self._images(index, images)  # no camera: a stray image is still an error
+            return {"pixel_values": np.zeros((0, self.patch_dim), np.float32),
+                    "image_grid_thw": np.zeros((0, 3), np.int64)}
+        return self.image_processor(images=self._images(index, images), return_tensors="np")
+
     def __call__(self, images: Sequence[Mapping[str, np.ndarray]], instructions: Sequence[str],
                  reasonings: Sequence[str | None] | None = None, *, train: bool = False) -> dict[str, np.ndarray]:
         """images[b][camera]: uint8 (H, W, 3); instructions[b]: str; reasonings[b]: str or None (train only).
 
         Returns numpy arrays, rows left-padded:
           input_ids (B, L) int32, attention_mask (B, L) int32 (1 = token),
-          pixel_values (P, C*2*14*14) float32 (all images, row by row, camera by camera),
-          image_grid_thw (B * cameras, 3) int32, and with train=True labels (B, L) int32.
+          pixel_values (P, C*2*14*14) float32 (all images, row by row, camera by camera; P = 0 without
+          cameras), image_grid_thw (B * cameras, 3) int32, and with train=True labels (B, L) int32.
         """
         if len(images) != len(instructions):
             raise ValueError(f"{len(images)} image sets for {len(instructions)} instructions")
@@ -121,7 +131,7 @@ class VLAProcessor:
         merge = self.image_processor.merge_size
         rows, row_labels, pixels, grids = [], [], [], []
         for b, (sample, instruction) in enumerate(zip(images, instructions)):
-            enc = self.image_processor(images=self._images(b, sample), return_tensors="np")
+            enc = self._encode_images(b, sample)
             text = self.prompt_text(instruction)
             pieces = text.split(IMAGE_TOKEN)
             if len(pieces) != len(self.cameras) + 1:

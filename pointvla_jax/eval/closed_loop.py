@@ -85,7 +85,8 @@ def evaluate_sim(config) -> dict:
     from pointvla_jax.eval.policy import VLAPolicy, policy_for_eval
 
     loaded = policy_for_eval(config)  # in process, or a client of config.eval.policy_server
-    scenes = sim_scenes(config, loaded.use_points)  # checks tasks, variants, cameras before any rendering
+    # Checks tasks, variants, cameras and the state width before any rendering.
+    scenes = sim_scenes(config, loaded.use_points, loaded.metadata["state_dim"])
     ev = config.eval
     policy = VLAPolicy(loaded, camera_map(config))
     os.makedirs(config.output_dir, exist_ok=True)

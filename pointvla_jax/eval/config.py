@@ -15,7 +15,7 @@ its `processor` and `data` sections say how observations reach the model.
                     through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
   eval.sim.*        tasks, variants, platform_heights, cameras, image_size, point_cloud_cameras,
-                    max_steps, execution, execute_steps, query_every, decay, first_seed, video, ...
+                    object_state, max_steps, execution, execute_steps, query_every, decay, first_seed, video, ...
 
 Nothing here imports MuJoCo or TensorFlow; the simulation's (MuJoCo-free) config modules are
 imported only by the functions that build scenes, so training configs load without the sim extra.
@@ -58,6 +58,7 @@ def get_eval_config() -> ml_collections.ConfigDict:
             cameras={},  # policy camera → scene camera; {}: the same names
             image_size=(120, 160),  # (H, W) rendered; the processor resizes to its camera sizes
             point_cloud_cameras=("top",),  # depth cameras of the point cloud (a 2D policy renders none)
+            object_state=False,  # the state continues with the objects' poses (SimConfig.object_state)
             max_steps=0,  # 0: the task's episode length (400)
             execution="chunk",  # or "temporal_ensemble"
             execute_steps=0,  # chunk mode: actions executed per chunk (0: all of it)
@@ -157,11 +158,12 @@ class Scene:
     sim: SimConfig
 
 
-def sim_scenes(config: ml_collections.ConfigDict, use_points: bool) -> list[Scene]:
+def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: int | None = None) -> list[Scene]:
     """Every (task, variant) SimConfig the config asks for, observations shaped like the training data.
 
     Point clouds (only when `use_points`) take the data config's count, channels, sampling and
-    workspace box, so the policy sees what its training pipeline produced.
+    workspace box, so the policy sees what its training pipeline produced. `state_dim` (the policy's),
+    when given, must be every scene's state width (14, or with `eval.sim.object_state` 14 + 7 per object).
     """
     from pointvla_jax.sim.config import SimConfig
     from pointvla_jax.sim.tasks import TASKS
@@ -179,9 +181,17 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool) -> list[Scen
                   point_cloud_cameras=tuple(sim.point_cloud_cameras) if use_points else (),
                   num_points=points.num_points, point_dim=points.point_dim, sampling=points.sampling,
                   crop_low=tuple(points.crop_low), crop_high=tuple(points.crop_high),
-                  episode_len=sim.max_steps or None)
-    return [Scene(f"{task}/{variant.name}", SimConfig(task=task, variant=variant, **common))
-            for task in sim.tasks for variant in scene_variants(config)]
+                  episode_len=sim.max_steps or None, object_state=bool(sim.object_state))
+    scenes = [Scene(f"{task}/{variant.name}", SimConfig(task=task, variant=variant, **common))
+              for task in sim.tasks for variant in scene_variants(config)]
+    wrong = {scene.name: scene.sim.state_dim for scene in scenes if state_dim not in (None, scene.sim.state_dim)}
+    if wrong:
+        hint = ("the policy was trained on states with object poses: set --config.eval.sim.object_state=true"
+                if not sim.object_state else "set --config.eval.sim.object_state=false, or evaluate the task(s) "
+                "its object poses were recorded for")
+        raise ValueError(f"the policy reads states of {state_dim} values, the scenes give {wrong} "
+                         f"(config.eval.sim.object_state={bool(sim.object_state)}): {hint}")
+    return scenes
 
 
 def execution_config(sim: ml_collections.ConfigDict):

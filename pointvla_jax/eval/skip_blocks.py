@@ -158,7 +158,7 @@ def sim_score(loaded, config) -> Callable[[tuple[int, ...]], dict]:
     from pointvla_jax.eval.config import camera_map, sim_scenes
     from pointvla_jax.eval.policy import VLAPolicy
 
-    scenes = sim_scenes(config, loaded.use_points)
+    scenes = sim_scenes(config, loaded.use_points, loaded.metadata["state_dim"])
     ev = config.eval
 
     def score(blocks):

@@ -117,7 +117,13 @@ class Qwen2VL(nn.Module):
         self, input_ids: Int[Array, "B L"], attention_mask: Int[Array, "B L"] | Bool[Array, "B L"] | None = None,
         pixel_values: Float[Array, "P patch"] | None = None, image_grid_thw: Int[Array, "I 3"] | None = None,
     ) -> tuple[Float[Array, "B L D"], Int[Array, "3 B L"], Int[Array, " B"], Bool[Array, "B L"]]:
-        """Token embeddings with image features scattered in; M-RoPE positions; next position; validity."""
+        """Token embeddings with image features scattered in; M-RoPE positions; next position; validity.
+
+        Zero patches and zero grids (a prompt without images, as a processor without cameras makes
+        them) mean no images: shapes are static, so this is decided at trace time."""
+        if pixel_values is not None and image_grid_thw is not None \
+                and pixel_values.shape[0] == 0 and image_grid_thw.shape[0] == 0:
+            pixel_values = image_grid_thw = None
         self._check(input_ids, attention_mask, pixel_values, image_grid_thw)
         valid = jnp.ones(input_ids.shape, bool) if attention_mask is None else attention_mask.astype(bool)
         embeds = self.model.embed(input_ids)

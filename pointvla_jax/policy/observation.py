@@ -4,7 +4,8 @@
 
 An observation is a dict:
   state        float (state_dim,), robot units (any float dtype; finite)
-  images       {camera: uint8 (H, W, 3)} for exactly the policy's cameras ((3, H, W) is accepted too)
+  images       {camera: uint8 (H, W, 3)} for exactly the policy's cameras ((3, H, W) is accepted too);
+               may be left out by a policy without cameras (the state-only reference)
   prompt       str, the instruction
   point_cloud  float (N, 3) or (N, 6), world frame (iff the policy reads point clouds)
   point_mask   bool (N,), optional: False on entries that are not points (dropped before the crop)
@@ -99,11 +100,11 @@ def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, poin
     language_instruction str, state (S,) float32 in robot units, point_cloud (P, C) and point_mask (P,)."""
     if not isinstance(observation, Mapping):
         raise ValueError(f"an observation is a dict with state, images, prompt; got {_describe(observation)}")
-    needed = ["state", "images", "prompt"]
+    needed = ["state", "images", "prompt"] if spec.cameras else ["state", "prompt"]
     missing = [key for key in needed if key not in observation]
     if missing:
         raise ValueError(f"observation: missing key(s) {missing}; it has {sorted(observation)}")
-    row = {"images": check_images(observation["images"], spec), "language_instruction": check_prompt(
+    row = {"images": check_images(observation.get("images", {}), spec), "language_instruction": check_prompt(
         observation["prompt"]), "state": check_state(observation["state"], state_dim)}
     if spec.point_cloud is not None:
         row["point_cloud"], row["point_mask"] = preprocess_points(observation, spec, point_seed)

@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 
 from pointvla_jax.points import SAMPLING_METHODS
-from pointvla_jax.sim.tasks import get_task
+from pointvla_jax.sim.tasks import get_task, state_names
 
 VARIANT_KINDS = ("standard", "height", "photo")
 
@@ -68,6 +68,9 @@ class SimConfig:
       variant: the scene variant (`Variant`).
       episode_len: steps of an episode; None: the task's (400).
       shadow_size, offsamples: MuJoCo render quality (see `scenes.build_physics`).
+      object_state: append the task objects' poses to the robot state (`tasks.state_names`: per object
+        xyz then quaternion w, x, y, z, world frame), in demonstrations and in closed loop alike: the
+        state-only reference policy reads them instead of images.
     """
 
     task: str = "transfer_cube"
@@ -84,6 +87,7 @@ class SimConfig:
     episode_len: int | None = None
     shadow_size: int = 0
     offsamples: int = 0
+    object_state: bool = False
 
     def __post_init__(self):
         get_task(self.task)
@@ -126,3 +130,8 @@ class SimConfig:
     @property
     def has_point_cloud(self) -> bool:
         return bool(self.point_cloud_cameras)
+
+    @property
+    def state_dim(self) -> int:
+        """Length of an observation's state: 14 (robot), + 7 per task object with `object_state`."""
+        return len(state_names(get_task(self.task), self.object_state))

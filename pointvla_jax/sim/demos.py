@@ -49,7 +49,7 @@ class DemoRecorder:
                 observations.append(observation)
             best = max(best, self.env.step(action))
             if monitor is not None:
-                monitor.update(self.env.physics, self.env.state())
+                monitor.update(self.env.physics, self.env.robot_state())
             if record:
                 observation = self.env.observe() if len(observations) < len(actions) else None
         return observations, int(best), None if monitor is None else monitor.success
@@ -76,8 +76,8 @@ class DemoRecorder:
 
         Returns:
           (episode, attempt): episode is None when the demonstration failed, else the writer's
-          dict: images {camera: uint8 (T, H, W, 3)}, state float32 (T, 14), action float32
-          (T, 14), point_cloud: T float32 (N_t, C) (absent without point cloud cameras),
+          dict: images {camera: uint8 (T, H, W, 3)}, state float32 (T, config.state_dim: 14, + the object
+          poses with `object_state`), action float32 (T, 14), point_cloud: T float32 (N_t, C) (absent without point cloud cameras),
           language_instruction str, file_path "sim://TASK/VARIANT/seed=SEED".
         """
         actions, attempt = self.check(seed)

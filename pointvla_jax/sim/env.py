@@ -8,7 +8,9 @@ images, a workspace point cloud and the robot state, rendered only when asked fo
 
 `SimConfig` lives in `config` (no MuJoCo import there). The robot state is gym-aloha's
 (ACT's) qpos: per arm 6 joint angles (rad) and the gripper opening normalised to [0, 1]
-(0 closed); actions have the same layout (joint targets).
+(0 closed); actions have the same layout (joint targets). With `SimConfig.object_state` the
+state continues with the task objects' poses read from the physics now (`tasks.state_names`),
+the same function for recorded demonstrations and for closed loop.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ class Observation:
       point_cloud: (num_points, point_dim) float32 world-frame points, or None (no point cloud cameras).
       point_mask: (num_points,) bool, False on the repeats that pad a crop with fewer points
         (the model's `points_mask`), or None.
-      state: (14,) float32 robot state (qpos as ACT).
+      state: (state_dim,) float32: the robot state (qpos as ACT, 14), then with `SimConfig.object_state`
+        the objects' poses (7 each; `SimConfig.state_dim`, `tasks.state_names`).
       instruction: the task's language instruction.
       step: the control step this observation was taken at (0 after reset).
     """
@@ -126,6 +129,7 @@ class AlohaSimEnv:
         self.task = get_task(config.task)
         self._poses = None
         self._env = make_environment(config, lambda: self._poses)
+        self._object_slices = scenes.object_qpos_slices(self.physics, self.task)
         self._seed = 0
         self.steps = 0
         self.last_state = None
@@ -165,9 +169,21 @@ class AlohaSimEnv:
         self.last_state = timestep.observation["qpos"].astype(np.float32)
         return float(timestep.reward)
 
-    def state(self) -> np.ndarray:
+    def robot_state(self) -> np.ndarray:
         """(14,) float32 robot state now."""
         return self.last_state.copy()
+
+    def object_poses_now(self) -> np.ndarray:
+        """(K, 7) float64 poses of the task's objects now (free-joint qpos: xyz, quaternion w, x, y, z)."""
+        qpos = self.physics.data.qpos
+        return np.stack([qpos[where] for where in self._object_slices])
+
+    def state(self) -> np.ndarray:
+        """(config.state_dim,) float32 state a policy sees now: the robot's, then the object poses when
+        `config.object_state` (rounded to float32 once, as demonstrations store them)."""
+        if not self.config.object_state:
+            return self.robot_state()
+        return np.concatenate([self.last_state, self.object_poses_now().reshape(-1).astype(np.float32)])
 
     def render(self, camera: str, size=(240, 320)) -> np.ndarray:
         """(H, W, 3) uint8 image of any scene camera (for videos)."""

@@ -9,6 +9,12 @@ order) uses seed SEED * 100000 + i * 10000 + k, so datasets made with different 
 values never share an initial scene. The height variant is available for demonstrations
 (`--variant height --platform-height 0.003` is the paper's training height).
 
+With --object-state every step's `observation/state` continues after the robot's 14 entries with
+the task objects' poses (per object xyz and quaternion w, x, y, z, world frame: TransferCube 21
+entries, Insertion 28), read from the simulator as the closed loop reads them
+(`SimConfig.object_state`); demos_summary.json names every entry (`state_names`). The tasks of one
+such dataset must then have the same number of objects (one state width per dataset).
+
 TensorFlow and MuJoCo's EGL rendering crash (segfault) when they share a process here, so the
 demonstrations are recorded in a spawned worker process and handed to this one, which writes.
 """
@@ -27,7 +33,7 @@ import traceback
 
 # Only the MuJoCo-free modules here: this process imports TensorFlow (see the docstring).
 from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW, SimConfig, Variant
-from pointvla_jax.sim.tasks import TASKS
+from pointvla_jax.sim.tasks import TASKS, state_names
 
 SEED_STRIDE_TASK = 10_000
 
@@ -63,6 +69,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "policy grasps at the photo, so it fails)")
     parser.add_argument("--platform-height", type=float, default=0.0, help="metres (height variant)")
     parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
+    parser.add_argument("--object-state", action="store_true",
+                        help="append the task objects' poses (7 per object) to the recorded state, for the "
+                             "state-only reference (configs/sim_state.py)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--check-only", action="store_true",
                         help="run the scripted policy without rendering and report its success rate; write "
@@ -72,6 +81,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--episodes-per-task must be positive")
     if args.variant == "photo" and not args.check_only:
         parser.error("demonstrations of the photo variant cannot succeed; use it with --check-only")
+    if args.object_state:
+        widths = {task: len(state_names(TASKS[task], object_state=True)) for task in args.tasks}
+        if len(set(widths.values())) > 1:
+            parser.error(f"--object-state: the tasks' states have different widths {widths} and a dataset "
+                         f"has one state width; record each task into a dataset of its own (--tasks, --name)")
     return args
 
 
@@ -119,8 +133,10 @@ def main(argv=None) -> int:
         configs = [SimConfig(task=task, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),
-                             crop_high=tuple(args.crop_high), variant=variant) for task in args.tasks]
+                             crop_high=tuple(args.crop_high), variant=variant, object_state=args.object_state)
+                   for task in args.tasks]
         spec = DatasetSpec(name=args.name, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
+                           state_dim=configs[0].state_dim,
                            point_dim=args.point_dim if args.point_cloud_cameras else 0,
                            image_encoding=args.image_encoding)
     except ValueError as error:
@@ -172,6 +188,8 @@ def main(argv=None) -> int:
         progress.close()
         worker.join(timeout=10)
     summary = {"command": " ".join(sys.argv), "variant": variant.name, "seconds": time.perf_counter() - started,
+               "object_state": args.object_state,
+               "state_names": {c.task: list(state_names(TASKS[c.task], c.object_state)) for c in configs},
                "tasks": {}}
     for task, log in attempts.items():
         kept = sum(a["success"] for a in log)  # successful attempts (all of them are kept)

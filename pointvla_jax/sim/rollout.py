@@ -25,6 +25,7 @@ import numpy as np
 from pointvla_jax.sim.env import AlohaSimEnv, Observation
 from pointvla_jax.sim.execution import ActionExecutor, ExecutionConfig
 from pointvla_jax.sim.photo import PhotoCriterion, PhotoMonitor
+from pointvla_jax.sim.tasks import ACTION_DIM
 
 
 @runtime_checkable
@@ -98,7 +99,7 @@ def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: Executio
             queries += 1
         rewards.append(env.step(executor.action(step)))
         if monitor is not None:
-            monitor.update(env.physics, env.state())
+            monitor.update(env.physics, env.robot_state())
         if stop_on_success and not photo and rewards[-1] >= env.task.max_reward:
             break
     rewards = np.asarray(rewards, np.float32)
@@ -149,7 +150,7 @@ class ReplayPolicy:
 
 
 class HoldPolicy:
-    """Keeps the robot where it is: every chunk repeats the observed state (a do-nothing baseline)."""
+    """Keeps the robot where it is: every chunk repeats the observed robot state (a do-nothing baseline)."""
 
     def __init__(self, chunk_size: int = 50):
         self.chunk_size = chunk_size
@@ -158,4 +159,5 @@ class HoldPolicy:
         del seed
 
     def act(self, observation: Observation) -> np.ndarray:
-        return np.repeat(observation.state[None], self.chunk_size, axis=0)
+        # The robot part only: a state with object poses (SimConfig.object_state) is longer than an action.
+        return np.repeat(observation.state[None, :ACTION_DIM], self.chunk_size, axis=0)

@@ -15,6 +15,11 @@ LEFT_FINGER = "vx300s_left/10_left_gripper_finger"
 RIGHT_FINGER = "vx300s_right/10_right_gripper_finger"
 SOCKET_GEOMS = ("socket-1", "socket-2", "socket-3", "socket-4")
 STATE_DIM = ACTION_DIM = 14
+# The robot state and action layout (gym-aloha's qpos): per arm 6 joints, then the gripper opening.
+ROBOT_STATE_NAMES = tuple(f"{arm}_{joint}" for arm in ("left", "right")
+                          for joint in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate",
+                                        "gripper"))
+OBJECT_POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")  # a free joint's qpos: position, then quaternion
 ARMS = ("left", "right")  # also the order of gym-aloha's mocap bodies and welds
 # The grasp point of a gripper: on its link's x axis (the fingers' direction), where the
 # finger pads are. The fingers span 6.4-15.4 cm along it and pinch near their tips.
@@ -87,6 +92,13 @@ def get_task(name: str) -> TaskSpec:
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; expected one of {sorted(TASKS)}")
     return TASKS[name]
+
+
+def state_names(task: TaskSpec, object_state: bool = False) -> tuple[str, ...]:
+    """The name of every entry of an observation's state: the 14 robot entries, then (with `object_state`)
+    each of `task.objects` (in that order) as OBJECT_x, _y, _z (m, world frame), _qw, _qx, _qy, _qz."""
+    objects = tuple(f"{obj}_{field}" for obj in task.objects for field in OBJECT_POSE_FIELDS) if object_state else ()
+    return ROBOT_STATE_NAMES + objects
 
 
 def sample_object_poses(task: TaskSpec, seed: int) -> np.ndarray:
