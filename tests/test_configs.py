@@ -21,7 +21,7 @@ EVAL_REQUIRED = ("checkpoint", "num_episodes", "output_dir", "eval")
 
 
 CONFIGS = [("tiny", None), ("dexvla_2d", None), ("pointvla", "/ckpt/dexvla"), ("sim_2d", None),
-           ("sim_pointvla", "/ckpt/sim_2d")]
+           ("sim_pointvla", "/ckpt/sim_2d"), ("sim_state", None)]
 
 
 @pytest.mark.parametrize("name, arg", CONFIGS)

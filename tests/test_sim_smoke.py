@@ -8,22 +8,14 @@ Every step runs in its own process, as the commands do (MuJoCo and TensorFlow ne
 
 import json
 import os
-import subprocess
-import sys
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from command_helpers import REPO, command_runner
+
 SMOKE = os.path.join(REPO, "configs", "sim_2d.py") + ":smoke"
 
 
 def test_demos_train_and_one_closed_loop_episode(tmp_path):
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"), "JAX_PLATFORMS": "cpu",
-           "PYTHONPATH": REPO, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    env.pop("XLA_FLAGS", None)
-
-    def run(*args):
-        done = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
-        assert done.returncode == 0, done.stderr[-4000:]
-
+    run = command_runner(tmp_path)
     run("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
         "--output", str(tmp_path), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
         "--num-points", "256")

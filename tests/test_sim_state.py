@@ -9,15 +9,13 @@ import concurrent.futures
 import json
 import multiprocessing
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from command_helpers import REPO, command_runner
 
 from pointvla_jax.sim.tasks import TASKS, state_names
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMOKE = os.path.join(REPO, "configs", "sim_state.py") + ":smoke"
 
 
@@ -136,14 +134,7 @@ def test_make_demos_object_state_needs_one_state_width():
 def test_state_only_demos_train_and_one_closed_loop_episode(tmp_path):
     """The reference's three commands on configs/sim_state.py:smoke: 1 demo with object state, 3 training
     steps, one 20-step closed-loop episode without cameras (a smoke test, not a success test)."""
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"), "JAX_PLATFORMS": "cpu",
-           "PYTHONPATH": REPO, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    env.pop("XLA_FLAGS", None)
-
-    def run(*args):
-        done = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
-        assert done.returncode == 0, done.stderr[-4000:]
-
+    run = command_runner(tmp_path)
     run("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
         "--object-state", "--output", str(tmp_path), "--name", "demos", "--cameras", "top", "--image-size", "28", "28",
         "--point-cloud-cameras")

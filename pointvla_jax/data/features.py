@@ -5,7 +5,9 @@ One episode = one TFDS example:
   steps: Dataset of
     observation/image_<cam>: uint8 (H, W, 3), one per camera, PNG (lossless) or JPEG
     observation/point_cloud: float32 (N, point_dim), N free per step (absent in 2D-only data)
-    observation/state:       float32 (state_dim,)
+    observation/state:       float32 (state_dim,) the robot state; in sim demos made with
+                             `make_demos --object-state` followed by each object's xyz + quaternion
+                             (`pointvla_jax.sim.tasks.state_names`, named in demos_summary.json)
     action:                  float32 (action_dim,)
     language_instruction:    string
     reasoning:               string ("" where there is none)

@@ -77,8 +77,8 @@ class DemoRecorder:
         Returns:
           (episode, attempt): episode is None when the demonstration failed, else the writer's
           dict: images {camera: uint8 (T, H, W, 3)}, state float32 (T, config.state_dim: 14, + the object
-          poses with `object_state`), action float32 (T, 14), point_cloud: T float32 (N_t, C) (absent without point cloud cameras),
-          language_instruction str, file_path "sim://TASK/VARIANT/seed=SEED".
+          poses with `object_state`), action float32 (T, 14), point_cloud: T float32 (N_t, C) (absent
+          without point cloud cameras), language_instruction str, file_path "sim://TASK/VARIANT/seed=SEED".
         """
         actions, attempt = self.check(seed)
         if not attempt.success:
