@@ -113,6 +113,8 @@ class RequestAdapter:
         return observation, self._rng(request.get(RNG_KEY))
 
     def _images(self, images) -> dict[str, np.ndarray]:
+        if images is None and not self.policy_cameras:  # a policy without cameras (the state-only reference)
+            return {}
         if images is None:
             raise ValueError(f"observation key 'images' is missing; send {{camera: image}} for the cameras "
                              f"{sorted(self.client_cameras())}")
