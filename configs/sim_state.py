@@ -14,6 +14,8 @@ the data or the budget (control) is. Report it as a row of its own, never as the
     # 3. closed loop, no camera rendered: the simulator appends the live cube pose to the state
     python eval.py --config configs/sim_state.py --config.checkpoint=/tmp/pointvla_sim_state/export \
         --config.num_episodes=50 --config.output_dir=/tmp/sim_eval_state
+    # (or every step export: python -m pointvla_jax.eval.learning_curve --config configs/sim_state.py \
+    #    --exports /tmp/pointvla_sim_state/exports --output_dir /tmp/sim_curve_state --config.num_episodes=50)
 
 What differs from configs/sim_2d.py, and nothing else (sizes, chunk 50, optimizer, schedule, steps,
 batch, normalisation, evaluation seeds and execution are its values, so overrides of the image run
