@@ -82,7 +82,7 @@ def test_processor_and_vlm_without_cameras(tmp_path):
     from pointvla_jax.models.tokens import VISION_TOKEN_FIELDS
 
     instruction = TASKS["transfer_cube"].instruction
-    build_tiny_processor_dir(str(tmp_path), [instruction], vocab_size=256)
+    build_tiny_processor_dir(str(tmp_path), [instruction], vocab_size=512)
     processor = VLAProcessor(tmp_path, {}, max_length=256)
     batch = processor([{}, {}], [instruction, instruction], train=True)
     assert batch["pixel_values"].shape == (0, processor.patch_dim) and batch["image_grid_thw"].shape == (0, 3)
