@@ -112,7 +112,8 @@ def get_model_config() -> ml_collections.ConfigDict:
       model.expert               fields of ScaleDPConfig but `cond_dim` (the LM width)
       model.*                    fusion and loss options of PointVLAConfig
       processor.path             tokenizer directory; "": a tiny tokenizer trained on the datasets' texts
-      processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides)
+      processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides);
+                                 empty: a prompt without images (a state-only policy)
       processor.max_length       prompt + answer tokens, the longest a batch is padded to
       processor.length_buckets   increasing lengths ending at max_length: a batch pads to the smallest that
                                  fits its longest row; (): every batch padded to max_length
@@ -269,8 +270,7 @@ def _check_model(config) -> None:
 
 def _check_processor(config) -> None:
     processor = config.processor
-    if not processor.camera_sizes:
-        raise ValueError("config.processor.camera_sizes: empty; name each camera with its (H, W) or None")
+    # Empty camera_sizes: a prompt without images (configs/sim_state.py, the state-only reference).
     check_camera_sizes(processor.camera_sizes, where="config.processor.camera_sizes")
     if isinstance(processor.max_length, bool) or not isinstance(processor.max_length, int) \
             or processor.max_length < 1:
