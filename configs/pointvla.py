@@ -70,6 +70,10 @@ def get_config(arg=None):
     model.max_reasoning_tokens = 60
     model.vlm_dtype = "bfloat16"  # bf16 compute, float32 master weights
     model.vision_per_row = True  # every row has the same cameras: attend within rows only
+    # Rematerialisation of the ViT blocks, LM layers and expert blocks: "none", "full" (recompute each block in
+    # the backward pass) or "dots" (keep its matmul outputs); same numbers, less memory (README: dry run).
+    model.remat = "none"
+    model.attention = "xla"  # or "dot_product_attention" (jax.nn.dot_product_attention, JAX's kernel choice)
 
     # DexVLA's 320x240 images, rounded to the 28-pixel grid of Qwen2-VL's merged patches.
     config.processor.path = ""  # set to the checkpoint's tokenizer directory ("": a tiny one trained on the data)

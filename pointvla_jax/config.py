@@ -114,6 +114,8 @@ def get_model_config() -> ml_collections.ConfigDict:
       model.vlm.text / .vision   fields of Qwen2VLTextConfig / Qwen2VLVisionConfig (vision's hidden_size is the LM's)
       model.expert               fields of ScaleDPConfig but `cond_dim` (the LM width)
       model.*                    fusion and loss options of PointVLAConfig
+      model.remat                rematerialisation of the ViT blocks, LM layers and expert blocks: none, full, dots
+      model.attention            attention implementation: xla (einsums) or dot_product_attention (jax.nn's)
       processor.path             tokenizer directory; "": a tiny tokenizer trained on the datasets' texts
       processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides)
       processor.max_length       prompt + answer tokens, the longest a batch is padded to
@@ -123,7 +125,8 @@ def get_model_config() -> ml_collections.ConfigDict:
     """
     return ml_collections.ConfigDict(dict(
         model=dict(vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True,
-                   llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False),
+                   llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False,
+                   remat="none", attention="xla"),
         processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=256),
     ))
 
@@ -251,7 +254,9 @@ def _check_dataclass_keys(section, cls, where: str, exclude: tuple[str, ...] = (
 
 
 def _check_model(config) -> None:
+    from pointvla_jax.models.attention import check_attention_implementation
     from pointvla_jax.models.qwen2_vl_config import Qwen2VLTextConfig, Qwen2VLVisionConfig
+    from pointvla_jax.models.remat import check_remat_policy
     from pointvla_jax.models.scaledp import ScaleDPConfig
 
     model = config.model
@@ -267,6 +272,8 @@ def _check_model(config) -> None:
                          f"(0..{depth - 1}); `python -m pointvla_jax.eval.skip_blocks` recommends some")
     if expert.get("horizon", 1) < 1:
         raise ValueError(f"config.model.expert.horizon={expert.horizon}: must be >= 1 (the action chunk length)")
+    check_remat_policy(model.remat, "config.model.remat")
+    check_attention_implementation(model.attention, "config.model.attention")
     for key, dtype in (("config.model.vlm_dtype", model.vlm_dtype), ("config.model.expert.dtype",
                                                                       expert.get("dtype", "float32"))):
         if dtype not in DTYPES:

@@ -179,6 +179,10 @@ BAD = [
     (dict(optimizer__warmup_steps=-1), "config.optimizer.warmup_steps=-1"),
     (dict(model__expert__inject_blocks=(4,)), r"inject_blocks: blocks \[4\] outside the expert's 4 blocks"),
     (dict(model__vlm_dtype="fp8"), "config.model.vlm_dtype='fp8'"),
+    (dict(model__remat="selective"), r"config.model.remat='selective': unknown rematerialisation policy; expected "
+                                     r"one of \('none', 'full', 'dots'\)"),
+    (dict(model__attention="flash"), r"config.model.attention='flash': unknown attention implementation; expected "
+                                     r"one of \('xla', 'dot_product_attention'\)"),
     (dict(processor__max_length=0), "config.processor.max_length=0"),
     (dict(init_checkpoint="/nonexistent/ckpt"), "config.init_checkpoint: '/nonexistent/ckpt' is not a directory"),
     (dict(processor__path="/nonexistent/tok"), "config.processor.path: '/nonexistent/tok' is not a directory"),

@@ -42,7 +42,7 @@ def setup(tmp_path_factory):
     optimizer = make_optimizer(labels, learning_rate=1e-3, clip_grad_norm=1.0)
     scheduler = dexvla_scheduler()
     loss_fn = lambda p, b: pointvla_loss(model, p, None, flatten_images(b), scheduler)
-    return dict(params=params, labels=labels, optimizer=optimizer, loss_fn=loss_fn, batches=batches)
+    return dict(model=model, params=params, labels=labels, optimizer=optimizer, loss_fn=loss_fn, batches=batches)
 
 
 def fresh_state(setup):

@@ -62,6 +62,19 @@ def test_vision_per_row_matches_transformers(tiny):
 MAX_NEW = 10  # one compiled decoder for every test of this file
 
 
+def test_remat_and_dot_product_attention_match_transformers(tiny):
+    """config.model.remat / attention (one model with both): the oracle's hidden states, the default's greedy tokens
+    through the KV cache (an export trained with them decodes with them)."""
+    vlm = tiny["vlm"].clone(remat="full", attention="dot_product_attention")
+    hidden = np.asarray(jax.jit(lambda p, *x: vlm.apply({"params": p}, *x))(tiny["params"], *tiny["inputs"]))
+    valid = tiny["np_inputs"][1].astype(bool)
+    assert np.abs(hidden - tiny["hidden"])[valid].max() <= 1e-4
+    out, reference = (greedy_generate(model, tiny["params"], *tiny["inputs"], max_new_tokens=MAX_NEW, eos_token_id=-1,
+                                      pad_token_id=qt.PAD) for model in (vlm, tiny["vlm"]))
+    np.testing.assert_array_equal(np.asarray(out.tokens), np.asarray(reference.tokens))
+    np.testing.assert_allclose(np.asarray(out.hidden), np.asarray(reference.hidden), atol=1e-5)
+
+
 def test_greedy_decoding_matches_generate(tiny):
     max_new = MAX_NEW
     model = tiny["model"]

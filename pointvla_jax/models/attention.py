@@ -11,6 +11,36 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+# "xla": the einsums below; "dot_product_attention": `jax.nn.dot_product_attention` with
+# implementation=None, JAX's choice of kernel (XLA's on CPU and TPU; JAX 0.10 picks XLA on GPUs too).
+ATTENTION_IMPLEMENTATIONS = ("xla", "dot_product_attention")
+
+
+def check_attention_implementation(implementation: str, where: str = "attention") -> None:
+    if implementation not in ATTENTION_IMPLEMENTATIONS:
+        raise ValueError(f"{where}={implementation!r}: unknown attention implementation; expected one of "
+                         f"{ATTENTION_IMPLEMENTATIONS}")
+
+
+def attention(
+    q: Float[Array, "B T N H"],
+    k: Float[Array, "B S K H"],
+    v: Float[Array, "B S K H"],
+    mask: Bool[Array, "B 1|N T S"] | None = None,
+    implementation: str = "xla",
+) -> Float[Array, "B T N H"]:
+    """`dot_product_attention`'s result (same shapes, dtypes and fully-masked rows) by `implementation`
+    (one of ATTENTION_IMPLEMENTATIONS)."""
+    if implementation == "xla":
+        return dot_product_attention(q, k, v, mask)
+    check_attention_implementation(implementation)
+    out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
+    if mask is None:
+        return out
+    # jax.nn gives a query with no key to attend to the mean of all values; this module gives zeros.
+    attends = jnp.any(mask, axis=-1)  # (B, 1|N, T)
+    return jnp.where(jnp.swapaxes(attends, 1, 2)[..., None], out, jnp.zeros((), out.dtype))
+
 
 def dot_product_attention(
     q: Float[Array, "B T N H"],

@@ -29,9 +29,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from pointvla_jax.diffusion import Scheduler, dexvla_scheduler, masked_epsilon_mse
+from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
+from pointvla_jax.models.remat import check_remat_policy
 from pointvla_jax.models.sampling import sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig
 from pointvla_jax.models.tokens import IGNORE_INDEX, QWEN2_VL_EOS_TOKEN_ID, QWEN2_VL_PAD_TOKEN_ID
@@ -48,15 +50,19 @@ class PointVLAConfig:
     pad_token_id: int = QWEN2_VL_PAD_TOKEN_ID  # <|endoftext|>
     vlm_dtype: str = "float32"
     vision_per_row: bool = False  # see Qwen2VL.vision_per_row
+    remat: str = "none"  # of the ViT blocks, LM layers and expert blocks: models.remat.REMAT_POLICIES
+    attention: str = "xla"  # of the ViT, the LM and the expert: models.attention.ATTENTION_IMPLEMENTATIONS
 
     def __post_init__(self):
+        check_remat_policy(self.remat, "PointVLAConfig.remat")
+        check_attention_implementation(self.attention, "PointVLAConfig.attention")
         if self.expert.cond_dim != self.vlm.text_config.hidden_size:
             raise ValueError(f"expert cond_dim {self.expert.cond_dim} must equal the VLM width "
                              f"{self.vlm.text_config.hidden_size}")
 
     @property
     def vlm_module(self) -> Qwen2VL:
-        return Qwen2VL(self.vlm, jnp.dtype(self.vlm_dtype), self.vision_per_row)
+        return Qwen2VL(self.vlm, jnp.dtype(self.vlm_dtype), self.vision_per_row, self.remat, self.attention)
 
 
 class PointVLA(nn.Module):
@@ -66,7 +72,7 @@ class PointVLA(nn.Module):
         cfg = self.config
         self.vlm = cfg.vlm_module
         self.fusion = DexVLAFusion(cfg.vlm.text_config.hidden_size, cfg.using_film)
-        self.expert = ScaleDP(cfg.expert)
+        self.expert = ScaleDP(cfg.expert, cfg.remat, cfg.attention)
 
     # The condition: read by the training forward (`__call__`) and by `fused_condition` at inference.
     # Neither touches the expert, so they run with the {"vlm", "fusion"} subtrees alone.

@@ -73,10 +73,14 @@ class Qwen2VL(nn.Module):
     # Every batch row holds the same cameras at the same sizes (as VLAProcessor makes them with
     # fixed camera sizes): the vision tower then attends row by row, B times cheaper, same result.
     vision_per_row: bool = False
+    # Rematerialisation of the ViT blocks and decoder layers (remat.REMAT_POLICIES) and the attention
+    # implementation (attention.ATTENTION_IMPLEMENTATIONS): the same params and numbers, other costs.
+    remat: str = "none"
+    attention: str = "xla"
 
     def setup(self):
-        self.visual = VisionTower(self.config.vision_config, self.dtype)
-        self.model = TextModel(self.config.text_config, self.dtype)
+        self.visual = VisionTower(self.config.vision_config, self.dtype, self.remat, self.attention)
+        self.model = TextModel(self.config.text_config, self.dtype, self.remat, self.attention)
         if not self.config.tie_word_embeddings:
             self.lm_head = nn.Dense(self.config.text_config.vocab_size, use_bias=False, dtype=self.dtype)
 

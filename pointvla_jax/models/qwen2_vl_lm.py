@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.models.attention import dot_product_attention
+from pointvla_jax.models.attention import attention
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLTextConfig, activation
+from pointvla_jax.models.remat import remat_block
 from pointvla_jax.models.rope import apply_rotary
 
 
@@ -53,6 +54,7 @@ class RMSNorm(nn.Module):
 class Attention(nn.Module):
     config: Qwen2VLTextConfig
     dtype: jnp.dtype = jnp.float32
+    implementation: str = "xla"  # attention.ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Float[Array, "B T D"], cos: Float[Array, "B T H"], sin: Float[Array, "B T H"],
@@ -69,7 +71,7 @@ class Attention(nn.Module):
             k = jax.lax.dynamic_update_slice(cache[0], k.astype(cache[0].dtype), (0, index, 0, 0))
             v = jax.lax.dynamic_update_slice(cache[1], v.astype(cache[1].dtype), (0, index, 0, 0))
             cache = (k, v)
-        out = dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask)
+        out = attention(q, k.astype(q.dtype), v.astype(q.dtype), mask, self.implementation)
         out = nn.Dense(cfg.hidden_size, use_bias=False, dtype=self.dtype, name="o_proj")(
             out.reshape(batch, length, n * h))
         return out, cache
@@ -92,11 +94,12 @@ class Mlp(nn.Module):
 class DecoderLayer(nn.Module):
     config: Qwen2VLTextConfig
     dtype: jnp.dtype = jnp.float32
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x, cos, sin, mask, cache=None, index=None):
         eps = self.config.rms_norm_eps
-        attn_out, cache = Attention(self.config, self.dtype, name="self_attn")(
+        attn_out, cache = Attention(self.config, self.dtype, self.attention, name="self_attn")(
             RMSNorm(eps, self.dtype, name="input_layernorm")(x), cos, sin, mask, cache, index)
         x = x + attn_out
         x = x + Mlp(self.config, self.dtype, name="mlp")(RMSNorm(eps, self.dtype, name="post_attention_layernorm")(x))
@@ -104,15 +107,22 @@ class DecoderLayer(nn.Module):
 
 
 class TextModel(nn.Module):
-    """Token embedding, decoder layers and the final norm (transformers' `Qwen2VLTextModel`)."""
+    """Token embedding, decoder layers and the final norm (transformers' `Qwen2VLTextModel`).
+
+    `remat` (remat.REMAT_POLICIES) rematerialises each decoder layer; `attention` picks the
+    attention implementation (attention.ATTENTION_IMPLEMENTATIONS). Neither changes the params.
+    """
 
     config: Qwen2VLTextConfig
     dtype: jnp.dtype = jnp.float32
+    remat: str = "none"
+    attention: str = "xla"
 
     def setup(self):
         cfg = self.config
         self.embed_tokens = nn.Embed(cfg.vocab_size, cfg.hidden_size, dtype=self.dtype)
-        self.layers = [DecoderLayer(cfg, self.dtype) for _ in range(cfg.num_hidden_layers)]  # layers_{i}
+        layer = remat_block(DecoderLayer, self.remat)
+        self.layers = [layer(cfg, self.dtype, self.attention) for _ in range(cfg.num_hidden_layers)]  # layers_{i}
         self.norm = RMSNorm(cfg.rms_norm_eps, self.dtype)
 
     def embed(self, ids: Int[Array, "B T"]) -> Float[Array, "B T D"]:

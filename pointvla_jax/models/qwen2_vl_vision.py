@@ -18,8 +18,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.models.attention import dot_product_attention, segment_mask
+from pointvla_jax.models.attention import attention, segment_mask
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLVisionConfig, activation
+from pointvla_jax.models.remat import remat_block
 from pointvla_jax.models.rope import apply_rotary, vision_cos_sin
 
 
@@ -50,13 +51,14 @@ def patch_layout(
 class VisionBlock(nn.Module):
     config: Qwen2VLVisionConfig
     dtype: jnp.dtype = jnp.float32
+    attention: str = "xla"  # attention.ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Float[Array, "G P E"], cos: Float[Array, "G P H"], sin: Float[Array, "G P H"],
                  mask: Bool[Array, "G 1 P P"]) -> Float[Array, "G P E"]:
         cfg = self.config
         width = x.shape[-1]
-        attn = _Attention(cfg.num_heads, self.dtype, name="attn")
+        attn = _Attention(cfg.num_heads, self.dtype, self.attention, name="attn")
         x = x + attn(nn.LayerNorm(1e-6, dtype=self.dtype, name="norm1")(x), cos, sin, mask)
         mlp = _Mlp(int(width * cfg.mlp_ratio), width, cfg.hidden_act, self.dtype, name="mlp")
         return x + mlp(nn.LayerNorm(1e-6, dtype=self.dtype, name="norm2")(x))
@@ -65,6 +67,7 @@ class VisionBlock(nn.Module):
 class _Attention(nn.Module):
     num_heads: int
     dtype: jnp.dtype
+    implementation: str
 
     @nn.compact
     def __call__(self, x, cos, sin, mask):
@@ -72,7 +75,7 @@ class _Attention(nn.Module):
         qkv = nn.Dense(3 * width, dtype=self.dtype, name="qkv")(x)
         q, k, v = jnp.moveaxis(qkv.reshape(groups, num_patches, 3, self.num_heads, -1), 2, 0)
         q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
-        out = dot_product_attention(q, k, v, mask)
+        out = attention(q, k, v, mask, self.implementation)
         return nn.Dense(width, dtype=self.dtype, name="proj")(out.reshape(groups, num_patches, width))
 
 
@@ -114,10 +117,16 @@ class PatchMerger(nn.Module):
 
 
 class VisionTower(nn.Module):
-    """Qwen2-VL ViT. Param names mirror transformers' `visual.*` keys."""
+    """Qwen2-VL ViT. Param names mirror transformers' `visual.*` keys.
+
+    `remat` (remat.REMAT_POLICIES) rematerialises each block; `attention` picks the attention
+    implementation (attention.ATTENTION_IMPLEMENTATIONS). Neither changes the params.
+    """
 
     config: Qwen2VLVisionConfig
     dtype: jnp.dtype = jnp.float32
+    remat: str = "none"
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, pixel_values: Float[Array, "P patch"], grid_thw: Int[Array, "I 3"],
@@ -143,7 +152,8 @@ class VisionTower(nn.Module):
         cos, sin = vision_cos_sin(hw.reshape(-1, 2), cfg.embed_dim // cfg.num_heads, cfg.rope_theta)
         cos, sin = cos.reshape(*x.shape[:2], -1), sin.reshape(*x.shape[:2], -1)
         mask = segment_mask(segment)
+        block = remat_block(VisionBlock, self.remat)
         for i in range(cfg.depth):
-            x = VisionBlock(cfg, self.dtype, name=f"blocks_{i}")(x, cos, sin, mask)
+            x = block(cfg, self.dtype, self.attention, name=f"blocks_{i}")(x, cos, sin, mask)
         return PatchMerger(cfg.hidden_size, cfg.spatial_merge_size, self.dtype, name="merger")(
             x.reshape(num_patches, -1))

@@ -30,8 +30,9 @@ import ml_dtypes
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.models.attention import dot_product_attention
+from pointvla_jax.models.attention import attention
 from pointvla_jax.models.injector import PointInjector
+from pointvla_jax.models.remat import remat_block
 from pointvla_jax.points import check_point_cloud
 
 SCALEDP_SIZES = {
@@ -142,6 +143,7 @@ class SelfAttention(nn.Module):
     width: int
     num_heads: int
     dtype: jnp.dtype = jnp.float32
+    implementation: str = "xla"  # attention.ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Float[Array, "B T D"]) -> Float[Array, "B T D"]:
@@ -149,7 +151,7 @@ class SelfAttention(nn.Module):
         head_dim = self.width // self.num_heads
         qkv = nn.Dense(3 * self.width, dtype=self.dtype, kernel_init=XAVIER, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(batch, length, 3, self.num_heads, head_dim), 3, axis=2)
-        out = dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0])
+        out = attention(q[:, :, 0], k[:, :, 0], v[:, :, 0], implementation=self.implementation)
         out = out.reshape(batch, length, self.width)
         return nn.Dense(self.width, dtype=self.dtype, kernel_init=XAVIER, name="proj")(out)
 
@@ -172,9 +174,10 @@ class ScaleDPBlock(nn.Module):
     num_heads: int
     mlp_ratio: float
     dtype: jnp.dtype = jnp.float32
+    attention: str = "xla"
 
     def setup(self):
-        self.attn = SelfAttention(self.width, self.num_heads, dtype=self.dtype)
+        self.attn = SelfAttention(self.width, self.num_heads, dtype=self.dtype, implementation=self.attention)
         self.mlp = Mlp(int(self.width * self.mlp_ratio), self.width, dtype=self.dtype)
         self.adaLN_modulation = nn.Dense(6 * self.width, dtype=self.dtype, kernel_init=ZEROS)
 
@@ -229,9 +232,15 @@ jax.tree_util.register_dataclass(
 
 
 class ScaleDP(nn.Module):
-    """ScaleDP expert: `apply({"params": p}, noisy_actions, timesteps, cond, state, points=None)` → ε̂."""
+    """ScaleDP expert: `apply({"params": p}, noisy_actions, timesteps, cond, state, points=None)` → ε̂.
+
+    `remat` (remat.REMAT_POLICIES) rematerialises each block; `attention` picks the attention
+    implementation (attention.ATTENTION_IMPLEMENTATIONS). Neither changes the params or the numbers.
+    """
 
     config: ScaleDPConfig
+    remat: str = "none"
+    attention: str = "xla"
 
     def setup(self):
         cfg = self.config
@@ -241,7 +250,9 @@ class ScaleDP(nn.Module):
         self.pos_embed = self.param("pos_embed", SMALL_NORMAL, (1, cfg.horizon, cfg.width))
         self.t_embedder = TimestepMLP(cfg.width, dtype=dtype)
         self.cond_obs_emb = nn.Dense(cfg.width, dtype=dtype, kernel_init=SMALL_NORMAL)
-        self.blocks = [ScaleDPBlock(cfg.width, cfg.num_heads, cfg.mlp_ratio, dtype=dtype) for _ in range(cfg.depth)]
+        block = remat_block(ScaleDPBlock, self.remat)
+        self.blocks = [block(cfg.width, cfg.num_heads, cfg.mlp_ratio, dtype=dtype, attention=self.attention)
+                       for _ in range(cfg.depth)]
         self.final_layer = FinalLayer(cfg.width, cfg.action_dim, dtype=dtype)
         if cfg.inject_blocks:
             self.injector = point_injector(cfg)

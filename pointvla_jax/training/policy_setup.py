@@ -80,7 +80,8 @@ def policy_config(config: ml_collections.ConfigDict, processor: VLAProcessor) ->
 def _policy_options(config) -> dict:
     return dict(using_film=config.model.using_film, llm_loss_weight=config.model.llm_loss_weight,
                 max_reasoning_tokens=config.model.max_reasoning_tokens, vlm_dtype=config.model.vlm_dtype,
-                vision_per_row=config.model.vision_per_row)
+                vision_per_row=config.model.vision_per_row, remat=config.model.remat,
+                attention=config.model.attention)
 
 
 def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, rng: jax.Array
