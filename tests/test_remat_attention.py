@@ -119,22 +119,28 @@ MASKS = {
 }
 
 
+@jax.jit
+def _both_implementations(q, k, v, mask, weights):
+    """Per implementation: the output, the gradients of a weighted sum of it, and the bfloat16 output."""
+    def run(implementation):
+        out = attention(q, k, v, mask, implementation)
+        grads = jax.grad(lambda *qkv: jnp.sum(weights * attention(*qkv, mask, implementation)), (0, 1, 2))(q, k, v)
+        bf16 = attention(*(x.astype(jnp.bfloat16) for x in (q, k, v)), mask, implementation)
+        return out, grads, bf16
+    return run("dot_product_attention"), run("xla")
+
+
 @pytest.mark.parametrize("case", MASKS)
 def test_dot_product_attention_matches_the_einsum_attention(case):
     (q, k, v), mask = MASKS[case]
-    reference = attention(q, k, v, mask, "xla")
-    out = attention(q, k, v, mask, "dot_product_attention")
-    assert out.shape == reference.shape and out.dtype == reference.dtype
+    weights = jax.random.normal(jax.random.PRNGKey(1), q.shape)
+    (out, grads, bf16), (reference, reference_grads, reference_bf16) = _both_implementations(q, k, v, mask, weights)
+    assert out.shape == reference.shape and out.dtype == reference.dtype and bf16.dtype == jnp.bfloat16
     np.testing.assert_allclose(out, reference, rtol=1e-5, atol=1e-6)
     if case == "causal_padding_gqa":
         assert not np.asarray(out[1, :5]).any()  # padding queries attend to nothing: zeros, not a mean of values
-    weights = jax.random.normal(jax.random.PRNGKey(1), out.shape)
-    grads = [jax.grad(lambda q, k, v: jnp.sum(weights * attention(q, k, v, mask, impl)), argnums=(0, 1, 2))(q, k, v)
-             for impl in ("dot_product_attention", "xla")]
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), *grads)
-    bf16 = [x.astype(jnp.bfloat16) for x in (q, k, v)]
-    np.testing.assert_allclose(attention(*bf16, mask, "dot_product_attention").astype(jnp.float32),
-                               attention(*bf16, mask, "xla").astype(jnp.float32), atol=2e-2)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), grads, reference_grads)
+    np.testing.assert_allclose(bf16.astype(jnp.float32), reference_bf16.astype(jnp.float32), atol=2e-2)
 
 
 def test_unknown_policy_or_implementation_is_named():
