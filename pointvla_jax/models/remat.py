@@ -29,7 +29,7 @@ def check_remat_policy(policy: str, where: str = "remat") -> None:
                          "(none: keep every activation, full: recompute each block, dots: keep its matmul outputs)")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def remat_block(block: type[nn.Module], policy: str) -> type[nn.Module]:
     """`block` (a flax.linen Module class) with its `__call__` rematerialised under `policy` (REMAT_POLICIES)."""
     check_remat_policy(policy)

@@ -208,6 +208,18 @@ def _flops(compiled) -> float:
     return float((costs or {}).get("flops", 0.0))
 
 
+# XLA:CPU expands the optimization barriers of jax.checkpoint before CSE, which then merges the recomputation
+# with the forward pass: without this flag a CPU dry run shows the memory and FLOPs of no rematerialisation.
+KEEP_REMAT_FLAG = "--xla_disable_hlo_passes=cse_barrier_expander"
+
+
+def warn_if_cpu_drops_remat(remat: str) -> None:
+    flag_set = KEEP_REMAT_FLAG in os.environ.get("XLA_FLAGS", "")
+    if remat != "none" and jax.devices()[0].platform == "cpu" and not flag_set:
+        logger.warning("dry run: config.model.remat=%r on CPU without XLA_FLAGS=%s: XLA:CPU drops the "
+                       "rematerialisation, so memory and FLOPs are those of remat='none'", remat, KEEP_REMAT_FLAG)
+
+
 def dry_run(config: ml_collections.ConfigDict) -> dict:
     """Compiles the config's train step from shapes and writes WORKDIR/dry_run.json; returns its contents."""
     start = time.perf_counter()
@@ -215,6 +227,7 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
         logger.warning("dry run: sizes come from config.model, not from init_checkpoint %s (not read)",
                        config.init_checkpoint)
     policy_cfg = policy_config(config, ConfigProcessor(ConfigVocabulary(config_vocab_size(config))))
+    warn_if_cpu_drops_remat(policy_cfg.remat)
     model = PointVLA(policy_cfg)
     params = jax.eval_shape(lambda rng: init_pointvla(policy_cfg, rng), jax.random.PRNGKey(0))
     labels = make_freeze_labels(config, params)
