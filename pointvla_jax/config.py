@@ -127,7 +127,7 @@ def get_model_config() -> ml_collections.ConfigDict:
         model=dict(vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True,
                    llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False,
                    remat="none", attention="xla"),
-        processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=256),
+        processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=512),
     ))
 
 
