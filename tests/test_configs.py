@@ -184,6 +184,10 @@ BAD = [
      r"config.processor.camera_sizes: camera 'top': size \(30, 56\) must be \(height, width\), positive multiples "
      "of 28"),
     (dict(model__vlm_dtype="fp8"), "config.model.vlm_dtype='fp8'"),
+    (dict(model__remat="selective"), r"config.model.remat='selective': unknown rematerialisation policy; expected "
+                                     r"one of \('none', 'full', 'dots'\)"),
+    (dict(model__attention="flash"), r"config.model.attention='flash': unknown attention implementation; expected "
+                                     r"one of \('xla', 'dot_product_attention'\)"),
     (dict(processor__max_length=0), "config.processor.max_length=0"),
     (dict(init_checkpoint="/nonexistent/ckpt"), "config.init_checkpoint: '/nonexistent/ckpt' is not a directory"),
     (dict(processor__path="/nonexistent/tok"), "config.processor.path: '/nonexistent/tok' is not a directory"),
