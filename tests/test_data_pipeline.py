@@ -58,6 +58,28 @@ def all_samples(config, statistics, split="all", process_index=0, process_count=
     return samples
 
 
+def check_frame_and_chunk(sample: dict, source: dict, stats: dict) -> int:
+    """Asserts a sample is its source episode's step t (state, images, texts) with the chunk
+    action[t : t + CHUNK] (the last action repeated past the end, is_pad there); returns t."""
+    t, length = int(sample["step_index"]), len(source["state"])
+    np.testing.assert_allclose(
+        unnormalize(sample["state"], stats["state"], "mean_std"), source["state"][t], rtol=1e-5, atol=1e-5
+    )
+    expected_pad = np.arange(t, t + CHUNK) >= length
+    np.testing.assert_array_equal(sample["is_pad"], expected_pad)
+    actions = unnormalize(sample["actions"], stats["action"], "min_max")
+    valid = min(CHUNK, length - t)
+    np.testing.assert_allclose(actions[:valid], source["action"][t : t + valid], rtol=1e-5, atol=1e-5)
+    # Past the end the last action repeats (and is_pad masks it).
+    np.testing.assert_allclose(actions[valid:], np.broadcast_to(source["action"][-1], actions[valid:].shape),
+                               rtol=1e-5, atol=1e-5)
+    for cam in ("top", "wrist"):
+        np.testing.assert_array_equal(sample["images"][cam], source["images"][cam][t])
+    assert sample["language_instruction"] == source["language_instruction"]
+    assert sample["reasoning"] == source["reasoning"][t]
+    return t
+
+
 def test_round_trip_values_chunks_and_padding(pc_setup, data_root):
     config, statistics, _ = pc_setup
     stats = statistics["datasets"]["pc"]
@@ -67,29 +89,35 @@ def test_round_trip_values_chunks_and_padding(pc_setup, data_root):
     seen = set()
     for sample in samples:
         source = sources[sample["file_path"]]
-        t, length = int(sample["step_index"]), len(source["state"])
+        t = check_frame_and_chunk(sample, source, stats)
         seen.add((sample["file_path"], t))
-        np.testing.assert_allclose(
-            unnormalize(sample["state"], stats["state"], "mean_std"), source["state"][t], rtol=1e-5, atol=1e-5
-        )
-        expected_pad = np.arange(t, t + CHUNK) >= length
-        np.testing.assert_array_equal(sample["is_pad"], expected_pad)
-        actions = unnormalize(sample["actions"], stats["action"], "min_max")
-        valid = min(CHUNK, length - t)
-        np.testing.assert_allclose(actions[:valid], source["action"][t : t + valid], rtol=1e-5, atol=1e-5)
-        # Past the end the last action repeats (and is_pad masks it).
-        np.testing.assert_allclose(actions[valid:], np.broadcast_to(source["action"][-1], actions[valid:].shape),
-                                   rtol=1e-5, atol=1e-5)
-        for cam in ("top", "wrist"):
-            np.testing.assert_array_equal(sample["images"][cam], source["images"][cam][t])
-        assert sample["language_instruction"] == source["language_instruction"]
-        assert sample["reasoning"] == source["reasoning"][t]
         # 20 + t points all inside the box; 16 drawn without repeats, colours dropped.
         original = {tuple(p) for p in source["point_cloud"][t][:, :3]}
         assert sample["point_cloud"].shape == (16, 3) and sample["point_cloud_valid"] and sample["point_mask"].all()
         assert all(tuple(p) in original for p in sample["point_cloud"])
         assert len({tuple(p) for p in sample["point_cloud"]}) == 16
     assert len(seen) == sum(LENGTHS)
+
+
+def test_frame_stride_keeps_every_kth_frame_with_full_rate_chunks(pc_setup, data_root):
+    config, statistics, _ = pc_setup
+    stride = 3
+    strided = small_config({"pc": config.datasets.pc.path}, frame_stride=stride)
+    sources = data_root["pc"]["episodes"]
+    val_files = {s["file_path"] for s in all_samples(strided, statistics, split="val")}
+    expected = {(f, t) for f, source in sources.items() if f not in val_files
+                for t in range(0, len(source["state"]), stride)}
+    batches = pipeline.numpy_batches(pipeline.make_dataset(strided, "train", statistics, 0, 1))
+    seen = []
+    for batch in itertools.islice(batches, 3 * len(expected) // strided.batch_size):  # ~3 epochs
+        for i in range(len(batch["step_index"])):
+            sample = {k: ({c: v[c][i] for c in v} if isinstance(v, dict) else v[i]) for k, v in batch.items()}
+            seen.append((sample["file_path"], check_frame_and_chunk(sample, sources[sample["file_path"]],
+                                                                    statistics["datasets"]["pc"])))
+    assert set(seen) == expected  # exactly the kept frames, each of them, and no other
+    # Validation is not subsampled: every step of the held-out episodes.
+    val_steps = sum(len(sources[f]["state"]) for f in val_files)
+    assert len(all_samples(strided, statistics, split="val")) == val_steps
 
 
 def test_episode_shorter_than_chunk_pads_exactly(pc_setup):
@@ -223,6 +251,12 @@ def test_min_max_normalisation_spans_minus_one_to_one(data_root, tmp_path):
     actions = np.stack([s["actions"] for s in samples]).reshape(-1, statistics["datasets"]["pc"]["action"]["min"].size)
     np.testing.assert_allclose(actions.min(0), -1, atol=1e-5)
     np.testing.assert_allclose(actions.max(0), 1, atol=1e-5)
+
+
+@pytest.mark.parametrize("stride", [0, -2])
+def test_frame_stride_must_be_a_positive_integer(stride):
+    with pytest.raises(ValueError, match="config.frame_stride"):
+        pipeline.validate_data_config(small_config({"x": "/d"}, frame_stride=stride))
 
 
 @pytest.mark.parametrize(

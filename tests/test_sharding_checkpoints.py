@@ -22,7 +22,12 @@ from pointvla_jax.training.sharding import (
     shard_batch,
     state_shardings,
 )
-from pointvla_jax.training.workdir import WorkdirMismatchError, config_differences, prepare_workdir
+from pointvla_jax.training.workdir import (
+    WorkdirMismatchError,
+    config_differences,
+    fixed_differences,
+    prepare_workdir,
+)
 
 
 def test_mesh_shapes():
@@ -144,6 +149,13 @@ def test_a_workdir_without_checkpoint_starts_afresh_on_a_new_dataset(tmp_path):
 def test_config_differences_name_added_and_removed_keys():
     differences = config_differences({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "d": 3}})
     assert differences == [("a.c", 2, "<absent>"), ("a.d", "<absent>", 3)]
+
+
+def test_a_run_recorded_before_frame_stride_resumes_at_its_default_only():
+    old = {"data": {"chunk_size": 50}}
+    assert fixed_differences(old, {"data": {"chunk_size": 50, "frame_stride": 1, "processor_workers": 4}}) == []
+    assert fixed_differences(old, {"data": {"chunk_size": 50, "frame_stride": 2}}) == [
+        ("data.frame_stride", "<absent>", 2)]
 
 
 def test_truncate_metrics_drops_records_past_the_restored_step(tmp_path):

@@ -22,6 +22,7 @@ P = point_cloud.num_points, C = point_cloud.point_dim):
 
 Train: episodes split by `val_fraction` (seeded, by episode), each host reads
 only its share of them (`jax.process_index()`), shard files shuffled per epoch,
+every `frame_stride`-th frame of an episode kept (its chunk at the full rate),
 frames shuffled in a buffer, datasets mixed by weight, repeated forever.
 Val: the held-out episodes, in order, one pass, last batch kept ("all": every
 episode the same way). Everything is
@@ -62,6 +63,9 @@ def get_data_config() -> ml_collections.ConfigDict:
     config.cameras = ()  # camera order of the batch; () takes the first dataset's cameras
     config.image_size = (224, 224)  # (H, W); () keeps the stored size
     config.chunk_size = 50
+    # Train on the observations of every frame_stride-th step of each episode (0, k, 2k, ...); their
+    # action chunks stay at the recorded rate (action[t : t + chunk_size]). 1: every step.
+    config.frame_stride = 1
     # DexVLA's: state by mean/std, actions to [-1, 1] (the sampler clips to [-1, 1]; see normalization.py)
     config.normalization = ml_collections.ConfigDict({"state": "mean_std", "action": "min_max"})
     config.point_cloud = ml_collections.ConfigDict(
@@ -124,6 +128,10 @@ def validate_data_config(config: ml_collections.ConfigDict, process_count: int =
         raise ValueError("config.point_cloud.crop_low/crop_high: expected 3 values each")
     if config.chunk_size < 1:
         raise ValueError(f"config.chunk_size: must be >= 1, got {config.chunk_size}")
+    stride = config.frame_stride
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"config.frame_stride: must be an integer >= 1 (1 keeps every step, k every k-th "
+                         f"observation of an episode), got {stride!r}")
     if not 0 <= config.val_fraction < 1:
         raise ValueError(f"config.val_fraction: must be in [0, 1), got {config.val_fraction}")
     if config.batch_size < 1 or config.batch_size % process_count:
@@ -303,6 +311,8 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
     def to_trajectory(episode):
         trajectory = transforms.restructure_episode(episode, keys, cameras)
         trajectory = transforms.chunk_actions(trajectory, config.chunk_size)
+        if train:  # chunks first, so a kept frame's chunk is the full-rate action[t : t + K]
+            trajectory = transforms.subsample_frames(trajectory, config.frame_stride)
         return transforms.normalize_trajectory(trajectory, stats, normalization_methods(config.normalization))
 
     frames = episodes.map(to_trajectory, num_parallel_calls=parallel).flat_map(transforms.trajectory_to_frames)

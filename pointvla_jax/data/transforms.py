@@ -7,14 +7,15 @@ resize, crop and sample the points). Each transform is a function of its
 input and explicit arguments only, so they compose in any order the pipeline
 chooses (the Octo convention).
 
-Trajectory dict (T steps, after `restructure_episode` and `chunk_actions`):
+Trajectory dict (T steps, after `restructure_episode` and `chunk_actions`; `subsample_frames`
+then keeps every stride-th step, T -> ceil(T / stride)):
   images:  {cam: string (T,)}  encoded PNG/JPEG
   point_cloud: string (T,)     serialised float32 (N, C) (only with point clouds)
   state:   float32 (T, S)
   actions: float32 (T, K, A)   action chunk from every step, K = chunk_size
   is_pad:  bool (T, K)         chunk entries past the episode end
   language_instruction, reasoning: string (T,)
-  step_index: int32 (T,)
+  step_index: int32 (T,)       the step's position in its episode (kept by `subsample_frames`)
   file_path: string (T,)       the episode's metadata, repeated
 """
 
@@ -74,6 +75,21 @@ def chunk_actions(trajectory: dict, chunk_size: int) -> dict:
     trajectory["is_pad"] = index >= length
     trajectory["actions"] = tf.gather(action, tf.minimum(index, length - 1))
     return trajectory
+
+
+def subsample_frames(trajectory: dict, stride: int) -> dict:
+    """Keeps the observations of steps 0, stride, 2·stride, ... of a trajectory (every (T, ...) entry).
+
+    Run after `chunk_actions`: the chunk of a kept step t is still action[t : t + K] at the
+    recorded rate (and is_pad where t + k >= T), so the policy sees fewer, less correlated
+    frames per epoch while it learns to predict at the robot's control rate. `step_index`
+    keeps the step's position in the episode. stride 1 returns the trajectory unchanged.
+    """
+    if stride == 1:
+        return trajectory
+    length = tf.shape(trajectory["state"])[0]
+    kept = tf.range(0, length, stride)
+    return tf.nest.map_structure(lambda entry: tf.gather(entry, kept), trajectory)
 
 
 def normalize_trajectory(trajectory: dict, stats: dict, methods: dict[str, str]) -> dict:

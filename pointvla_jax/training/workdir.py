@@ -38,7 +38,11 @@ CHECKPOINT_DIR = "checkpoints"
 RESUME_FIXED = ("model", "processor", "data", "freeze", "optimizer", "seed", "batch_size", "use_reasoning")
 # Keys under those prefixes that may change: how fast the input pipeline runs, and the warm-up,
 # which the paper configs derive from num_steps (the schedule follows num_steps; the loop logs it).
-RESUME_FREE = ("data.num_parallel_calls", "data.num_threads", "data.prefetch", "optimizer.warmup_steps")
+RESUME_FREE = ("data.num_parallel_calls", "data.num_threads", "data.prefetch", "data.processor_workers",
+               "data.device_prefetch", "optimizer.warmup_steps")
+# Keys added after runs were recorded without them, with the value every such run had: a stored
+# config that lacks one resumes when the new config keeps that value.
+ADDED_WITH_DEFAULT = {"data.frame_stride": 1}
 # The keys whose change makes the stored statistics and tokenizer stale.
 DERIVED_FROM = ("data.datasets", "data.normalization", "processor")
 
@@ -87,7 +91,8 @@ def config_differences(old: dict, new: dict, prefixes=None) -> list[tuple[str, o
 
 def fixed_differences(old: dict, new: dict) -> list[tuple[str, object, object]]:
     """The differences a resume refuses: keys under RESUME_FIXED, except RESUME_FREE."""
-    return [d for d in config_differences(old, new, RESUME_FIXED) if not _under(d[0], RESUME_FREE)]
+    return [d for d in config_differences(old, new, RESUME_FIXED) if not _under(d[0], RESUME_FREE)
+            and not (d[0] in ADDED_WITH_DEFAULT and d[1] == "<absent>" and d[2] == ADDED_WITH_DEFAULT[d[0]])]
 
 
 def _describe(differences) -> str:
