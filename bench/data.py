@@ -32,22 +32,28 @@ RAW_POINTS = 4096
 POINTS = 1024
 
 
-def synthetic_episode(length: int, seed: int) -> dict:
+def synthetic_episode(length: int, seed: int, cameras=CAMERAS, image_size=IMAGE_SIZE, raw_points: int = RAW_POINTS,
+                      **texts: str) -> dict:
+    """An episode of smooth noisy images (PNGs of a realistic size), random state/action, `raw_points`
+    uniform points per step (0: none) and `texts` (language_instruction, reasoning) as given."""
     rng = np.random.default_rng(seed)
-    ramp = np.linspace(0, 1, IMAGE_SIZE[0])[:, None] * np.linspace(0, 1, IMAGE_SIZE[1])[None, :]
+    ramp = np.linspace(0, 1, image_size[0])[:, None] * np.linspace(0, 1, image_size[1])[None, :]
 
     def image(t, c):
         base = 255 * ramp[..., None] * rng.uniform(0.3, 1, 3) + 20 * np.sin(t + c)
         return np.clip(base + rng.normal(0, 4, base.shape), 0, 255).astype(np.uint8)
 
-    return {
-        "images": {cam: np.stack([image(t, c) for t in range(length)]) for c, cam in enumerate(CAMERAS)},
+    episode = {
+        "images": {cam: np.stack([image(t, c) for t in range(length)]) for c, cam in enumerate(cameras)},
         "state": rng.normal(size=(length, 14)).astype(np.float32),
         "action": rng.normal(size=(length, 14)).astype(np.float32),
-        "point_cloud": rng.uniform(-1.2, 1.2, size=(length, RAW_POINTS, 3)).astype(np.float32),
         "language_instruction": "fold the shirt",
         "file_path": f"synthetic_{seed}",
+        **texts,
     }
+    if raw_points:
+        episode["point_cloud"] = rng.uniform(-1.2, 1.2, size=(length, raw_points, 3)).astype(np.float32)
+    return episode
 
 
 def numpy_loop_farthest_point_indices(xyz: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:

@@ -44,16 +44,18 @@ def inject(kind: str, at_step: int) -> None:
 
         checkpoints.Checkpointer.save = save_then_die
     elif kind == "nan_state_at_step":
-        make_batch, calls = loop.policy_batch, []
+        # Counted on the pipeline's batches, which are read in order (the processor after them runs in
+        # worker threads, which finish in any order).
+        read_batches, count = loop.pipeline.numpy_batches, []
 
-        def batch_with_nan(raw, *args, **kwargs):
-            batch = make_batch(raw, *args, **kwargs)
-            calls.append(None)
-            if len(calls) == at_step:
-                batch["state"] = np.full_like(batch["state"], np.nan)
-            return batch
+        def batches_with_nan(dataset):
+            for batch in read_batches(dataset):
+                count.append(None)
+                if len(count) == at_step:
+                    batch = {**batch, "state": np.full_like(batch["state"], np.nan)}
+                yield batch
 
-        loop.policy_batch = batch_with_nan
+        loop.pipeline.numpy_batches = batches_with_nan
     else:
         raise ValueError(f"unknown fault {kind!r}")
 

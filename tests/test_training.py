@@ -30,8 +30,11 @@ def runs(tmp_path_factory):
     train("full", "--config.export.every=2")
     train("resumed", "--config.stop_after_steps=2")
     interrupted = read_metrics(str(root / "resumed"))
-    train("resumed")
-    train("pmap", "--config.parallel.mode=pmap", "--config.export.enabled=false", devices=2)
+    # Resumed with the processor on the training thread: steps 3-4 equal the threaded run's only if the
+    # input feed's batch i is the serial loop's batch i.
+    train("resumed", "--config.data.processor_workers=0")
+    train("pmap", "--config.parallel.mode=pmap", "--config.export.enabled=false", "--config.data.processor_workers=3",
+          "--config.data.device_prefetch=1", devices=2)
     return dict(root=root, train=train, interrupted=interrupted)
 
 
@@ -50,6 +53,7 @@ def test_run_writes_checkpoints_logs_and_export(runs):
     train_record = [r for r in records if r["split"] == "train"][-1]
     for key in ("loss", "action_loss", "llm_loss", "grad_norm", "learning_rate", "samples_per_second"):
         assert np.isfinite(train_record[key]), key
+    assert all(0 <= r["input_wait_fraction"] <= 1 for r in records if r["split"] == "train")
     assert json.loads((full / "config.json").read_text())["num_steps"] == STEPS
 
 

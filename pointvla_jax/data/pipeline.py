@@ -84,6 +84,11 @@ def get_data_config() -> ml_collections.ConfigDict:
     config.num_parallel_calls = 2
     config.num_threads = 2  # tf.data's private thread pool
     config.prefetch = 2  # batches
+    # The training loop's input feed (training/input_feed.py): threads running the processor (image
+    # resize / normalise / patchify, tokenisation) beside the step, and the finished batches kept on the
+    # devices ahead of it. 0 workers: the processor runs on the training thread, between steps.
+    config.processor_workers = 2
+    config.device_prefetch = 2  # batches (>= 1)
     return config
 
 
@@ -128,6 +133,11 @@ def validate_data_config(config: ml_collections.ConfigDict, process_count: int =
         raise ValueError("config.point_cloud.crop_low/crop_high: expected 3 values each")
     if config.chunk_size < 1:
         raise ValueError(f"config.chunk_size: must be >= 1, got {config.chunk_size}")
+    for key, low, meaning in (("processor_workers", 0, "0 runs the processor on the training thread"),
+                              ("device_prefetch", 1, "batches kept ready on the devices")):
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"config.{key}: must be an integer >= {low} ({meaning}), got {value!r}")
     stride = config.frame_stride
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
         raise ValueError(f"config.frame_stride: must be an integer >= 1 (1 keeps every step, k every k-th "

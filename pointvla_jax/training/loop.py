@@ -9,6 +9,7 @@ and resumed run therefore computes the same losses as an uninterrupted one.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import os
@@ -28,6 +29,7 @@ from pointvla_jax.training import distributed, sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, abstract_like
 from pointvla_jax.training.export import export_policy
+from pointvla_jax.training.input_feed import InputFeed
 from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts, make_optimizer
 from pointvla_jax.training.parallel import make_placement
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_freeze_labels, make_processor
@@ -223,7 +225,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
 
     base_rng = np.asarray(jax.device_get(placement.first_replica(state).rng))
 
-    def prepare(raw: dict, key: jax.Array, index: int) -> dict:
+    def prepare(raw: dict, key: jax.Array, index: int, processor=processor) -> dict:
         batch = policy_batch(raw, processor, train=True, use_points=use_points, use_reasoning=config.use_reasoning)
         noise = diffusion_inputs(key, index, config.batch_size, expert.horizon, expert.action_dim,
                                  scheduler.num_train_timesteps)
@@ -261,14 +263,22 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
                 f"nothing from step {step} on was saved ({saved}). The same config diverges again on resume: "
                 "lower optimizer.learning_rate, set optimizer.clip_grad_norm, or look for NaN/inf in the data.")
 
+    def make_train_batch():
+        """One input worker's transform, with its own processor (a tokenizer is not documented thread-safe)."""
+        own = copy.deepcopy(processor) if data_config.processor_workers else processor
+        return lambda raw, index: prepare(raw, base_rng, index, own)
+
+    # Batch i is prepare(raw batch i, step i) as in a serial loop; the workers only make it earlier.
+    feed = InputFeed(train_batches, make_train_batch, first_index=start_step, workers=data_config.processor_workers,
+                     ahead=data_config.device_prefetch, name="train_input")
     step, status = start_step, "finished"
-    last_time, last_step = time.perf_counter(), step
+    last_time, last_step, last_wait = time.perf_counter(), step, 0.0
     unchecked = None  # (step, metrics) of the step whose loss is checked once the next step is queued
     with _progress(config.num_steps, start_step, is_main) as progress:
         try:
             preempted = guard.requested  # a SIGTERM during setup: nothing new to save
             while step < config.num_steps and not preempted:
-                batch = prepare(next(train_batches), base_rng, step)
+                batch = next(feed)
                 state, metrics = step_fn(state, batch)
                 step, consumed = step + 1, consumed + 1
                 if unchecked is not None:
@@ -277,11 +287,16 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
                 progress.update(1)
                 if step % config.log_every == 0 or step == config.num_steps:
                     now = time.perf_counter()
-                    rate = (step - last_step) * config.batch_size / max(now - last_time, 1e-9)
-                    last_time, last_step = now, step
-                    record = {**placement.fetch(metrics), "samples_per_second": rate}
+                    elapsed = max(now - last_time, 1e-9)
+                    rate = (step - last_step) * config.batch_size / elapsed
+                    # The share of the interval the training thread stood waiting for its next batch.
+                    wait_fraction = min((feed.wait_seconds - last_wait) / elapsed, 1.0)
+                    last_time, last_step, last_wait = now, step, feed.wait_seconds
+                    record = {**placement.fetch(metrics), "samples_per_second": rate,
+                              "input_wait_fraction": wait_fraction}
                     log.write(step, "train", record)
-                    progress.set_postfix(loss=f"{record['loss']:.4f}", samples_s=f"{rate:.1f}")
+                    progress.set_postfix(loss=f"{record['loss']:.4f}", samples_s=f"{rate:.1f}",
+                                         input_wait=f"{wait_fraction:.0%}")
                 if config.eval_every and step % config.eval_every == 0:
                     validate(step)
                 preempted = guard.should_stop(step)
@@ -305,6 +320,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
             elif step < config.num_steps:
                 status = "stopped"
         finally:
+            feed.close()  # before the checkpointer: no worker is left transferring a batch
             checkpointer.close()
     export_dir = None
     if status == "finished" and config.export.enabled and is_main:
