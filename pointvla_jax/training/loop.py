@@ -10,6 +10,7 @@ and resumed run therefore computes the same losses as an uninterrupted one.
 from __future__ import annotations
 
 import copy
+import itertools
 import json
 import logging
 import os
@@ -59,7 +60,21 @@ def configure_logging(verbose: bool = False) -> None:
     absl_logging.set_verbosity(absl_logging.INFO if verbose else absl_logging.WARNING)
     for name in CHATTY_LOGGERS:
         logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
+    if not verbose and not any(isinstance(f, _QuietSaveWaits) for f in logging.getLogger("absl").filters):
+        logging.getLogger("absl").addFilter(_QuietSaveWaits())
     logging.getLogger("pointvla_jax").setLevel(logging.INFO)
+
+
+class _QuietSaveWaits(logging.Filter):
+    """Drops orbax's warning that a save waited over 1 s for the previous one to finish.
+
+    With a small `checkpoint_every` and the input off the training thread, steps come faster than a
+    busy host writes checkpoints, and orbax warns at every save; the wait itself is expected (a save
+    never overlaps the previous one), and the console stays the progress bar and this project's lines.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Waiting for previous save to complete")
 
 
 def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
@@ -268,8 +283,13 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
         own = copy.deepcopy(processor) if data_config.processor_workers else processor
         return lambda raw, index: prepare(raw, base_rng, index, own)
 
-    # Batch i is prepare(raw batch i, step i) as in a serial loop; the workers only make it earlier.
-    feed = InputFeed(train_batches, make_train_batch, first_index=start_step, workers=data_config.processor_workers,
+    # Batch i is prepare(raw batch i, step i) as in a serial loop; the workers only make it earlier, and
+    # make none past the last step this process trains (work that would compete with the final saves).
+    last_step_here = config.num_steps
+    if config.stop_after_steps:
+        last_step_here = min(last_step_here, start_step + config.stop_after_steps)
+    feed = InputFeed(itertools.islice(train_batches, max(last_step_here - start_step, 0)), make_train_batch,
+                     first_index=start_step, workers=data_config.processor_workers,
                      ahead=data_config.device_prefetch, name="train_input")
     step, status = start_step, "finished"
     last_time, last_step, last_wait = time.perf_counter(), step, 0.0
