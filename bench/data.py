@@ -115,12 +115,17 @@ def time_pipeline(config, statistics, batches: int, warmup: int = 3) -> float:
     from pointvla_jax.data import pipeline
 
     iterator = pipeline.numpy_batches(pipeline.make_dataset(config, "train", statistics, 0, 1))
+    return samples_per_second(iterator, config.batch_size, batches, warmup)
+
+
+def samples_per_second(iterator, batch_size: int, batches: int, warmup: int) -> float:
+    """The rate of `batches` batches of `iterator`, after `warmup` untimed ones."""
     for _ in itertools.islice(iterator, warmup):
         pass
     start = time.perf_counter()
     for _ in itertools.islice(iterator, batches):
         pass
-    return batches * config.batch_size / (time.perf_counter() - start)
+    return batches * batch_size / (time.perf_counter() - start)
 
 
 def main() -> None:

@@ -25,7 +25,6 @@ Prints the CPU (bench/machine.py) and writes bench/results/input_feed_{part}.jso
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 import subprocess
@@ -36,7 +35,7 @@ import time
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import numpy as np
-from data import synthetic_episode, time_pipeline
+from data import samples_per_second, synthetic_episode, time_pipeline
 from machine import describe_machine, machine_line
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -76,12 +75,7 @@ def time_feed(config, statistics, processor, workers: int, batches: int, warmup:
 
     raw = pipeline.numpy_batches(pipeline.make_dataset(config, "train", statistics, 0, 1))
     with InputFeed(raw, make_transform, workers=workers, ahead=2, name="bench_feed") as feed:
-        for _ in itertools.islice(feed, warmup):
-            pass
-        start = time.perf_counter()
-        for _ in itertools.islice(feed, batches):
-            pass
-        return batches * config.batch_size / (time.perf_counter() - start)
+        return samples_per_second(feed, config.batch_size, batches, warmup)
 
 
 def run_pipeline(args, machine: dict) -> dict:
