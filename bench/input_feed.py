@@ -50,7 +50,7 @@ def paper_processor(directory: str):
     from pointvla_jax.data.processor import VLAProcessor, length_buckets_by
     from pointvla_jax.data.tokenizer import build_tiny_processor_dir
 
-    build_tiny_processor_dir(directory, [INSTRUCTION, REASONING], vocab_size=256)
+    build_tiny_processor_dir(directory, [INSTRUCTION, REASONING])
     return VLAProcessor(directory, {cam: CAMERA_SIZE for cam in CAMERAS}, max_length=512,
                         length_buckets=length_buckets_by(128, 512))
 
