@@ -10,8 +10,8 @@ Evaluate the export (closed loop in the simulator, or --config.eval.mode=offline
         --config.num_episodes=1 --config.eval.sim.max_steps=50 --config.output_dir=/tmp/pointvla_tiny_eval
 
 Its tokenizer is trained on the dataset's few texts, so the simulator's instructions take many
-tokens: TransferCube's prompt fits max_length=160, Insertion's (180 tokens) needs
---config.processor.max_length=192 with --config.eval.sim.tasks="('transfer_cube','insertion')".
+tokens: TransferCube's prompt takes 84, Insertion's 110 (both fit max_length=160; add Insertion with
+--config.eval.sim.tasks="('transfer_cube','insertion')").
 
 Overrides that matter: --config.num_steps, --config.batch_size, --config.parallel.mode=pmap,
 --config.parallel.fsdp=2, --config.parallel.grad_accum_steps=2, --config.freeze=pointvla.
@@ -74,6 +74,5 @@ def get_config(arg=None):
     # In the simulator the tiny policy's two cameras are rendered by the scene's top and left wrist cameras.
     config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top", "wrist": "left_wrist"})
     config.eval.sim.image_size = (56, 56)
-    # Insertion's prompt is over max_length with the tiny tokenizer (see above).
     config.eval.sim.tasks = ("transfer_cube",)
     return config

@@ -274,10 +274,11 @@ def test_tiny_eval_defaults_fit_and_long_prompts_are_refused(fake_tiny_export):
     config = importlib.import_module("configs.tiny").get_config()
     config.checkpoint = fake_tiny_export
     validate_config(config, "eval")  # the defaults work
-    # Insertion's instruction takes 180 tokens with the tiny tokenizer: the old default (both tasks) failed.
+    # With the tiny tokenizer TransferCube's prompt takes 84 tokens and Insertion's 110.
     config.eval.sim.tasks = ("transfer_cube", "insertion")
-    with pytest.raises(ValueError, match=r"the prompt of 'insertion' is 180 tokens .* over "
-                                         r"config.processor.max_length=160; pass --config.processor.max_length=180"):
+    config.processor.max_length = 90
+    with pytest.raises(ValueError, match=r"the prompt of 'insertion' is 110 tokens .* over "
+                                         r"config.processor.max_length=90; pass --config.processor.max_length=110"):
         validate_config(config, "eval")
     config.processor.max_length = 192  # what the tiny config's docstring says
     validate_config(config, "eval")
