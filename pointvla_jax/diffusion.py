@@ -249,6 +249,16 @@ def sample_loop(
     return x
 
 
+def masked_epsilon_sse(pred: Float[Array, "B T A"], target: Float[Array, "B T A"],
+                       is_pad: Bool[Array, "B T"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """(sum, count) float32 of DexVLA's loss: squared errors with padded chunk steps zeroed, and the number
+    of elements B·T·A the mean divides by, padded ones included (DexVLA's denominator)."""
+    if pred.shape != target.shape or is_pad.shape != pred.shape[:2]:
+        raise ValueError(f"loss shapes disagree: pred {pred.shape}, target {target.shape}, is_pad {is_pad.shape}")
+    squared = jnp.square(pred.astype(jnp.float32) - target.astype(jnp.float32))
+    return jnp.sum(squared * (~is_pad)[..., None]), jnp.asarray(squared.size, jnp.float32)
+
+
 def masked_epsilon_mse(pred: Float[Array, "B T A"], target: Float[Array, "B T A"],
                        is_pad: Bool[Array, "B T"]) -> Float[Array, ""]:
     """DexVLA's loss: the element-wise MSE with padded chunk steps zeroed, averaged over all elements.
@@ -256,7 +266,20 @@ def masked_epsilon_mse(pred: Float[Array, "B T A"], target: Float[Array, "B T A"
     The mean runs over every element, padded ones included, exactly as
     `(mse * ~is_pad[..., None]).mean()` in DexVLA's ScaleDP.
     """
-    if pred.shape != target.shape or is_pad.shape != pred.shape[:2]:
-        raise ValueError(f"loss shapes disagree: pred {pred.shape}, target {target.shape}, is_pad {is_pad.shape}")
-    squared = jnp.square(pred.astype(jnp.float32) - target.astype(jnp.float32))
-    return jnp.mean(squared * (~is_pad)[..., None])
+    total, count = masked_epsilon_sse(pred, target, is_pad)
+    return total / count
+
+
+def training_draws(row_keys: Array, horizon: int, action_dim: int,
+                   num_train_timesteps: int) -> tuple[Float[Array, "B T A"], Int[Array, " B"]]:
+    """DexVLA's training noise (B, T, A) f32 ~ N(0, 1) and timesteps (B,) int32 ~ U[0, num_train_timesteps).
+
+    Row b draws from its own key `row_keys[b]` (B, 2) uint32 (or (B,) typed keys) alone, so a row's
+    numbers do not depend on which device or micro-batch holds it.
+    """
+    def draw(key):
+        noise_key, time_key = jax.random.split(key)
+        return (jax.random.normal(noise_key, (horizon, action_dim), jnp.float32),
+                jax.random.randint(time_key, (), 0, num_train_timesteps, jnp.int32))
+
+    return jax.vmap(draw)(row_keys)

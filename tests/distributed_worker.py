@@ -22,13 +22,13 @@ import numpy as np  # noqa: E402
 
 from configs import tiny  # noqa: E402
 from pointvla_jax.diffusion import dexvla_scheduler  # noqa: E402
-from pointvla_jax.models.pointvla import init_pointvla, pointvla_loss  # noqa: E402
+from pointvla_jax.models.pointvla import init_pointvla, pointvla_loss_terms  # noqa: E402
 from pointvla_jax.training import sharding  # noqa: E402
 from pointvla_jax.training.batches import flatten_images, policy_batch  # noqa: E402
 from pointvla_jax.training.optimizer import make_optimizer  # noqa: E402
 from pointvla_jax.training.parallel import JitPlacement  # noqa: E402
 from pointvla_jax.training.policy_setup import make_freeze_labels, make_processor, policy_config  # noqa: E402
-from pointvla_jax.training.train_step import diffusion_inputs, init_train_state  # noqa: E402
+from pointvla_jax.training.train_step import init_train_state  # noqa: E402
 
 STEPS, BATCH = 3, 8
 REASONINGS = [b"", b"grasp", b"grasp the red box", b"", b"lift it up now", b"box", b"", b"grasp the box and lift it"]
@@ -43,10 +43,7 @@ def global_batch(processor, config, index: int) -> dict:
                state=rng.normal(size=(BATCH, expert.state_dim)).astype(np.float32),
                actions=rng.normal(size=(BATCH, expert.horizon, expert.action_dim)).astype(np.float32),
                is_pad=np.arange(expert.horizon)[None] >= rng.integers(4, expert.horizon + 1, (BATCH, 1)))
-    batch = policy_batch(raw, processor, train=True, use_points=False)
-    batch.update(jax.device_get(diffusion_inputs(jax.random.PRNGKey(0), index, BATCH, expert.horizon,
-                                                 expert.action_dim, 100)))
-    return batch
+    return policy_batch(raw, processor, train=True, use_points=False)
 
 
 def run(mesh, rows: slice, step_args: tuple, state, processor, config) -> tuple[list[float], list[float]]:
@@ -74,7 +71,7 @@ def main(processor_dir: str, out_path: str) -> None:
     labels = make_freeze_labels(config, params)
     optimizer = make_optimizer(labels, 1e-3)
     scheduler = dexvla_scheduler()
-    loss_fn = lambda p, batch: pointvla_loss(model, p, None, flatten_images(batch), scheduler)
+    loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
     state = jax.device_get(init_train_state(params, optimizer, 0))
     step_args = (loss_fn, optimizer, labels, 1e-3)
 

@@ -12,7 +12,6 @@ from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.data.tokenizer import build_tiny_processor_dir
 from pointvla_jax.training.batches import policy_batch
 from pointvla_jax.training.dry_run import DRY_RUN_FILE, abstract_batch, config_vocab_size, dry_run
-from pointvla_jax.training.train_step import diffusion_inputs
 
 KEYS = {"devices", "global_batch", "seq_len", "params", "trainable_params", "per_device_bytes", "flops_per_step"}
 
@@ -69,7 +68,6 @@ def test_abstract_batch_is_what_the_loop_feeds(tmp_path):
                is_pad=np.zeros((rows, expert.horizon), bool),
                point_cloud=np.zeros((rows, 32, expert.point_dim), np.float32), point_mask=np.ones((rows, 32), bool))
     real = policy_batch(raw, processor, train=True, use_points=True)
-    real.update(diffusion_inputs(jax.random.PRNGKey(0), 0, rows, expert.horizon, expert.action_dim, 100))
     shapes = {k: (tuple(np.shape(v)), np.asarray(v).dtype) for k, v in real.items()}
     expected = {k: (v.shape, np.dtype(v.dtype)) for k, v in abstract_batch(config, rows, 160).items()}
     assert shapes == expected

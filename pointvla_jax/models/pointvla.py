@@ -6,7 +6,8 @@ expert while the VLM, the fusion and the injector train.
 
 Training (`pointvla_loss`): the VLM reads the prompt and the teacher-forced answer, the
 fusion splits them by the label mask, and the loss is DexVLA's ε-MSE masked by `is_pad`
-plus `llm_loss_weight` x the LM cross-entropy on the answer. Inference (`sample_actions`):
+plus `llm_loss_weight` x the LM cross-entropy on the answer; `pointvla_loss_terms` returns both as
+(sum, count) so the train step averages over the global batch. Inference (`sample_actions`):
 optionally greedy-decode the reasoning first (KV cache, one while_loop), fuse the prompt
 and the fed-back reasoning tokens as DexVLA's `evaluate` does, then one compiled DDIM loop.
 
@@ -28,7 +29,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.diffusion import Scheduler, dexvla_scheduler, masked_epsilon_mse
+from pointvla_jax.diffusion import Scheduler, dexvla_scheduler, masked_epsilon_sse, training_draws
+from pointvla_jax.losses import LossTerm, term_mean, weighted_means
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
@@ -112,37 +114,62 @@ def init_pointvla(config: PointVLAConfig, rng: jax.Array) -> dict:
     return variables["params"]
 
 
-def lm_cross_entropy(logits: Float[Array, "B L V"], labels: Int[Array, "B L"]) -> Float[Array, ""]:
-    """Next-token cross-entropy averaged over the labelled targets (torch's CrossEntropyLoss, ignore -100)."""
+def lm_cross_entropy_sum(logits: Float[Array, "B L V"], labels: Int[Array, "B L"]
+                         ) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """(sum, count) float32: the next-token cross-entropy summed over the labelled targets, and their number."""
     logits, targets = logits[:, :-1].astype(jnp.float32), labels[:, 1:]
     valid = targets != IGNORE_INDEX
     log_probs = jax.nn.log_softmax(logits, axis=-1)
     picked = jnp.take_along_axis(log_probs, jnp.where(valid, targets, 0)[..., None], axis=-1)[..., 0]
-    return -jnp.sum(jnp.where(valid, picked, 0.0)) / jnp.maximum(valid.sum(), 1)
+    return -jnp.sum(jnp.where(valid, picked, 0.0)), valid.sum().astype(jnp.float32)
+
+
+def lm_cross_entropy(logits: Float[Array, "B L V"], labels: Int[Array, "B L"]) -> Float[Array, ""]:
+    """Next-token cross-entropy averaged over the labelled targets (torch's CrossEntropyLoss, ignore -100)."""
+    return term_mean(*lm_cross_entropy_sum(logits, labels))
+
+
+def _loss_terms(model: PointVLA, params, batch: dict, noise: Float[Array, "B T A"], timesteps: Int[Array, " B"],
+                scheduler: Scheduler) -> dict[str, LossTerm]:
+    noisy = scheduler.add_noise(batch["actions"], noise, timesteps)
+    eps, logits = model.apply({"params": params}, batch["input_ids"], batch["attention_mask"], batch["pixel_values"],
+                              batch["image_grid_thw"], batch["labels"], noisy, timesteps, batch["state"],
+                              batch.get("points"), batch.get("points_mask"))
+    return {"action_loss": LossTerm(*masked_epsilon_sse(eps, noise, batch["is_pad"])),
+            "llm_loss": LossTerm(*lm_cross_entropy_sum(logits, batch["labels"]), model.config.llm_loss_weight)}
+
+
+def pointvla_loss_terms(model: PointVLA, params, batch: dict, row_keys: Array,
+                        scheduler: Scheduler | None = None) -> dict[str, LossTerm]:
+    """The training objective as (sum, count) terms: `action_loss` (ε-MSE masked by is_pad, over B·T·A elements as
+    DexVLA) and `llm_loss` (cross-entropy over the labelled answer tokens, weight `llm_loss_weight`).
+
+    Row b's noise and timestep come from its own key `row_keys[b]` ((B, 2) uint32, `diffusion.training_draws`).
+    The train step divides the totals, added over the global batch, by the global counts (`losses.LossTerm`).
+    """
+    scheduler = scheduler or dexvla_scheduler()
+    horizon, action_dim = batch["actions"].shape[1:]
+    noise, timesteps = training_draws(row_keys, horizon, action_dim, scheduler.num_train_timesteps)
+    return _loss_terms(model, params, batch, noise, timesteps, scheduler)
 
 
 def pointvla_loss(model: PointVLA, params, rng: jax.Array, batch: dict, scheduler: Scheduler | None = None):
-    """(loss, metrics): ε-MSE masked by is_pad + llm_loss_weight x LM cross-entropy on the answer.
+    """(loss, metrics) of one batch: ε-MSE masked by is_pad + llm_loss_weight x LM cross-entropy on the answer.
 
     Timesteps are uniform over the train schedule and the noise standard normal, as DexVLA's ScaleDP;
     a batch may carry its own `noise` (B, T, A) f32 and `timesteps` (B,) int32 instead (rng unused then).
+    Training runs `pointvla_loss_terms` instead, whose means are over the global batch.
     """
     scheduler = scheduler or dexvla_scheduler()
     actions = batch["actions"]
-    if "noise" in batch:  # drawn by the caller for the global batch (training.train_step.diffusion_inputs)
+    if "noise" in batch:
         noise, timesteps = batch["noise"], batch["timesteps"]
     else:
         noise_rng, t_rng = jax.random.split(rng)
         noise = jax.random.normal(noise_rng, actions.shape, jnp.float32)
         timesteps = jax.random.randint(t_rng, (actions.shape[0],), 0, scheduler.num_train_timesteps)
-    noisy = scheduler.add_noise(actions, noise, timesteps)
-    eps, logits = model.apply({"params": params}, batch["input_ids"], batch["attention_mask"], batch["pixel_values"],
-                              batch["image_grid_thw"], batch["labels"], noisy, timesteps, batch["state"],
-                              batch.get("points"), batch.get("points_mask"))
-    action_loss = masked_epsilon_mse(eps, noise, batch["is_pad"])
-    llm_loss = lm_cross_entropy(logits, batch["labels"])
-    loss = action_loss + model.config.llm_loss_weight * llm_loss
-    return loss, {"loss": loss, "action_loss": action_loss, "llm_loss": llm_loss}
+    loss, means = weighted_means(_loss_terms(model, params, batch, noise, timesteps, scheduler))
+    return loss, {"loss": loss, **means}
 
 
 class PolicyOutput(NamedTuple):

@@ -41,13 +41,13 @@ import numpy as np
 from pointvla_jax.data.processor import check_length_buckets
 from pointvla_jax.data.tokenizer import SPECIAL_TOKENS
 from pointvla_jax.diffusion import dexvla_scheduler
-from pointvla_jax.models.pointvla import PointVLA, init_pointvla, pointvla_loss
+from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
 from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images
-from pointvla_jax.training.optimizer import count_parameters, learning_rate_schedule, make_optimizer
+from pointvla_jax.training.initial_state import random_params, training_setup
+from pointvla_jax.training.optimizer import count_parameters
 from pointvla_jax.training.parallel import MODES, JitPlacement, PmapPlacement
-from pointvla_jax.training.policy_setup import make_freeze_labels, policy_config
-from pointvla_jax.training.train_step import init_train_state
+from pointvla_jax.training.policy_setup import policy_config
 
 logger = logging.getLogger(__name__)
 
@@ -117,11 +117,11 @@ def image_patches(config: ml_collections.ConfigDict) -> list[tuple[int, int, int
 
 
 def abstract_batch(config: ml_collections.ConfigDict, batch_size: int, seq_len: int) -> dict[str, jax.ShapeDtypeStruct]:
-    """The shapes and dtypes of a training batch as the loop feeds it to the step (`policy_batch` + noise).
+    """The shapes and dtypes of a training batch as the loop feeds it to the step (`policy_batch`'s).
 
     input_ids, attention_mask, labels (B, L) int32; pixel_values (B, P, 1176) f32;
     image_grid_thw (B, cameras, 3) int32; state (B, S) f32; actions (B, T, A) f32;
-    is_pad (B, T) bool; noise (B, T, A) f32; timesteps (B,) int32; with injection blocks
+    is_pad (B, T) bool; with injection blocks
     points (B, N, point_dim) f32 and points_mask (B, N) bool.
     """
     expert = config.model.expert
@@ -135,8 +135,7 @@ def abstract_batch(config: ml_collections.ConfigDict, batch_size: int, seq_len: 
                  pixel_values=spec((batch_size, patches, CHANNELS * TEMPORAL_PATCH * PATCH * PATCH), jnp.float32),
                  image_grid_thw=spec((batch_size, len(grids), 3), jnp.int32),
                  state=spec((batch_size, expert.state_dim), jnp.float32), actions=spec(chunk, jnp.float32),
-                 is_pad=spec(chunk[:2], jnp.bool_), noise=spec(chunk, jnp.float32),
-                 timesteps=spec((batch_size,), jnp.int32))
+                 is_pad=spec(chunk[:2], jnp.bool_))
     if expert.inject_blocks:
         points = config.data.point_cloud.num_points
         batch.update(points=spec((batch_size, points, expert.point_dim), jnp.float32),
@@ -216,15 +215,13 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
                        config.init_checkpoint)
     policy_cfg = policy_config(config, ConfigProcessor(ConfigVocabulary(config_vocab_size(config))))
     model = PointVLA(policy_cfg)
-    params = jax.eval_shape(lambda rng: init_pointvla(policy_cfg, rng), jax.random.PRNGKey(0))
-    labels = make_freeze_labels(config, params)
+    # The loop's abstract state (training/initial_state.py), for a from-scratch init.
+    setup = training_setup(config, model, random_params(policy_cfg, jax.random.PRNGKey(config.seed)))
+    params, labels, optimizer, schedule = setup.abstract_params, setup.labels, setup.optimizer, setup.schedule
+    state = setup.abstract_state
     counts = count_parameters(params, labels)
-    opt = config.optimizer
-    schedule = learning_rate_schedule(opt.learning_rate, config.num_steps, opt.warmup_steps, opt.decay)
-    optimizer = make_optimizer(labels, schedule, opt.b1, opt.b2, opt.weight_decay, opt.clip_grad_norm or None)
     scheduler = dexvla_scheduler()
-    state = jax.eval_shape(lambda p: init_train_state(p, optimizer, config.seed), params)
-    loss_fn = lambda p, batch: pointvla_loss(model, p, None, flatten_images(batch), scheduler)
+    loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
     # The longest a batch is padded to: processor.max_length, the last of its length buckets.
     seq_len = config.processor.max_length
     check_length_buckets(config.processor.get("length_buckets", ()), seq_len)
@@ -235,9 +232,8 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
         mesh = sharding.make_mesh(fsdp=parallel.fsdp)
         sharding.check_global_batch(config.batch_size, mesh)
         placement = JitPlacement(mesh, state)
-        shardings = placement.state_shardings
         step = placement.train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
-        args = (_with_sharding(state, shardings),
+        args = (placement.abstract_state(state),
                 _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch)))
         devices, layout = mesh.size, {axis: int(n) for axis, n in mesh.shape.items()}
     elif parallel.mode == "pmap":

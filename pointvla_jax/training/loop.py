@@ -3,7 +3,7 @@
 Exact resume: the train state (params, optimizer state, base RNG, step) is
 checkpointed with the number of batches consumed; the data pipeline is
 deterministic for a seed, so a resumed run rebuilds it and skips that many
-batches, and the step's noise comes from `fold_in(rng, step)`. An interrupted
+batches, and the step draws its noise from `fold_in(rng, step)` itself. An interrupted
 and resumed run therefore computes the same losses as an uninterrupted one.
 """
 
@@ -23,15 +23,15 @@ from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.data.text import as_text
 from pointvla_jax.diffusion import dexvla_scheduler
-from pointvla_jax.models.pointvla import pointvla_loss
+from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
 from pointvla_jax.training import distributed, sharding
 from pointvla_jax.training.batches import flatten_images, policy_batch
-from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, abstract_like
+from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard
 from pointvla_jax.training.export import export_policy
-from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts, make_optimizer
+from pointvla_jax.training.initial_state import random_params, training_setup
+from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts
 from pointvla_jax.training.parallel import make_placement
-from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_freeze_labels, make_processor
-from pointvla_jax.training.train_step import diffusion_inputs, init_train_state
+from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_processor, policy_config
 from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
 
 logger = logging.getLogger(__name__)
@@ -182,35 +182,34 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if trains_tokenizer else ())
     distributed.wait_for_all_processes("processor_ready")  # process 0 trained the tiny tokenizer alone
     processor = make_processor(config, processor_dir)
-    model, params = initial_policy(config, processor, jax.random.PRNGKey(config.seed))
+    model, make_params, host_params = _initial_params(config, processor)
     expert = model.config.expert
     pipeline.check_statistics_dimensions(statistics, expert.state_dim, expert.action_dim)
-    labels = make_freeze_labels(config, params)
-    counts = log_parameter_counts(params, labels, logger)
-    opt = config.optimizer
-    schedule = learning_rate_schedule(opt.learning_rate, config.num_steps, opt.warmup_steps, opt.decay)
-    optimizer = make_optimizer(labels, schedule, opt.b1, opt.b2, opt.weight_decay, opt.clip_grad_norm or None)
+    setup = training_setup(config, model, make_params, *host_params)
+    counts = log_parameter_counts(setup.abstract_params, setup.labels, logger)
     scheduler = dexvla_scheduler()
-    loss_fn = lambda p, batch: pointvla_loss(model, p, None, flatten_images(batch), scheduler)
-    state = init_train_state(params, optimizer, config.seed)
+    loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
 
     parallel = config.parallel
     mesh = sharding.make_mesh(fsdp=parallel.fsdp)
     local_batch = sharding.check_global_batch(config.batch_size, mesh)
-    placement = make_placement(parallel.mode, mesh, state)
-    distributed.wait_for_all_processes("state_ready")  # the first cross-process transfer follows
-    state = placement.put_state(state)
-    step_fn = placement.train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
+    placement = make_placement(parallel.mode, mesh, setup.abstract_state)
+    step_fn = placement.train_step(loss_fn, setup.optimizer, setup.labels, setup.schedule, parallel.grad_accum_steps)
     eval_fn = placement.eval_step(loss_fn)
 
     checkpointer = Checkpointer(workdir, save_every=config.checkpoint_every, max_to_keep=config.keep_checkpoints)
     start_step, consumed = 0, 0
+    distributed.wait_for_all_processes("state_ready")  # the first cross-process transfer follows
     if checkpointer.latest_step() is not None:
-        restored, meta = checkpointer.restore(abstract_like(placement.first_replica(state)))
+        # Straight into the state's shardings; nothing is initialised first.
+        restored, meta = checkpointer.restore(placement.abstract_state(setup.abstract_state))
         state = placement.put_state(restored)
         start_step, consumed = int(meta["step"]), int(meta["batches_consumed"])
         logger.info("resumed from step %d (%d batches consumed)", start_step, consumed)
         _log_schedule_change(config, meta, start_step)
+    else:
+        state = placement.create_state(setup.init_state, *setup.init_args)
+    del host_params, setup  # an init_checkpoint's host copy is on the devices now
 
     use_points = bool(expert.inject_blocks)
     train_batches = pipeline.numpy_batches(
@@ -221,15 +220,9 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
                     f"{counts['trainable']:,}", f"{counts['frozen']:,}", config.num_steps, config.batch_size,
                     mesh.size, parallel.mode, parallel.fsdp)
 
-    base_rng = np.asarray(jax.device_get(placement.first_replica(state).rng))
-
-    def prepare(raw: dict, key: jax.Array, index: int) -> dict:
+    def prepare(raw: dict) -> dict:
+        # The diffusion noise is drawn inside the step (train_step.row_keys): the batch is data alone.
         batch = policy_batch(raw, processor, train=True, use_points=use_points, use_reasoning=config.use_reasoning)
-        noise = diffusion_inputs(key, index, config.batch_size, expert.horizon, expert.action_dim,
-                                 scheduler.num_train_timesteps)
-        # Every process draws the global noise and keeps its own rows.
-        rows = slice(jax.process_index() * local_batch, (jax.process_index() + 1) * local_batch)
-        batch.update({k: np.asarray(v)[rows] for k, v in noise.items()})
         return placement.put_batch(batch)
 
     def validate(step: int) -> None:
@@ -240,7 +233,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
         for index, raw in enumerate(pipeline.numpy_batches(pipeline.make_dataset(data_config, "val", statistics))):
             if index >= config.val_batches or len(raw["state"]) != local_batch:
                 break  # an incomplete last batch would not split over the devices
-            metrics = placement.fetch(eval_fn(state.params, prepare(raw, val_key, index)))
+            batch_key = np.asarray(jax.random.fold_in(val_key, index))  # host: placed as the step wants it
+            metrics = placement.fetch(eval_fn(state.params, prepare(raw), batch_key))
             totals = {k: totals.get(k, 0.0) + v for k, v in metrics.items()}
             count += 1
         if count:
@@ -268,7 +262,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
         try:
             preempted = guard.requested  # a SIGTERM during setup: nothing new to save
             while step < config.num_steps and not preempted:
-                batch = prepare(next(train_batches), base_rng, step)
+                batch = prepare(next(train_batches))
                 state, metrics = step_fn(state, batch)
                 step, consumed = step + 1, consumed + 1
                 if unchecked is not None:
@@ -321,6 +315,16 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
         logger.warning("stopped at step %d of %d (%s); %s: rerun the same command to resume", step,
                        config.num_steps, "SIGTERM" if status == "preempted" else "stop_after_steps", saved)
     return {"step": step, "workdir": workdir, "export": export_dir, "status": status}
+
+
+def _initial_params(config: ml_collections.ConfigDict, processor) -> tuple:
+    """(model, make_params, host params): a random init traced in the state's shardings, or `init_checkpoint`'s
+    params read to host memory (with a fresh injector where it has none) and split over the devices from there."""
+    if config.init_checkpoint:
+        model, params = initial_policy(config, processor, jax.random.PRNGKey(config.seed))
+        return model, lambda loaded: loaded, (params,)
+    policy_cfg = policy_config(config, processor)
+    return PointVLA(policy_cfg), random_params(policy_cfg, jax.random.PRNGKey(config.seed)), ()
 
 
 def _log_schedule_change(config: ml_collections.ConfigDict, meta: dict, start_step: int) -> None:

@@ -2,8 +2,8 @@
 
 The training loop talks to a `Placement` only:
 
-    placement = make_placement(config.parallel.mode, mesh, state)
-    state = placement.put_state(state)
+    placement = make_placement(config.parallel.mode, mesh, abstract_state)   # jax.eval_shape of the init
+    state = placement.create_state(init_fn)   # or: checkpointer.restore(placement.abstract_state(abstract_state))
     step = placement.train_step(loss_fn, optimizer, labels, schedule, grad_accum_steps)
     state, metrics = step(state, placement.put_batch(host_batch))
     placement.fetch(metrics)                  # {name: float}
@@ -11,8 +11,8 @@ The training loop talks to a `Placement` only:
 
 `JitPlacement` compiles the step over a (data, fsdp) mesh with a sharding per
 leaf; `PmapPlacement` replicates the state on every local device and splits
-the batch on a new leading axis, averaging gradients with `pmean`. Both run
-the same `make_train_step`, so their losses agree (`tests/test_parallel.py`).
+the batch on a new leading axis, adding gradients and loss sums with `psum`. Both
+run the same `make_train_step`, so their losses agree (`tests/test_parallel.py`).
 """
 
 from __future__ import annotations
@@ -42,6 +42,19 @@ class JitPlacement:
     def put_state(self, state):
         return jax.device_put(state, self.state_shardings)
 
+    def create_state(self, init_fn, *args):
+        """`init_fn(*args)` (the train state) computed in its shardings: each device builds only its shards.
+
+        `args` (host arrays, e.g. loaded params) enter already split as the state's params are.
+        """
+        params = self.state_shardings.params
+        return jax.jit(init_fn, in_shardings=tuple(params for _ in args), out_shardings=self.state_shardings)(*args)
+
+    def abstract_state(self, template):
+        """ShapeDtypeStructs of `template` with the state shardings: a checkpoint restores straight into them."""
+        return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), template,
+                                      self.state_shardings)
+
     def first_replica(self, tree):
         return tree
 
@@ -55,8 +68,10 @@ class JitPlacement:
                        out_shardings=(self.state_shardings, sharding.replicated(self.mesh)), donate_argnums=0)
 
     def eval_step(self, loss_fn: LossFn):
-        return jax.jit(make_eval_step(loss_fn),
-                       in_shardings=(self.state_shardings.params, sharding.batch_sharding(self.mesh)))
+        """`eval_step(params, batch, rng) -> metrics` (`train_step.make_eval_step`)."""
+        return jax.jit(make_eval_step(loss_fn), in_shardings=(self.state_shardings.params,
+                                                              sharding.batch_sharding(self.mesh),
+                                                              sharding.replicated(self.mesh)))
 
     def fetch(self, metrics: dict) -> dict[str, float]:
         return {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -68,10 +83,25 @@ class PmapPlacement:
     mode = "pmap"
 
     def __init__(self, devices=None):
+        if jax.process_count() > 1:
+            # pmap over one process's devices would average gradients within each process only.
+            raise ValueError(f"config.parallel.mode='pmap' runs on one process, this job has {jax.process_count()}: "
+                             "use --config.parallel.mode=jit (one program over the devices of every process)")
         self.devices = list(jax.local_devices() if devices is None else devices)
 
     def put_state(self, state):
         return replicate_for_pmap(state, self.devices)
+
+    def create_state(self, init_fn, *args):
+        """`init_fn(*args)` computed on every device at once (one copy each, as `put_state` leaves it)."""
+        copies = np.arange(len(self.devices))
+        return jax.pmap(lambda _, *a: init_fn(*a), in_axes=(0, *(None for _ in args)), devices=self.devices)(
+            copies, *args)
+
+    def abstract_state(self, template):
+        """ShapeDtypeStructs of `template` on the first device: a checkpoint restores there, `put_state` copies it."""
+        first = jax.sharding.SingleDeviceSharding(self.devices[0])
+        return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=first), template)
 
     def first_replica(self, tree):
         return jax.tree_util.tree_map(lambda x: x[0], tree)
@@ -84,7 +114,9 @@ class PmapPlacement:
         return jax.pmap(step, axis_name=PMAP_AXIS, donate_argnums=0, devices=self.devices)
 
     def eval_step(self, loss_fn: LossFn):
-        return jax.pmap(make_eval_step(loss_fn, PMAP_AXIS), axis_name=PMAP_AXIS, devices=self.devices)
+        """`eval_step(params, batch, rng) -> metrics`, the rng shared by every device."""
+        return jax.pmap(make_eval_step(loss_fn, PMAP_AXIS), axis_name=PMAP_AXIS, in_axes=(0, 0, None),
+                        devices=self.devices)
 
     def fetch(self, metrics: dict) -> dict[str, float]:
         return {k: float(v) for k, v in jax.device_get(self.first_replica(metrics)).items()}

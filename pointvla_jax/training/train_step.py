@@ -2,15 +2,26 @@
 
 One pure function `train_step(state, batch) -> (state, metrics)` serves every
 parallel layout: `training/parallel.py` compiles it under jit over a (data,
-fsdp) mesh or under pmap over local devices (gradients averaged across them).
-The diffusion noise and timesteps of a step are drawn from
-`fold_in(state.rng, step)` for the whole global batch, before the batch is
-split (`diffusion_inputs`), so every layout trains on the same numbers.
+fsdp) mesh or under pmap over local devices.
+
+Global means. The loss function returns (sum, count) terms (`losses.LossTerm`).
+The step first adds the counts over the whole global batch (a jit step sees the
+global batch; under pmap a `psum` adds the devices'), then differentiates
+Σ weight · sum / global count on each device and accumulation micro-batch and
+adds those gradients (summed over micro-batches, `psum` over pmap devices). The
+loss and its gradient are therefore the means over all labelled tokens of the
+global batch, whatever the split; the counts depend on the batch only, so the
+forward pass of the count evaluation is dead code that XLA drops.
+
+Randomness. Row r of the global batch (rows numbered as the processes and
+devices hold them) gets the key `fold_in(fold_in(state.rng, state.step), r)`;
+the loss function draws that row's diffusion noise and timestep from it, inside
+the compiled step. Every layout and process count thus trains on the same
+numbers, and nothing is drawn on or copied to the host.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -18,9 +29,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from pointvla_jax.losses import LossTerm, term_mean
 from pointvla_jax.training.optimizer import stop_gradient_frozen
 
-LossFn = Callable[[Any, dict], tuple[jax.Array, dict]]
+# loss_fn(params, batch, row_keys) -> {name: LossTerm}; row_keys (B, 2) uint32, one key per row of `batch`.
+LossFn = Callable[[Any, dict, jax.Array], dict[str, LossTerm]]
 
 
 class TrainState(NamedTuple):
@@ -36,63 +49,95 @@ def init_train_state(params, optimizer: optax.GradientTransformation, seed: int)
     return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), jax.random.PRNGKey(seed))
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
-def diffusion_inputs(rng: jax.Array, step: jax.Array, batch_size: int, horizon: int, action_dim: int,
-                     num_train_timesteps: int) -> dict[str, jax.Array]:
-    """noise (B, T, A) f32 ~ N(0, 1) and timesteps (B,) int32 ~ U[0, num_train_timesteps), for one step."""
-    noise_key, time_key = jax.random.split(jax.random.fold_in(rng, step))
-    return dict(noise=jax.random.normal(noise_key, (batch_size, horizon, action_dim), jnp.float32),
-                timesteps=jax.random.randint(time_key, (batch_size,), 0, num_train_timesteps, jnp.int32))
+def row_keys(batch_key: jax.Array, num_rows: int, axis_name: str | None = None) -> jax.Array:
+    """(num_rows, 2) uint32: the key of each row this program holds, `fold_in(batch_key, global row index)`.
+
+    Under jit the program holds the whole global batch (rows 0..B-1); under pmap device i holds rows
+    i·num_rows .. (i+1)·num_rows - 1 (`parallel.split_for_pmap` splits contiguously).
+    """
+    first = 0 if axis_name is None else jax.lax.axis_index(axis_name) * num_rows
+    return jax.vmap(jax.random.fold_in, (None, 0))(batch_key, first + jnp.arange(num_rows))
 
 
-def _micro_batches(batch: dict, steps: int) -> dict:
+def _micro_batches(tree, steps: int):
     """(B, ...) → (steps, B / steps, ...), taking rows strided so each device keeps its own rows."""
     def split(x):
         if x.shape[0] % steps:
             raise ValueError(f"batch of {x.shape[0]} rows does not split into {steps} accumulation steps")
         return jnp.swapaxes(x.reshape(x.shape[0] // steps, steps, *x.shape[1:]), 0, 1)
-    return jax.tree_util.tree_map(split, batch)
+    return jax.tree_util.tree_map(split, tree)
+
+
+def _rows(batch: dict) -> int:
+    return jax.tree_util.tree_leaves(batch)[0].shape[0]
+
+
+def _global_counts(loss_fn: LossFn, params, batch: dict, keys: jax.Array, axis_name: str | None):
+    """({name: count over the global batch}, {name: weight}); only the counts of the terms are computed."""
+    terms = loss_fn(params, batch, keys)
+    counts = {name: term.count for name, term in terms.items()}
+    if axis_name is not None:
+        counts = jax.lax.psum(counts, axis_name)
+    return counts, {name: term.weight for name, term in terms.items()}
+
+
+def _metrics(totals: dict, counts: dict, weights: dict) -> dict:
+    means = {name: term_mean(totals[name], counts[name]) for name in totals}
+    return {"loss": sum(weights[name] * means[name] for name in means), **means}
 
 
 def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, labels, learning_rate,
                     grad_accum_steps: int = 1, axis_name: str | None = None):
-    """`train_step(state, batch) -> (state, metrics)`; `loss_fn(params, batch) -> (loss, metrics)`.
+    """`train_step(state, batch) -> (state, metrics)` with the objective of `loss_fn`'s terms over the global batch.
 
-    Metrics (float32 scalars): the loss_fn's, `grad_norm` (global norm of the
-    trainable gradients, before clipping) and `learning_rate`.
+    Metrics (float32 scalars): `loss` (Σ weight · term mean), each term's mean, `grad_norm`
+    (global norm of the trainable gradients, before clipping) and `learning_rate`.
     """
-    def gradients(params, batch):
-        loss = lambda p: loss_fn(stop_gradient_frozen(p, labels), batch)
-        (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params)
-        return grads, metrics
+    def gradients(params, batch, keys, counts):
+        def objective(p):
+            terms = loss_fn(stop_gradient_frozen(p, labels), batch, keys)
+            loss = sum(term.weight * term.total / jnp.maximum(counts[name], 1.0) for name, term in terms.items())
+            return loss, {name: term.total for name, term in terms.items()}
+
+        (_, totals), grads = jax.value_and_grad(objective, has_aux=True)(params)
+        return grads, totals
 
     def train_step(state: TrainState, batch: dict):
+        keys = row_keys(jax.random.fold_in(state.rng, state.step), _rows(batch), axis_name)
+        counts, weights = _global_counts(loss_fn, state.params, batch, keys, axis_name)
         if grad_accum_steps == 1:
-            grads, metrics = gradients(state.params, batch)
+            grads, totals = gradients(state.params, batch, keys, counts)
         else:
             def accumulate(total, micro):
-                grads, metrics = gradients(state.params, micro)
-                return jax.tree_util.tree_map(jnp.add, total, (grads, metrics)), None
+                return jax.tree_util.tree_map(jnp.add, total, gradients(state.params, *micro, counts)), None
 
-            micro = _micro_batches(batch, grad_accum_steps)
-            zeros = jax.eval_shape(gradients, state.params, jax.tree_util.tree_map(lambda x: x[0], micro))
+            micro = _micro_batches((batch, keys), grad_accum_steps)
+            first = jax.tree_util.tree_map(lambda x: x[0], micro)
+            zeros = jax.eval_shape(gradients, state.params, *first, counts)
             zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), zeros)
-            (grads, metrics), _ = jax.lax.scan(accumulate, zeros, micro)
-            grads, metrics = jax.tree_util.tree_map(lambda x: x / grad_accum_steps, (grads, metrics))
+            (grads, totals), _ = jax.lax.scan(accumulate, zeros, micro)
         if axis_name is not None:
-            grads, metrics = jax.lax.pmean((grads, metrics), axis_name)
+            grads, totals = jax.lax.psum((grads, totals), axis_name)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         lr = learning_rate(state.step) if callable(learning_rate) else learning_rate
-        metrics = {**metrics, "grad_norm": optax.tree.norm(grads), "learning_rate": jnp.asarray(lr, jnp.float32)}
+        metrics = {**_metrics(totals, counts, weights), "grad_norm": optax.tree.norm(grads),
+                   "learning_rate": jnp.asarray(lr, jnp.float32)}
         return TrainState(state.step + 1, params, opt_state, state.rng), metrics
 
     return train_step
 
 
 def make_eval_step(loss_fn: LossFn, axis_name: str | None = None):
-    """`eval_step(params, batch) -> metrics`, the loss_fn's metrics without an update (averaged over devices)."""
-    def eval_step(params, batch):
-        metrics = loss_fn(params, batch)[1]
-        return metrics if axis_name is None else jax.lax.pmean(metrics, axis_name)
+    """`eval_step(params, batch, rng) -> metrics`: the loss and term means over the global batch, no update.
+
+    `rng` uint32 (2,) replaces `fold_in(state.rng, state.step)` of the train step (one key per batch).
+    """
+    def eval_step(params, batch, rng):
+        terms = loss_fn(params, batch, row_keys(rng, _rows(batch), axis_name))
+        totals = {name: term.total for name, term in terms.items()}
+        counts = {name: term.count for name, term in terms.items()}
+        if axis_name is not None:
+            totals, counts = jax.lax.psum((totals, counts), axis_name)
+        return _metrics(totals, counts, {name: term.weight for name, term in terms.items()})
     return eval_step
