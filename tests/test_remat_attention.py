@@ -18,19 +18,29 @@ import pytest
 from test_parallel import assert_same_run, setup  # noqa: F401  (the tiny policy, two synthetic batches, the optimizer)
 
 from pointvla_jax.diffusion import dexvla_scheduler
+from pointvla_jax.losses import weighted_means
 from pointvla_jax.models.attention import attention, causal_padding_mask, segment_mask
-from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla, pointvla_loss
+from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla, pointvla_loss_terms
 from pointvla_jax.training.batches import flatten_images
-from pointvla_jax.training.train_step import init_train_state, make_train_step
+from pointvla_jax.training.train_step import init_train_state, make_train_step, row_keys
 
 REMAT = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
 
 
 def _variant(setup, **options):  # noqa: F811
-    """(model, loss_fn(params, batch)) of the fixture's policy with other remat / attention options."""
+    """(model, loss_fn(params, batch, keys) -> loss terms) of the fixture's policy with other remat / attention
+    options, the train step's loss function."""
     model = PointVLA(dataclasses.replace(setup["model"].config, **options))
     scheduler = dexvla_scheduler()
-    return model, lambda params, batch: pointvla_loss(model, params, None, flatten_images(batch), scheduler)
+    return model, lambda params, batch, keys: pointvla_loss_terms(model, params, flatten_images(batch), keys, scheduler)
+
+
+def _mean_loss(loss_fn):
+    """(loss, {part: mean}) of a terms loss function with fixed per-row keys (the same noise for every variant)."""
+    def mean_loss(params, batch):
+        keys = row_keys(jax.random.PRNGKey(0), batch["state"].shape[0])
+        return weighted_means(loss_fn(params, batch, keys))
+    return mean_loss
 
 
 def _blocks(config) -> int:
@@ -74,7 +84,8 @@ def test_remat_wraps_every_block_and_keeps_the_parameter_tree(setup, policy):  #
     jax.tree_util.tree_map(lambda s, p: (s.shape, s.dtype) == (p.shape, p.dtype) or pytest.fail(str(s)),
                            shapes, setup["params"])
     # Traced as under jit (the batch an argument, not a constant), like the train step.
-    grad_jaxpr = jax.make_jaxpr(jax.grad(lambda p, b: loss_fn(p, b)[0]))(setup["params"], setup["batches"][0])
+    mean_loss = _mean_loss(loss_fn)
+    grad_jaxpr = jax.make_jaxpr(jax.grad(lambda p, b: mean_loss(p, b)[0]))(setup["params"], setup["batches"][0])
     checkpoints = [e for e in _equations(grad_jaxpr.jaxpr) if e.primitive.name in ("checkpoint", "remat2")]
     assert len(checkpoints) == _blocks(model.config)
     assert all(e.params["policy"] is REMAT[policy] for e in checkpoints)
@@ -95,10 +106,10 @@ def test_dot_product_attention_reaches_every_block_with_the_same_loss(setup):  #
     calls = []
     original = jax.nn.dot_product_attention
     with mock.patch.object(jax.nn, "dot_product_attention", lambda *a, **k: calls.append(1) or original(*a, **k)):
-        jax.eval_shape(loss_fn, setup["params"], setup["batches"][0])
+        jax.eval_shape(_mean_loss(loss_fn), setup["params"], setup["batches"][0])
     assert len(calls) == _blocks(model.config)
-    losses = jax.jit(loss_fn)(setup["params"], setup["batches"][0])[1]
-    reference = jax.jit(setup["loss_fn"])(setup["params"], setup["batches"][0])[1]
+    losses = jax.jit(_mean_loss(loss_fn))(setup["params"], setup["batches"][0])[1]
+    reference = jax.jit(_mean_loss(setup["loss_fn"]))(setup["params"], setup["batches"][0])[1]
     for key, value in reference.items():
         np.testing.assert_allclose(losses[key], value, rtol=1e-5, err_msg=key)
 
