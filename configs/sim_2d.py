@@ -34,8 +34,11 @@ sim_pointvla's injector).
 Measured on 2 cores with the 40 demos: this config's 3500 steps in 32 min (~30 samples/s), 120
 closed-loop episodes of 400 steps (6 scenes x 20) in 3.3 min.
 
-The recipe proposed for the next session's learning curve (docs/sim_experiment.md, "Defect hunt
-(session 3)"; not yet trained), with the reasons:
+Trained in session 4 (docs/sim_experiment.md, "Learning curves (session 4)"): the recipe below on a
+2-core Xeon, 0/20 TransferCube successes at every 500-step export up to 1850 steps (45 min); with
+--config.processor.tiny_vocab_size=1024 "--config.processor.camera_sizes.top=(168, 224)" 0/20 up to
+2000 steps (53 min, stages 0.10 -> 0.45); neither policy reads its camera yet, and the state-only
+reference (configs/sim_state.py) fails too. The recipe as it was proposed, with its reasons:
 
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 50 --cameras top \
         --output /tmp/sim_demos_top            # free: <= 13 s a demo (614 s for 48 with 3 cameras)
@@ -53,8 +56,8 @@ The recipe proposed for the next session's learning curve (docs/sim_experiment.m
     batch 8: 80k samples); the earlier run saw 56k.
   * float32: bf16 (`:bf16`) was not faster on these CPUs (below); try it on a GPU.
   * frame subsampling (a stride over the observations, chunks at full rate) would halve the near-duplicate
-    frames per epoch, but the pipeline has no such option yet; the random shuffle buffer (2000) already
-    decorrelates a batch.
+    frames per epoch: `--config.data.frame_stride=2` (since session 4; not yet used in a learning curve);
+    the random shuffle buffer (2000) already decorrelates a batch.
   Step rates measured here with short runs (40 steps on one 3-camera demo, 2 cores under a load average
   of 4-8 from other jobs, so upper bounds on time; steps 20-40, samples/s): 3 cameras batch 16: 8.9-15.1;
   top batch 16: 8.0-10.7; top batch 32: 13.7-27.1; top + bf16 batch 32: 8.7-11.9. The quiet-machine rate
