@@ -98,7 +98,7 @@ def test_remat_gives_the_same_loss_gradients_and_step(steps, policy):
         np.testing.assert_allclose(metrics[key], reference_metrics[key], rtol=1e-6, err_msg=key)
     # Adam's first moment after one step is (1 - b1) x the (clipped) gradient: the gradients themselves.
     assert_close_per_leaf(state.opt_state, reference_state.opt_state, rtol=1e-5)
-    assert_same_run(([metrics["loss"]], state.params), ([reference_metrics["loss"]], reference_state.params))
+    assert_same_run(([metrics], state.params), ([reference_metrics], reference_state.params))
 
 
 def test_dot_product_attention_reaches_every_block_with_the_same_loss(setup):  # noqa: F811
