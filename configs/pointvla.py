@@ -64,7 +64,8 @@ def get_config(arg=None):
     model.vlm.tie_word_embeddings = True
     model.expert = dict(depth=32, width=1280, num_heads=16, action_dim=14, state_dim=14, horizon=50,
                         inject_blocks=(11, 12, 13, 14, 15), point_dim=3, combine_hidden_dim=1024,
-                        point_hidden_dim=128, point_out_dim=128, injector_bottleneck_dim=32, dtype="bfloat16")
+                        point_hidden_dim=128, point_out_dim=128, injector_bottleneck_dim=32, dtype="bfloat16",
+                        prediction_type="epsilon")  # DexVLA's checkpoints predict the noise
     model.using_film = True
     model.llm_loss_weight = 1.0
     model.max_reasoning_tokens = 60

@@ -48,6 +48,7 @@ def get_config(arg=None):
     expert.combine_hidden_dim, expert.point_hidden_dim, expert.point_out_dim = 64, 32, 32
     expert.injector_bottleneck_dim = 8
     expert.dtype = "float32"
+    expert.prediction_type = "epsilon"  # DexVLA's; "sample" or "v_prediction" for an expert trained here
     model.max_reasoning_tokens = 16
     model.vlm_dtype = "float32"
 

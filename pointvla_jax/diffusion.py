@@ -207,11 +207,34 @@ class DDPMScheduler(_Schedule):
 Scheduler = DDIMScheduler | DDPMScheduler
 
 
-def dexvla_scheduler() -> DDIMScheduler:
-    """The DDIM schedule DexVLA's ScaleDP head trains and samples with."""
+def dexvla_scheduler(prediction_type: PredictionType = "epsilon") -> DDIMScheduler:
+    """The DDIM schedule DexVLA's ScaleDP head trains and samples with; its checkpoints predict "epsilon"
+    (an expert trained here may predict the clean "sample" or "v_prediction" on the same schedule)."""
     return DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-                         set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon",
+                         set_alpha_to_one=True, steps_offset=0, prediction_type=prediction_type,
                          num_inference_steps=10)
+
+
+def check_prediction_type(scheduler: Scheduler, expert_prediction_type: str) -> None:
+    """Refuses a schedule that reads the network's output as something other than what the expert predicts
+    (an ε-expert sampled as if it predicted the clean chunk gives a wrong chunk, silently)."""
+    if scheduler.prediction_type != expert_prediction_type:
+        raise ValueError(f"the scheduler's prediction_type {scheduler.prediction_type!r} differs from the expert's "
+                         f"{expert_prediction_type!r} (ScaleDPConfig.prediction_type)")
+
+
+def training_target(scheduler: Scheduler, original: Float[Array, "B ..."], noise: Float[Array, "B ..."],
+                    t: Int[Array, " B"]) -> Float[Array, "B ..."]:
+    """What the network learns to output for x_t = add_noise(original, noise, t), by the schedule's
+    prediction_type: the noise (epsilon), the clean sample, or v = sqrt(ᾱ_t)·noise - sqrt(1-ᾱ_t)·original
+    (diffusers' get_velocity)."""
+    if scheduler.prediction_type == "epsilon":
+        return noise
+    if scheduler.prediction_type == "sample":
+        return original
+    alpha_prod = jnp.asarray(scheduler.alphas_cumprod)[t]
+    return (_expand_like(alpha_prod**0.5, original) * noise
+            - _expand_like((1 - alpha_prod) ** 0.5, original) * original).astype(original.dtype)
 
 
 def sample_loop(

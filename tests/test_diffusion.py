@@ -11,10 +11,12 @@ from diffusers import DDPMScheduler as TorchDDPM
 from pointvla_jax.diffusion import (
     DDIMScheduler,
     DDPMScheduler,
+    check_prediction_type,
     dexvla_scheduler,
     make_betas,
     masked_epsilon_mse,
     sample_loop,
+    training_target,
 )
 
 SETTINGS = [
@@ -92,6 +94,27 @@ def test_add_noise_matches_diffusers_per_sample_timesteps():
     t = np.array([0, 37, 99, 64], np.int32)
     expected = theirs.add_noise(torch.from_numpy(x0), torch.from_numpy(noise), torch.from_numpy(t).long()).numpy()
     np.testing.assert_allclose(np.asarray(ours.add_noise(x0, noise, t)), expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_training_target_is_what_diffusers_reads_back(prediction_type):
+    """The target the network learns is the output from which diffusers' step recovers the true x0 and ε."""
+    ours = dexvla_scheduler(prediction_type)
+    rng = np.random.default_rng(5)
+    x0, noise = rng.uniform(-1, 1, size=(2, 4, 50, 14)).astype(np.float32)
+    t = np.array([0, 37, 99, 64], np.int32)
+    target = np.asarray(training_target(ours, x0, noise, t))
+    expected = {"epsilon": noise, "sample": x0}.get(prediction_type)
+    if expected is None:
+        expected = TorchDDIM(**{**SETTINGS[0], "prediction_type": prediction_type}).get_velocity(
+            torch.from_numpy(x0), torch.from_numpy(noise), torch.from_numpy(t).long()).numpy()
+    np.testing.assert_allclose(target, expected, rtol=1e-5, atol=1e-6)
+    noisy = np.asarray(ours.add_noise(x0, noise, t))
+    original, epsilon = ours._predict_original(jnp.asarray(target), jnp.asarray(noisy), ours.alphas_cumprod[t])
+    np.testing.assert_allclose(np.asarray(original), x0, atol=2e-4 if prediction_type != "epsilon" else 0.05)
+    check_prediction_type(ours, prediction_type)
+    with pytest.raises(ValueError, match="differs from the expert's 'other'"):
+        check_prediction_type(ours, "other")
 
 
 def test_sample_loop_is_one_scan_equal_to_stepping():

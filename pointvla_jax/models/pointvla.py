@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.diffusion import Scheduler, dexvla_scheduler, masked_epsilon_sse, training_draws
+from pointvla_jax.diffusion import (Scheduler, check_prediction_type, dexvla_scheduler, masked_epsilon_sse,
+                                    training_draws, training_target)
 from pointvla_jax.losses import LossTerm, term_mean, weighted_means
 from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
@@ -137,23 +138,25 @@ def lm_cross_entropy(logits: Float[Array, "B L V"], labels: Int[Array, "B L"]) -
 
 def _loss_terms(model: PointVLA, params, batch: dict, noise: Float[Array, "B T A"], timesteps: Int[Array, " B"],
                 scheduler: Scheduler) -> dict[str, LossTerm]:
+    check_prediction_type(scheduler, model.config.expert.prediction_type)
     noisy = scheduler.add_noise(batch["actions"], noise, timesteps)
-    eps, logits = model.apply({"params": params}, batch["input_ids"], batch["attention_mask"], batch["pixel_values"],
-                              batch["image_grid_thw"], batch["labels"], noisy, timesteps, batch["state"],
-                              batch.get("points"), batch.get("points_mask"))
-    return {"action_loss": LossTerm(*masked_epsilon_sse(eps, noise, batch["is_pad"])),
+    prediction, logits = model.apply({"params": params}, batch["input_ids"], batch["attention_mask"],
+                                     batch["pixel_values"], batch["image_grid_thw"], batch["labels"], noisy, timesteps,
+                                     batch["state"], batch.get("points"), batch.get("points_mask"))
+    target = training_target(scheduler, batch["actions"], noise, timesteps)
+    return {"action_loss": LossTerm(*masked_epsilon_sse(prediction, target, batch["is_pad"])),
             "llm_loss": LossTerm(*lm_cross_entropy_sum(logits, batch["labels"]), model.config.llm_loss_weight)}
 
 
 def pointvla_loss_terms(model: PointVLA, params, batch: dict, row_keys: Array,
                         scheduler: Scheduler | None = None) -> dict[str, LossTerm]:
     """The training objective as (sum, count) terms: `action_loss` (ε-MSE masked by is_pad, over B·T·A elements as
-    DexVLA) and `llm_loss` (cross-entropy over the labelled answer tokens, weight `llm_loss_weight`).
+    DexVLA; the target is the clean chunk or v instead for an expert of that `prediction_type`) and `llm_loss` (cross-entropy over the labelled answer tokens, weight `llm_loss_weight`).
 
     Row b's noise and timestep come from its own key `row_keys[b]` ((B, 2) uint32, `diffusion.training_draws`).
     The train step divides the totals, added over the global batch, by the global counts (`losses.LossTerm`).
     """
-    scheduler = scheduler or dexvla_scheduler()
+    scheduler = scheduler or dexvla_scheduler(model.config.expert.prediction_type)
     horizon, action_dim = batch["actions"].shape[1:]
     noise, timesteps = training_draws(row_keys, horizon, action_dim, scheduler.num_train_timesteps)
     return _loss_terms(model, params, batch, noise, timesteps, scheduler)
@@ -166,7 +169,7 @@ def pointvla_loss(model: PointVLA, params, rng: jax.Array, batch: dict, schedule
     a batch may carry its own `noise` (B, T, A) f32 and `timesteps` (B,) int32 instead (rng unused then).
     Training runs `pointvla_loss_terms` instead, whose means are over the global batch.
     """
-    scheduler = scheduler or dexvla_scheduler()
+    scheduler = scheduler or dexvla_scheduler(model.config.expert.prediction_type)
     actions = batch["actions"]
     if "noise" in batch:
         noise, timesteps = batch["noise"], batch["timesteps"]

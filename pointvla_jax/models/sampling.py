@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from pointvla_jax.diffusion import DDIMScheduler, Scheduler, dexvla_scheduler, sample_loop
+from pointvla_jax.diffusion import DDIMScheduler, Scheduler, check_prediction_type, dexvla_scheduler, sample_loop
 from pointvla_jax.models.scaledp import DenoiseContext, ScaleDP, ScaleDPConfig, check_expert_arguments
 
 
@@ -61,11 +61,12 @@ def sample_action_chunk(
 ) -> Float[Array, "B T A"]:
     """Denoises a (B, horizon, action_dim) float32 chunk from Gaussian noise (or `initial_noise`).
 
-    The default schedule is DexVLA's (DDIM, 100 train steps, 10 inference steps).
-    Inputs are validated here, outside the compiled function, so bad shapes or
+    The default schedule is DexVLA's (DDIM, 100 train steps, 10 inference steps), reading the output as
+    the expert's `prediction_type`; a given `scheduler` must read it the same way. Inputs are validated here, outside the compiled function, so bad shapes or
     NaN points raise a clear error rather than producing NaN actions.
     """
-    scheduler = scheduler or dexvla_scheduler()
+    scheduler = scheduler or dexvla_scheduler(config.prediction_type)
+    check_prediction_type(scheduler, config.prediction_type)
     batch = cond.shape[0]
     noise_shape = tuple(initial_noise.shape) if initial_noise is not None else (
         batch, config.horizon, config.action_dim)

@@ -1,7 +1,7 @@
 """ScaleDP, DexVLA's diffusion-transformer action expert, with PointVLA's point injector.
 
-The expert predicts the noise ε in a noisy action chunk from the VLM condition,
-the robot state and the diffusion timestep: `c = t_emb(t) + cond_obs_emb(
+The expert predicts the noise ε in a noisy action chunk (or, with `prediction_type`, the
+clean chunk or v) from the VLM condition, the robot state and the diffusion timestep: `c = t_emb(t) + cond_obs_emb(
 combine([cond, state]))` drives adaLN-Zero modulations in `depth` DiT blocks.
 Blocks listed in `inject_blocks` add point-cloud features after they run
 (`injector.py`); blocks in `skip_blocks` are left out (the skip-block analysis).
@@ -35,6 +35,7 @@ from pointvla_jax.models.injector import PointInjector
 from pointvla_jax.models.remat import remat_block
 from pointvla_jax.points import check_point_cloud
 
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 SCALEDP_SIZES = {
     "ScaleDP_H": dict(depth=32, width=1280, num_heads=16),
     "ScaleDP_L": dict(depth=24, width=1024, num_heads=16),
@@ -68,6 +69,11 @@ class ScaleDPConfig:
     injector_hidden_dim: int | None = None  # adapter MLP width; None = width // 2
     # Compute dtype of matmuls ("float32" or "bfloat16"); parameters stay float32.
     dtype: str = "float32"
+    # What the network outputs: DexVLA's checkpoints predict the noise ("epsilon"). "sample" (the clean
+    # chunk) weighs every noise level equally in action space, so the nearly-pure-noise steps, where the
+    # condition alone decides the chunk, are learnt as fast as the rest (docs/sim_experiment.md);
+    # "v_prediction" is Salimans & Ho's v. Training and sampling both read it.
+    prediction_type: str = "epsilon"
 
     def __post_init__(self):
         object.__setattr__(self, "inject_blocks", tuple(int(i) for i in self.inject_blocks))
@@ -88,6 +94,8 @@ class ScaleDPConfig:
             raise ValueError(f"point_dim must be 3 (xyz) or 6 (xyz+rgb), got {self.point_dim}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
 
     @classmethod
     def named(cls, name: str, **overrides) -> "ScaleDPConfig":

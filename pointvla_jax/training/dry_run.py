@@ -233,7 +233,7 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
     params, labels, optimizer, schedule = setup.abstract_params, setup.labels, setup.optimizer, setup.schedule
     state = setup.abstract_state
     counts = count_parameters(params, labels)
-    scheduler = dexvla_scheduler()
+    scheduler = dexvla_scheduler(model.config.expert.prediction_type)
     loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
     # The longest a batch is padded to: processor.max_length, the last of its length buckets.
     seq_len = config.processor.max_length

@@ -204,7 +204,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     pipeline.check_statistics_dimensions(statistics, expert.state_dim, expert.action_dim)
     setup = training_setup(config, model, make_params, *host_params)
     counts = log_parameter_counts(setup.abstract_params, setup.labels, logger)
-    scheduler = dexvla_scheduler()
+    scheduler = dexvla_scheduler(model.config.expert.prediction_type)
     loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
 
     parallel = config.parallel
