@@ -29,8 +29,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.diffusion import (Scheduler, check_prediction_type, dexvla_scheduler, masked_epsilon_sse,
-                                    training_draws, training_target)
+from pointvla_jax.diffusion import (
+    Scheduler,
+    check_prediction_type,
+    dexvla_scheduler,
+    masked_epsilon_sse,
+    training_draws,
+    training_target,
+)
 from pointvla_jax.losses import LossTerm, term_mean, weighted_means
 from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
@@ -151,7 +157,8 @@ def _loss_terms(model: PointVLA, params, batch: dict, noise: Float[Array, "B T A
 def pointvla_loss_terms(model: PointVLA, params, batch: dict, row_keys: Array,
                         scheduler: Scheduler | None = None) -> dict[str, LossTerm]:
     """The training objective as (sum, count) terms: `action_loss` (ε-MSE masked by is_pad, over B·T·A elements as
-    DexVLA; the target is the clean chunk or v instead for an expert of that `prediction_type`) and `llm_loss` (cross-entropy over the labelled answer tokens, weight `llm_loss_weight`).
+    DexVLA; the target is the clean chunk or v instead for an expert of that `prediction_type`) and `llm_loss`
+    (cross-entropy over the labelled answer tokens, weight `llm_loss_weight`).
 
     Row b's noise and timestep come from its own key `row_keys[b]` ((B, 2) uint32, `diffusion.training_draws`).
     The train step divides the totals, added over the global batch, by the global counts (`losses.LossTerm`).

@@ -62,8 +62,9 @@ def sample_action_chunk(
     """Denoises a (B, horizon, action_dim) float32 chunk from Gaussian noise (or `initial_noise`).
 
     The default schedule is DexVLA's (DDIM, 100 train steps, 10 inference steps), reading the output as
-    the expert's `prediction_type`; a given `scheduler` must read it the same way. Inputs are validated here, outside the compiled function, so bad shapes or
-    NaN points raise a clear error rather than producing NaN actions.
+    the expert's `prediction_type`; a given `scheduler` must read it the same way. Inputs are validated
+    here, outside the compiled function, so bad shapes or NaN points raise a clear error rather than
+    producing NaN actions.
     """
     scheduler = scheduler or dexvla_scheduler(config.prediction_type)
     check_prediction_type(scheduler, config.prediction_type)
