@@ -93,6 +93,25 @@ def test_sampled_chunk_matches_dexvla_inference_loop(torch_expert, converted, ti
     np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=2e-5)
 
 
+@pytest.mark.parametrize("prediction_type", ["sample", "v_prediction"])
+def test_sampler_reads_the_output_as_the_experts_prediction_type(torch_expert, converted, tiny_config,
+                                                                 prediction_type):
+    """An expert trained to predict the clean chunk (or v) samples as diffusers' DDIM of that prediction_type."""
+    _, _, cond, state = inputs(2, 4)
+    noise = np.random.default_rng(6).normal(size=(2, 10, 14)).astype(np.float32)
+    scheduler = TorchDDIM(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+                          set_alpha_to_one=True, steps_offset=0, prediction_type=prediction_type)
+    expected = torch_expert.sample(scheduler, torch.from_numpy(noise), torch.from_numpy(cond),
+                                   torch.from_numpy(state)).numpy()
+    config = dataclasses.replace(tiny_config, prediction_type=prediction_type)
+    ours = sample_action_chunk(config, converted, jax.random.PRNGKey(0), cond, state, initial_noise=noise)
+    np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=2e-5)
+    with pytest.raises(ValueError, match="differs from the expert's"):
+        sample_action_chunk(config, converted, jax.random.PRNGKey(0), cond, state, scheduler=dexvla_scheduler())
+    with pytest.raises(ValueError, match="prediction_type must be one of"):
+        dataclasses.replace(tiny_config, prediction_type="noise")
+
+
 def test_bfloat16_checkpoint_converts_exactly(torch_expert, tiny_config):
     bf16_state = {f"policy_head.{k}": v.to(torch.bfloat16) for k, v in torch_expert.state_dict().items()}
     params = scaledp_params_from_torch(bf16_state, tiny_config)
