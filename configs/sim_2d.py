@@ -72,27 +72,31 @@ from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW
 CAMERAS = ("top", "left_wrist", "right_wrist")
 
 
-OPTIONS = ("top", "bf16", "smoke")
+OPTIONS = ("top", "three_cameras", "bf16", "smoke")
 
 
 def get_config(arg=None):
     """`configs/sim_2d.py` is the recipe above; `configs/sim_2d.py:OPTIONS` (comma-separated) varies it:
 
-      top    the top camera alone (images, policy and simulator), the 3-camera demos still usable
-      bf16   bfloat16 compute in the VLM and the expert (float32 master weights)
-      smoke  the CI-sized variant (tests/test_sim_smoke.py): the top camera alone at 48x64, a 2-block
-             64-wide expert, chunk 10, batch 2, 3 steps, one 20-step episode; for make_demos data made
-             with `--cameras top --image-size 48 64 --num-points 256`
+      top            the top camera alone: the default since session 5 (kept so older commands run)
+      three_cameras  top and both wrist cameras at 84x112 (sessions 3-4's recipe; 3-camera demos)
+      bf16           bfloat16 compute in the VLM and the expert (float32 master weights)
+      smoke          the CI-sized variant (tests/test_sim_smoke.py): the top camera at 48x64, a 2-block
+                     64-wide expert, chunk 10, batch 2, 3 steps, one 20-step episode; for make_demos data
+                     made with `--cameras top --image-size 48 64 --num-points 256`
     """
     options = [option for option in (arg or "").split(",") if option]
     unknown = sorted(set(options) - set(OPTIONS))
     if unknown:
         raise ValueError(f"configs/sim_2d.py: unknown options {unknown}; known: {OPTIONS} (comma-separated)")
+    if "top" in options and "three_cameras" in options:
+        raise ValueError("configs/sim_2d.py: `top` and `three_cameras` exclude each other")
     config = tiny.get_config()
     config.workdir = "/tmp/pointvla_sim_2d"
-    config.num_steps = 3500  # 32 min on 2 cores (docs/sim_experiment.md)
-    config.batch_size = 16
+    config.num_steps = 3000
+    config.batch_size = 32
     config.checkpoint_every = 500
+    config.export.every = 500  # the learning curve's exports
     config.log_every = 25
     config.eval_every = 500
     config.val_batches = 4
@@ -109,11 +113,14 @@ def get_config(arg=None):
     expert.combine_hidden_dim, expert.point_hidden_dim, expert.point_out_dim = 128, 64, 64
     expert.injector_bottleneck_dim = 8
     expert.dtype = "float32"
+    # The clean chunk, not DexVLA's noise: from scratch on 50 demos an ε-expert learns the nearly-pure-noise
+    # steps (where the condition alone decides the chunk) too slowly; docs/sim_experiment.md, session 5.
+    expert.prediction_type = "sample"
     config.model.max_reasoning_tokens = 8
 
     # make_demos' 120x160 images, resized by the processor (PIL bicubic, in training and in the
     # simulator alike) to the 28-pixel grid at the same aspect ratio.
-    config.processor.camera_sizes = ml_collections.ConfigDict({camera: (84, 112) for camera in CAMERAS})
+    config.processor.camera_sizes = ml_collections.ConfigDict({"top": (84, 112)})
     config.processor.max_length = 256
     config.data.datasets.main.path = "/tmp/sim_demos/aloha_sim_fewshot/1.0.0"
     config.data.image_size = ()  # keep the stored size; the processor resizes
@@ -123,7 +130,7 @@ def get_config(arg=None):
     # Bounded joint ranges: the state goes to [-1, 1] like the actions (DexVLA's default is mean/std);
     # the models of docs/sim_experiment.md were trained so.
     config.data.normalization.state = "min_max"
-    config.data.val_fraction = 0.1  # 4 of 40 episodes held out
+    config.data.val_fraction = 0.1  # 5 of 50 episodes held out: the skip-block tool's split
     config.data.shuffle_buffer_size = 2000
 
     config.optimizer.learning_rate = 3e-4
@@ -135,19 +142,19 @@ def get_config(arg=None):
     config.freeze = "none"
 
     config.output_dir = "/tmp/sim_eval_2d"
-    config.num_episodes = 20
+    config.num_episodes = 50
     config.eval.reasoning = False  # the demos carry no reasoning text
     config.eval.offline.frame_stride = 10  # every 10th step of the 4 held-out demos: 160 frames
-    config.eval.sim.cameras = ml_collections.ConfigDict({camera: camera for camera in CAMERAS})
+    config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top"})
     config.eval.sim.image_size = (120, 160)
     config.eval.sim.variants = ("standard", "height", "photo")
-    config.eval.sim.tasks = ("transfer_cube", "insertion")
-    config.eval.sim.platform_heights = (0.052,)
+    config.eval.sim.tasks = ("transfer_cube",)  # the demos' task; --config.eval.sim.tasks for Insertion
+    config.eval.sim.platform_heights = (0.026, 0.052)
     config.eval.sim.execution = "chunk"
     config.eval.sim.execute_steps = 25  # 16 queries per 400-step episode
-    if "top" in options or "smoke" in options:
-        config.processor.camera_sizes = ml_collections.ConfigDict({"top": (84, 112)})
-        config.eval.sim.cameras = ml_collections.ConfigDict({"top": "top"})
+    if "three_cameras" in options:
+        config.processor.camera_sizes = ml_collections.ConfigDict({camera: (84, 112) for camera in CAMERAS})
+        config.eval.sim.cameras = ml_collections.ConfigDict({camera: camera for camera in CAMERAS})
     if "bf16" in options:
         config.model.vlm_dtype = "bfloat16"
         config.model.expert.dtype = "bfloat16"

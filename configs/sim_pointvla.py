@@ -24,14 +24,36 @@ without an injector).
 
 from configs import sim_2d
 
+OPTIONS = ("top", "control", "bf16")
+DEFAULT_INIT_CHECKPOINT = "/tmp/pointvla_sim_2d/export"
+
 
 def get_config(arg=None):
-    config = sim_2d.get_config()
+    """`configs/sim_pointvla.py[:EXPORT][,OPTION...]`: EXPORT is `init_checkpoint` (the 2D export; default
+    /tmp/pointvla_sim_2d/export), OPTIONS (comma-separated, any order):
+
+      top      the top camera alone, as configs/sim_2d.py:top (for a 2D export trained so)
+      control  the equal-budget 2D control: the same steps of the same trainable parts (the VLM and the
+               expert's final layer) from the same export, without the point branch (`inject_blocks=()`),
+               so the points are the only difference to the PointVLA run
+      bf16     bfloat16 compute, as configs/sim_2d.py:bf16
+    """
+    items = [item for item in (arg or "").split(",") if item]
+    options = [item for item in items if item in OPTIONS]
+    paths = [item for item in items if item not in OPTIONS]
+    if len(paths) > 1:
+        raise ValueError(f"configs/sim_pointvla.py: one init_checkpoint expected, got {paths}; options are "
+                         f"{OPTIONS} (comma-separated after the export)")
+    config = sim_2d.get_config(",".join(option for option in options if option != "control"))
     config.workdir = "/tmp/pointvla_sim_pointvla"
-    config.init_checkpoint = arg or "/tmp/pointvla_sim_2d/export"
+    config.init_checkpoint = paths[0] if paths else DEFAULT_INIT_CHECKPOINT
     # 0.86M of 3.4M parameters trained; 46 min on 2 cores beside other jobs (docs/sim_experiment.md)
     config.num_steps = 4000
     config.model.expert.inject_blocks = (6,)
     config.freeze = "pointvla"
     config.output_dir = "/tmp/sim_eval_pointvla"
+    if "control" in options:
+        config.model.expert.inject_blocks = ()
+        config.workdir = "/tmp/pointvla_sim_control"
+        config.output_dir = "/tmp/sim_eval_control"
     return config

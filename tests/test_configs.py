@@ -21,7 +21,7 @@ EVAL_REQUIRED = ("checkpoint", "num_episodes", "output_dir", "eval")
 
 
 CONFIGS = [("tiny", None), ("dexvla_2d", None), ("pointvla", "/ckpt/dexvla"), ("sim_2d", None),
-           ("sim_pointvla", "/ckpt/sim_2d"), ("sim_state", None)]
+           ("sim_pointvla", "/ckpt/sim_2d"), ("sim_pointvla", "/ckpt/sim_2d,top,control"), ("sim_state", None)]
 
 
 @pytest.mark.parametrize("name, arg", CONFIGS)
@@ -64,13 +64,29 @@ def test_sim_configs_are_the_papers_recipe_at_small_scale():
     assert two_d.model.expert.inject_blocks == () and two_d.freeze == "none"
     assert point.init_checkpoint == "/tmp/pointvla_sim_2d/export" and point.freeze == "pointvla"
     assert point.model.expert.inject_blocks and max(point.model.expert.inject_blocks) < two_d.model.expert.depth
-    assert set(two_d.data.cameras) == {"top", "left_wrist", "right_wrist"} and two_d.data.chunk_size == 50
+    assert set(two_d.data.cameras) == {"top"} and two_d.data.chunk_size == 50
+    three = importlib.import_module("configs.sim_2d").get_config("three_cameras")
+    assert set(three.data.cameras) == set(three.eval.sim.cameras) == {"top", "left_wrist", "right_wrist"}
+    assert two_d.model.expert.prediction_type == "sample"
     # The simulator renders what make_demos recorded; its crop is the training pipeline's.
     scenes = importlib.import_module("pointvla_jax.eval.config").sim_scenes(point, True)
-    assert {s.name for s in scenes} == {f"{t}/{v}" for t in ("transfer_cube", "insertion")
-                                        for v in ("standard", "height_52mm", "photo")}
+    assert {s.name for s in scenes} == {f"transfer_cube/{v}" for v in ("standard", "height_26mm", "height_52mm",
+                                                                       "photo")}
     assert scenes[0].sim.image_size == (120, 160) and scenes[0].sim.num_points == 1024
     assert scenes[0].sim.crop_low == tuple(point.data.point_cloud.crop_low)
+
+
+def test_sim_control_differs_from_pointvla_only_by_the_point_branch():
+    module = importlib.import_module("configs.sim_pointvla")
+    point, control = module.get_config("/ckpt/sim_2d,top"), module.get_config("/ckpt/sim_2d,top,control")
+    assert point.init_checkpoint == control.init_checkpoint == "/ckpt/sim_2d"
+    assert point.model.expert.inject_blocks and control.model.expert.inject_blocks == ()
+    assert set(point.data.cameras) == set(control.data.cameras) == {"top"}
+    differing = {key for key in ("num_steps", "batch_size", "freeze", "optimizer", "data", "processor")
+                 if point[key] != control[key]}
+    assert differing == set()
+    with pytest.raises(ValueError, match="one init_checkpoint expected"):
+        module.get_config("/a,/b")
 
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -125,7 +141,7 @@ def test_cameras_follow_the_processor_camera_sizes():
     assert tuple(config.data.cameras) == ("top", "wrist") and tuple(config.processor.camera_sizes.top) == (84, 84)
     config.processor.camera_sizes = ml_collections.ConfigDict({"high": (28, 28)})  # a derived config's cameras
     assert tuple(config.data.cameras) == ("high",)
-    sim = importlib.import_module("configs.sim_2d").get_config()
+    sim = importlib.import_module("configs.sim_2d").get_config("three_cameras")
     assert tuple(sim.data.cameras) == tuple(sim.processor.camera_sizes) == ("left_wrist", "right_wrist", "top")
 
 

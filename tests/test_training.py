@@ -125,6 +125,14 @@ def test_pointvla_from_2d_export_keeps_the_frozen_expert(runs):
     assert np.abs(adapter).max() > 0  # the zero-initialised adapter has learned
 
 
+def test_init_checkpoint_of_another_prediction_type_is_refused(runs):
+    source = runs["root"] / "full" / "export"
+    result = runs["train"]("x0_from_eps", f"--config.init_checkpoint={source}",
+                           "--config.model.expert.prediction_type=sample", check=False)
+    assert result.returncode != 0
+    assert "expert predicts 'epsilon', config.model.expert.prediction_type is 'sample'" in result.stderr
+
+
 def test_unknown_config_key_is_an_error(runs):
     result = runs["train"]("bad", "--config.no_such_key=3", check=False)
     assert result.returncode != 0 and "no_such_key" in result.stderr

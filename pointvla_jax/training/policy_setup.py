@@ -82,6 +82,12 @@ def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, r
         return PointVLA(policy_cfg), jax.jit(init_pointvla, static_argnums=0)(policy_cfg, rng)
     loaded, params = load_pointvla(config.init_checkpoint)
     want = config.model.expert
+    wanted_prediction = want.get("prediction_type", "epsilon")
+    if wanted_prediction != loaded.config.expert.prediction_type:
+        # The pre-trained expert's output means one thing; training it as another would be silently wrong.
+        raise ValueError(f"{config.init_checkpoint}'s expert predicts {loaded.config.expert.prediction_type!r}, "
+                         f"config.model.expert.prediction_type is {wanted_prediction!r}: set "
+                         f"--config.model.expert.prediction_type={loaded.config.expert.prediction_type}")
     expert = dataclasses.replace(loaded.config.expert, inject_blocks=tuple(want.inject_blocks),
                                  point_dim=want.point_dim, dtype=want.get("dtype", "float32"))
     has_injector = "injector" in params["expert"]
