@@ -125,7 +125,7 @@ def plot_curve(result: dict, path: str, metrics_file: str | None = None) -> str:
     if losses:
         for name, (loss_steps, values) in losses.items():
             axes[2].plot(loss_steps, values, marker="." if name.startswith("val") else None, label=name)
-        axes[2].set(yscale="log", xlabel="training step", ylabel="diffusion (ε) loss")
+        axes[2].set(yscale="log", xlabel="training step", ylabel="action loss (the expert's prediction_type)")
         axes[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
