@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Iterable
 
 import jax
 import ml_collections
@@ -33,8 +34,9 @@ from pointvla_jax.training.export import export_policy
 from pointvla_jax.training.initial_state import random_params, training_setup
 from pointvla_jax.training.input_feed import InputFeed
 from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts
-from pointvla_jax.training.parallel import make_placement
+from pointvla_jax.training.parallel import Placement, make_placement
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_processor, policy_config
+from pointvla_jax.training.train_step import pooled_metrics
 from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
 
 logger = logging.getLogger(__name__)
@@ -245,19 +247,16 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     def validate(step: int) -> None:
         if not config.eval_every or data_config.val_fraction == 0:
             return
-        totals, count = {}, 0
-        val_key = jax.random.PRNGKey(config.seed + 1)
-        for index, raw in enumerate(pipeline.numpy_batches(pipeline.make_dataset(data_config, "val", statistics))):
-            if index >= config.val_batches or len(raw["state"]) != local_batch:
-                break  # an incomplete last batch would not split over the devices
-            batch_key = np.asarray(jax.random.fold_in(val_key, index))  # host: placed as the step wants it
-            metrics = placement.fetch(eval_fn(state.params, prepare(raw), batch_key))
-            totals = {k: totals.get(k, 0.0) + v for k, v in metrics.items()}
-            count += 1
-        if count:
-            averaged = {k: v / count for k, v in totals.items()}
-            log.write(step, "val", averaged)
-            logger.info("step %d val %s", step, " ".join(f"{k}={v:.4f}" for k, v in averaged.items()))
+        raw = pipeline.numpy_batches(pipeline.make_dataset(data_config, "val", statistics))
+        # An incomplete last batch would not split over the devices.
+        full = itertools.takewhile(lambda batch: len(batch["state"]) == local_batch, raw)
+        with InputFeed(itertools.islice(full, config.val_batches), make_train_batch,
+                       workers=data_config.processor_workers, ahead=data_config.device_prefetch,
+                       name="val_input") as val_feed:
+            metrics = validation_metrics(eval_fn, state.params, val_feed, placement, config.seed + 1)
+        if metrics:
+            log.write(step, "val", metrics)
+            logger.info("step %d val %s", step, " ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
 
     def check_finite(step: int, metrics: dict) -> None:
         """Stops the run at the first non-finite step, before its state can be checkpointed."""
@@ -351,6 +350,22 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
         logger.warning("stopped at step %d of %d (%s); %s: rerun the same command to resume", step,
                        config.num_steps, "SIGTERM" if status == "preempted" else "stop_after_steps", saved)
     return {"step": step, "workdir": workdir, "export": export_dir, "status": status}
+
+
+def validation_metrics(eval_fn, params, batches: Iterable[dict], placement: Placement, seed: int) -> dict[str, float]:
+    """The validation losses of `params` over `batches` (device batches, in order): one mean over all of them.
+
+    `eval_fn` is `placement.eval_step(loss_fn)`; batch i draws its noise from `fold_in(PRNGKey(seed), i)`,
+    the same at every evaluation. Each term's sums and counts are added over the batches before the
+    division (`train_step.pooled_metrics`), so a batch with more labelled tokens weighs more, as in one
+    step over the whole validation set. {} when `batches` is empty.
+    """
+    val_key = jax.random.PRNGKey(seed)
+    queued = []  # every batch dispatched before the first fetch: the device runs while the next batch is made
+    for index, batch in enumerate(batches):
+        batch_key = np.asarray(jax.random.fold_in(val_key, index))  # host: placed as the step wants it
+        queued.append(eval_fn(params, batch, batch_key))
+    return pooled_metrics(jax.device_get(placement.first_replica(terms)) for terms in queued)
 
 
 def _initial_params(config: ml_collections.ConfigDict, processor) -> tuple:

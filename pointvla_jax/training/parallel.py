@@ -68,7 +68,7 @@ class JitPlacement:
                        out_shardings=(self.state_shardings, sharding.replicated(self.mesh)), donate_argnums=0)
 
     def eval_step(self, loss_fn: LossFn):
-        """`eval_step(params, batch, rng) -> metrics` (`train_step.make_eval_step`)."""
+        """`eval_step(params, batch, rng) -> {name: LossTerm}`: sums and counts over the global batch."""
         return jax.jit(make_eval_step(loss_fn), in_shardings=(self.state_shardings.params,
                                                               sharding.batch_sharding(self.mesh),
                                                               sharding.replicated(self.mesh)))
@@ -114,7 +114,7 @@ class PmapPlacement:
         return jax.pmap(step, axis_name=PMAP_AXIS, donate_argnums=0, devices=self.devices)
 
     def eval_step(self, loss_fn: LossFn):
-        """`eval_step(params, batch, rng) -> metrics`, the rng shared by every device."""
+        """`eval_step(params, batch, rng) -> {name: LossTerm}` summed over the devices, which share the rng."""
         return jax.pmap(make_eval_step(loss_fn, PMAP_AXIS), axis_name=PMAP_AXIS, in_axes=(0, 0, None),
                         devices=self.devices)
 

@@ -22,7 +22,7 @@ numbers, and nothing is drawn on or copied to the host.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, NamedTuple
 
 import jax
@@ -129,15 +129,37 @@ def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, la
 
 
 def make_eval_step(loss_fn: LossFn, axis_name: str | None = None):
-    """`eval_step(params, batch, rng) -> metrics`: the loss and term means over the global batch, no update.
+    """`eval_step(params, batch, rng) -> {name: LossTerm}`: each term's sum and count over the global batch.
 
     `rng` uint32 (2,) replaces `fold_in(state.rng, state.step)` of the train step (one key per batch).
+    Sums and counts, not means, so that several batches pool into one mean (`pooled_metrics`).
     """
     def eval_step(params, batch, rng):
         terms = loss_fn(params, batch, row_keys(rng, _rows(batch), axis_name))
-        totals = {name: term.total for name, term in terms.items()}
-        counts = {name: term.count for name, term in terms.items()}
         if axis_name is not None:
-            totals, counts = jax.lax.psum((totals, counts), axis_name)
-        return _metrics(totals, counts, {name: term.weight for name, term in terms.items()})
+            terms = {name: term._replace(total=jax.lax.psum(term.total, axis_name),
+                                         count=jax.lax.psum(term.count, axis_name))
+                     for name, term in terms.items()}
+        return terms
     return eval_step
+
+
+def pooled_metrics(batch_terms: Iterable[dict[str, LossTerm]]) -> dict[str, float]:
+    """`loss` and each term's mean over all the batches of `batch_terms` (host values of `eval_step`).
+
+    Every term's sums and counts are added over the batches and divided once, so a batch weighs
+    by its labelled tokens (or elements), as in one step over all of them, not by 1 / batches.
+    Returns {} for no batches.
+    """
+    totals: dict[str, float] = {}
+    counts: dict[str, float] = {}
+    weights: dict[str, float] = {}
+    for terms in batch_terms:
+        for name, term in terms.items():
+            totals[name] = totals.get(name, 0.0) + float(term.total)
+            counts[name] = counts.get(name, 0.0) + float(term.count)
+            weights[name] = float(term.weight)
+    if not totals:
+        return {}
+    means = {name: totals[name] / max(counts[name], 1.0) for name in totals}
+    return {"loss": sum(weights[name] * means[name] for name in means), **means}
