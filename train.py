@@ -58,6 +58,14 @@ def main(argv):
     configure_logging(_VERBOSE.value)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = _CONFIG.value
+    if config.dry_run:
+        from pointvla_jax.training.dry_run_flags import set_cpu_dry_run_flags
+
+        # Before jax.distributed (or anything else) starts a backend: XLA reads XLA_FLAGS once.
+        added = set_cpu_dry_run_flags(os.environ)
+        if added:
+            logger.info("dry run on CPU: added to XLA_FLAGS %s (set them to other values to override)",
+                        " ".join(added))
     try:  # before anything touches a device; bad JAX_* variables stop here
         distributed.initialize_from_environment()
     except ValueError as error:

@@ -94,3 +94,20 @@ def test_config_refuses_buckets_that_do_not_end_at_max_length():
     with pytest.raises(ValueError, match=r"processor.length_buckets \[128, 256, 384, 512\] must end at "
                                          r"processor.max_length=1024"):
         validate_config(config, "train", check_paths=False)
+
+
+def test_cpu_dry_run_flags_are_added_only_where_the_user_set_none():
+    from pointvla_jax.training.dry_run_flags import CPU_DRY_RUN_FLAGS, set_cpu_dry_run_flags
+
+    environ = {"JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+    assert set_cpu_dry_run_flags(environ) == list(CPU_DRY_RUN_FLAGS)
+    assert environ["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=8", *CPU_DRY_RUN_FLAGS]
+    assert set_cpu_dry_run_flags(environ) == []  # twice: nothing more
+
+    own = {"JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_backend_optimization_level=2"}
+    added = set_cpu_dry_run_flags(own)
+    assert "--xla_backend_optimization_level=0" not in added and len(added) == len(CPU_DRY_RUN_FLAGS) - 1
+    assert own["XLA_FLAGS"].startswith("--xla_backend_optimization_level=2 ")
+
+    accelerator = {"JAX_PLATFORMS": "cuda,cpu"}
+    assert set_cpu_dry_run_flags(accelerator) == [] and "XLA_FLAGS" not in accelerator

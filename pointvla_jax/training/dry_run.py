@@ -16,7 +16,8 @@ the current devices and mesh, and writes WORKDIR/dry_run.json:
   flops_per_step     XLA's count for the whole step over all devices (per device x devices)
   flops_per_device
   analytic_flops_per_step  6 N tokens for trained, 4 N tokens for frozen parameters (`analytic_flops`)
-  compile_seconds, mode, platform, grad_accum_steps
+  compile_seconds (wall), compile_cpu_seconds (this process's CPU time: comparable on a shared host),
+  mode, platform, grad_accum_steps, xla_flags (the XLA_FLAGS it compiled under)
 
 No dataset, tokenizer or checkpoint is read. The text vocabulary is
 `model.vlm.text.vocab_size` when the config names it (the paper configs: Qwen2-VL's
@@ -44,6 +45,7 @@ from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
 from pointvla_jax.training import sharding
 from pointvla_jax.training.batches import flatten_images
+from pointvla_jax.training.dry_run_flags import KEEP_REMAT_FLAG
 from pointvla_jax.training.initial_state import random_params, training_setup
 from pointvla_jax.training.optimizer import count_parameters
 from pointvla_jax.training.parallel import MODES, JitPlacement, PmapPlacement
@@ -207,11 +209,6 @@ def _flops(compiled) -> float:
     return float((costs or {}).get("flops", 0.0))
 
 
-# XLA:CPU expands the optimization barriers of jax.checkpoint before CSE, which then merges the recomputation
-# with the forward pass: without this flag a CPU dry run shows the memory and FLOPs of no rematerialisation.
-KEEP_REMAT_FLAG = "--xla_disable_hlo_passes=cse_barrier_expander"
-
-
 def warn_if_cpu_drops_remat(remat: str) -> None:
     flag_set = KEEP_REMAT_FLAG in os.environ.get("XLA_FLAGS", "")
     if remat != "none" and jax.devices()[0].platform == "cpu" and not flag_set:
@@ -221,7 +218,7 @@ def warn_if_cpu_drops_remat(remat: str) -> None:
 
 def dry_run(config: ml_collections.ConfigDict) -> dict:
     """Compiles the config's train step from shapes and writes WORKDIR/dry_run.json; returns its contents."""
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     if config.init_checkpoint:
         logger.warning("dry run: sizes come from config.model, not from init_checkpoint %s (not read)",
                        config.init_checkpoint)
@@ -271,7 +268,9 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
                   trainable_params=counts["trainable"], per_device_bytes=sizes,
                   flops_per_step=per_device * devices, flops_per_device=per_device,
                   analytic_flops_per_step=analytic_flops(config, params, labels, config.batch_size, seq_len),
-                  compile_seconds=round(time.perf_counter() - start, 1))
+                  compile_seconds=round(time.perf_counter() - start, 1),
+                  compile_cpu_seconds=round(time.process_time() - start_cpu, 1),
+                  xla_flags=os.environ.get("XLA_FLAGS", ""))
     if jax.process_index() == 0:
         workdir = os.path.abspath(config.workdir)
         os.makedirs(workdir, exist_ok=True)
