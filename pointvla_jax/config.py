@@ -113,6 +113,7 @@ def get_model_config() -> ml_collections.ConfigDict:
       model.*                    fusion and loss options of PointVLAConfig
       model.remat                rematerialisation of the ViT blocks, LM layers and expert blocks: none, full, dots
       model.attention            attention implementation: xla (einsums) or dot_product_attention (jax.nn's)
+      model.vision_per_image     each image attends alone in the ViT (all processor.camera_sizes equal)
       processor.path             tokenizer directory; "": a tiny tokenizer trained on the datasets' texts
       processor.camera_sizes     camera → (H, W), multiples of 28, or None (the image processor decides);
                                  empty: a prompt without images (a state-only policy)
@@ -124,7 +125,7 @@ def get_model_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         model=dict(vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True,
                    llm_loss_weight=1.0, max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False,
-                   remat="none", attention="xla"),
+                   vision_per_image=False, remat="none", attention="xla"),
         processor=dict(path="", camera_sizes={}, max_length=512, length_buckets=(), tiny_vocab_size=512),
     ))
 
@@ -283,6 +284,11 @@ def _check_processor(config) -> None:
             or processor.max_length < 1:
         raise ValueError(f"config.processor.max_length={processor.max_length!r}: must be a positive integer")
     check_length_buckets(processor.length_buckets, processor.max_length)
+    sizes = {tuple(size) if size else None for size in processor.camera_sizes.values()}
+    if config.model.get("vision_per_image") and (len(sizes) > 1 or None in sizes):
+        raise ValueError(f"config.model.vision_per_image=True needs one fixed size for every camera, "
+                         f"config.processor.camera_sizes is {dict(processor.camera_sizes)}: give them all the same "
+                         "(H, W), or set config.model.vision_per_image=False")
     if processor.path and not os.path.isdir(processor.path):
         raise ValueError(f"config.processor.path: {processor.path!r} is not a directory; pass the tokenizer "
                          f"directory of the checkpoint, or \"\" to train a tiny tokenizer on the datasets")

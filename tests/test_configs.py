@@ -188,6 +188,7 @@ BAD = [
                                      r"one of \('none', 'full', 'dots'\)"),
     (dict(model__attention="flash"), r"config.model.attention='flash': unknown attention implementation; expected "
                                      r"one of \('xla', 'dot_product_attention'\)"),
+    (dict(model__vision_per_image=True), r"config.model.vision_per_image=True needs one fixed size for every camera"),
     (dict(processor__max_length=0), "config.processor.max_length=0"),
     (dict(init_checkpoint="/nonexistent/ckpt"), "config.init_checkpoint: '/nonexistent/ckpt' is not a directory"),
     (dict(processor__path="/nonexistent/tok"), "config.processor.path: '/nonexistent/tok' is not a directory"),

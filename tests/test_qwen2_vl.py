@@ -59,6 +59,21 @@ def test_vision_per_row_matches_transformers(tiny):
     print(f"vision_per_row: max |hidden - hf| = {hidden_err:.2e}")
     assert hidden.shape == tiny["hidden"].shape and hidden_err <= 1e-4
 
+
+def test_vision_per_image_matches_transformers(tiny):
+    """vision_per_image (each image attends alone) on a batch whose images all have one size, as the paper
+    config's three 252x336 cameras; a batch of two image sizes is refused."""
+    ids, mask, pixels, grid = qt.batch(grids=((1, 4, 6), (1, 4, 6)))
+    expected = qt.hf_forward(tiny["model"], ids, mask, pixels, grid).hidden_states[-1].numpy()
+    vlm = tiny["vlm"].clone(vision_per_image=True)
+    hidden = np.asarray(jax.jit(lambda p, *x: vlm.apply({"params": p}, *x))(
+        tiny["params"], *(jnp.asarray(x) for x in (ids, mask, pixels, grid))))
+    hidden_err = np.abs(hidden - expected)[mask.astype(bool)].max()
+    print(f"vision_per_image: max |hidden - hf| = {hidden_err:.2e}")
+    assert hidden.shape == expected.shape and hidden_err <= 1e-4
+    with pytest.raises(ValueError, match="vision_per_image needs images of one size"):
+        vlm.apply({"params": tiny["params"]}, *tiny["inputs"])
+
 MAX_NEW = 10  # one compiled decoder for every test of this file
 
 

@@ -59,6 +59,7 @@ class PointVLAConfig:
     pad_token_id: int = QWEN2_VL_PAD_TOKEN_ID  # <|endoftext|>
     vlm_dtype: str = "float32"
     vision_per_row: bool = False  # see Qwen2VL.vision_per_row
+    vision_per_image: bool = False  # see Qwen2VL.vision_per_image
     remat: str = "none"  # of the ViT blocks, LM layers and expert blocks: models.remat.REMAT_POLICIES
     attention: str = "xla"  # of the ViT, the LM and the expert: models.attention.ATTENTION_IMPLEMENTATIONS
 
@@ -71,7 +72,8 @@ class PointVLAConfig:
 
     @property
     def vlm_module(self) -> Qwen2VL:
-        return Qwen2VL(self.vlm, jnp.dtype(self.vlm_dtype), self.vision_per_row, self.remat, self.attention)
+        return Qwen2VL(self.vlm, jnp.dtype(self.vlm_dtype), self.vision_per_row, self.remat, self.attention,
+                       self.vision_per_image)
 
 
 class PointVLA(nn.Module):

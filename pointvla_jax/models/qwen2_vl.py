@@ -77,6 +77,9 @@ class Qwen2VL(nn.Module):
     # implementation (attention.ATTENTION_IMPLEMENTATIONS): the same params and numbers, other costs.
     remat: str = "none"
     attention: str = "xla"
+    # Every image of the batch has the same size (t·h·w patches; fixed camera sizes all equal): each image
+    # attends alone, images-per-row times less attention memory and compute again than `vision_per_row`.
+    vision_per_image: bool = False
 
     def setup(self):
         self.visual = VisionTower(self.config.vision_config, self.dtype, self.remat, self.attention)
@@ -110,6 +113,9 @@ class Qwen2VL(nn.Module):
         if n_tokens * merge**2 != int(grid.prod(-1).sum()):
             raise ValueError(f"input_ids hold {n_tokens} image tokens, the images give "
                              f"{int(grid.prod(-1).sum()) // merge**2}")
+        if self.vision_per_image and (grid.prod(-1) != grid[0].prod()).any():
+            raise ValueError(f"vision_per_image needs images of one size; image_grid_thw {grid.tolist()} has "
+                             "several (use vision_per_row, or give every camera the same processor.camera_sizes)")
         if self.vision_per_row:
             rows = ids.shape[0]
             per_row = grid.reshape(rows, -1, 3).prod(-1).sum(-1) if len(grid) % rows == 0 else None
@@ -132,7 +138,8 @@ class Qwen2VL(nn.Module):
         valid = jnp.ones(input_ids.shape, bool) if attention_mask is None else attention_mask.astype(bool)
         embeds = self.model.embed(input_ids)
         if pixel_values is not None:
-            groups = input_ids.shape[0] if self.vision_per_row else 1
+            groups = image_grid_thw.shape[0] if self.vision_per_image else (
+                input_ids.shape[0] if self.vision_per_row else 1)
             features = self.visual(pixel_values, image_grid_thw, groups).astype(embeds.dtype)
             is_img = input_ids == self.config.image_token_id
             # The k-th image token of the batch (row-major) takes the k-th image feature.
