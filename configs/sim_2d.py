@@ -1,67 +1,43 @@
-"""The sim-sized "pre-trained VLA": a small Qwen2-VL + ScaleDP trained on scripted ALOHA demos, images
-only, everything trainable (the 2D baseline of the sim experiment; configs/sim_pointvla.py adds points).
+"""The sim-sized "pre-trained VLA": a small Qwen2-VL + ScaleDP trained on scripted ALOHA TransferCube
+demos, top camera only, everything trainable. It is the 2D baseline of the sim experiment;
+configs/sim_pointvla.py adds points, and configs/sim_state.py is its state-only reference.
 
-The experiment (2 CPU cores; each training 30-45 minutes):
-
-    # 1. demonstrations: TransferCube + Insertion, 20 each, 3 cameras at 120x160, 1024-point clouds (~10 min)
-    python -m pointvla_jax.sim.make_demos --tasks transfer_cube insertion --episodes-per-task 20 \
-        --output /tmp/sim_demos
-    # 2. the 2D model (writes /tmp/pointvla_sim_2d/export)
-    python train.py --config configs/sim_2d.py
-    # 3. which blocks of its expert can be skipped (prints --config.model.expert.inject_blocks=(...))
-    python -m pointvla_jax.eval.skip_blocks --config configs/sim_2d.py \
-        --checkpoint /tmp/pointvla_sim_2d/export --output_dir /tmp/sim_skip_blocks
-    # 4. PointVLA from the 2D export, injecting into the recommended blocks
-    python train.py --config configs/sim_pointvla.py:/tmp/pointvla_sim_2d/export \
-        --config.model.expert.inject_blocks="(6,)"
-    # 5. both in closed loop, at the training height, on a 52 mm platform and against the photo
-    python eval.py --config configs/sim_2d.py --config.checkpoint=/tmp/pointvla_sim_2d/export \
-        --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_2d
-    python eval.py --config configs/sim_pointvla.py --config.checkpoint=/tmp/pointvla_sim_pointvla/export \
-        --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_pointvla
-    # (+ --config.eval.mode=offline: action error on the held-out demos)
-    # 6. the table and plot of both
-    python -m pointvla_jax.eval.compare 2D=/tmp/sim_eval_2d PointVLA=/tmp/sim_eval_pointvla \
-        --output_dir /tmp/sim_compare
-
-The run of these commands and its numbers: docs/sim_experiment.md.
-
-Overrides that matter: --config.data.datasets.main.path (another make_demos output),
---config.num_steps, --config.eval.sim.variants, --config.eval.sim.platform_heights,
---config.eval.sim.video=true (an mp4 per episode). Sizes: 3 cameras at 84x112 (12 merged
-patches each), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP, chunk 50 (3.4M parameters with
-sim_pointvla's injector).
-Measured on 2 cores with the 40 demos: this config's 3500 steps in 32 min (~30 samples/s), 120
-closed-loop episodes of 400 steps (6 scenes x 20) in 3.3 min.
-
-Trained in session 4 (docs/sim_experiment.md, "Learning curves (session 4)"): the recipe below on a
-2-core Xeon, 0/20 TransferCube successes at every 500-step export up to 1850 steps (45 min); with
---config.processor.tiny_vocab_size=1024 "--config.processor.camera_sizes.top=(168, 224)" 0/20 up to
-2000 steps (53 min, stages 0.10 -> 0.45); neither policy reads its camera yet, and the state-only
-reference (configs/sim_state.py) fails too. The recipe as it was proposed, with its reasons:
-
+    # 1. demonstrations: 50 TransferCube demos, top camera at 120x160, 1024-point clouds (~7 min)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 50 --cameras top \
-        --output /tmp/sim_demos_top            # free: <= 13 s a demo (614 s for 48 with 3 cameras)
-    python train.py --config configs/sim_2d.py:top --config.batch_size=32 --config.num_steps=4000 \
-        --config.checkpoint_every=500 --config.data.datasets.main.path=/tmp/sim_demos_top/aloha_sim_fewshot/1.0.0
-    # eval.py on every checkpoint: --config.eval.sim.tasks="('transfer_cube',)" --config.num_episodes=50,
-    # chunk mode and --config.eval.sim.execution=temporal_ensemble --config.eval.sim.query_every=5
+        --output /tmp/sim_demos
+    # 2. the 2D model: writes /tmp/pointvla_sim_2d/export, plus exports/step_N every 500 steps
+    python train.py --config configs/sim_2d.py
+    # 3. closed loop: 50 episodes at the training height, on 26 and 52 mm platforms and against the photo
+    python eval.py --config configs/sim_2d.py --config.checkpoint=/tmp/pointvla_sim_2d/export \
+        --config.output_dir=/tmp/sim_eval_2d
+    # (the learning curve, skip blocks, PointVLA and its control: docs/sim_experiment.md, "Reproduce")
 
-  * the top camera alone (`:top`): TransferCube's cube and both grippers are in the top view; the two
-    wrist cameras triple the vision tokens (3 x 12 merged patches) for views the first stage (reach,
-    grasp) hardly needs. The resolution stays 84x112 (untested lower).
-  * 50 demos of TransferCube first (ACT's scripted sim sets have 50), Insertion once it works.
-  * batch 32, 4000 steps = 128k samples: more than ACT's sim recipe (its utils.py EpisodicDataset
-    draws one random frame per training episode, 40 of 50, and its README trains 2000 epochs of
-    batch 8: 80k samples); the earlier run saw 56k.
-  * float32: bf16 (`:bf16`) was not faster on these CPUs (below); try it on a GPU.
-  * frame subsampling (a stride over the observations, chunks at full rate) would halve the near-duplicate
-    frames per epoch: `--config.data.frame_stride=2` (since session 4; not yet used in a learning curve);
-    the random shuffle buffer (2000) already decorrelates a batch.
-  Step rates measured here with short runs (40 steps on one 3-camera demo, 2 cores under a load average
-  of 4-8 from other jobs, so upper bounds on time; steps 20-40, samples/s): 3 cameras batch 16: 8.9-15.1;
-  top batch 16: 8.0-10.7; top batch 32: 13.7-27.1; top + bf16 batch 32: 8.7-11.9. The quiet-machine rate
-  of 3 cameras batch 16 is ~30 samples/s (above); 4000 steps of 32 at that rate take ~70 min.
+The shipped 2D export, docs/sim_experiment/export_2d, is the best 2D policy: this config's 3000-step
+export plus 1000 steps of configs/sim_pointvla.py:control (26/50). It is evaluated the same way:
+--config.checkpoint=docs/sim_experiment/export_2d.
+
+Measured in session 5 (docs/sim_experiment.md), on a 2-core Xeon with other jobs beside it:
+- 3000 steps took 48 min (~41 samples/s).
+- TransferCube at the training height: 17/50 (34%). On 26 and 52 mm platforms: 20/50 and 16/50.
+  Against the photo, 23/50 left it alone.
+- The learning curve over seeds 900000-19 (500 ... 3000 steps): 0, 2, 2, 5, 9, 6 of 20.
+- 1000 more steps of the VLM and the expert's final layer (configs/sim_pointvla.py:control) give 26/50.
+  Resuming this run on a 5000-step schedule instead gave 7/20 and 5/20 at steps 3500 and 4000.
+
+Why each choice (measured unless said otherwise):
+- The expert predicts the clean chunk (`prediction_type="sample"`). With DexVLA's ε, every session-4 run
+  was 0/20 at every export up to 2000 steps; its chunks were no better than the t=90 estimate.
+- The top camera alone. The wrist cameras would triple the vision tokens; `:three_cameras` is the
+  sessions 3-4 layout.
+- Batch 32 with a cosine decay over 3000 steps, 50 demos.
+- float32: `:bf16` was slower on these CPUs.
+- Chunk execution of 25 steps: temporal ensembling gave 19/50 against 17/50.
+
+Overrides that matter: --config.data.datasets.main.path (another make_demos output), --config.num_steps,
+--config.eval.sim.variants, --config.eval.sim.platform_heights, --config.eval.sim.tasks, and
+--config.eval.sim.video=true (an mp4 per episode).
+Sizes: the top camera at 84x112 (12 merged patches), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP,
+chunk 50; 3.2M parameters.
 """
 
 import ml_collections

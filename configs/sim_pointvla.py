@@ -1,25 +1,23 @@
 """PointVLA at sim size: starts from configs/sim_2d.py's export, freezes its expert except the final
-layer, and trains the point encoder, the injectors (and the VLM) on the same demos: the paper's
-recipe at small scale.
+layer, and trains the point encoder, the injector and the VLM on the same demos: the paper's recipe at
+small scale. `:control` is its equal-budget 2D control.
 
-    python train.py --config configs/sim_pointvla.py:/tmp/pointvla_sim_2d/export \
-        --config.model.expert.inject_blocks="(6,)"
+    python train.py --config configs/sim_pointvla.py:/tmp/pointvla_sim_2d/export
+    python train.py --config configs/sim_pointvla.py:/tmp/pointvla_sim_2d/export,control
     python eval.py --config configs/sim_pointvla.py --config.checkpoint=/tmp/pointvla_sim_pointvla/export \
-        --config.num_episodes=20 --config.output_dir=/tmp/sim_eval_pointvla
+        --config.output_dir=/tmp/sim_eval_pointvla
 
-The argument after the colon is `init_checkpoint` (default /tmp/pointvla_sim_2d/export). The whole
-experiment's commands are in configs/sim_2d.py. `inject_blocks` defaults to (6,), what
-`python -m pointvla_jax.eval.skip_blocks` recommended for the 2D expert that configs/sim_2d.py
-trained in docs/sim_experiment.md (blocks 0-5 critical, only block 6 skippable within the
-tolerance); pass what it recommends for your own 2D expert.
+The argument after the colon is `init_checkpoint` (default /tmp/pointvla_sim_2d/export), then any
+OPTIONS. The whole experiment's commands are in docs/sim_experiment.md. `inject_blocks` defaults to (1,):
+what `python -m pointvla_jax.eval.skip_blocks` recommended, on the 5 held-out demos, for the 2D expert
+that configs/sim_2d.py trained in session 5. No block was skippable within the tolerance, and block 1 was
+the least harmful. Pass what it recommends for your own 2D expert.
 
-Before this config is retrained (issue 12; docs/sim_experiment.md, "Defect hunt (session 3)"): it
-needs a 2D export that succeeds first (configs/sim_2d.py's proposed recipe); the skip-block choice on
-a validation split that is not the reporting split (--config.data.val_fraction episodes for the
-tool, other seeds for the report); and an equal-budget 2D control: the same num_steps of the same
-trainable parts (the VLM and the expert's final layer) from the same 2D export with
-`inject_blocks=()`, so the points are the only difference (check that `freeze` gives that set
-without an injector).
+Measured in session 5 (docs/sim_experiment.md; 2-core Xeon, other jobs beside): from the 3000-step 2D export
+(17/50 at the training height), 1000 steps of 32 gave PointVLA 28/50 at the training height, 29/50 and 23/50
+on 26 and 52 mm platforms, and 16/50 against the photo. That took 26 min, with 866,710 parameters trained.
+The equal-budget control (`:control`, 714,894 parameters, 21 min) gave 26/50, 31/50, 27/50 and 15/50. No
+difference between the two is significant.
 """
 
 from configs import sim_2d
@@ -47,9 +45,8 @@ def get_config(arg=None):
     config = sim_2d.get_config(",".join(option for option in options if option != "control"))
     config.workdir = "/tmp/pointvla_sim_pointvla"
     config.init_checkpoint = paths[0] if paths else DEFAULT_INIT_CHECKPOINT
-    # 0.86M of 3.4M parameters trained; 46 min on 2 cores beside other jobs (docs/sim_experiment.md)
-    config.num_steps = 4000
-    config.model.expert.inject_blocks = (6,)
+    config.num_steps = 1000
+    config.model.expert.inject_blocks = (1,)
     config.freeze = "pointvla"
     config.output_dir = "/tmp/sim_eval_pointvla"
     if "control" in options:

@@ -34,6 +34,11 @@ apply here unchanged):
     height only (the photo variant means nothing to a policy told the object's pose; add
     --config.eval.sim.variants="('standard','height')" for the raised cube).
 
+Measured in session 5 (docs/sim_experiment.md): with the clean-chunk expert inherited from sim_2d, a
+4000-step schedule (batch 32) stopped at 2000 steps gave 1, 4, 15 and 18 of 20 TransferCube successes
+at steps 500, 1000, 1500 and 2000 (seeds 900000-19). It took 55 min on 2 cores shared with the 2D run.
+The session-4 ε-expert was 0/20 at each of those steps.
+
 `configs/sim_state.py:smoke` is the CI-sized variant (tests/test_sim_state.py), sim_2d's `smoke` sizes
 without images; `:bf16` as in sim_2d.
 """

@@ -9,6 +9,7 @@ Every step runs in its own process, as the commands do (MuJoCo and TensorFlow ne
 import json
 import os
 
+import pytest
 from command_helpers import REPO, command_runner
 
 SMOKE = os.path.join(REPO, "configs", "sim_2d.py") + ":smoke"
@@ -30,3 +31,17 @@ def test_demos_train_and_one_closed_loop_episode(tmp_path):
     episode, = result["scenes"]["transfer_cube/standard"]["episodes"]
     assert episode["length"] == 20 and episode["num_queries"] == 2  # 20 steps, 10 executed per chunk
     assert 0 <= episode["stages_completed"] <= 4
+
+
+@pytest.mark.parametrize("config, export", [("sim_2d.py", "export_2d"), ("sim_pointvla.py", "export_pointvla")])
+def test_shipped_export_runs_in_closed_loop(tmp_path, config, export):
+    """docs/sim_experiment.md's exports load and act through eval.py with their configs, as shipped."""
+    run = command_runner(tmp_path)
+    run("eval.py", "--config", os.path.join(REPO, "configs", config),
+        f"--config.checkpoint={os.path.join(REPO, 'docs', 'sim_experiment', export)}",
+        f"--config.output_dir={tmp_path / 'eval'}", "--config.num_episodes=1", "--config.eval.sim.max_steps=30",
+        "--config.eval.sim.variants=('standard',)")
+    result = json.loads((tmp_path / "eval" / "sim.json").read_text())
+    assert result["complete"] and result["uses_point_cloud"] == (export == "export_pointvla")
+    episode, = result["scenes"]["transfer_cube/standard"]["episodes"]
+    assert episode["length"] == 30 and episode["num_queries"] == 2  # 25 actions executed per chunk
