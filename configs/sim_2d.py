@@ -143,6 +143,7 @@ def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
     config.workdir = "/tmp/pointvla_sim_smoke"
     config.num_steps, config.batch_size, config.log_every = 3, 2, 1
     config.checkpoint_every, config.eval_every = 3, 0
+    config.export.every = 0
     config.data.val_fraction = 0.0
     config.data.point_cloud.num_points = 256
     config.data.shuffle_buffer_size = 64
