@@ -36,7 +36,7 @@ import torch  # noqa: E402
 from diffusers import DDIMScheduler as TorchDDIM  # noqa: E402
 from torch_scaledp import TorchScaleDP  # noqa: E402
 
-from pointvla_jax.action_sampling import sample_action_chunk  # noqa: E402
+from pointvla_jax.action_sampling import prepare_sampling_params, sample_action_chunk  # noqa: E402
 from pointvla_jax.convert import scaledp_params_from_torch  # noqa: E402
 from pointvla_jax.diffusion import dexvla_scheduler, sample_loop  # noqa: E402
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_injector  # noqa: E402
@@ -137,11 +137,15 @@ def bench_size(name: str, batches, runs: int, bf16: bool, naive_batches, log) ->
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype != torch.float32):
                 torch_head.sample(scheduler, *tensors)
 
-        def run_ours(cfg=config, p=params, pts=None):
+        prepared, point_prepared = prepare_sampling_params(params), prepare_sampling_params(point_params)
+        # Ours as a policy runs it: the params laid out for the sampler once, at load
+        # (`prepare_sampling_params`); `jax_f32_plain_params` passes the checkpoint's tree on each call.
+        def run_ours(cfg=config, p=prepared, pts=None):
             sample_action_chunk(cfg, p, key, cond, state, pts, initial_noise=noise).block_until_ready()
 
         phases = {"torch_f32": run_torch, "jax_f32": run_ours,
-                  "jax_f32_injector": lambda: run_ours(point_config, point_params, points)}
+                  "jax_f32_plain_params": lambda: run_ours(p=params),
+                  "jax_f32_injector": lambda: run_ours(point_config, point_prepared, points)}
         if batch in naive_batches:
             naive = naive_sampler(config)
             phases["jax_f32_naive_port"] = lambda: naive(params, cond, state, noise).block_until_ready()

@@ -32,6 +32,7 @@ from pointvla_jax.data.normalization import normalization_methods, normalize, un
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
+from pointvla_jax.models.sampling import prepare_sampling_params
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import PolicySpec, read_export, write_export
 from pointvla_jax.policy.observation import observation_row
@@ -86,6 +87,7 @@ class Policy:
         self._base_key = jax.random.PRNGKey(seed)
         self._calls = 0
         self.last_reasoning = None
+        self._sampling_params = None
 
     # -- construction ------------------------------------------------------------------------------
     @classmethod
@@ -113,6 +115,15 @@ class Policy:
         return Policy(PointVLA(dataclasses.replace(cfg, expert=expert)), params, self.statistics, self.processor_dir,
                       spec, dataset=self.dataset, reasoning=self.reasoning, max_new_tokens=self.max_new_tokens,
                       seed=self.seed, processor=self.processor)
+
+    @property
+    def sampling_params(self) -> dict:
+        """`params` with the expert's kernels laid out for the chunk sampler (`prepare_sampling_params`), made
+        at the first call and kept: about twice as fast at batch 1 on CPU, for one more copy of the expert's
+        matrices in memory (1.8 GB for ScaleDP_L in float32)."""
+        if self._sampling_params is None:
+            self._sampling_params = dict(self.params, expert=prepare_sampling_params(self.params["expert"]))
+        return self._sampling_params
 
     # -- description -------------------------------------------------------------------------------
     @property
@@ -176,7 +187,7 @@ class Policy:
         """float32 (B, horizon, action_dim) action chunks in robot units, row b for observations[b]."""
         key = self._next_key(rng)
         batch = self.model_inputs(list(observations), key)
-        out = sample_actions(self.model, self.params, key, batch, reasoning=self.reasoning,
+        out = sample_actions(self.model, self.sampling_params, key, batch, reasoning=self.reasoning,
                              max_new_tokens=self.max_new_tokens)
         if out.reasoning is not None:
             self.last_reasoning = np.asarray(out.reasoning[0, :int(out.num_reasoning_tokens[0])])
