@@ -5,7 +5,9 @@
 
 Both frameworks run the same weights in the same process: PyTorch as DexVLA
 does (the whole head, `combine` included, at each of the 10 DDIM steps, with
-diffusers' DDIMScheduler), ours as one compiled call (`sample_action_chunk`).
+diffusers' DDIMScheduler), ours as one compiled call (`sample_action_chunk`) on params laid out
+for it once (`prepare_inference_params`, as the `Policy` does); `jax_f32_plain_params` passes the
+checkpoint's tree instead, which the sampler then transposes on every call.
 Reported: the median wall time of `--runs` chunks after one warm-up (runs of
 the phases alternate, so load from other processes hits all alike), the ratio
 ours / PyTorch, ours / a straightforward JAX port (full forward every step), the injector's
@@ -31,12 +33,14 @@ import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "tests"))  # the PyTorch DexVLA-layout module lives with the tests
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torch  # noqa: E402
 from diffusers import DDIMScheduler as TorchDDIM  # noqa: E402
+from machine import describe_machine, machine_line  # noqa: E402
 from torch_scaledp import TorchScaleDP  # noqa: E402
 
-from pointvla_jax.action_sampling import prepare_sampling_params, sample_action_chunk  # noqa: E402
+from pointvla_jax.action_sampling import prepare_inference_params, sample_action_chunk  # noqa: E402
 from pointvla_jax.convert import scaledp_params_from_torch  # noqa: E402
 from pointvla_jax.diffusion import dexvla_scheduler, sample_loop  # noqa: E402
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_injector  # noqa: E402
@@ -137,9 +141,7 @@ def bench_size(name: str, batches, runs: int, bf16: bool, naive_batches, log) ->
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype != torch.float32):
                 torch_head.sample(scheduler, *tensors)
 
-        prepared, point_prepared = prepare_sampling_params(params), prepare_sampling_params(point_params)
-        # Ours as a policy runs it: the params laid out for the sampler once, at load
-        # (`prepare_sampling_params`); `jax_f32_plain_params` passes the checkpoint's tree on each call.
+        prepared, point_prepared = prepare_inference_params(params), prepare_inference_params(point_params)
         def run_ours(cfg=config, p=prepared, pts=None):
             sample_action_chunk(cfg, p, key, cond, state, pts, initial_noise=noise).block_until_ready()
 
@@ -187,6 +189,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)
     log = lambda message: print(message, flush=True)
+    machine = describe_machine()
+    log(machine_line(machine))
     log(f"jax {jax.__version__} on {jax.devices()[0].platform}, torch {torch.__version__} "
         f"({torch.get_num_threads()} threads), XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     rows = [row for name in args.sizes
@@ -207,7 +211,8 @@ def main() -> None:
                 f"ratio {row['ratio_ours_bf16_over_torch_bf16']:.3f}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as handle:
-        json.dump(dict(jax=jax.__version__, torch=torch.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""),
+        json.dump(dict(machine=machine, jax=jax.__version__, torch=torch.__version__,
+                       xla_flags=os.environ.get("XLA_FLAGS", ""),
                        cpu_count=os.cpu_count(), rows=rows), handle, indent=2)
     log(f"wrote {args.out}")
 

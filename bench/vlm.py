@@ -2,8 +2,10 @@
 
 Both run in this process on the same random weights (a mid-size config built with
 transformers' `Qwen2VLConfig`, saved with `save_pretrained`, loaded with
-`load_qwen2_vl`), float32 on CPU. Each number is the median of `--runs` timed runs
-after one warm-up (which also compiles ours); the runs of all measurements alternate. Decoding speed is measured as
+`load_qwen2_vl`), float32 on CPU; ours on params in the inference layout made once
+(`prepare_inference_params`, as the `Policy` does), its prefill also on the plain tree.
+Each number is the median of `--runs` timed runs after one warm-up (which also compiles
+ours); the runs of all measurements alternate. Decoding speed is measured as
 (new_tokens - 1) / (time(generate new_tokens) - time(generate 1 token)), so the
 prefill cancels out.
 
@@ -94,7 +96,11 @@ def main(argv=None):
     from transformers import Qwen2VLForConditionalGeneration
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine import describe_machine, machine_line
+
     from pointvla_jax.convert import load_qwen2_vl
+    from pointvla_jax.models.inference_layout import flax_params, prepare_inference_params
     from pointvla_jax.models.qwen2_vl import greedy_generate
 
     config = _config(args)
@@ -108,10 +114,12 @@ def main(argv=None):
     t_types = (t_ids == config.image_token_id).long()
     j_inputs = tuple(jnp.asarray(x) for x in (ids, mask, pixels, grid))
 
-    prefill_jit = jax.jit(lambda p, *x: vlm.apply({"params": p}, *x, method=vlm.logits)[:, -1])
+    # Ours as the Policy runs it: the params in the inference layout, made once (`prepare_inference_params`).
+    prepared = prepare_inference_params(params)
+    prefill_jit = jax.jit(lambda p, *x: vlm.apply({"params": flax_params(p)}, *x, method=vlm.logits)[:, -1])
 
-    def ours_prefill():
-        prefill_jit(params, *j_inputs).block_until_ready()
+    def ours_prefill(p=prepared):
+        prefill_jit(p, *j_inputs).block_until_ready()
 
     def hf_prefill():
         with torch.no_grad():
@@ -119,7 +127,7 @@ def main(argv=None):
                   mm_token_type_ids=t_types, logits_to_keep=1)
 
     def ours_generate(n):
-        return lambda: greedy_generate(vlm, params, *j_inputs, max_new_tokens=n, eos_token_id=(-1,),
+        return lambda: greedy_generate(vlm, prepared, *j_inputs, max_new_tokens=n, eos_token_id=(-1,),
                                        pad_token_id=0).tokens.block_until_ready()
 
     def hf_generate(n):
@@ -133,6 +141,7 @@ def main(argv=None):
     n = args.new_tokens
     medians = _interleaved_medians({
         ("ours_jax_jit", "prefill_s"): ours_prefill, ("transformers_torch", "prefill_s"): hf_prefill,
+        ("ours_jax_jit", "prefill_plain_params_s"): lambda: ours_prefill(params),
         ("ours_jax_jit", "generate_1_s"): ours_generate(1), ("transformers_torch", "generate_1_s"): hf_generate(1),
         ("ours_jax_jit", "generate_n_s"): ours_generate(n), ("transformers_torch", "generate_n_s"): hf_generate(n),
     }, args.runs)
@@ -147,7 +156,8 @@ def main(argv=None):
     report = dict(config=vars(args) | {"image": list(args.image)}, prompt_tokens=int(ids.shape[1]),
                   image_patches=int(pixels.shape[0]), results=results, ratios=ratios,
                   jax_backend=jax.default_backend(), jax_devices=[str(d) for d in jax.devices()],
-                  torch_threads=torch.get_num_threads(), cpu_count=os.cpu_count())
+                  torch_threads=torch.get_num_threads(), cpu_count=os.cpu_count(), machine=describe_machine())
+    print(machine_line(report["machine"]))
     print(f"Qwen2-VL bench: {args.layers}L x {args.hidden} LM, {args.vision_layers}L x {args.vision_width} ViT, "
           f"3 images {args.image[0]}x{args.image[1]} ({pixels.shape[0]} patches), prompt {ids.shape[1]} tokens, "
           f"{n} new tokens, median of {args.runs}; jax on {jax.default_backend()}, "
@@ -156,6 +166,7 @@ def main(argv=None):
     print(f"|{'-' * 22}|--------------|-------------------|")
     for name, r in results.items():
         print(f"| {name:20} | {r['prefill_s'] * 1e3:12.1f} | {r['decode_tokens_per_s']:17.1f} |")
+    print(f"| {'ours, plain params':20} | {ours['prefill_plain_params_s'] * 1e3:12.1f} | {'':17} |")
     print(f"| {'ours / transformers':20} | {ratios['prefill_speedup']:11.2f}x | {ratios['decode_speedup']:16.2f}x |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ import torch  # the oracle: a missing torch must fail the suite, not skip it
 import transformers  # noqa: F401  (the oracle; must be installed)
 
 from pointvla_jax.convert import load_qwen2_vl  # noqa: E402
+from pointvla_jax.models.inference_layout import prepare_inference_params  # noqa: E402
 from pointvla_jax.models.qwen2_vl import greedy_generate  # noqa: E402
 
 
@@ -103,8 +104,10 @@ def test_greedy_decoding_matches_generate(tiny):
     eos = int(free[0, 2])
     with torch.no_grad():
         ref = model.generate(**kwargs, eos_token_id=eos)[:, ids.shape[1]:].numpy()
-    for eos_id, expected in ((qt.EOS, free), (eos, ref)):
-        out = greedy_generate(tiny["vlm"], tiny["params"], *tiny["inputs"], max_new_tokens=max_new,
+    # The params in the inference layout (as the Policy runs them) decode the same tokens.
+    for params, (eos_id, expected) in ((tiny["params"], (qt.EOS, free)), (tiny["params"], (eos, ref)),
+                                       (prepare_inference_params(tiny["params"]), (eos, ref))):
+        out = greedy_generate(tiny["vlm"], params, *tiny["inputs"], max_new_tokens=max_new,
                               eos_token_id=eos_id, pad_token_id=qt.PAD)
         tokens = np.asarray(out.tokens)
         np.testing.assert_array_equal(tokens[:, :expected.shape[1]], expected)

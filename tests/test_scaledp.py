@@ -11,9 +11,10 @@ from conftest import TINY_EXPERT, jitted_expert
 from diffusers import DDIMScheduler as TorchDDIM
 from torch_scaledp import TorchScaleDP, dexvla_timestep_embedding, randomize_
 
-from pointvla_jax.action_sampling import SamplingParams, prepare_sampling_params, sample_action_chunk
+from pointvla_jax.action_sampling import InferenceParams, prepare_inference_params, sample_action_chunk
 from pointvla_jax.convert import scaledp_params_from_torch
 from pointvla_jax.diffusion import dexvla_scheduler
+from pointvla_jax.models.inference_layout import flax_params
 from pointvla_jax.models.scaledp import ScaleDPConfig, timestep_frequencies
 
 TORCH_SIZES = dict(depth=TINY_EXPERT["depth"], width=TINY_EXPERT["width"], num_heads=TINY_EXPERT["num_heads"],
@@ -93,13 +94,14 @@ def test_sampled_chunk_matches_dexvla_inference_loop(torch_expert, converted, ti
     np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=2e-5)
 
 
-def test_prepared_sampling_params_sample_the_dexvla_chunk(torch_expert, converted, tiny_config):
-    """The expert's kernels stored transposed for the sampler: the same tree back, the same chunk as DexVLA's."""
-    prepared = prepare_sampling_params(converted)
-    assert prepare_sampling_params(prepared) is prepared
+def test_inference_params_sample_the_dexvla_chunk(torch_expert, converted, tiny_config):
+    """The expert's kernels stored transposed for inference: the same tree back, the same chunk as DexVLA's."""
+    prepared = prepare_inference_params(converted)
+    assert isinstance(prepared, InferenceParams) and prepare_inference_params(prepared) is prepared
     assert prepared.transposed["blocks_0"]["mlp"]["fc1"]["kernel"].shape == \
         converted["blocks_0"]["mlp"]["fc1"]["kernel"].shape[::-1]
-    jax.tree_util.tree_map(np.testing.assert_array_equal, jax.jit(SamplingParams.model_params)(prepared), converted)
+    assert prepared.transposed["pos_embed"].shape == converted["pos_embed"].shape
+    jax.tree_util.tree_map(np.testing.assert_array_equal, jax.jit(flax_params)(prepared), converted)
     _, _, cond, state = inputs(2, 4)
     noise = np.random.default_rng(5).normal(size=(2, 10, 14)).astype(np.float32)
     scheduler = TorchDDIM(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,

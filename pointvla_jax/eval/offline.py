@@ -26,7 +26,7 @@ import numpy as np
 
 from pointvla_jax.data.normalization import normalization_methods, unnormalize
 from pointvla_jax.models.pointvla import fused_condition
-from pointvla_jax.models.sampling import prepare_sampling_params, sample_action_chunk
+from pointvla_jax.models.sampling import prepare_inference_params, sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 
@@ -151,7 +151,7 @@ def score_expert(expert: ScaleDPConfig, expert_params, data: list[OfflineBatch],
     shape = data[0].targets.shape[1:]
     sums = {"": np.zeros(shape), "_normalized": np.zeros(shape)}
     counts = np.zeros(shape[0])
-    expert_params = prepare_sampling_params(expert_params)  # laid out for the sampler once, not per batch
+    expert_params = prepare_inference_params(expert_params)  # laid out for the sampler once, not per batch
     for index, batch in enumerate(data):
         points = (batch.points, batch.points_mask) if expert.inject_blocks else (None, None)
         predicted = np.asarray(sample_action_chunk(expert, expert_params, jax.random.fold_in(base, index),

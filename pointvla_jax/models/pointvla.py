@@ -40,6 +40,7 @@ from pointvla_jax.diffusion import (
 from pointvla_jax.losses import LossTerm, term_mean, weighted_means
 from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
+from pointvla_jax.models.inference_layout import flax_params
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.remat import check_remat_policy
@@ -212,11 +213,13 @@ def _condition_functions(config: PointVLAConfig):
 
     @jax.jit
     def fuse(params, hidden, prompt_mask, reasoning_mask):
-        return model.apply({"params": params}, hidden, prompt_mask, reasoning_mask, method=PointVLA.fuse)
+        return model.apply({"params": flax_params(params)}, hidden, prompt_mask, reasoning_mask,
+                           method=PointVLA.fuse)
 
     @jax.jit
     def teacher_forced(params, ids, mask, pixels, grid, labels):
-        cond, _ = model.apply({"params": params}, ids, mask, pixels, grid, labels, method=PointVLA.condition)
+        cond, _ = model.apply({"params": flax_params(params)}, ids, mask, pixels, grid, labels,
+                              method=PointVLA.condition)
         return cond  # the logits are dead code: XLA drops the LM head
 
     return fuse, teacher_forced
@@ -229,7 +232,8 @@ def fused_condition(model: PointVLA, params, batch: dict, *, reasoning: bool = T
 
     With `reasoning=False` the condition comes from the batch as given: its `labels` (if any)
     mark a teacher-forced answer, otherwise the whole sequence is the prompt. It depends on the
-    VLM and the fusion only, so one condition serves every variant of the expert.
+    VLM and the fusion only, so one condition serves every variant of the expert. Each of `params`'
+    subtrees may be `InferenceParams` (`models.inference_layout`), as `Policy.inference_params` holds.
     """
     cfg = model.config
     fuse, teacher_forced = _condition_functions(_condition_config(cfg))

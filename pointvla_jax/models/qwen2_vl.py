@@ -21,6 +21,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from pointvla_jax.models.attention import causal_padding_mask
+from pointvla_jax.models.inference_layout import flax_params
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.qwen2_vl_lm import KVCache, TextModel
 from pointvla_jax.models.qwen2_vl_vision import VisionTower
@@ -222,6 +223,7 @@ def greedy_generate(model: Qwen2VL, params, input_ids, attention_mask, pixel_val
                     max_new_tokens: int, eos_token_id: int | tuple[int, ...], pad_token_id: int) -> GreedyOutput:
     """Greedy decoding (transformers' `generate(do_sample=False)`) in one compiled `lax.while_loop`.
 
+    `params` the VLM's tree, or the same as `InferenceParams` (`models.inference_layout`).
     Stops when every row has produced one of the eos tokens or after `max_new_tokens`
     (static: one compilation per value); the token ids are traced, so changing them does not recompile.
     """
@@ -236,9 +238,8 @@ def greedy_generate(model: Qwen2VL, params, input_ids, attention_mask, pixel_val
 def _greedy_generate(model, params, input_ids, attention_mask, pixel_values, image_grid_thw, eos, pad_token_id, *,
                      max_new_tokens):
     batch, length = input_ids.shape
-    variables = {"params": params}
     prompt_hidden, logits, cache, next_position = model.apply(
-        variables, input_ids, attention_mask, pixel_values, image_grid_thw,
+        {"params": flax_params(params)}, input_ids, attention_mask, pixel_values, image_grid_thw,
         cache_size=length + max_new_tokens, method=Qwen2VL.prefill)
     first = jnp.argmax(logits, axis=-1).astype(jnp.int32)
     tokens = jnp.full((batch, max_new_tokens), pad_token_id, jnp.int32).at[:, 0].set(first)
@@ -252,7 +253,7 @@ def _greedy_generate(model, params, input_ids, attention_mask, pixel_values, ima
 
     def body(state):
         n, tokens, hidden, done, num_tokens, cache = state
-        h, logits, cache = model.apply(variables, tokens[:, n - 1], next_position + n - 1, cache,
+        h, logits, cache = model.apply({"params": flax_params(params)}, tokens[:, n - 1], next_position + n - 1, cache,
                                        method=Qwen2VL.decode)
         hidden = hidden.at[:, n - 1].set(h)
         new = jnp.where(done, pad_token_id, jnp.argmax(logits, axis=-1).astype(jnp.int32))

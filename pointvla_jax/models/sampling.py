@@ -11,7 +11,6 @@ loop itself (`diffusion.sample_loop`) is a `lax.scan` over `ScaleDP.denoise`.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -19,70 +18,28 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from pointvla_jax.diffusion import DDIMScheduler, Scheduler, check_prediction_type, dexvla_scheduler, sample_loop
+from pointvla_jax.models.inference_layout import (
+    InferenceParams,
+    flax_params,
+    inference_layout_in_jit,
+    prepare_inference_params,
+)
 from pointvla_jax.models.scaledp import DenoiseContext, ScaleDP, ScaleDPConfig, check_expert_arguments
-
-
-@dataclasses.dataclass(frozen=True)
-class SamplingParams:
-    """An expert's params with every 2-D `kernel` stored transposed, (out, in); other leaves as they are.
-
-    Made by `prepare_sampling_params`; `sample_action_chunk` takes it wherever it takes params. The same
-    numbers, laid out for the sampler's matmuls (module docstring).
-    """
-
-    transposed: dict
-
-    def model_params(self) -> dict:
-        """The Flax-layout tree the model applies: each stored (out, in) kernel viewed as (in, out)."""
-        return _transpose_kernels(self.transposed)
-
-
-jax.tree_util.register_dataclass(SamplingParams, data_fields=["transposed"], meta_fields=[])
-
-
-def _is_kernel(path, leaf) -> bool:
-    return getattr(path[-1], "key", None) == "kernel" and leaf.ndim == 2
-
-
-def _transpose_kernels(params: dict) -> dict:
-    return jax.tree_util.tree_map_with_path(lambda path, leaf: leaf.T if _is_kernel(path, leaf) else leaf, params)
-
-
-@jax.jit
-def _transposed_copy(params: dict) -> SamplingParams:
-    return SamplingParams(_transpose_kernels(params))
-
-
-def prepare_sampling_params(params: dict | SamplingParams) -> SamplingParams:
-    """The expert's params in the sampler's layout (a transposed copy of each 2-D kernel, made once)."""
-    if isinstance(params, SamplingParams):
-        return params
-    return _transposed_copy(params)
-
-
-def _sampling_layout(params: dict | SamplingParams) -> SamplingParams:
-    """Inside the compiled sampler: plain params get their kernels transposed here, and the barrier keeps
-    XLA from cancelling that transpose against the model's `.T`, which would bring back Flax's layout."""
-    if isinstance(params, SamplingParams):
-        return params
-    return SamplingParams(jax.lax.optimization_barrier(_transpose_kernels(params)))
 
 
 @functools.lru_cache(maxsize=32)
 def chunk_sampler(config: ScaleDPConfig, scheduler: Scheduler, eta: float = 0.0):
     """A jitted `(params, rng, cond, state, points, points_mask, initial_noise) -> (B, T, A)` for this expert
-    and schedule; `params` a plain tree or `SamplingParams`. Cached per (config, scheduler, eta), so every
+    and schedule; `params` a plain tree or `InferenceParams`. Cached per (config, scheduler, eta), so every
     caller shares one compilation per input shape and params kind.
     """
     model = ScaleDP(config)
 
     def sample(params, rng, cond, state, points=None, points_mask=None, initial_noise=None):
-        stored = _sampling_layout(params)
+        stored = inference_layout_in_jit(params)
 
-        def apply(*args, **kwargs):
-            # Viewed back to Flax's layout at each use, inside the loop body, where XLA folds the view into
-            # the matmul; a view taken once outside the loop would be materialised in Flax's layout instead.
-            return model.apply({"params": stored.model_params()}, *args, **kwargs)
+        def apply(*args, **kwargs):  # the view at each use: inside the loop body for `denoise`
+            return model.apply({"params": flax_params(stored)}, *args, **kwargs)
 
         noise_rng, step_rng = jax.random.split(rng)
         if initial_noise is None:
@@ -103,7 +60,7 @@ def chunk_sampler(config: ScaleDPConfig, scheduler: Scheduler, eta: float = 0.0)
 
 def sample_action_chunk(
     config: ScaleDPConfig,
-    params: dict | SamplingParams,
+    params: dict | InferenceParams,
     rng: jax.Array,
     cond: Float[Array, "B C"],
     state: Float[Array, "B S"],
@@ -119,7 +76,7 @@ def sample_action_chunk(
     the expert's `prediction_type`; a given `scheduler` must read it the same way. Inputs are validated
     here, outside the compiled function, so bad shapes or NaN points raise a clear error rather than
     producing NaN actions. `params` are the expert's tree, or the same made once by
-    `prepare_sampling_params` (faster: no per-call transposes).
+    `prepare_inference_params` (faster: no per-call transposes).
     """
     scheduler = scheduler or dexvla_scheduler(config.prediction_type)
     check_prediction_type(scheduler, config.prediction_type)
@@ -134,4 +91,4 @@ def sample_action_chunk(
     return sampler(params, rng, cond, state, points, points_mask, initial_noise)
 
 
-__all__ = ["DenoiseContext", "SamplingParams", "chunk_sampler", "prepare_sampling_params", "sample_action_chunk"]
+__all__ = ["DenoiseContext", "InferenceParams", "chunk_sampler", "prepare_inference_params", "sample_action_chunk"]

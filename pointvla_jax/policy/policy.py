@@ -30,9 +30,9 @@ import numpy as np
 
 from pointvla_jax.data.normalization import normalization_methods, normalize, unnormalize
 from pointvla_jax.data.processor import VLAProcessor
+from pointvla_jax.models.inference_layout import prepare_inference_params
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
-from pointvla_jax.models.sampling import prepare_sampling_params
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import PolicySpec, read_export, write_export
 from pointvla_jax.policy.observation import observation_row
@@ -87,7 +87,7 @@ class Policy:
         self._base_key = jax.random.PRNGKey(seed)
         self._calls = 0
         self.last_reasoning = None
-        self._sampling_params = None
+        self._inference_params = None
 
     # -- construction ------------------------------------------------------------------------------
     @classmethod
@@ -117,13 +117,14 @@ class Policy:
                       seed=self.seed, processor=self.processor)
 
     @property
-    def sampling_params(self) -> dict:
-        """`params` with the expert's kernels laid out for the chunk sampler (`prepare_sampling_params`), made
-        at the first call and kept: about twice as fast at batch 1 on CPU, for one more copy of the expert's
-        matrices in memory (1.8 GB for ScaleDP_L in float32)."""
-        if self._sampling_params is None:
-            self._sampling_params = dict(self.params, expert=prepare_sampling_params(self.params["expert"]))
-        return self._sampling_params
+    def inference_params(self) -> dict:
+        """`params` with each part's kernels in the inference layout (`models.inference_layout`), made at the
+        first call and kept: the expert's chunk about twice as fast at batch 1 on CPU and the VLM's prefill
+        faster (docs/benchmarks.md), for one more copy of the model's matrices in memory (float32: 1.8 GB
+        for ScaleDP_L, 3.8 GB for ScaleDP_H)."""
+        if self._inference_params is None:
+            self._inference_params = {name: prepare_inference_params(part) for name, part in self.params.items()}
+        return self._inference_params
 
     # -- description -------------------------------------------------------------------------------
     @property
@@ -187,7 +188,7 @@ class Policy:
         """float32 (B, horizon, action_dim) action chunks in robot units, row b for observations[b]."""
         key = self._next_key(rng)
         batch = self.model_inputs(list(observations), key)
-        out = sample_actions(self.model, self.sampling_params, key, batch, reasoning=self.reasoning,
+        out = sample_actions(self.model, self.inference_params, key, batch, reasoning=self.reasoning,
                              max_new_tokens=self.max_new_tokens)
         if out.reasoning is not None:
             self.last_reasoning = np.asarray(out.reasoning[0, :int(out.num_reasoning_tokens[0])])
