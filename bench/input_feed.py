@@ -130,7 +130,8 @@ def train_once(dataset: str, workdir: str, steps: int, workers: int | None, batc
     args = [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "sim_2d.py:top"),
             f"--config.workdir={workdir}", f"--config.data.datasets.main.path={dataset}",
             f"--config.num_steps={steps}", f"--config.batch_size={batch_size}", "--config.log_every=10",
-            f"--config.checkpoint_every={steps}", "--config.eval_every=0", "--config.export.enabled=false"]
+            f"--config.checkpoint_every={steps}", "--config.eval_every=0", "--config.export.enabled=false",
+            "--config.export.every=0"]
     if workers is not None:
         args.append(f"--config.data.processor_workers={workers}")
     result = subprocess.run(args, capture_output=True, text=True, cwd=REPO)

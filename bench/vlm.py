@@ -2,8 +2,10 @@
 
 Both run in this process on the same random weights (a mid-size config built with
 transformers' `Qwen2VLConfig`, saved with `save_pretrained`, loaded with
-`load_qwen2_vl`), float32 on CPU; ours on params in the inference layout made once
-(`prepare_inference_params`, as the `Policy` does), its prefill also on the plain tree.
+`load_qwen2_vl`), float32 on CPU. Ours as the `Policy` runs it: the prefill on params in the
+inference layout (`prepare_inference_params`, made once; a Policy without reasoning), decoding on
+the plain tree (a reasoning Policy keeps it: one-row matmuls run slower in that layout); each is
+also timed the other way.
 Each number is the median of `--runs` timed runs after one warm-up (which also compiles
 ours); the runs of all measurements alternate. Decoding speed is measured as
 (new_tokens - 1) / (time(generate new_tokens) - time(generate 1 token)), so the
@@ -114,20 +116,31 @@ def main(argv=None):
     t_types = (t_ids == config.image_token_id).long()
     j_inputs = tuple(jnp.asarray(x) for x in (ids, mask, pixels, grid))
 
-    # Ours as the Policy runs it: the params in the inference layout, made once (`prepare_inference_params`).
+    # The prefill on the params in the inference layout, made once (`prepare_inference_params`).
     prepared = prepare_inference_params(params)
     prefill_jit = jax.jit(lambda p, *x: vlm.apply({"params": flax_params(p)}, *x, method=vlm.logits)[:, -1])
 
     def ours_prefill(p=prepared):
         prefill_jit(p, *j_inputs).block_until_ready()
 
+    # Each image's patches attending alone, as transformers' vision attention does (it splits at cu_seqlens);
+    # ours does that with `vision_per_image` (equal image sizes), else one block-diagonal masked attention.
+    per_image = vlm.clone(vision_per_image=True)
+    prefill_per_image_jit = jax.jit(
+        lambda p, *x: per_image.apply({"params": flax_params(p)}, *x, method=per_image.logits)[:, -1])
+    np.testing.assert_allclose(np.asarray(prefill_per_image_jit(prepared, *j_inputs)),
+                               np.asarray(prefill_jit(prepared, *j_inputs)), rtol=1e-4, atol=1e-4)
+
+    def ours_prefill_per_image():
+        prefill_per_image_jit(prepared, *j_inputs).block_until_ready()
+
     def hf_prefill():
         with torch.no_grad():
             model(input_ids=t_ids, attention_mask=t_mask, pixel_values=t_pix, image_grid_thw=t_grid,
                   mm_token_type_ids=t_types, logits_to_keep=1)
 
-    def ours_generate(n):
-        return lambda: greedy_generate(vlm, prepared, *j_inputs, max_new_tokens=n, eos_token_id=(-1,),
+    def ours_generate(n, p=params):  # a reasoning Policy decodes on the plain tree (module docstring)
+        return lambda: greedy_generate(vlm, p, *j_inputs, max_new_tokens=n, eos_token_id=(-1,),
                                        pad_token_id=0).tokens.block_until_ready()
 
     def hf_generate(n):
@@ -142,16 +155,23 @@ def main(argv=None):
     medians = _interleaved_medians({
         ("ours_jax_jit", "prefill_s"): ours_prefill, ("transformers_torch", "prefill_s"): hf_prefill,
         ("ours_jax_jit", "prefill_plain_params_s"): lambda: ours_prefill(params),
+        ("ours_jax_jit", "prefill_vision_per_image_s"): ours_prefill_per_image,
         ("ours_jax_jit", "generate_1_s"): ours_generate(1), ("transformers_torch", "generate_1_s"): hf_generate(1),
         ("ours_jax_jit", "generate_n_s"): ours_generate(n), ("transformers_torch", "generate_n_s"): hf_generate(n),
+        ("ours_jax_jit", "generate_1_inference_layout_s"): ours_generate(1, prepared),
+        ("ours_jax_jit", "generate_n_inference_layout_s"): ours_generate(n, prepared),
     }, args.runs)
     results = {}
     for (name, metric), value in medians.items():
         results.setdefault(name, {})[metric] = value
     for r in results.values():
         r["decode_tokens_per_s"] = (n - 1) / max(r["generate_n_s"] - r["generate_1_s"], 1e-9)
+    ours = results["ours_jax_jit"]
+    ours["decode_tokens_per_s_inference_layout"] = (n - 1) / max(
+        ours["generate_n_inference_layout_s"] - ours["generate_1_inference_layout_s"], 1e-9)
     ours, hf = results["ours_jax_jit"], results["transformers_torch"]
     ratios = dict(prefill_speedup=hf["prefill_s"] / ours["prefill_s"],
+                  prefill_speedup_vision_per_image=hf["prefill_s"] / ours["prefill_vision_per_image_s"],
                   decode_speedup=ours["decode_tokens_per_s"] / hf["decode_tokens_per_s"])
     report = dict(config=vars(args) | {"image": list(args.image)}, prompt_tokens=int(ids.shape[1]),
                   image_patches=int(pixels.shape[0]), results=results, ratios=ratios,
@@ -167,6 +187,9 @@ def main(argv=None):
     for name, r in results.items():
         print(f"| {name:20} | {r['prefill_s'] * 1e3:12.1f} | {r['decode_tokens_per_s']:17.1f} |")
     print(f"| {'ours, plain params':20} | {ours['prefill_plain_params_s'] * 1e3:12.1f} | {'':17} |")
+    print(f"| {'ours, inference lay.':20} | {ours['prefill_s'] * 1e3:12.1f} | "
+          f"{ours['decode_tokens_per_s_inference_layout']:17.1f} |")
+    print(f"| {'ours, per-image ViT':20} | {ours['prefill_vision_per_image_s'] * 1e3:12.1f} | {'':17} |")
     print(f"| {'ours / transformers':20} | {ratios['prefill_speedup']:11.2f}x | {ratios['decode_speedup']:16.2f}x |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ from policy_helpers import random_policy
 from configs.tiny import get_config
 from pointvla_jax.data import synthetic
 from pointvla_jax.data.normalization import normalize, unnormalize
+from pointvla_jax.models.inference_layout import InferenceParams
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import sample_actions
 from pointvla_jax.policy import Policy
@@ -106,6 +107,9 @@ def test_sample_is_the_low_level_sampler_in_robot_units(tiny):
     low_level = sample_actions(policy.model, policy.params, key, batch, reasoning=False).actions
     expected = unnormalize(np.asarray(low_level[0]), stats["action"], "min_max")
     np.testing.assert_allclose(policy.sample(observation, rng=key), expected, rtol=1e-6, atol=1e-6)
+    # It ran on the inference layout; a reasoning policy keeps its VLM plain (decoding is slower transposed).
+    assert isinstance(policy.inference_params["expert"], InferenceParams)
+    assert isinstance(policy.inference_params["vlm"], InferenceParams) != policy.reasoning
     # Points matter (the perturbed injector), and a batch has one chunk per observation.
     moved = _observation(seed=1, point_cloud=observation["point_cloud"] * 0.5)
     assert not np.allclose(policy.sample(moved, rng=key), expected)

@@ -65,16 +65,12 @@ def dot_product_attention(
     if mask is not None:
         mask = mask.reshape(batch, -1, 1, *mask.shape[-2:]) if mask.shape[1] == 1 else mask.reshape(
             batch, num_kv_heads, num_heads // num_kv_heads, *mask.shape[-2:])
-        # An additive bias rather than selects over the (B, K, G, T, S) scores: XLA fuses it into the
-        # softmax. logit + finfo.min rounds to finfo.min, as the select gave, and its exp to 0.
-        logits = logits + jnp.where(mask, 0.0, jnp.finfo(jnp.float32).min)
+        logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
     probs = jax.nn.softmax(logits, axis=-1)
-    out = jnp.einsum("BKGTS,BSKH->BTKGH", probs.astype(v.dtype), v).reshape(batch, q_len, num_heads, head_dim)
-    if mask is None:
-        return out
-    # A query with no key to attend to has a uniform softmax over finfo.min logits: give it zeros.
-    attends = jnp.any(mask, axis=-1).reshape(batch, -1, q_len)  # (B, 1|N, T)
-    return jnp.where(jnp.swapaxes(attends, 1, 2)[..., None], out, jnp.zeros((), out.dtype))
+    if mask is not None:
+        probs = jnp.where(mask, probs, 0.0)
+    out = jnp.einsum("BKGTS,BSKH->BTKGH", probs.astype(v.dtype), v)
+    return out.reshape(batch, q_len, num_heads, head_dim)
 
 
 def causal_padding_mask(

@@ -7,6 +7,11 @@ on the noisy sample is computed once per chunk, before the loop, by the same
 and the adaLN modulations of every block for every step of the schedule, as one
 (S·B, D) x (D, 6D) matmul per block instead of S matrix-vector products. The
 loop itself (`diffusion.sample_loop`) is a `lax.scan` over `ScaleDP.denoise`.
+
+The matmuls run on kernels in the inference layout (`inference_layout`: stored (out, in), about
+twice as fast on CPU at the 50 rows of a batch-1 chunk, no slower at batch 8). Params made once
+by `prepare_inference_params` (what the `Policy` does) are used as they are; plain params are
+transposed inside the compiled call, once per chunk, before the loop.
 """
 
 from __future__ import annotations

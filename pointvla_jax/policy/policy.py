@@ -118,12 +118,16 @@ class Policy:
 
     @property
     def inference_params(self) -> dict:
-        """`params` with each part's kernels in the inference layout (`models.inference_layout`), made at the
-        first call and kept: the expert's chunk about twice as fast at batch 1 on CPU and the VLM's prefill
-        faster (docs/benchmarks.md), for one more copy of the model's matrices in memory (float32: 1.8 GB
-        for ScaleDP_L, 3.8 GB for ScaleDP_H)."""
+        """The params the calls run on (`models.inference_layout`), made at the first call and kept: the
+        expert and the fusion with their matrices stored transposed, which makes a batch-1 chunk about twice
+        as fast on CPU, and the VLM too when the policy does not reason (its condition is then one forward
+        pass, faster in that layout); a reasoning policy keeps the VLM as it is, since greedy decoding's
+        one-row matmuls run slower in it (docs/benchmarks.md). Memory: one more copy of those matrices
+        (float32: 1.8 GB for ScaleDP_L, 3.8 GB for ScaleDP_H)."""
         if self._inference_params is None:
-            self._inference_params = {name: prepare_inference_params(part) for name, part in self.params.items()}
+            transposed = ("expert", "fusion") if self.reasoning else ("expert", "fusion", "vlm")
+            self._inference_params = {name: prepare_inference_params(part) if name in transposed else part
+                                      for name, part in self.params.items()}
         return self._inference_params
 
     # -- description -------------------------------------------------------------------------------
