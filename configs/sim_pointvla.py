@@ -19,7 +19,7 @@ on 26 and 52 mm platforms, and 16/50 against the photo. That took 26 min, with 8
 The equal-budget control (`:control`, 714,894 parameters, 21 min) gave 26/50, 31/50, 27/50 and 15/50. No
 difference between the two is significant. Session 6 (quiet machine): the control with
 `--config.num_steps=2000` took 20 min 41 s and gave 35/50 (70%) at the training height, 31/50 and 25/50 on
-the platforms, 8/50 against the photo; PointVLA was not yet trained for 2000 steps.
+the platforms, 8/50 against the photo; PointVLA for 2000 steps gave 33/50 at the training height.
 """
 
 from configs import sim_2d
