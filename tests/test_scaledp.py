@@ -81,35 +81,30 @@ def test_skipping_blocks_matches_dexvla_module_without_them(torch_expert, conver
     np.testing.assert_allclose(np.asarray(ours), expected.numpy(), rtol=1e-5, atol=1e-5)
 
 
-def test_sampled_chunk_matches_dexvla_inference_loop(torch_expert, converted, tiny_config):
-    """DexVLA's loop (diffusers DDIM, 10 steps) and our one compiled scan, from the same noise."""
+@pytest.mark.parametrize("layout", ["plain", "inference"])
+def test_sampled_chunk_matches_dexvla_inference_loop(torch_expert, converted, tiny_config, layout):
+    """DexVLA's loop (diffusers DDIM, 10 steps) and our one compiled scan, from the same noise, on the plain
+    params and on the same params in the inference layout (kernels stored transposed)."""
+    params = converted if layout == "plain" else prepare_inference_params(converted)
     _, _, cond, state = inputs(2, 4)
     noise = np.random.default_rng(5).normal(size=(2, 10, 14)).astype(np.float32)
     scheduler = TorchDDIM(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                           set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")
     expected = torch_expert.sample(scheduler, torch.from_numpy(noise), torch.from_numpy(cond),
                                    torch.from_numpy(state)).numpy()
-    ours = sample_action_chunk(tiny_config, converted, jax.random.PRNGKey(0), cond, state,
+    ours = sample_action_chunk(tiny_config, params, jax.random.PRNGKey(0), cond, state,
                                scheduler=dexvla_scheduler(), initial_noise=noise)
     np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=2e-5)
 
 
-def test_inference_params_sample_the_dexvla_chunk(torch_expert, converted, tiny_config):
-    """The expert's kernels stored transposed for inference: the same tree back, the same chunk as DexVLA's."""
+def test_inference_params_round_trip_exactly(converted):
+    """The inference layout transposes every 2-D kernel and nothing else; its Flax view is the tree back."""
     prepared = prepare_inference_params(converted)
     assert isinstance(prepared, InferenceParams) and prepare_inference_params(prepared) is prepared
     assert prepared.transposed["blocks_0"]["mlp"]["fc1"]["kernel"].shape == \
         converted["blocks_0"]["mlp"]["fc1"]["kernel"].shape[::-1]
     assert prepared.transposed["pos_embed"].shape == converted["pos_embed"].shape
     jax.tree_util.tree_map(np.testing.assert_array_equal, jax.jit(flax_params)(prepared), converted)
-    _, _, cond, state = inputs(2, 4)
-    noise = np.random.default_rng(5).normal(size=(2, 10, 14)).astype(np.float32)
-    scheduler = TorchDDIM(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-                          set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")
-    expected = torch_expert.sample(scheduler, torch.from_numpy(noise), torch.from_numpy(cond),
-                                   torch.from_numpy(state)).numpy()
-    ours = sample_action_chunk(tiny_config, prepared, jax.random.PRNGKey(0), cond, state, initial_noise=noise)
-    np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=2e-5)
 
 
 @pytest.mark.parametrize("prediction_type", ["sample", "v_prediction"])
