@@ -13,16 +13,18 @@ configs/sim_pointvla.py adds points, and configs/sim_state.py is its state-only 
     # (the learning curve, skip blocks, PointVLA and its control: docs/sim_experiment.md, "Reproduce")
 
 The shipped 2D export, docs/sim_experiment/export_2d, is the best 2D policy: this config's 3000-step
-export plus 1000 steps of configs/sim_pointvla.py:control (26/50). It is evaluated the same way:
+export plus 2000 steps of configs/sim_pointvla.py:control. It is evaluated the same way:
 --config.checkpoint=docs/sim_experiment/export_2d.
 
-Measured in session 5 (docs/sim_experiment.md), on a 2-core Xeon with other jobs beside it:
+Measured (docs/sim_experiment.md), on a 2-core Xeon (session 5 with other jobs beside it):
 - 3000 steps took 48 min (~41 samples/s).
-- TransferCube at the training height: 17/50 (34%). On 26 and 52 mm platforms: 20/50 and 16/50.
+- TransferCube at the training height: 17/50 (34%). On 26 and 52 mm platforms: 17/50 and 17/50.
   Against the photo, 23/50 left it alone.
 - The learning curve over seeds 900000-19 (500 ... 3000 steps): 0, 2, 2, 5, 9, 6 of 20.
-- 1000 more steps of the VLM and the expert's final layer (configs/sim_pointvla.py:control) give 26/50.
+- 2000 more steps of the VLM and the expert's final layer (configs/sim_pointvla.py:control, 21 min) give
+  35/50 (70%) at the training height and 132/200 over seeds 900000-900199: the shipped export.
   Resuming this run on a 5000-step schedule instead gave 7/20 and 5/20 at steps 3500 and 4000.
+- `:insertion`: INSERTION_CONFIG
 
 Why each choice (measured unless said otherwise):
 - The expert predicts the clean chunk (`prediction_type="sample"`). With DexVLA's ε, every session-4 run
@@ -48,7 +50,7 @@ from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW
 CAMERAS = ("top", "left_wrist", "right_wrist")
 
 
-OPTIONS = ("top", "three_cameras", "bf16", "smoke")
+OPTIONS = ("top", "three_cameras", "insertion", "bf16", "smoke")
 
 
 def get_config(arg=None):
@@ -56,6 +58,9 @@ def get_config(arg=None):
 
       top            the top camera alone: the default since session 5 (kept so older commands run)
       three_cameras  top and both wrist cameras at 84x112 (sessions 3-4's recipe; 3-camera demos)
+      insertion      the same recipe on Insertion demos (`make_demos --tasks insertion ... --output
+                     /tmp/sim_demos_insertion`), evaluated on Insertion at the training height; its own workdir
+                     and output_dir
       bf16           bfloat16 compute in the VLM and the expert (float32 master weights)
       smoke          the CI-sized variant (tests/test_sim_smoke.py): the top camera at 48x64, a 2-block
                      64-wide expert, chunk 10, batch 2, 3 steps, one 20-step episode; for make_demos data
@@ -131,12 +136,23 @@ def get_config(arg=None):
     if "three_cameras" in options:
         config.processor.camera_sizes = ml_collections.ConfigDict({camera: (84, 112) for camera in CAMERAS})
         config.eval.sim.cameras = ml_collections.ConfigDict({camera: camera for camera in CAMERAS})
+    if "insertion" in options:
+        _switch_to_insertion(config)
     if "bf16" in options:
         config.model.vlm_dtype = "bfloat16"
         config.model.expert.dtype = "bfloat16"
     if "smoke" in options:
         _shrink_for_smoke_test(config)
     return config
+
+
+def _switch_to_insertion(config: ml_collections.ConfigDict) -> None:
+    config.workdir = "/tmp/pointvla_sim_2d_insertion"
+    config.output_dir = "/tmp/sim_eval_2d_insertion"
+    config.data.datasets.main.path = "/tmp/sim_demos_insertion/aloha_sim_fewshot/1.0.0"
+    config.eval.sim.tasks = ("insertion",)
+    # The platforms and the photo are TransferCube's 3D-only tests (docs/sim_experiment.md).
+    config.eval.sim.variants = ("standard",)
 
 
 def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:

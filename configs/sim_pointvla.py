@@ -13,30 +13,42 @@ what `python -m pointvla_jax.eval.skip_blocks` recommended, on the 5 held-out de
 that configs/sim_2d.py trained in session 5. No block was skippable within the tolerance, and block 1 was
 the least harmful. Pass what it recommends for your own 2D expert.
 
-Measured in session 5 (docs/sim_experiment.md; 2-core Xeon, other jobs beside): from the 3000-step 2D export
-(17/50 at the training height), 1000 steps of 32 gave PointVLA 28/50 at the training height, 29/50 and 23/50
-on 26 and 52 mm platforms, and 16/50 against the photo. That took 26 min, with 866,710 parameters trained.
-The equal-budget control (`:control`, 714,894 parameters, 21 min) gave 26/50, 31/50, 27/50 and 15/50. No
-difference between the two is significant. Session 6 (quiet machine): the control with
-`--config.num_steps=2000` took 20 min 41 s and gave 35/50 (70%) at the training height, 31/50 and 25/50 on
-the platforms, 8/50 against the photo; PointVLA for 2000 steps gave 33/50 at the training height.
+Measured (docs/sim_experiment.md; 2-core Xeon): from the 3000-step 2D export (17/50 at the training
+height), 2000 steps of 32 (this config's default since session 7) took 25 min for PointVLA (866,710
+parameters trained) and 21 min for the equal-budget control (`:control`, 714,894 parameters). Closed loop,
+50 episodes a scene:
+
+    scene                       PointVLA   control
+    training height             33/50      35/50
+    26 mm platform              29/50      31/50
+    52 mm platform              23/50      25/50
+    photo, left alone           9/50       8/50
+
+Over 200 episodes at the training height: 128/200 and 132/200. Paired by seed, no difference between the
+two is significant (McNemar p >= 0.5 in every scene): the trained injector barely moves the chunk (another
+episode's point cloud changes it by < 0.00005, another episode's image by 0.07-0.09). These two runs are
+the shipped exports, docs/sim_experiment/export_pointvla and export_2d. In session 5, 1000 steps gave
+PointVLA 28/50 and the control 26/50 at the training height.
 """
 
 from configs import sim_2d
 
-OPTIONS = ("top", "control", "bf16")
+OPTIONS = ("top", "control", "insertion", "bf16")
 DEFAULT_INIT_CHECKPOINT = "/tmp/pointvla_sim_2d/export"
+DEFAULT_INSERTION_INIT_CHECKPOINT = "/tmp/pointvla_sim_2d_insertion/export"  # configs/sim_2d.py:insertion's
 
 
 def get_config(arg=None):
     """`configs/sim_pointvla.py[:EXPORT][,OPTION...]`: EXPORT is `init_checkpoint` (the 2D export; default
     /tmp/pointvla_sim_2d/export), OPTIONS (comma-separated, any order):
 
-      top      the top camera alone, as configs/sim_2d.py:top (for a 2D export trained so)
-      control  the equal-budget 2D control: the same steps of the same trainable parts (the VLM and the
-               expert's final layer) from the same export, without the point branch (`inject_blocks=()`),
-               so the points are the only difference to the PointVLA run
-      bf16     bfloat16 compute, as configs/sim_2d.py:bf16
+      top        the top camera alone, as configs/sim_2d.py:top (for a 2D export trained so)
+      control    the equal-budget 2D control: the same steps of the same trainable parts (the VLM and the
+                 expert's final layer) from the same export, without the point branch (`inject_blocks=()`),
+                 so the points are the only difference to the PointVLA run
+      insertion  Insertion demos and scenes, as configs/sim_2d.py:insertion (for a 2D export trained so;
+                 EXPORT defaults to /tmp/pointvla_sim_2d_insertion/export)
+      bf16       bfloat16 compute, as configs/sim_2d.py:bf16
     """
     items = [item for item in (arg or "").split(",") if item]
     options = [item for item in items if item in OPTIONS]
@@ -46,8 +58,9 @@ def get_config(arg=None):
                          f"{OPTIONS} (comma-separated after the export)")
     config = sim_2d.get_config(",".join(option for option in options if option != "control"))
     config.workdir = "/tmp/pointvla_sim_pointvla"
-    config.init_checkpoint = paths[0] if paths else DEFAULT_INIT_CHECKPOINT
-    config.num_steps = 1000
+    default_init = DEFAULT_INSERTION_INIT_CHECKPOINT if "insertion" in options else DEFAULT_INIT_CHECKPOINT
+    config.init_checkpoint = paths[0] if paths else default_init
+    config.num_steps = 2000
     config.model.expert.inject_blocks = (1,)
     config.freeze = "pointvla"
     config.output_dir = "/tmp/sim_eval_pointvla"
@@ -55,4 +68,7 @@ def get_config(arg=None):
         config.model.expert.inject_blocks = ()
         config.workdir = "/tmp/pointvla_sim_control"
         config.output_dir = "/tmp/sim_eval_control"
+    if "insertion" in options:
+        config.workdir += "_insertion"
+        config.output_dir += "_insertion"
     return config

@@ -21,7 +21,8 @@ EVAL_REQUIRED = ("checkpoint", "num_episodes", "output_dir", "eval")
 
 
 CONFIGS = [("tiny", None), ("dexvla_2d", None), ("pointvla", "/ckpt/dexvla"), ("sim_2d", None),
-           ("sim_pointvla", "/ckpt/sim_2d"), ("sim_pointvla", "/ckpt/sim_2d,top,control"), ("sim_state", None)]
+           ("sim_pointvla", "/ckpt/sim_2d"), ("sim_pointvla", "/ckpt/sim_2d,top,control"), ("sim_state", None),
+           ("sim_2d", "insertion"), ("sim_pointvla", "/ckpt/sim_2d_insertion,insertion,control")]
 
 
 @pytest.mark.parametrize("name, arg", CONFIGS)
@@ -89,6 +90,19 @@ def test_sim_control_differs_from_pointvla_only_by_the_point_branch():
         module.get_config("/a,/b")
 
 
+def test_sim_insertion_option_changes_the_task_and_nothing_of_the_recipe():
+    from pointvla_jax.eval.config import sim_scenes
+
+    transfer, insertion = (importlib.import_module("configs.sim_2d").get_config(arg) for arg in (None, "insertion"))
+    assert insertion.model == transfer.model and insertion.optimizer == transfer.optimizer
+    assert insertion.num_steps == transfer.num_steps and insertion.batch_size == transfer.batch_size
+    assert "insertion" in insertion.data.datasets.main.path and insertion.workdir != transfer.workdir
+    assert [scene.name for scene in sim_scenes(insertion, False)] == ["insertion/standard"]
+    point = importlib.import_module("configs.sim_pointvla").get_config("insertion")
+    assert point.init_checkpoint == os.path.join(insertion.workdir, "export")
+    assert point.data.datasets.main.path == insertion.data.datasets.main.path
+
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -112,7 +126,9 @@ def dataset_dir(tmp_path_factory) -> str:
 
 @pytest.mark.parametrize("name, arg", CONFIGS)
 def test_every_config_passes_validation(name, arg, dataset_dir, tmp_path):
-    config = importlib.import_module(f"configs.{name}").get_config(str(tmp_path) if arg else None)
+    # An existing folder in place of each /ckpt/ path: validation checks that init_checkpoint exists.
+    arg = ",".join(str(tmp_path) if item.startswith("/ckpt/") else item for item in arg.split(",")) if arg else None
+    config = importlib.import_module(f"configs.{name}").get_config(arg)
     config.data.datasets.main.path = dataset_dir
     validate_config(config, "train", num_devices=1)
 

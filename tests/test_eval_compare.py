@@ -49,7 +49,14 @@ def test_compare_writes_table_json_and_plot_over_shared_scenes(tmp_path):
     assert row["success_interval"] == pytest.approx(list(compare.wilson_interval(2, 3)))
     assert comparison["scenes"]["transfer_cube/photo"]["2D"]["average_grasp_attempts"] == 0.5
     table = (tmp_path / "out" / "compare.md").read_text()
-    assert "| transfer_cube/photo | PointVLA | 3/3 (100%) |" in table and len(table.splitlines()) == 2 + 4
+    assert "| transfer_cube/photo | PointVLA | 3/3 (100%) |" in table
+    assert table.splitlines()[2 + 4:] == [
+        "", "Paired by seed against 2D:", "",
+        "| scene | model | both | only 2D | only the model | neither | McNemar p |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| transfer_cube/standard | PointVLA | 1 | 0 | 1 | 1 | 1.000 |",
+        "| transfer_cube/photo | PointVLA | 0 | 0 | 3 | 0 | 0.250 |"]
+    assert comparison["reference"] == "2D" and list(comparison["paired"]["transfer_cube/photo"]) == ["PointVLA"]
     assert (tmp_path / "out" / "compare.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -70,3 +77,26 @@ def test_compare_refuses_mismatched_seeds_incomplete_runs_and_bad_arguments(tmp_
         compare.parse_named_paths(["no_name"])
     with pytest.raises(ValueError, match="given twice"):
         compare.parse_named_paths(["a=x", "a=y"])
+
+
+@pytest.mark.parametrize("only_reference, only_model", [(0, 0), (0, 3), (5, 5), (12, 3), (2, 19), (40, 61)])
+def test_mcnemar_p_value_matches_scipys_binomial_test(only_reference, only_model):
+    scipy_stats = pytest.importorskip("scipy.stats")
+    expected = 1.0 if only_reference + only_model == 0 else scipy_stats.binomtest(
+        only_reference, only_reference + only_model, 0.5, alternative="two-sided").pvalue
+    assert compare.mcnemar_exact_p_value(only_reference, only_model) == pytest.approx(expected, rel=1e-9)
+    assert compare.mcnemar_exact_p_value(only_model, only_reference) == pytest.approx(expected, rel=1e-9)
+
+
+def test_paired_counts_follow_the_seeds_and_refuse_other_episodes():
+    reference = sim_result({"transfer_cube/standard": [True, True, False, False]}, False, seeds=(1, 2, 3, 4))
+    model = sim_result({"transfer_cube/standard": [True, False, True, True]}, True, seeds=(1, 2, 3, 4))
+    for result in (reference, model):
+        for seed, episode in zip(result["seeds"], result["scenes"]["transfer_cube/standard"]["episodes"]):
+            episode["seed"] = seed
+    row = compare.compare({"control": reference, "PointVLA": model})["paired"]["transfer_cube/standard"]["PointVLA"]
+    assert (row["both"], row["only_reference"], row["only_model"], row["neither"]) == (1, 1, 2, 0)
+    assert row["p_value"] == pytest.approx(1.0)
+    model["scenes"]["transfer_cube/standard"]["episodes"].reverse()
+    with pytest.raises(ValueError, match="not the same seeds in the same order"):
+        compare.compare({"control": reference, "PointVLA": model})

@@ -9,6 +9,13 @@ completed, average length, and for photo scenes the reaches and grasp attempts),
 same as a Markdown table) and DIR/compare.png (success rates with their intervals, grouped by scene).
 Only scenes every model was evaluated on are compared; models must share the episode seeds, so
 they met the same initial scenes.
+
+Because the seeds are shared, every model after the first is also compared with the first episode by
+episode ("paired" in compare.json, a second table in compare.md): how many seeds both solved, only one
+of the two, or neither, and the exact two-sided McNemar p-value of the difference (a binomial test on
+the seeds only one of the two solved). Paired, the same seeds' luck cancels, so this test tells a
+difference between two models apart from noise more sharply than two overlapping intervals do. Name the
+reference (e.g. the equal-budget control) first.
 """
 
 from __future__ import annotations
@@ -50,6 +57,31 @@ def load_sim_results(path: str) -> dict:
     return result
 
 
+def mcnemar_exact_p_value(only_reference: int, only_model: int) -> float:
+    """Two-sided exact McNemar p-value: the binomial(n, 1/2) probability of a split of the n = a + b
+    discordant pairs at least as uneven as (a, b); 1.0 when no pair is discordant."""
+    discordant = only_reference + only_model
+    if discordant == 0:
+        return 1.0
+    tail = sum(math.comb(discordant, k) for k in range(min(only_reference, only_model) + 1))
+    return min(1.0, 2.0 * tail / 2.0 ** discordant)
+
+
+def paired_row(reference_scene: dict, scene: dict) -> dict:
+    """Episode-by-episode outcome counts of a model against the reference on one scene, and the
+    McNemar p-value of their difference."""
+    reference_episodes, episodes = reference_scene["episodes"], scene["episodes"]
+    reference_seeds = [e.get("seed") for e in reference_episodes]
+    if len(episodes) != len(reference_episodes) or [e.get("seed") for e in episodes] != reference_seeds:
+        raise ValueError("paired comparison: the two runs' episodes are not the same seeds in the same order")
+    pairs = [(bool(r["success"]), bool(m["success"])) for r, m in zip(reference_episodes, episodes)]
+    only_reference = sum(r and not m for r, m in pairs)
+    only_model = sum(m and not r for r, m in pairs)
+    return {"both": sum(r and m for r, m in pairs), "only_reference": only_reference, "only_model": only_model,
+            "neither": sum(not r and not m for r, m in pairs),
+            "p_value": mcnemar_exact_p_value(only_reference, only_model)}
+
+
 def scene_row(scene: dict) -> dict:
     """The compared numbers of one scene of one model."""
     episodes = scene["episodes"]
@@ -65,7 +97,8 @@ def scene_row(scene: dict) -> dict:
 
 
 def compare(results: dict[str, dict]) -> dict:
-    """{"models", "seeds", "scenes": {scene: {model: scene_row}}} over the scenes all models share."""
+    """{"models", "seeds", "scenes": {scene: {model: scene_row}}, "paired": {scene: {model: paired_row}}}
+    over the scenes all models share; "paired" compares each model after the first with the first."""
     if not results:
         raise ValueError("nothing to compare: give at least one NAME=PATH")
     names = list(results)
@@ -79,7 +112,10 @@ def compare(results: dict[str, dict]) -> dict:
     return {"models": names, "seeds": seeds[names[0]],
             "uses_point_cloud": {name: r["uses_point_cloud"] for name, r in results.items()},
             "scenes": {scene: {name: scene_row(results[name]["scenes"][scene]) for name in names}
-                       for scene in shared}}
+                       for scene in shared},
+            "reference": names[0],
+            "paired": {scene: {name: paired_row(results[names[0]]["scenes"][scene], results[name]["scenes"][scene])
+                               for name in names[1:]} for scene in shared}}
 
 
 def markdown_table(comparison: dict) -> str:
@@ -94,6 +130,16 @@ def markdown_table(comparison: dict) -> str:
             lines.append(f"| {scene} | {name} | {row['successes']}/{row['num_episodes']} ({row['success_rate']:.0%})"
                          f" | {low:.2f}-{high:.2f} | {row['average_stages_completed']:.2f} | "
                          f"{row['average_length']:.0f} | {photo} |")
+    if len(comparison["models"]) > 1:
+        reference = comparison["reference"]
+        lines += ["", f"Paired by seed against {reference}:", "",
+                  f"| scene | model | both | only {reference} | only the model | neither | McNemar p |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for scene, rows in comparison["paired"].items():
+            for name, row in rows.items():
+                p_value = f"{row['p_value']:.3f}" if row["p_value"] >= 0.001 else "< 0.001"
+                lines.append(f"| {scene} | {name} | {row['both']} | {row['only_reference']} | {row['only_model']} | "
+                             f"{row['neither']} | {p_value} |")
     return "\n".join(lines) + "\n"
 
 
