@@ -24,7 +24,9 @@ Measured (docs/sim_experiment.md), on a 2-core Xeon (session 5 with other jobs b
 - 2000 more steps of the VLM and the expert's final layer (configs/sim_pointvla.py:control, 21 min) give
   35/50 (70%) at the training height and 132/200 over seeds 900000-900199: the shipped export.
   Resuming this run on a 5000-step schedule instead gave 7/20 and 5/20 at steps 3500 and 4000.
-- `:insertion`: INSERTION_CONFIG
+- `:insertion` (50 Insertion demos, session 7): 0/50 after 3000 steps (43 min, shared cores), and 0/50
+  after 2000 more steps of configs/sim_pointvla.py:insertion,control, which lifts both objects in 7/50;
+  configs/sim_state.py:insertion (poses, no images) completes 12/50: the gap is perception.
 
 Why each choice (measured unless said otherwise):
 - The expert predicts the clean chunk (`prediction_type="sample"`). With DexVLA's ε, every session-4 run

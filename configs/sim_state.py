@@ -39,6 +39,10 @@ Measured in session 5 (docs/sim_experiment.md): with the clean-chunk expert inhe
 at steps 500, 1000, 1500 and 2000 (seeds 900000-19). It took 55 min on 2 cores shared with the 2D run.
 The session-4 ε-expert was 0/20 at each of those steps.
 
+`configs/sim_state.py:insertion` is the reference for Insertion (make_demos --tasks insertion --object-state
+... --output /tmp/sim_demos_state_insertion; state width 14 + 2 x 7). Session 7: 2000 steps (35 min on
+shared cores) gave 0, 2, 3, 6 of 20 at steps 500-2000 and 12/50 at the end, where the image policies
+complete none.
 `configs/sim_state.py:smoke` is the CI-sized variant (tests/test_sim_state.py), sim_2d's `smoke` sizes
 without images; `:bf16` as in sim_2d.
 """
@@ -47,9 +51,10 @@ import ml_collections
 
 from configs import sim_2d
 
-OPTIONS = ("bf16", "smoke")
-# TransferCube's state with the cube's pose: pointvla_jax.sim.tasks.state_names(TASKS["transfer_cube"], True).
-TRANSFER_CUBE_OBJECT_STATE_DIM = 14 + 7
+OPTIONS = ("insertion", "bf16", "smoke")
+# The robot's state with the objects' poses: pointvla_jax.sim.tasks.state_names(TASKS[task], True).
+TRANSFER_CUBE_OBJECT_STATE_DIM = 14 + 7  # the cube
+INSERTION_OBJECT_STATE_DIM = 14 + 2 * 7  # the peg and the socket
 
 
 def get_config(arg=None):
@@ -59,10 +64,12 @@ def get_config(arg=None):
     if unknown:
         raise ValueError(f"configs/sim_state.py: unknown options {unknown}; known: {OPTIONS} (comma-separated)")
     config = sim_2d.get_config(",".join(options))
-    config.workdir = "/tmp/pointvla_sim_state" if "smoke" not in options else "/tmp/pointvla_sim_state_smoke"
-    config.data.datasets.main.path = "/tmp/sim_demos_state/aloha_sim_fewshot/1.0.0"
+    suffix = "_smoke" if "smoke" in options else "_insertion" if "insertion" in options else ""
+    config.workdir = "/tmp/pointvla_sim_state" + suffix
+    config.data.datasets.main.path = f"/tmp/sim_demos_state{suffix}/aloha_sim_fewshot/1.0.0"
     config.processor.camera_sizes = ml_collections.ConfigDict({})
-    config.model.expert.state_dim = TRANSFER_CUBE_OBJECT_STATE_DIM
+    config.model.expert.state_dim = INSERTION_OBJECT_STATE_DIM if "insertion" in options \
+        else TRANSFER_CUBE_OBJECT_STATE_DIM
     del config["freeze"]  # a string in sim_2d ("none"); a section here
     config.freeze = ml_collections.ConfigDict({"frozen": ("vlm/visual/*",), "trainable": ()})
 
@@ -70,7 +77,7 @@ def get_config(arg=None):
     sim.cameras = ml_collections.ConfigDict({})
     sim.point_cloud_cameras = ()
     sim.object_state = True
-    sim.tasks = ("transfer_cube",)
+    sim.tasks = ("insertion",) if "insertion" in options else ("transfer_cube",)
     sim.variants = ("standard",)
-    config.output_dir = "/tmp/sim_eval_state" if "smoke" not in options else "/tmp/sim_eval_state_smoke"
+    config.output_dir = "/tmp/sim_eval_state" + suffix
     return config

@@ -22,7 +22,8 @@ EVAL_REQUIRED = ("checkpoint", "num_episodes", "output_dir", "eval")
 
 CONFIGS = [("tiny", None), ("dexvla_2d", None), ("pointvla", "/ckpt/dexvla"), ("sim_2d", None),
            ("sim_pointvla", "/ckpt/sim_2d"), ("sim_pointvla", "/ckpt/sim_2d,top,control"), ("sim_state", None),
-           ("sim_2d", "insertion"), ("sim_pointvla", "/ckpt/sim_2d_insertion,insertion,control")]
+           ("sim_2d", "insertion"), ("sim_pointvla", "/ckpt/sim_2d_insertion,insertion,control"),
+           ("sim_state", "insertion")]
 
 
 @pytest.mark.parametrize("name, arg", CONFIGS)
@@ -101,6 +102,9 @@ def test_sim_insertion_option_changes_the_task_and_nothing_of_the_recipe():
     point = importlib.import_module("configs.sim_pointvla").get_config("insertion")
     assert point.init_checkpoint == os.path.join(insertion.workdir, "export")
     assert point.data.datasets.main.path == insertion.data.datasets.main.path
+    state = importlib.import_module("configs.sim_state").get_config("insertion")
+    assert state.model.expert.state_dim == 14 + 2 * 7 and tuple(state.eval.sim.tasks) == ("insertion",)
+    assert state.workdir != importlib.import_module("configs.sim_state").get_config().workdir
 
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
