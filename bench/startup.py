@@ -1,6 +1,6 @@
 """Start-up time of a CLI with an empty persistent compilation cache (first start) and a filled one (second).
 
-  python bench/startup.py [--repeats 3] [--until REGEX] -- COMMAND ...
+  python bench/startup.py [--repeats 3] [--until REGEX [--stop_at_until]] -- COMMAND ...
 
 COMMAND runs `2 x --repeats` times, alternating: a first start on a new, empty cache
 folder, then a second start on the folder that run filled (POINTVLA_JAX_CACHE_DIR is
@@ -11,6 +11,12 @@ matching --until (e.g. the first step's log line) and to its exit. E.g.:
   python bench/startup.py --until "checkpoint: saving step 1" -- \\
       python train.py --config configs/tiny.py --config.workdir={workdir} \\
       --config.data.datasets.main.path=/tmp/pointvla_data/synthetic_lift/1.0.0 --config.num_steps=1
+
+A command that does not exit by itself (a server) needs --stop_at_until: the process is
+terminated (SIGTERM) once its --until line appears, e.g. the server's "policy compiled":
+
+  python bench/startup.py --until "policy compiled" --stop_at_until -- \\
+      python -m pointvla_jax.serve --checkpoint EXPORT --port 8123
 
 Prints the CPU, every run, the medians and the first/second ratio; writes
 bench/results/startup.json.
@@ -31,8 +37,11 @@ import time
 from machine import describe_machine, machine_line
 
 
-def timed_run(command: list[str], cache_dir: str, until: re.Pattern | None) -> dict:
-    """Runs `command` once; seconds to the first line matching `until` and to the exit."""
+def timed_run(command: list[str], cache_dir: str, until: re.Pattern | None, stop_at_until: bool = False) -> dict:
+    """Runs `command` once; seconds to the first line matching `until` and to the exit.
+
+    `stop_at_until`: terminate the process at that line (for servers); its exit time is then None.
+    """
     env = {**os.environ, "POINTVLA_JAX_CACHE_DIR": cache_dir}
     start = time.perf_counter()
     matched = None
@@ -42,6 +51,10 @@ def timed_run(command: list[str], cache_dir: str, until: re.Pattern | None) -> d
         tail = (tail + [line])[-20:]
         if matched is None and until is not None and until.search(line):
             matched = time.perf_counter() - start
+            if stop_at_until:
+                process.terminate()
+                process.wait()
+                return {"until_s": matched, "exit_s": None}
     code = process.wait()
     total = time.perf_counter() - start
     if code != 0:
@@ -51,10 +64,16 @@ def timed_run(command: list[str], cache_dir: str, until: re.Pattern | None) -> d
     return {"until_s": matched, "exit_s": total}
 
 
+def exit_text(seconds: float | None) -> str:
+    return "stopped there" if seconds is None else f"{seconds:.1f} s to exit"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--until", default="", help="regex of the output line that marks 'ready' (optional)")
+    parser.add_argument("--stop_at_until", action="store_true",
+                        help="terminate the command at its --until line (a server, which does not exit)")
     parser.add_argument("--output", default=os.path.join(os.path.dirname(__file__), "results", "startup.json"))
     parser.add_argument("command", nargs=argparse.REMAINDER, help="-- then the command; {workdir} is replaced")
     args = parser.parse_args()
@@ -62,6 +81,8 @@ def main() -> None:
     if not command:
         parser.error("give the command after --")
     until = re.compile(args.until) if args.until else None
+    if args.stop_at_until and until is None:
+        parser.error("--stop_at_until needs --until")
     machine = describe_machine()
     print(machine_line(machine), flush=True)
 
@@ -71,10 +92,11 @@ def main() -> None:
             cache_dir = os.path.join(root, f"cache_{repeat}")
             for kind, kind_runs in runs.items():
                 workdir = tempfile.mkdtemp(prefix=f"{kind}_{repeat}_", dir=root)
-                run = timed_run([part.replace("{workdir}", workdir) for part in command], cache_dir, until)
+                run = timed_run([part.replace("{workdir}", workdir) for part in command], cache_dir, until,
+                                args.stop_at_until)
                 kind_runs.append(run)
                 shown = f"{run['until_s']:.1f} s to --until, " if until else ""
-                print(f"round {repeat + 1}/{args.repeats} {kind} start: {shown}{run['exit_s']:.1f} s to exit",
+                print(f"round {repeat + 1}/{args.repeats} {kind} start: {shown}{exit_text(run['exit_s'])}",
                       flush=True)
 
     key = "until_s" if until else "exit_s"
@@ -86,7 +108,7 @@ def main() -> None:
     for kind in runs:
         m = medians[kind]
         shown = f"{m['until_s']:.1f} s to --until, " if until else ""
-        print(f"{kind} start (median of {args.repeats}): {shown}{m['exit_s']:.1f} s to exit")
+        print(f"{kind} start (median of {args.repeats}): {shown}{exit_text(m['exit_s'])}")
     print(f"first / second ({'to --until' if until else 'to exit'}): {ratio:.2f}x")
     result = {"command": command, "until": args.until, "repeats": args.repeats, "runs": runs, "medians": medians,
               "first_over_second": ratio, "machine": machine}

@@ -487,9 +487,21 @@ def test_eval_policy_server_key_is_checked(real):
             assert client.metadata["cameras"] == real["policy"].metadata["cameras"]
 
 
-def test_cli_refuses_a_missing_checkpoint_in_one_line(tmp_path):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
+def test_cli_refuses_a_missing_checkpoint_in_one_line_after_enabling_the_compilation_cache(tmp_path):
+    cache = tmp_path / "jax_cache"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "POINTVLA_JAX_CACHE_DIR": str(cache)}
     run = subprocess.run([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", str(tmp_path / "missing")],
                          capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
     assert run.returncode == 1 and "Traceback" not in run.stderr
     assert "python -m pointvla_jax.serve:" in run.stderr and "missing" in run.stderr
+    assert cache.is_dir(), "the server did not turn on the persistent compilation cache"
+
+
+def test_cli_names_an_unusable_cache_folder_in_one_line(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "POINTVLA_JAX_CACHE_DIR": str(blocker / "cache")}
+    run = subprocess.run([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", str(tmp_path)],
+                         capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    assert run.returncode == 1 and "Traceback" not in run.stderr
+    assert "cannot be created" in run.stderr and "POINTVLA_JAX_CACHE_DIR" in run.stderr

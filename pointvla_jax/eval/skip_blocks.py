@@ -214,9 +214,12 @@ def _main(argv) -> None:
     from absl import flags
     from absl import logging as absl_logging
 
+    from pointvla_jax.compilation_cache import enable_compilation_cache
+
     if len(argv) > 1:
         raise SystemExit(f"unexpected arguments: {argv[1:]}")
     absl_logging.set_verbosity(absl_logging.INFO)
+    enable_compilation_cache()  # one compilation per skipped block set: a rerun loads them all
     values = flags.FLAGS
     config = values.config
     with config.unlocked():

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from pointvla_jax.compilation_cache import enable_compilation_cache
 from pointvla_jax.serve.observation import parse_camera_map
 
 
@@ -38,6 +39,10 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)  # not a line per /healthz probe
+    try:
+        enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
+    except ValueError as error:
+        raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
     from pointvla_jax.policy import Policy
     from pointvla_jax.serve.server import PolicyServer
 
