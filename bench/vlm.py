@@ -38,14 +38,15 @@ def _config(args):
     section = [head_dim // 8, 3 * head_dim // 16, 3 * head_dim // 16]
     section[0] += head_dim // 2 - sum(section)
     return Qwen2VLConfig(
-        text_config=dict(vocab_size=args.vocab, hidden_size=args.hidden, intermediate_size=args.hidden * 11 // 4,
+        text_config=dict(vocab_size=args.vocab, hidden_size=args.hidden,
+                         intermediate_size=args.intermediate or args.hidden * 11 // 4,
                          num_hidden_layers=args.layers, num_attention_heads=args.heads,
                          num_key_value_heads=args.kv_heads,
                          max_position_embeddings=4096, bos_token_id=0, eos_token_id=args.vocab - 5,
                          pad_token_id=0, rope_parameters=dict(rope_type="default", rope_theta=1e6,
                                                                             mrope_section=section)),
         vision_config=dict(depth=args.vision_layers, embed_dim=args.vision_width, hidden_size=args.hidden,
-                           num_heads=args.vision_width // 64, mlp_ratio=4),
+                           num_heads=args.vision_heads or args.vision_width // 64, mlp_ratio=4),
         image_token_id=args.vocab - 1, video_token_id=args.vocab - 2, vision_start_token_id=args.vocab - 3,
         vision_end_token_id=args.vocab - 4)
 
@@ -83,9 +84,11 @@ def main(argv=None):
     parser.add_argument("--hidden", type=int, default=512)
     parser.add_argument("--heads", type=int, default=8)
     parser.add_argument("--kv-heads", type=int, default=2)
+    parser.add_argument("--intermediate", type=int, default=0, help="the LM's MLP width (0: hidden * 11 / 4)")
     parser.add_argument("--vocab", type=int, default=8192)
     parser.add_argument("--vision-layers", type=int, default=8)
     parser.add_argument("--vision-width", type=int, default=256)
+    parser.add_argument("--vision-heads", type=int, default=0, help="0: vision width / 64")
     parser.add_argument("--image", type=int, nargs=2, default=(224, 224), metavar=("H", "W"))
     parser.add_argument("--new-tokens", type=int, default=32)
     parser.add_argument("--runs", type=int, default=5)
@@ -118,7 +121,12 @@ def main(argv=None):
 
     # The prefill on the params in the inference layout, made once (`prepare_inference_params`).
     prepared = prepare_inference_params(params)
-    prefill_jit = jax.jit(lambda p, *x: vlm.apply({"params": flax_params(p)}, *x, method=vlm.logits)[:, -1])
+    # The last position's logits only, as transformers' `logits_to_keep=1` (a sliced full-logits matrix is
+    # still computed whole: (L, vocab) instead of (1, vocab)).
+    def last_logits(module, *inputs):
+        return module.head(module(*inputs)[:, -1])
+
+    prefill_jit = jax.jit(lambda p, *x: vlm.apply({"params": flax_params(p)}, *x, method=last_logits))
 
     def ours_prefill(p=prepared):
         prefill_jit(p, *j_inputs).block_until_ready()
@@ -127,7 +135,7 @@ def main(argv=None):
     # ours does that with `vision_per_image` (equal image sizes), else one block-diagonal masked attention.
     per_image = vlm.clone(vision_per_image=True)
     prefill_per_image_jit = jax.jit(
-        lambda p, *x: per_image.apply({"params": flax_params(p)}, *x, method=per_image.logits)[:, -1])
+        lambda p, *x: per_image.apply({"params": flax_params(p)}, *x, method=last_logits))
     np.testing.assert_allclose(np.asarray(prefill_per_image_jit(prepared, *j_inputs)),
                                np.asarray(prefill_jit(prepared, *j_inputs)), rtol=1e-4, atol=1e-4)
 
