@@ -209,9 +209,9 @@ def test_metadata_on_connect_then_round_trip(served):
 
 def test_compiled_before_the_first_request(served):
     calls = served["policy"].calls
-    # policy.warmup, then one example request through the adapter and the server's key, before any client.
-    assert calls[:2] == [("warmup", 1), ("sample", "do the task", server_key(0))]
-    assert [c for c in calls if c[0] == "warmup"] == [("warmup", 1)]
+    # One example request through the adapter and the server's key, before any client; no second pass.
+    assert calls[0] == ("sample", "do the task", server_key(0))
+    assert not [c for c in calls if c[0] == "warmup"]
 
 
 @pytest.mark.parametrize("layout", ["chw", "float"])

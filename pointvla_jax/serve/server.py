@@ -46,7 +46,7 @@ HEALTH_PATH = "/healthz"
 
 
 class PolicyServer:
-    """Serves `policy` (`metadata`, `warmup(batch_size)`, `sample(observation, rng)`) over websockets.
+    """Serves `policy` (`metadata`, `sample(observation, rng)`) over websockets.
 
     `seed`: the key of a request without "rng" is fold_in(PRNGKey(seed), n), n counting such requests.
     """
@@ -68,13 +68,14 @@ class PolicyServer:
     def warmup(self) -> None:
         """Compiles the policy for batch 1 (once), so the first request is as fast as the rest.
 
-        `policy.warmup`, then one request's whole path (adapter, the server's key, sampling) on an
-        example observation, all on the worker thread: a first call with a key made differently
-        from warmup's otherwise costs 3-5x a steady one on the tiny policy (jit cache entries of its own).
+        One request's whole path (adapter, the server's key, sampling) on an example observation, on
+        the worker thread. Not `policy.warmup` as well: its key is made differently (a first call with
+        such a key gets jit cache entries of its own, 3-5x a steady call on the tiny policy), so it would
+        add a second pass of the policy (1.6 s for a ScaleDP_L expert on 2 cores) and compile nothing
+        that the request path does not compile itself.
         """
         if not self._warm:
             started = time.monotonic()
-            self._worker.submit(self.policy.warmup, batch_size=1).result()
             example = example_observation(self.policy.metadata, prompt=self.adapter.default_prompt or "warm up")
             observation, rng = self.adapter(example)
             self._worker.submit(self._infer, observation, rng, time.monotonic()).result()
