@@ -219,7 +219,7 @@ def _main(argv) -> None:
     if len(argv) > 1:
         raise SystemExit(f"unexpected arguments: {argv[1:]}")
     absl_logging.set_verbosity(absl_logging.INFO)
-    enable_compilation_cache()  # one compilation per skipped block set: a rerun loads them all
+    enable_compilation_cache()  # as train.py and eval.py: a rerun loads its executables from disk
     values = flags.FLAGS
     config = values.config
     with config.unlocked():
