@@ -15,9 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +23,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from gemm_layout import median_seconds  # noqa: E402
 from machine import describe_machine, machine_line  # noqa: E402
 
 WIDTHS = (("bench/vlm.py mid-size", 512, 1408), ("Qwen2-VL-2B", 1536, 8960))
@@ -39,16 +38,6 @@ def two_matmuls(x, gate, up, down):
 def one_matmul(x, gate_up, down):
     gate, up = jnp.split(x @ gate_up.T, 2, axis=-1)
     return (jax.nn.silu(gate) * up) @ down.T
-
-
-def median_ms(fn, repeats: int) -> float:
-    fn(), fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
 
 
 def time_widths(rng: np.random.Generator, rows: int, width: int, inner: int, repeats: int) -> dict:
@@ -66,9 +55,10 @@ def time_widths(rng: np.random.Generator, rows: int, width: int, inner: int, rep
         with torch.no_grad():
             linear(silu(linear(t_x, t_gate)) * linear(t_x, t_up), t_down)
 
-    return {"two_matmuls_ms": median_ms(lambda: two_matmuls(j_x, j_gate, j_up, j_down).block_until_ready(), repeats),
-            "one_matmul_ms": median_ms(lambda: one_matmul(j_x, j_gate_up, j_down).block_until_ready(), repeats),
-            "torch_ms": median_ms(reference, repeats)}
+    runs = {"two_matmuls_ms": lambda: two_matmuls(j_x, j_gate, j_up, j_down).block_until_ready(),
+            "one_matmul_ms": lambda: one_matmul(j_x, j_gate_up, j_down).block_until_ready(),
+            "torch_ms": reference}
+    return {name: median_seconds(run, repeats) * 1e3 for name, run in runs.items()}
 
 
 def main(argv=None) -> None:
