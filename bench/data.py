@@ -79,7 +79,7 @@ def numpy_loop_farthest_point_indices(xyz: np.ndarray, num_points: int, rng: np.
 
 def time_farthest_alone(repeats: int = 20) -> dict:
     """ms per cloud of farthest-point sampling alone (4096 points cropped to the box, 1024 picked): kernel vs loop."""
-    from pointvla_jax import points
+    from pointvla_jax.core import points
 
     raw = np.random.default_rng(0).uniform(-1.2, 1.2, (RAW_POINTS, 3)).astype(np.float32)
     xyz = points.crop_to_box(raw, (-1.0,) * 3, (1.0,) * 3)
@@ -99,7 +99,7 @@ def time_farthest_alone(repeats: int = 20) -> dict:
 
 def time_sampling(config, statistics, batches: int, variant: str) -> float:
     """samples/s of the pipeline with one sampling variant (see the module doc)."""
-    from pointvla_jax import points
+    from pointvla_jax.core import points
 
     kernel = points.farthest_point_indices
     config.point_cloud.sampling = "uniform" if variant == "uniform" else "farthest"

@@ -42,7 +42,7 @@ from torch_scaledp import TorchScaleDP  # noqa: E402
 
 from pointvla_jax.action_sampling import prepare_inference_params, sample_action_chunk  # noqa: E402
 from pointvla_jax.convert import scaledp_params_from_torch  # noqa: E402
-from pointvla_jax.diffusion import dexvla_scheduler, sample_loop  # noqa: E402
+from pointvla_jax.core.diffusion import dexvla_scheduler, sample_loop  # noqa: E402
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_injector  # noqa: E402
 from pointvla_jax.training.optimizer import count_parameters  # noqa: E402
 

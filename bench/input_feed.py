@@ -62,7 +62,7 @@ def time_feed(config, statistics, processor, workers: int, batches: int, warmup:
     import jax
 
     from pointvla_jax.data import pipeline
-    from pointvla_jax.training.batches import policy_batch
+    from pointvla_jax.policy.batches import policy_batch
     from pointvla_jax.training.input_feed import InputFeed
 
     def make_transform():
@@ -103,7 +103,7 @@ def run_pipeline(args, machine: dict) -> dict:
         statistics = pipeline.load_or_compute_statistics(config, os.path.join(root, "work"))
         processor = paper_processor(os.path.join(root, "processor"))
         probe = next(pipeline.numpy_batches(pipeline.make_dataset(config, "train", statistics, 0, 1)))
-        from pointvla_jax.training.batches import policy_batch
+        from pointvla_jax.policy.batches import policy_batch
 
         shapes = {k: list(v.shape) for k, v in policy_batch(probe, processor, train=True, use_points=False).items()}
         print("batch:", json.dumps(shapes), flush=True)

@@ -1,6 +1,6 @@
 """An export like another but with a larger expert of random weights, for start-up and serving benchmarks.
 
-    python bench/resized_export.py --like docs/sim_experiment/export_2d --expert ScaleDP_L \
+    python bench/resized_export.py --like experiments/sim/export_2d --expert ScaleDP_L \
         --output /tmp/export_scaledp_l
 
 Keeps the export's VLM, fusion, tokenizer, statistics and preprocessing; replaces its expert by a

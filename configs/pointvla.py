@@ -15,7 +15,7 @@ This is the base of every config: configs/dexvla_2d.py drops the point branch, c
 shrinks the sizes (and configs/sim_*.py build on tiny). Each quantity is set once:
 `model.expert.horizon` is also `data.chunk_size`, `model.expert.point_dim` also
 `data.point_cloud.point_dim`, and the cameras of `processor.camera_sizes` are `data.cameras`
-(`pointvla_jax.config.tie_config_keys`); override the first and the other follows.
+(`pointvla_jax.cli.config.tie_config_keys`); override the first and the other follows.
 
 Hyper-parameters are DexVLA's stage 2, which the paper (§4) says PointVLA trains with: from
 DexVLA's scripts/stage2_train.sh, learning rate 2e-5, constant after a 1% warm-up
@@ -31,17 +31,14 @@ calls. Stage 3 (scripts/stage3_train.sh) differs only by a cosine decay after a 
 
 import ml_collections
 
-from pointvla_jax.config import get_model_config, get_training_config, tie_config_keys
-from pointvla_jax.data.pipeline import get_data_config
+from pointvla_jax.cli.config import reference_config, tie_config_keys
 from pointvla_jax.data.processor import length_buckets_by
-from pointvla_jax.eval.config import add_eval_keys
 
 CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
 
 def get_config(arg=None):
-    config = get_training_config()
-    config.update(get_model_config())
+    config = reference_config()  # every section's keys with their defaults, the eval keys among them
     config.workdir = "/tmp/pointvla"
     config.init_checkpoint = arg or ""
     config.num_steps = 20_000
@@ -85,7 +82,6 @@ def get_config(arg=None):
     config.processor.length_buckets = length_buckets_by(128, 512)
     config.processor.tiny_vocab_size = 512  # >= 271: the byte alphabet and the special tokens, then merges
 
-    config.data = get_data_config()
     tie_config_keys(config)  # data.chunk_size, point_dim, cameras, batch_size, seed follow their sources
     config.data.image_size = (252, 336)
     config.data.point_cloud.num_points = 1024
@@ -106,7 +102,6 @@ def get_config(arg=None):
 
     # Evaluation (eval.py): the keys of pointvla_jax/eval/config.py. In the simulator
     # (--config.eval.mode=sim) the ALOHA cameras render DexVLA's three views.
-    add_eval_keys(config)
     config.eval.sim.cameras = ml_collections.ConfigDict(
         {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"})
     config.eval.sim.image_size = (240, 320)

@@ -1,52 +1,33 @@
 """The sim-sized "pre-trained VLA": a small Qwen2-VL + ScaleDP trained on scripted ALOHA TransferCube
-demos, top camera only, everything trainable. It is the 2D baseline of the sim experiment;
-configs/sim_pointvla.py adds points, and configs/sim_state.py is its state-only reference.
+demos, top camera only, everything trainable. The 2D baseline of the sim experiment; configs/sim_pointvla.py
+adds points to its export, configs/sim_state.py is its state-only reference.
 
-    # 1. demonstrations: 50 TransferCube demos, top camera at 120x160, 1024-point clouds (~7 min)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 50 --cameras top \
-        --output /tmp/sim_demos
-    # 2. the 2D model: writes /tmp/pointvla_sim_2d/export, plus exports/step_N every 500 steps
-    python train.py --config configs/sim_2d.py
-    # 3. closed loop: 50 episodes at the training height, on 26 and 52 mm platforms and against the photo
+        --output /tmp/sim_demos                          # 50 demos, top camera 120x160, 1024-point clouds
+    python train.py --config configs/sim_2d.py         # /tmp/pointvla_sim_2d/export (+ exports/step_N)
     python eval.py --config configs/sim_2d.py --config.checkpoint=/tmp/pointvla_sim_2d/export \
-        --config.output_dir=/tmp/sim_eval_2d
-    # (the learning curve, skip blocks, PointVLA and its control: docs/sim_experiment.md, "Reproduce")
+        --config.output_dir=/tmp/sim_eval_2d             # 50 episodes: training height, 26/52 mm, photo
 
-The shipped 2D export, docs/sim_experiment/export_2d, is the best 2D policy: this config's 3000-step
-export plus 2000 steps of configs/sim_pointvla.py:control. It is evaluated the same way:
---config.checkpoint=docs/sim_experiment/export_2d.
+Result: 17/50 at the training height after 3000 steps (48 min on 2 cores); with 2000 more steps of
+configs/sim_pointvla.py:control it is the shipped experiments/sim/export_2d, 35/50 (experiments/sim/README.md).
 
-Measured (docs/sim_experiment.md), on a 2-core Xeon (session 5 with other jobs beside it):
-- 3000 steps took 48 min (~41 samples/s).
-- TransferCube at the training height: 17/50 (34%). On 26 and 52 mm platforms: 17/50 and 17/50.
-  Against the photo, 23/50 left it alone.
-- The learning curve over seeds 900000-19 (500 ... 3000 steps): 0, 2, 2, 5, 9, 6 of 20.
-- 2000 more steps of the VLM and the expert's final layer (configs/sim_pointvla.py:control, 21 min) give
-  35/50 (70%) at the training height and 132/200 over seeds 900000-900199: the shipped export.
-  Resuming this run on a 5000-step schedule instead gave 7/20 and 5/20 at steps 3500 and 4000.
-- `:insertion` (50 Insertion demos, session 7): 0/50 after 3000 steps (43 min, shared cores), and 0/50
-  after 2000 more steps of configs/sim_pointvla.py:insertion,control, which lifts both objects in 7/50;
-  configs/sim_state.py:insertion (poses, no images) completes 12/50: the gap is perception.
-
-Why each choice (measured unless said otherwise):
-- The expert predicts the clean chunk (`prediction_type="sample"`). With DexVLA's ε, every session-4 run
-  was 0/20 at every export up to 2000 steps; its chunks were no better than the t=90 estimate.
-- The top camera alone. The wrist cameras would triple the vision tokens; `:three_cameras` is the
-  sessions 3-4 layout.
-- Batch 32 with a cosine decay over 3000 steps, 50 demos.
-- float32: `:bf16` was slower on these CPUs.
-- Chunk execution of 25 steps: temporal ensembling gave 19/50 against 17/50.
+Why each choice (measured in experiments/sim/README.md):
+- The expert predicts the clean chunk (`prediction_type="sample"`): from scratch on 50 demos an ε-expert never
+  learnt the nearly-pure-noise steps of the schedule.
+- The top camera alone at 84x112 (12 merged patches): the wrist cameras would triple the vision tokens.
+- Batch 32, AdamW 3e-4 with a cosine decay over 3000 steps; float32 (`:bf16` was slower on these CPUs).
+- Chunk execution of 25 steps (temporal ensembling was no better).
+Sizes: a 2-layer 128-wide LM, a 2-block ViT, an 8-block 128-wide ScaleDP, chunk 50; 3.2M parameters.
 
 Overrides that matter: --config.data.datasets.main.path (another make_demos output), --config.num_steps,
 --config.eval.sim.variants, --config.eval.sim.platform_heights, --config.eval.sim.tasks, and
 --config.eval.sim.video=true (an mp4 per episode).
-Sizes: the top camera at 84x112 (12 merged patches), a 2-layer 128-wide LM, an 8-block 128-wide ScaleDP,
-chunk 50; 3.2M parameters.
 """
 
 import ml_collections
 
 from configs import tiny
+from pointvla_jax.cli.config import parse_config_arg
 from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW
 
 CAMERAS = ("top", "left_wrist", "right_wrist")
@@ -68,12 +49,7 @@ def get_config(arg=None):
                      64-wide expert, chunk 10, batch 2, 3 steps, one 20-step episode; for make_demos data
                      made with `--cameras top --image-size 48 64 --num-points 256`
     """
-    options = [option for option in (arg or "").split(",") if option]
-    unknown = sorted(set(options) - set(OPTIONS))
-    if unknown:
-        raise ValueError(f"configs/sim_2d.py: unknown options {unknown}; known: {OPTIONS} (comma-separated)")
-    if "top" in options and "three_cameras" in options:
-        raise ValueError("configs/sim_2d.py: `top` and `three_cameras` exclude each other")
+    options, _ = parse_config_arg(arg, "configs/sim_2d.py", OPTIONS, exclusive=[("top", "three_cameras")])
     config = tiny.get_config()
     config.workdir = "/tmp/pointvla_sim_2d"
     config.num_steps = 3000
@@ -97,7 +73,7 @@ def get_config(arg=None):
     expert.injector_bottleneck_dim = 8
     expert.dtype = "float32"
     # The clean chunk, not DexVLA's noise: from scratch on 50 demos an ε-expert learns the nearly-pure-noise
-    # steps (where the condition alone decides the chunk) too slowly; docs/sim_experiment.md, session 5.
+    # steps (where the condition alone decides the chunk) too slowly; experiments/sim/README.md, session 5.
     expert.prediction_type = "sample"
     config.model.max_reasoning_tokens = 8
 
@@ -111,7 +87,7 @@ def get_config(arg=None):
     config.data.point_cloud.crop_low = DEFAULT_CROP_LOW  # the simulator's workspace box
     config.data.point_cloud.crop_high = DEFAULT_CROP_HIGH
     # Bounded joint ranges: the state goes to [-1, 1] like the actions (DexVLA's default is mean/std);
-    # the models of docs/sim_experiment.md were trained so.
+    # the models of experiments/sim/README.md were trained so.
     config.data.normalization.state = "min_max"
     config.data.val_fraction = 0.1  # 5 of 50 episodes held out: the skip-block tool's split
     config.data.shuffle_buffer_size = 2000
@@ -120,7 +96,7 @@ def get_config(arg=None):
     config.optimizer.warmup_steps = 100
     config.optimizer.decay = "cosine"
     # From scratch, not DexVLA's stage 2 (configs/pointvla.py): ScaleDP's configure_optimizers values,
-    # those of the runs in docs/sim_experiment.md.
+    # those of the runs in experiments/sim/README.md.
     config.optimizer.b1, config.optimizer.b2, config.optimizer.weight_decay = 0.9, 0.95, 1e-3
     config.freeze = "none"
 
@@ -153,7 +129,7 @@ def _switch_to_insertion(config: ml_collections.ConfigDict) -> None:
     config.output_dir = "/tmp/sim_eval_2d_insertion"
     config.data.datasets.main.path = "/tmp/sim_demos_insertion/aloha_sim_fewshot/1.0.0"
     config.eval.sim.tasks = ("insertion",)
-    # The platforms and the photo are TransferCube's 3D-only tests (docs/sim_experiment.md).
+    # The platforms and the photo are TransferCube's 3D-only tests (experiments/sim/README.md).
     config.eval.sim.variants = ("standard",)
 
 

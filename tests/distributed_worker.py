@@ -21,10 +21,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from configs import tiny  # noqa: E402
-from pointvla_jax.diffusion import dexvla_scheduler  # noqa: E402
+from pointvla_jax.core.diffusion import dexvla_scheduler  # noqa: E402
 from pointvla_jax.models.pointvla import init_pointvla, pointvla_loss_terms  # noqa: E402
+from pointvla_jax.policy.batches import flatten_images, policy_batch  # noqa: E402
 from pointvla_jax.training import sharding  # noqa: E402
-from pointvla_jax.training.batches import flatten_images, policy_batch  # noqa: E402
 from pointvla_jax.training.optimizer import make_optimizer  # noqa: E402
 from pointvla_jax.training.parallel import JitPlacement  # noqa: E402
 from pointvla_jax.training.policy_setup import make_freeze_labels, make_processor, policy_config  # noqa: E402

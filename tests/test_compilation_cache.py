@@ -7,7 +7,7 @@ import textwrap
 
 import pytest
 
-from pointvla_jax.compilation_cache import default_cache_dir, enable_compilation_cache
+from pointvla_jax.cli.compilation_cache import default_cache_dir, enable_compilation_cache
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -17,7 +17,7 @@ PROGRAM = textwrap.dedent("""
     import jax
     import jax.numpy as jnp
     from jax import monitoring
-    from pointvla_jax.compilation_cache import enable_compilation_cache
+    from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 
     hits = []
     monitoring.register_event_listener(lambda event, **kw: hits.append(event)

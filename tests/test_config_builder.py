@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from pointvla_jax.errors import CheckpointError
+from pointvla_jax.core.errors import CheckpointError
 from pointvla_jax.models.config_builder import OPTION_FIELDS, build_pointvla_config, dataclass_kwargs
 from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.policy.checkpoint import describe_pointvla, pointvla_config_from_description

@@ -1,5 +1,5 @@
 """Every config file builds, carries the keys every training config has, and sizes fit together; each
-quantity is set in one key; the one validation boundary (pointvla_jax/config.py) refuses bad configs
+quantity is set in one key; the one validation boundary (pointvla_jax/cli/config.py) refuses bad configs
 before any work, with a message that says how to fix them; the one-command quick start."""
 
 import importlib
@@ -13,7 +13,7 @@ import pytest
 from absl import flags
 from ml_collections import config_flags
 
-from pointvla_jax.config import validate_config
+from pointvla_jax.cli.config import validate_config
 from pointvla_jax.models.scaledp import ScaleDPConfig
 
 REQUIRED = ("workdir", "num_steps", "batch_size", "seed", "checkpoint_every", "log_every", "init_checkpoint")
@@ -284,7 +284,10 @@ def test_dataset_paths_are_checked_first(dataset_dir, tmp_path):
 
 def test_tied_keys_set_apart_must_agree(dataset_dir):
     config = tiny_with(dataset_dir)
-    config.data.cameras = ("top",)  # overwrites the derived value
+    with pytest.raises(TypeError, match="cameras"):  # a reference to processor.camera_sizes takes no tuple
+        config.data.cameras = ("top",)
+    del config.data["cameras"]
+    config.data.cameras = ("top",)  # the reference replaced by a value of its own
     with pytest.raises(ValueError, match=r"config.data.cameras=\('top',\) but config.processor.camera_sizes gives "
                                          r"\('top', 'wrist'\): set only config.processor.camera_sizes"):
         validate_config(config, "train")

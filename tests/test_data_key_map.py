@@ -109,7 +109,7 @@ def test_one_training_step_on_the_openx_dataset_with_the_key_map_from_the_comman
     env.pop("XLA_FLAGS", None)
     result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=REPO, timeout=900)
     assert result.returncode == 0, result.stderr[-4000:]
-    from pointvla_jax.training.loop import read_metrics
+    from pointvla_jax.training.metrics_log import read_metrics
 
     records = [r for r in read_metrics(str(workdir)) if r["split"] == "train"]
     assert [r["step"] for r in records] == [1] and np.isfinite(records[0]["loss"])

@@ -8,7 +8,7 @@ import torch
 from diffusers import DDIMScheduler as TorchDDIM
 from diffusers import DDPMScheduler as TorchDDPM
 
-from pointvla_jax.diffusion import (
+from pointvla_jax.core.diffusion import (
     DDIMScheduler,
     DDPMScheduler,
     check_prediction_type,

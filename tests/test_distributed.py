@@ -115,7 +115,7 @@ def train_run(tmp_path_factory):
 
 
 def test_train_py_runs_as_two_processes(train_run):
-    from pointvla_jax.training.loop import read_metrics
+    from pointvla_jax.training.metrics_log import read_metrics
 
     workdir, logs = train_run
     for index, log in enumerate(logs):

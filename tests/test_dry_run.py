@@ -10,7 +10,7 @@ import pytest
 from configs import tiny
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.data.tokenizer import build_tiny_processor_dir
-from pointvla_jax.training.batches import policy_batch
+from pointvla_jax.policy.batches import policy_batch
 from pointvla_jax.training.dry_run import DRY_RUN_FILE, abstract_batch, config_vocab_size, dry_run
 
 KEYS = {"devices", "global_batch", "seq_len", "params", "trainable_params", "per_device_bytes", "flops_per_step"}
@@ -86,7 +86,7 @@ def test_vocabulary_from_the_config():
 
 def test_config_refuses_buckets_that_do_not_end_at_max_length():
     from configs import pointvla
-    from pointvla_jax.config import validate_config
+    from pointvla_jax.cli.config import validate_config
 
     config = pointvla.get_config()
     assert config.processor.length_buckets == (128, 256, 384, 512) and config.processor.max_length == 512

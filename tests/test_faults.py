@@ -16,7 +16,8 @@ import pytest
 from train_runs import run_train, subprocess_env
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
-from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, read_metrics
+from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
+from pointvla_jax.training.metrics_log import read_metrics
 
 STEPS = 3
 

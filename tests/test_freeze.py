@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from pointvla_jax.diffusion import dexvla_scheduler, masked_epsilon_mse
+from pointvla_jax.core.diffusion import dexvla_scheduler, masked_epsilon_mse
 from pointvla_jax.models.scaledp import ScaleDP
 from pointvla_jax.training.optimizer import (
     FROZEN,

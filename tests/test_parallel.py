@@ -11,11 +11,11 @@ import pytest
 from policy_helpers import random_policy
 
 from configs.tiny import get_config
+from pointvla_jax.core.diffusion import dexvla_scheduler, training_draws
 from pointvla_jax.data import synthetic
-from pointvla_jax.diffusion import dexvla_scheduler, training_draws
 from pointvla_jax.models.pointvla import pointvla_loss, pointvla_loss_terms
+from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.training import sharding
-from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.optimizer import freeze_labels, make_optimizer
 from pointvla_jax.training.parallel import JitPlacement, PmapPlacement, make_placement
 from pointvla_jax.training.train_step import init_train_state, row_keys

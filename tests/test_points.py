@@ -1,11 +1,11 @@
-"""pointvla_jax.points: checks, depth back-projection, crop, sampling (against numpy oracles)."""
+"""pointvla_jax.core.points: checks, depth back-projection, crop, sampling (against numpy oracles)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pointvla_jax.points import (
+from pointvla_jax.core.points import (
     PointCloudError,
     check_point_cloud,
     crop_to_box,

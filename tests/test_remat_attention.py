@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from test_parallel import assert_same_run, setup  # noqa: F401  (the tiny policy, two synthetic batches, the optimizer)
 
-from pointvla_jax.diffusion import dexvla_scheduler
-from pointvla_jax.losses import weighted_means
+from pointvla_jax.core.diffusion import dexvla_scheduler
+from pointvla_jax.core.losses import weighted_means
 from pointvla_jax.models.attention import attention, causal_padding_mask, segment_mask
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla, pointvla_loss_terms
-from pointvla_jax.training.batches import flatten_images
+from pointvla_jax.policy.batches import flatten_images
 from pointvla_jax.training.train_step import init_train_state, make_train_step, row_keys
 
 REMAT = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}

@@ -13,7 +13,7 @@ from torch_scaledp import TorchScaleDP, dexvla_timestep_embedding, randomize_
 
 from pointvla_jax.action_sampling import InferenceParams, prepare_inference_params, sample_action_chunk
 from pointvla_jax.convert import scaledp_params_from_torch
-from pointvla_jax.diffusion import dexvla_scheduler
+from pointvla_jax.core.diffusion import dexvla_scheduler
 from pointvla_jax.models.inference_layout import flax_params
 from pointvla_jax.models.scaledp import ScaleDPConfig, timestep_frequencies
 

@@ -12,7 +12,7 @@ import pytest
 from jax.sharding import PartitionSpec
 
 from pointvla_jax.training.checkpoints import Checkpointer, CheckpointMismatchError, PreemptionGuard, abstract_like
-from pointvla_jax.training.loop import truncate_metrics
+from pointvla_jax.training.metrics_log import truncate_metrics
 from pointvla_jax.training.sharding import (
     FSDP_AXIS,
     batch_sharding,

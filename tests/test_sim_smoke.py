@@ -1,7 +1,7 @@
 """CI smoke test of the sim experiment's commands: scripted demos → train.py → one closed-loop episode.
 
 configs/sim_2d.py:smoke is the fast sim config shrunk to CI size; this checks the commands of
-docs/sim_experiment.md run end to end on it (~50 s on 2 lightly loaded cores), not that the policy
+experiments/sim/README.md run end to end on it (~50 s on 2 lightly loaded cores), not that the policy
 succeeds.
 Every step runs in its own process, as the commands do (MuJoCo and TensorFlow never share one).
 """
@@ -35,10 +35,10 @@ def test_demos_train_and_one_closed_loop_episode(tmp_path):
 
 @pytest.mark.parametrize("config, export", [("sim_2d.py", "export_2d"), ("sim_pointvla.py", "export_pointvla")])
 def test_shipped_export_runs_in_closed_loop(tmp_path, config, export):
-    """docs/sim_experiment.md's exports load and act through eval.py with their configs, as shipped."""
+    """experiments/sim/README.md's exports load and act through eval.py with their configs, as shipped."""
     run = command_runner(tmp_path)
     run("eval.py", "--config", os.path.join(REPO, "configs", config),
-        f"--config.checkpoint={os.path.join(REPO, 'docs', 'sim_experiment', export)}",
+        f"--config.checkpoint={os.path.join(REPO, 'experiments', 'sim', export)}",
         f"--config.output_dir={tmp_path / 'eval'}", "--config.num_episodes=1", "--config.eval.sim.max_steps=30",
         "--config.eval.sim.variants=('standard',)")
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())

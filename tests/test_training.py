@@ -9,7 +9,7 @@ import pytest
 from train_runs import run_train, subprocess_env
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
-from pointvla_jax.training.loop import read_metrics
+from pointvla_jax.training.metrics_log import read_metrics
 
 STEPS = 4
 
@@ -87,10 +87,10 @@ def test_export_loads_and_samples_actions(runs):
     from pointvla_jax.data import synthetic
     from pointvla_jax.data.processor import VLAProcessor
     from pointvla_jax.models.pointvla import sample_actions
-    from pointvla_jax.training.batches import flatten_images
-    from pointvla_jax.training.export import load_exported_policy
+    from pointvla_jax.policy.batches import flatten_images
+    from pointvla_jax.policy.export import read_export
 
-    policy, params, statistics, processor_dir = load_exported_policy(str(runs["root"] / "full" / "export"))
+    policy, params, statistics, processor_dir, _ = read_export(str(runs["root"] / "full" / "export"))
     assert "datasets" in statistics
     processor = VLAProcessor(processor_dir, {"top": (56, 56), "wrist": (28, 28)}, max_length=160)
     episode = next(synthetic.synthetic_episodes(1, steps=20, num_points=64))

@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from pointvla_jax.losses import LossTerm
+from pointvla_jax.core.losses import LossTerm
 from pointvla_jax.training import sharding
 from pointvla_jax.training.loop import validation_metrics
 from pointvla_jax.training.parallel import JitPlacement, PmapPlacement

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Mapping
 import ml_dtypes
 import numpy as np
 
-from pointvla_jax.errors import CheckpointError
+from pointvla_jax.core.errors import CheckpointError
 
 _SAFETENSORS_DTYPES = {
     "F64": np.float64, "F32": np.float32, "F16": np.float16, "BF16": ml_dtypes.bfloat16,

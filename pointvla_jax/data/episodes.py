@@ -24,9 +24,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from pointvla_jax.core.points import PointCloudError, check_point_cloud, depth_to_points
 from pointvla_jax.data.features import IMAGE_PREFIX, DatasetSpec
 from pointvla_jax.data.text import as_text
-from pointvla_jax.points import PointCloudError, check_point_cloud, depth_to_points
 
 
 class EpisodeError(ValueError):

@@ -38,6 +38,8 @@ import os
 import ml_collections
 import numpy as np
 
+from pointvla_jax.core.config_checks import check_config_keys
+from pointvla_jax.core.points import SAMPLING_METHODS
 from pointvla_jax.data.key_map import check_key_map, default_key_map, entry_keys
 from pointvla_jax.data.normalization import (
     ACTION_NORMALIZATIONS,
@@ -47,9 +49,9 @@ from pointvla_jax.data.normalization import (
     normalization_methods,
     save_statistics,
 )
+from pointvla_jax.data.paths import check_dataset_dir
 from pointvla_jax.data.text import as_text
 from pointvla_jax.data.writer import SPLIT
-from pointvla_jax.points import SAMPLING_METHODS
 
 SPLITS = ("train", "val", "all")
 
@@ -101,71 +103,70 @@ def dataset_entry(path: str, weight: float = 1.0, key_map=None) -> ml_collection
     return entry
 
 
-def validate_data_config(config: ml_collections.ConfigDict, process_count: int = 1) -> None:
-    """Raises ValueError naming any unknown key or bad value of a data config."""
+def validate_data_config(config: ml_collections.ConfigDict, process_count: int = 1, *, check_paths: bool = False,
+                         where: str = "config") -> None:
+    """Raises ValueError naming any unknown key or bad value of a data config.
+
+    Args:
+      config: the data section (`get_data_config()`'s keys).
+      process_count: the hosts the global batch is divided among.
+      check_paths: also that every dataset folder exists and holds `dataset_info.json`.
+      where: the section's dotted path in the messages ("config.data" inside a training config).
+    """
     defaults = get_data_config()
-    check_config_keys(config, defaults, "config", skip=("datasets",))
+    check_config_keys(config, defaults, where, skip=("datasets",))
+    if check_paths:  # first: an unset path is the commonest mistake, and the pipeline's first read
+        for name, entry in config.datasets.items():
+            path = entry.get("path", "") if isinstance(entry, (dict, ml_collections.ConfigDict)) else ""
+            try:
+                check_dataset_dir(path, f"{where}.datasets.{name}.path")
+            except FileNotFoundError as error:
+                raise ValueError(f"{error}; pass --{where}.datasets.{name}.path=NAME/VERSION") from None
     if not config.datasets:
-        raise ValueError("config.datasets: at least one dataset is needed")
+        raise ValueError(f"{where}.datasets: at least one dataset is needed")
     for name, entry in config.datasets.items():
         unknown = set(entry.keys()) - {"path", "weight", "key_map"}
         if unknown:
-            raise ValueError(f"config.datasets.{name}: unknown keys {sorted(unknown)} (known: path, weight, key_map)")
-        check_key_map(entry.get("key_map"), f"config.datasets.{name}.key_map")
+            raise ValueError(f"{where}.datasets.{name}: unknown keys {sorted(unknown)} (known: path, weight, key_map)")
+        check_key_map(entry.get("key_map"), f"{where}.datasets.{name}.key_map")
         if not entry.get("path"):
-            raise ValueError(f"config.datasets.{name}.path: empty; set it to a dataset folder NAME/VERSION")
+            raise ValueError(f"{where}.datasets.{name}.path: empty; set it to a dataset folder NAME/VERSION")
         if not float(entry.get("weight", 1.0)) > 0:
-            raise ValueError(f"config.datasets.{name}.weight: must be > 0, got {entry.get('weight')}")
+            raise ValueError(f"{where}.datasets.{name}.weight: must be > 0, got {entry.get('weight')}")
     methods = normalization_methods(config.normalization)
     if methods["action"] not in ACTION_NORMALIZATIONS:
         raise ValueError(
-            f"config.normalization.action: {methods['action']!r} cannot be sampled back: the DDIM sampler clips "
+            f"{where}.normalization.action: {methods['action']!r} cannot be sampled back: the DDIM sampler clips "
             f"its estimate of the normalised chunk to [-1, 1] (DexVLA's clip_sample=True), so actions beyond one "
             f"standard deviation would be unreachable; use one of {ACTION_NORMALIZATIONS}")
     points = config.point_cloud
     if points.sampling not in SAMPLING_METHODS:
-        raise ValueError(f"config.point_cloud.sampling: expected one of {SAMPLING_METHODS}, got {points.sampling!r}")
+        raise ValueError(f"{where}.point_cloud.sampling: expected one of {SAMPLING_METHODS}, got {points.sampling!r}")
     if points.point_dim not in (3, 6):
-        raise ValueError(f"config.point_cloud.point_dim: expected 3 or 6, got {points.point_dim}")
+        raise ValueError(f"{where}.point_cloud.point_dim: expected 3 or 6, got {points.point_dim}")
     if points.num_points < 1:
-        raise ValueError(f"config.point_cloud.num_points: must be >= 1, got {points.num_points}")
+        raise ValueError(f"{where}.point_cloud.num_points: must be >= 1, got {points.num_points}")
     if len(points.crop_low) != 3 or len(points.crop_high) != 3:
-        raise ValueError("config.point_cloud.crop_low/crop_high: expected 3 values each")
+        raise ValueError(f"{where}.point_cloud.crop_low/crop_high: expected 3 values each")
     if config.chunk_size < 1:
-        raise ValueError(f"config.chunk_size: must be >= 1, got {config.chunk_size}")
+        raise ValueError(f"{where}.chunk_size: must be >= 1, got {config.chunk_size}")
     for key, low, meaning in (("processor_workers", 0, "0 runs the processor on the training thread"),
                               ("device_prefetch", 1, "batches kept ready on the devices")):
         value = config[key]
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"config.{key}: must be an integer >= {low} ({meaning}), got {value!r}")
+            raise ValueError(f"{where}.{key}: must be an integer >= {low} ({meaning}), got {value!r}")
     stride = config.frame_stride
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"config.frame_stride: must be an integer >= 1 (1 keeps every step, k every k-th "
+        raise ValueError(f"{where}.frame_stride: must be an integer >= 1 (1 keeps every step, k every k-th "
                          f"observation of an episode), got {stride!r}")
     if not 0 <= config.val_fraction < 1:
-        raise ValueError(f"config.val_fraction: must be in [0, 1), got {config.val_fraction}")
+        raise ValueError(f"{where}.val_fraction: must be in [0, 1), got {config.val_fraction}")
     if config.batch_size < 1 or config.batch_size % process_count:
         raise ValueError(
-            f"config.batch_size {config.batch_size}: must be a positive multiple of the {process_count} hosts"
+            f"{where}.batch_size {config.batch_size}: must be a positive multiple of the {process_count} hosts"
         )
     if config.image_size and len(config.image_size) != 2:
-        raise ValueError(f"config.image_size: expected (H, W) or (), got {config.image_size}")
-
-
-def check_config_keys(config, defaults, where: str, skip=()) -> None:
-    """Raises ValueError naming a key of `config` that `defaults` lacks, or a missing one, at every depth;
-    sections named in `skip` (free-form name → value maps) are not descended into."""
-    unknown = set(config.keys()) - set(defaults.keys())
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(defaults.keys())}")
-    for key in defaults.keys():
-        if key not in config:
-            raise ValueError(f"{where}: missing key {key!r}")
-        if key not in skip and isinstance(defaults[key], ml_collections.ConfigDict):
-            if not isinstance(config[key], (ml_collections.ConfigDict, dict)):
-                raise ValueError(f"{where}.{key}: expected a section with keys {sorted(defaults[key].keys())}, "
-                                 f"got {config[key]!r}")
-            check_config_keys(config[key], defaults[key], f"{where}.{key}", skip)
+        raise ValueError(f"{where}.image_size: expected (H, W) or (), got {config.image_size}")
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> dict[str, np.ndarray]:

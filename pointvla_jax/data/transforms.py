@@ -24,8 +24,8 @@ from __future__ import annotations
 import numpy as np
 import tensorflow as tf
 
+from pointvla_jax.core.points import preprocess_point_cloud
 from pointvla_jax.data.normalization import normalize
-from pointvla_jax.points import preprocess_point_cloud
 
 
 def restructure_episode(episode: dict, keys, cameras) -> dict:
@@ -149,7 +149,7 @@ def process_point_cloud(
 ) -> dict:
     """Decodes the stored point cloud, crops it to the workspace box, samples a fixed count.
 
-    The crop and sampling are `pointvla_jax.points.preprocess_point_cloud`, the
+    The crop and sampling are `pointvla_jax.core.points.preprocess_point_cloud`, the
     function inference and simulation call too, run through `tf.numpy_function`:
     its farthest-point kernel releases the GIL, so parallel map calls overlap.
 

@@ -3,7 +3,7 @@
 The dataset lands in `OUTPUT/NAME/VERSION/` and loads with
 `tfds.builder_from_directory(OUTPUT/NAME/VERSION)`. It is written with
 `tfds.core.SequentialWriter` into a staging folder beside the destination
-(OUTPUT/.NAME-VERSION.staging-PID-*, `pointvla_jax.staging`) and
+(OUTPUT/.NAME-VERSION.staging-PID-*, `pointvla_jax.core.staging`) and
 moved into place only once every episode is in, so a failure leaves nothing
 half-written; the staging folders of writers that were killed are removed by the
 next write of the same dataset.
@@ -15,9 +15,9 @@ import os
 import shutil
 from collections.abc import Iterable, Mapping
 
+from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.data.episodes import episode_to_example, validate_episode
 from pointvla_jax.data.features import DatasetSpec, make_features
-from pointvla_jax.staging import make_staging_dir, replace_directory
 
 SPLIT = "train"  # RLDS datasets hold one split; train/val is chosen by episode when reading.
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import ml_collections
 
-from pointvla_jax.data.pipeline import check_config_keys
+from pointvla_jax.core.config_checks import check_config_keys
 
 if TYPE_CHECKING:  # imported by the functions that build scenes only
     from pointvla_jax.sim.config import SimConfig, Variant
@@ -109,6 +109,34 @@ def validate_eval_config(config: ml_collections.ConfigDict) -> None:
     if ev.sim.video_format not in VIDEO_FORMATS:
         raise ValueError(f"config.eval.sim.video_format: expected one of {VIDEO_FORMATS}, got {ev.sim.video_format!r}")
 
+
+
+def check_prompts_fit(config: ml_collections.ConfigDict) -> None:
+    """Closed-loop evaluation: each task's prompt, tokenized by the checkpoint's tokenizer, fits
+    `processor.max_length` (else a ValueError naming the task, its length and the override)."""
+    import numpy as np
+
+    from pointvla_jax.data.processor import VLAProcessor
+    from pointvla_jax.policy.export import PROCESSOR_DIR, spec_from_config
+    from pointvla_jax.sim.tasks import TASKS
+
+    tokenizer_dir = os.path.join(config.checkpoint, PROCESSOR_DIR)
+    if not os.path.isdir(tokenizer_dir):
+        raise ValueError(f"config.checkpoint: {config.checkpoint!r} has no {PROCESSOR_DIR}/ (its tokenizer); "
+                         f"pass an export directory (WORKDIR/export)")
+    sizes = spec_from_config(config, injects_points=False).cameras  # as the export gives them to its processor
+    processor = VLAProcessor(tokenizer_dir, sizes, max_length=1 << 30)
+    image = np.zeros((*config.eval.sim.image_size, 3), np.uint8)
+    for task in config.eval.sim.tasks:
+        if task not in TASKS:
+            raise ValueError(f"config.eval.sim.tasks: unknown task {task!r}; expected some of {sorted(TASKS)}")
+        batch = processor([{camera: image for camera in sizes}], [TASKS[task].instruction])
+        length = int(batch["attention_mask"].sum())
+        if length > config.processor.max_length:
+            raise ValueError(
+                f"config.eval.sim.tasks: the prompt of {task!r} is {length} tokens with this checkpoint's tokenizer, "
+                f"over config.processor.max_length={config.processor.max_length}; pass "
+                f"--config.processor.max_length={length} or leave {task!r} out of --config.eval.sim.tasks")
 
 def camera_map(config: ml_collections.ConfigDict) -> dict[str, str]:
     """Policy camera (the processor's, in its order) → scene camera that renders it."""

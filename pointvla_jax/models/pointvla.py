@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from pointvla_jax.diffusion import (
+from pointvla_jax.core.diffusion import (
     Scheduler,
     check_prediction_type,
     dexvla_scheduler,
@@ -37,7 +37,7 @@ from pointvla_jax.diffusion import (
     training_draws,
     training_target,
 )
-from pointvla_jax.losses import LossTerm, term_mean, weighted_means
+from pointvla_jax.core.losses import LossTerm, term_mean, weighted_means
 from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
 from pointvla_jax.models.inference_layout import flax_params

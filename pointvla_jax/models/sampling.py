@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from pointvla_jax.diffusion import DDIMScheduler, Scheduler, check_prediction_type, dexvla_scheduler, sample_loop
+from pointvla_jax.core.diffusion import DDIMScheduler, Scheduler, check_prediction_type, dexvla_scheduler, sample_loop
 from pointvla_jax.models.inference_layout import (
     InferenceParams,
     flax_params,

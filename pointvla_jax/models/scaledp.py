@@ -30,11 +30,13 @@ import ml_dtypes
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from pointvla_jax.core.points import check_point_cloud
 from pointvla_jax.models.attention import attention
 from pointvla_jax.models.injector import PointInjector
 from pointvla_jax.models.remat import remat_block
-from pointvla_jax.points import check_point_cloud
 
+# What the models compute in (parameters stay float32): the expert's `dtype` and the VLM's `vlm_dtype`.
+COMPUTE_DTYPES = ("float32", "bfloat16")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 SCALEDP_SIZES = {
     "ScaleDP_H": dict(depth=32, width=1280, num_heads=16),
@@ -71,7 +73,7 @@ class ScaleDPConfig:
     dtype: str = "float32"
     # What the network outputs: DexVLA's checkpoints predict the noise ("epsilon"). "sample" (the clean
     # chunk) weighs every noise level equally in action space, so the nearly-pure-noise steps, where the
-    # condition alone decides the chunk, are learnt as fast as the rest (docs/sim_experiment.md);
+    # condition alone decides the chunk, are learnt as fast as the rest (experiments/sim/README.md);
     # "v_prediction" is Salimans & Ho's v. Training and sampling both read it.
     prediction_type: str = "epsilon"
 
@@ -92,8 +94,8 @@ class ScaleDPConfig:
             raise ValueError(f"blocks {both} are both injected and skipped")
         if self.point_dim not in (3, 6):
             raise ValueError(f"point_dim must be 3 (xyz) or 6 (xyz+rgb), got {self.point_dim}")
-        if self.dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"dtype must be one of {COMPUTE_DTYPES}, got {self.dtype!r}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
 

@@ -24,11 +24,11 @@ from pathlib import Path
 
 import orbax.checkpoint as ocp
 
-from pointvla_jax.errors import CheckpointError
+from pointvla_jax.core.errors import CheckpointError
+from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.models.config_builder import build_pointvla_config, scaledp_config_from_fields
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
 from pointvla_jax.models.scaledp import ScaleDPConfig
-from pointvla_jax.staging import make_staging_dir, replace_directory
 
 CONFIG_FILE = "config.json"
 PARAMS_DIR = "params"
@@ -56,7 +56,7 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
     """Writes `params` and the config to `directory`, all or nothing.
 
     Everything is written to a staging folder beside `directory` and moved into place when
-    complete (`pointvla_jax.staging`), so a killed conversion leaves no half checkpoint and an
+    complete (`pointvla_jax.core.staging`), so a killed conversion leaves no half checkpoint and an
     existing one stays whole until the new one replaces it.
 
     Args:

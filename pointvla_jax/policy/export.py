@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from pointvla_jax.core.errors import CheckpointError
+from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.data.normalization import STATISTICS_FILE, load_statistics, save_statistics
-from pointvla_jax.errors import CheckpointError
 from pointvla_jax.models.pointvla import PointVLA
 from pointvla_jax.policy.checkpoint import check_output_dir, load_pointvla, save_pointvla
-from pointvla_jax.staging import make_staging_dir, replace_directory
 
 PROCESSOR_DIR = "processor"
 SPEC_FILE = "policy.json"

@@ -18,8 +18,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from pointvla_jax.core.points import preprocess_point_cloud
 from pointvla_jax.data.text import as_text
-from pointvla_jax.points import preprocess_point_cloud
 from pointvla_jax.policy.export import PolicySpec
 
 

@@ -1,60 +1,6 @@
-"""Serve an exported policy over openpi's websocket protocol.
+"""`python -m pointvla_jax.serve` (= `pointvla-serve`); the main lives in pointvla_jax/cli/serve.py."""
 
-    python -m pointvla_jax.serve --checkpoint /tmp/pointvla_tiny/export --port 8000 \
-        [--host 0.0.0.0] [--default_prompt "lift the box"] \
-        [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] \
-        [--reasoning true|false] [--max_new_tokens N] [--seed 0]
-
-`--camera_map` renames the cameras clients send (openpi's ALOHA names cam_high, cam_low,
-cam_left_wrist, cam_right_wrist) to the policy's; `NAME=` drops a camera the policy does not use.
-The policy is compiled before the port opens; `curl http://HOST:PORT/healthz` then answers OK.
-"""
-
-from __future__ import annotations
-
-import argparse
-import logging
-
-from pointvla_jax.compilation_cache import enable_compilation_cache
-from pointvla_jax.serve.observation import parse_camera_map
-
-
-def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m pointvla_jax.serve", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="an export directory (train.py writes WORKDIR/export)")
-    parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--host", default="0.0.0.0")
-    parser.add_argument("--default_prompt", default="", help="the instruction when a request has no prompt")
-    parser.add_argument("--camera_map", type=parse_camera_map, default={},
-                        help="CLIENT_CAMERA=POLICY_CAMERA,... (CLIENT_CAMERA= drops it)")
-    parser.add_argument("--dataset", default="", help="whose statistics (un)normalise ('' = the only one)")
-    parser.add_argument("--reasoning", choices=("true", "false"), default=None,
-                        help="generate reasoning before the actions (default: as the export says)")
-    parser.add_argument("--max_new_tokens", type=int, default=0, help="reasoning length limit (0: the model's)")
-    parser.add_argument("--seed", type=int, default=0, help="the server's key sequence for requests without rng")
-    return parser.parse_args(argv)
-
-
-def main(argv=None) -> None:
-    args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("websockets").setLevel(logging.WARNING)  # not a line per /healthz probe
-    try:
-        enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
-    except ValueError as error:
-        raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
-    from pointvla_jax.policy import Policy
-    from pointvla_jax.serve.server import PolicyServer
-
-    reasoning = None if args.reasoning is None else args.reasoning == "true"
-    try:
-        policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
-                             max_new_tokens=args.max_new_tokens or None)
-        server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed)
-    except (ValueError, OSError) as error:  # a wrong directory, export or flag: say so, no traceback
-        raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
-    server.run(host=args.host, port=args.port)
-
+from pointvla_jax.cli.serve import main
 
 if __name__ == "__main__":
     main()

@@ -4,7 +4,7 @@ MuJoCo cameras look along their −z axis with +y up (OpenGL convention); `cam_x
 columns are the camera axes in the world frame. The vertical field of view `fovy` and the
 image height give the focal length in pixels, f = H / (2 tan(fovy / 2)), the same for both
 axes (square pixels), with the principal point at the image centre. The back-projection
-itself and the crop/sampling are those of `pointvla_jax.points`, so
+itself and the crop/sampling are those of `pointvla_jax.core.points`, so
 the clouds a policy sees in simulation are made like those it was trained on.
 """
 
@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from pointvla_jax.points import depth_to_points
+from pointvla_jax.core.points import depth_to_points
 
 
 def camera_id(physics, name: str) -> int:

@@ -10,7 +10,7 @@ import dataclasses
 
 import numpy as np
 
-from pointvla_jax.points import SAMPLING_METHODS
+from pointvla_jax.core.points import SAMPLING_METHODS
 from pointvla_jax.sim.tasks import get_task, state_names
 
 VARIANT_KINDS = ("standard", "height", "photo")

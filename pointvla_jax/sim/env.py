@@ -24,7 +24,7 @@ from gym_aloha.constants import DT, START_ARM_POSE
 from gym_aloha.tasks.sim import BimanualViperXTask
 from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
-from pointvla_jax.points import preprocess_point_cloud
+from pointvla_jax.core.points import preprocess_point_cloud
 from pointvla_jax.sim import camera as cam
 from pointvla_jax.sim import scenes
 from pointvla_jax.sim.config import SimConfig

@@ -39,12 +39,12 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from pointvla_jax.core.diffusion import dexvla_scheduler
 from pointvla_jax.data.processor import check_length_buckets
 from pointvla_jax.data.tokenizer import SPECIAL_TOKENS
-from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
+from pointvla_jax.policy.batches import flatten_images
 from pointvla_jax.training import sharding
-from pointvla_jax.training.batches import flatten_images
 from pointvla_jax.training.dry_run_flags import KEEP_REMAT_FLAG
 from pointvla_jax.training.initial_state import random_params, training_setup
 from pointvla_jax.training.optimizer import count_parameters

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from pointvla_jax.policy.export import read_export, spec_from_config, write_export
+from pointvla_jax.policy.export import spec_from_config, write_export
 
 
 def export_policy(directory: str, policy, params, statistics: dict, processor_dir: str, dtype: str = "float32", *,
@@ -16,8 +16,3 @@ def export_policy(directory: str, policy, params, statistics: dict, processor_di
     spec = spec_from_config(config, bool(policy.config.expert.inject_blocks))
     return write_export(directory, policy, params, statistics, processor_dir, spec, dtype, overwrite, **metadata)
 
-
-def load_exported_policy(directory: str):
-    """(policy module, float32 params, statistics, processor directory) of an export."""
-    model, params, statistics, processor_dir, _ = read_export(directory)
-    return model, params, statistics, processor_dir

@@ -10,29 +10,32 @@ and resumed run therefore computes the same losses as an uninterrupted one.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
-import json
 import logging
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import jax
 import ml_collections
 import numpy as np
 
-from pointvla_jax.config import validate_config
+from pointvla_jax.core.diffusion import dexvla_scheduler
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
+from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.data.text import as_text
-from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
+from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.training import distributed, sharding
-from pointvla_jax.training.batches import flatten_images, policy_batch
 from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard
+from pointvla_jax.training.config import check_device_split
 from pointvla_jax.training.export import export_policy
-from pointvla_jax.training.initial_state import random_params, training_setup
+from pointvla_jax.training.initial_state import TrainingSetup, random_params, training_setup
 from pointvla_jax.training.input_feed import InputFeed
+from pointvla_jax.training.metrics_log import MetricsLog, plot_metrics
 from pointvla_jax.training.optimizer import learning_rate_schedule, log_parameter_counts
 from pointvla_jax.training.parallel import Placement, make_placement
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_processor, policy_config
@@ -40,7 +43,6 @@ from pointvla_jax.training.train_step import pooled_metrics
 from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
 
 logger = logging.getLogger(__name__)
-METRICS_FILE = "metrics.jsonl"
 # A run stopped by SIGTERM (checkpoint saved, not finished) exits with 128 + 15, as a shell reports a
 # process ended by that signal: schedulers requeue it, and the rerun resumes.
 PREEMPTED_EXIT_CODE = 143
@@ -91,79 +93,6 @@ def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
     return sorted(t for t in texts if t)
 
 
-class MetricsLog:
-    """Console lines, TensorBoard scalars and a JSON-lines file (process 0 only)."""
-
-    def __init__(self, workdir: str, enabled: bool, last_step: int = 0):
-        """Records past `last_step` (left by a run killed after its last checkpoint) are dropped first."""
-        self.enabled = enabled
-        self.path = os.path.join(workdir, METRICS_FILE)
-        self.writer = None
-        if enabled:
-            truncate_metrics(self.path, last_step)
-            import tensorflow as tf
-
-            self.writer = tf.summary.create_file_writer(os.path.join(workdir, "tensorboard"))
-
-    def write(self, step: int, split: str, metrics: dict) -> None:
-        if not self.enabled:
-            return
-        record = {"step": step, "split": split, **{k: float(v) for k, v in metrics.items()}}
-        with open(self.path, "a") as handle:
-            handle.write(json.dumps(record) + "\n")
-        import tensorflow as tf
-
-        with self.writer.as_default():
-            for key, value in metrics.items():
-                tf.summary.scalar(f"{split}/{key}", float(value), step=step)
-        self.writer.flush()
-
-
-def truncate_metrics(path: str, last_step: int) -> None:
-    """Keeps the records of steps <= `last_step` in the JSON-lines file at `path` (atomically rewritten)."""
-    if not os.path.exists(path):
-        return
-    with open(path) as handle:
-        lines = [line for line in handle if line.strip()]
-    kept = [line for line in lines if json.loads(line)["step"] <= last_step]
-    if len(kept) == len(lines):
-        return
-    with open(path + ".tmp", "w") as handle:
-        handle.writelines(kept)
-    os.replace(path + ".tmp", path)
-    logger.info("metrics.jsonl: dropped %d records past step %d (written after the last checkpoint)",
-                len(lines) - len(kept), last_step)
-
-
-def read_metrics(workdir: str) -> list[dict]:
-    with open(os.path.join(workdir, METRICS_FILE)) as handle:
-        return [json.loads(line) for line in handle]
-
-
-def plot_metrics(workdir: str) -> str:
-    """workdir/loss_curves.png: train and validation losses against steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records = read_metrics(workdir)
-    keys = [k for k in ("loss", "action_loss", "llm_loss") if any(k in r for r in records)]
-    figure, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.2), squeeze=False)
-    for axis, key in zip(axes[0], keys):
-        for split, style in (("train", "-"), ("val", "o-")):
-            points = [(r["step"], r[key]) for r in records if r["split"] == split and key in r]
-            if points:
-                axis.plot(*zip(*points), style, label=split, markersize=3)
-        axis.set(title=key, xlabel="step", yscale="log")
-        axis.legend()
-    figure.tight_layout()
-    path = os.path.join(workdir, "loss_curves.png")
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
-
-
 def _progress(total: int, initial: int, enabled: bool):
     from tqdm import tqdm
 
@@ -172,6 +101,10 @@ def _progress(total: int, initial: int, enabled: bool):
 
 def train(config: ml_collections.ConfigDict) -> dict:
     """Runs (or resumes, or extends) the training the config describes.
+
+    The config is one `pointvla_jax.cli.config.validate_config` passed (train.py checks it before any work);
+    only the split of the batch over the devices and hosts, which jax.distributed must know first, is
+    checked here.
 
     Returns:
       {"step": last step, "workdir": ..., "export": path or None, "status": "finished" (num_steps
@@ -182,23 +115,56 @@ def train(config: ml_collections.ConfigDict) -> dict:
       NonFiniteLossError: a step's loss or gradient norm is NaN or infinite (nothing after the
         last finite step is saved).
     """
-    sharding.initialize_distributed()
-    validate_config(config, "train", num_devices=jax.device_count(), process_count=jax.process_count())
+    distributed.initialize_from_environment()  # a no-op when train.py started it or the job is one process
+    check_device_split(config, jax.device_count(), jax.process_count())
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
     with PreemptionGuard() as guard:
         resumes = prepare_workdir(workdir, config, write=is_main)
         check_stored_statistics(workdir, config, resumes, write=is_main)
-        return _train(config, workdir, is_main, guard)
+        run, setup = _prepare_run(config, workdir, is_main)
+        state, start_step, consumed = _initial_state(run, setup)
+        del setup  # an init_checkpoint's host copy is on the devices now
+        log = MetricsLog(workdir, is_main, last_step=start_step)
+        if is_main:
+            counts, parallel = run.parameter_counts, config.parallel
+            logger.info("training %s params (%s frozen) for %d steps, batch %d on %d devices (%s, fsdp=%d)",
+                        f"{counts['trainable']:,}", f"{counts['frozen']:,}", config.num_steps, config.batch_size,
+                        jax.device_count(), parallel.mode, parallel.fsdp)
+        state, step, status = _run_steps(run, state, start_step, consumed, guard, log)
+        return _finish(run, state, start_step, step, status, log)
 
 
-def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard: PreemptionGuard) -> dict:
-    data_config = config.data
-    statistics = pipeline.load_or_compute_statistics(data_config, workdir)
+@dataclasses.dataclass
+class _Run:
+    """What one training run holds from its setup to its export (`_prepare_run` builds it)."""
+
+    config: ml_collections.ConfigDict
+    workdir: str
+    is_main: bool
+    statistics: dict  # the normalisation statistics of the datasets
+    processor_dir: str
+    processor: VLAProcessor
+    model: PointVLA
+    placement: Placement
+    step_fn: Callable  # (state, batch) → (state, metrics)
+    eval_fn: Callable  # (params, batch, key) → loss terms
+    local_batch: int  # rows this process feeds per step
+    checkpointer: Checkpointer
+    parameter_counts: dict  # trainable / frozen / total
+
+    @property
+    def uses_points(self) -> bool:
+        return bool(self.model.config.expert.inject_blocks)
+
+
+def _prepare_run(config: ml_collections.ConfigDict, workdir: str, is_main: bool) -> tuple[_Run, TrainingSetup]:
+    """The statistics, processor, model, compiled steps and checkpointer of the run; its abstract train state."""
+    statistics = pipeline.load_or_compute_statistics(config.data, workdir)
     # Reading every instruction costs a pass over the datasets: only for a tokenizer still to train.
     trains_tokenizer = not config.processor.path and not os.path.isfile(
         os.path.join(workdir, "processor", "tokenizer_config.json"))
-    processor_dir = ensure_processor_dir(config, workdir, dataset_texts(data_config) if trains_tokenizer else ())
+    processor_dir = ensure_processor_dir(config, workdir, dataset_texts(config.data) if trains_tokenizer else ())
     distributed.wait_for_all_processes("processor_ready")  # process 0 trained the tiny tokenizer alone
     processor = make_processor(config, processor_dir)
     model, make_params, host_params = _initial_params(config, processor)
@@ -206,126 +172,139 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
     pipeline.check_statistics_dimensions(statistics, expert.state_dim, expert.action_dim)
     setup = training_setup(config, model, make_params, *host_params)
     counts = log_parameter_counts(setup.abstract_params, setup.labels, logger)
-    scheduler = dexvla_scheduler(model.config.expert.prediction_type)
+    scheduler = dexvla_scheduler(expert.prediction_type)
     loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
 
     parallel = config.parallel
     mesh = sharding.make_mesh(fsdp=parallel.fsdp)
-    local_batch = sharding.check_global_batch(config.batch_size, mesh)
     placement = make_placement(parallel.mode, mesh, setup.abstract_state)
-    step_fn = placement.train_step(loss_fn, setup.optimizer, setup.labels, setup.schedule, parallel.grad_accum_steps)
-    eval_fn = placement.eval_step(loss_fn)
+    run = _Run(config=config, workdir=workdir, is_main=is_main, statistics=statistics, processor_dir=processor_dir,
+               processor=processor, model=model, placement=placement,
+               step_fn=placement.train_step(loss_fn, setup.optimizer, setup.labels, setup.schedule,
+                                            parallel.grad_accum_steps),
+               eval_fn=placement.eval_step(loss_fn),
+               local_batch=sharding.check_global_batch(config.batch_size, mesh),
+               checkpointer=Checkpointer(workdir, save_every=config.checkpoint_every,
+                                         max_to_keep=config.keep_checkpoints),
+               parameter_counts=counts)
+    return run, setup
 
-    checkpointer = Checkpointer(workdir, save_every=config.checkpoint_every, max_to_keep=config.keep_checkpoints)
-    start_step, consumed = 0, 0
+
+def _initial_state(run: _Run, setup: TrainingSetup) -> tuple[Any, int, int]:
+    """(state on the devices, its step, batches consumed): the latest checkpoint's, or a fresh one."""
     distributed.wait_for_all_processes("state_ready")  # the first cross-process transfer follows
-    if checkpointer.latest_step() is not None:
-        # Straight into the state's shardings; nothing is initialised first.
-        restored, meta = checkpointer.restore(placement.abstract_state(setup.abstract_state))
-        state = placement.put_state(restored)
-        start_step, consumed = int(meta["step"]), int(meta["batches_consumed"])
-        logger.info("resumed from step %d (%d batches consumed)", start_step, consumed)
-        _log_schedule_change(config, meta, start_step)
-    else:
-        state = placement.create_state(setup.init_state, *setup.init_args)
-    del host_params, setup  # an init_checkpoint's host copy is on the devices now
+    if run.checkpointer.latest_step() is None:
+        return run.placement.create_state(setup.init_state, *setup.init_args), 0, 0
+    # Straight into the state's shardings; nothing is initialised first.
+    restored, meta = run.checkpointer.restore(run.placement.abstract_state(setup.abstract_state))
+    start_step, consumed = int(meta["step"]), int(meta["batches_consumed"])
+    logger.info("resumed from step %d (%d batches consumed)", start_step, consumed)
+    _log_schedule_change(run.config, meta, start_step)
+    return run.placement.put_state(restored), start_step, consumed
 
-    use_points = bool(expert.inject_blocks)
-    train_batches = pipeline.numpy_batches(
-        pipeline.make_dataset(data_config, "train", statistics).skip(consumed))
-    log = MetricsLog(workdir, is_main, last_step=start_step)
-    if is_main:
-        logger.info("training %s params (%s frozen) for %d steps, batch %d on %d devices (%s, fsdp=%d)",
-                    f"{counts['trainable']:,}", f"{counts['frozen']:,}", config.num_steps, config.batch_size,
-                    mesh.size, parallel.mode, parallel.fsdp)
 
-    def prepare(raw: dict, processor=processor) -> dict:
-        # The diffusion noise is drawn inside the step (train_step.row_keys): the batch is data alone.
-        batch = policy_batch(raw, processor, train=True, use_points=use_points, use_reasoning=config.use_reasoning)
-        return placement.put_batch(batch)
+def _batch_transforms(run: _Run) -> Callable[[], Callable[[dict, int], dict]]:
+    """The input feed's `make_transform`: each worker its own processor (a tokenizer is not documented
+    thread-safe) turning raw pipeline batches into placed policy batches. The diffusion noise is drawn
+    inside the step (train_step.row_keys): a batch is data alone."""
+    config = run.config
 
-    def validate(step: int) -> None:
-        if not config.eval_every or data_config.val_fraction == 0:
-            return
-        raw = pipeline.numpy_batches(pipeline.make_dataset(data_config, "val", statistics))
-        # An incomplete last batch would not split over the devices.
-        full = itertools.takewhile(lambda batch: len(batch["state"]) == local_batch, raw)
-        with InputFeed(itertools.islice(full, config.val_batches), make_train_batch,
-                       workers=data_config.processor_workers, ahead=data_config.device_prefetch,
-                       name="val_input") as val_feed:
-            metrics = validation_metrics(eval_fn, state.params, val_feed, placement, config.seed + 1)
-        if metrics:
-            log.write(step, "val", metrics)
-            logger.info("step %d val %s", step, " ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
+    def make_transform():
+        processor = copy.deepcopy(run.processor) if config.data.processor_workers else run.processor
+        return lambda raw, index: run.placement.put_batch(policy_batch(
+            raw, processor, train=True, use_points=run.uses_points, use_reasoning=config.use_reasoning))
 
-    def check_finite(step: int, metrics: dict) -> None:
-        """Stops the run at the first non-finite step, before its state can be checkpointed."""
-        values = placement.fetch({k: metrics[k] for k in ("loss", "grad_norm")})
-        bad = {k: values[k] for k in ("loss", "grad_norm") if not np.isfinite(values[k])}
-        if bad:
-            checkpointer.wait()
-            last = checkpointer.latest_step()
-            saved = f"the last good checkpoint is step {last} in {workdir}" if last is not None else "no checkpoint"
-            raise NonFiniteLossError(
-                f"step {step}: {', '.join(f'{k}={v}' for k, v in bad.items())}: training diverged and was stopped; "
-                f"nothing from step {step} on was saved ({saved}). The same config diverges again on resume: "
-                "lower optimizer.learning_rate, set optimizer.clip_grad_norm, or look for NaN/inf in the data.")
+    return make_transform
 
-    def make_train_batch():
-        """One input worker's transform, with its own processor (a tokenizer is not documented thread-safe)."""
-        own = copy.deepcopy(processor) if data_config.processor_workers else processor
-        return lambda raw, index: prepare(raw, own)
 
-    # Batch i is prepare(raw batch i, step i) as in a serial loop; the workers only make it earlier, and
-    # make none past the last step this process trains (work that would compete with the final saves).
+def _validate(run: _Run, state, step: int, log: MetricsLog) -> None:
+    """One validation pass over `val_batches` full batches of the val split, logged at `step`."""
+    config, data_config = run.config, run.config.data
+    if not config.eval_every or data_config.val_fraction == 0:
+        return
+    raw = pipeline.numpy_batches(pipeline.make_dataset(data_config, "val", run.statistics))
+    # An incomplete last batch would not split over the devices.
+    full = itertools.takewhile(lambda batch: len(batch["state"]) == run.local_batch, raw)
+    with InputFeed(itertools.islice(full, config.val_batches), _batch_transforms(run),
+                   workers=data_config.processor_workers, ahead=data_config.device_prefetch,
+                   name="val_input") as val_feed:
+        metrics = validation_metrics(run.eval_fn, state.params, val_feed, run.placement, config.seed + 1)
+    if metrics:
+        log.write(step, "val", metrics)
+        logger.info("step %d val %s", step, " ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
+
+
+def _check_finite(run: _Run, step: int, metrics: dict) -> None:
+    """Stops the run at the first non-finite step, before its state can be checkpointed."""
+    values = run.placement.fetch({k: metrics[k] for k in ("loss", "grad_norm")})
+    bad = {k: values[k] for k in ("loss", "grad_norm") if not np.isfinite(values[k])}
+    if bad:
+        run.checkpointer.wait()
+        last = run.checkpointer.latest_step()
+        saved = f"the last good checkpoint is step {last} in {run.workdir}" if last is not None else "no checkpoint"
+        raise NonFiniteLossError(
+            f"step {step}: {', '.join(f'{k}={v}' for k, v in bad.items())}: training diverged and was stopped; "
+            f"nothing from step {step} on was saved ({saved}). The same config diverges again on resume: "
+            "lower optimizer.learning_rate, set optimizer.clip_grad_norm, or look for NaN/inf in the data.")
+
+
+def _save(run: _Run, state, step: int, consumed: int) -> None:
+    """A checkpoint of `step`, and its export under WORKDIR/exports when `export.every` says so."""
+    config = run.config
+    run.checkpointer.save(step, run.placement.first_replica(state),
+                          {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps,
+                           "warmup_steps": config.optimizer.warmup_steps}, force=True)
+    if config.export.every and step % config.export.every == 0 and run.is_main:
+        # Kept beside the checkpoints (which rotate) so a learning curve can be evaluated later.
+        _export(run, state, os.path.join(run.workdir, "exports", f"step_{step}"), step)
+
+
+def _export(run: _Run, state, directory: str, step: int) -> str:
+    return export_policy(directory, run.model, run.placement.first_replica(state).params, run.statistics,
+                         run.processor_dir, dtype=run.config.export.dtype, config=run.config, overwrite=True,
+                         step=step)
+
+
+def _run_steps(run: _Run, state, start_step: int, consumed: int, guard: PreemptionGuard,
+               log: MetricsLog) -> tuple[Any, int, str]:
+    """Trains from `start_step` until num_steps, a SIGTERM or stop_after_steps; returns (state, step, status)."""
+    config = run.config
+    # Batch i is the transform of raw batch i, at step i, as in a serial loop; the workers only make it earlier,
+    # and make none past the last step this process trains (work that would compete with the final saves).
     last_step_here = config.num_steps
     if config.stop_after_steps:
         last_step_here = min(last_step_here, start_step + config.stop_after_steps)
-    feed = InputFeed(itertools.islice(train_batches, max(last_step_here - start_step, 0)), make_train_batch,
-                     first_index=start_step, workers=data_config.processor_workers,
-                     ahead=data_config.device_prefetch, name="train_input")
+    train_batches = pipeline.numpy_batches(
+        pipeline.make_dataset(config.data, "train", run.statistics).skip(consumed))
+    feed = InputFeed(itertools.islice(train_batches, max(last_step_here - start_step, 0)), _batch_transforms(run),
+                     first_index=start_step, workers=config.data.processor_workers,
+                     ahead=config.data.device_prefetch, name="train_input")
     step, status = start_step, "finished"
-    last_time, last_step, last_wait = time.perf_counter(), step, 0.0
+    rate = _RateMeter(step, config.batch_size)
     unchecked = None  # (step, metrics) of the step whose loss is checked once the next step is queued
-    with _progress(config.num_steps, start_step, is_main) as progress:
+    with _progress(config.num_steps, start_step, run.is_main) as progress:
         try:
             preempted = guard.requested  # a SIGTERM during setup: nothing new to save
             while step < config.num_steps and not preempted:
-                batch = next(feed)
-                state, metrics = step_fn(state, batch)
+                state, metrics = run.step_fn(state, next(feed))
                 step, consumed = step + 1, consumed + 1
                 if unchecked is not None:
-                    check_finite(*unchecked)
+                    _check_finite(run, *unchecked)
                 unchecked = (step, metrics)
                 progress.update(1)
                 if step % config.log_every == 0 or step == config.num_steps:
-                    now = time.perf_counter()
-                    elapsed = max(now - last_time, 1e-9)
-                    rate = (step - last_step) * config.batch_size / elapsed
-                    # The share of the interval the training thread stood waiting for its next batch.
-                    wait_fraction = min((feed.wait_seconds - last_wait) / elapsed, 1.0)
-                    last_time, last_step, last_wait = now, step, feed.wait_seconds
-                    record = {**placement.fetch(metrics), "samples_per_second": rate,
-                              "input_wait_fraction": wait_fraction}
+                    record = {**run.placement.fetch(metrics), **rate.since_last(step, feed.wait_seconds)}
                     log.write(step, "train", record)
-                    progress.set_postfix(loss=f"{record['loss']:.4f}", samples_s=f"{rate:.1f}",
-                                         input_wait=f"{wait_fraction:.0%}")
+                    progress.set_postfix(loss=f"{record['loss']:.4f}", samples_s=f"{record['samples_per_second']:.1f}",
+                                         input_wait=f"{record['input_wait_fraction']:.0%}")
                 if config.eval_every and step % config.eval_every == 0:
-                    validate(step)
+                    _validate(run, state, step, log)
                 preempted = guard.should_stop(step)
                 stopped = bool(config.stop_after_steps) and step - start_step >= config.stop_after_steps
                 if preempted or stopped or step == config.num_steps or step % config.checkpoint_every == 0:
-                    check_finite(*unchecked)
+                    _check_finite(run, *unchecked)
                     unchecked = None
-                    checkpointer.save(step, placement.first_replica(state),
-                                      {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps,
-                                       "warmup_steps": config.optimizer.warmup_steps},
-                                      force=True)
-                    if config.export.every and step % config.export.every == 0 and is_main:
-                        # Kept beside the checkpoints (which rotate) so a learning curve can be evaluated later.
-                        export_policy(os.path.join(workdir, "exports", f"step_{step}"), model,
-                                      placement.first_replica(state).params, statistics, processor_dir,
-                                      dtype=config.export.dtype, config=config, overwrite=True, step=step)
+                    _save(run, state, step, consumed)
                 if preempted or stopped:
                     break
             if preempted:
@@ -334,22 +313,42 @@ def _train(config: ml_collections.ConfigDict, workdir: str, is_main: bool, guard
                 status = "stopped"
         finally:
             feed.close()  # before the checkpointer: no worker is left transferring a batch
-            checkpointer.close()
+            run.checkpointer.close()
+    return state, step, status
+
+
+class _RateMeter:
+    """Samples per second and the share of wall time the training thread waited for input, per log interval."""
+
+    def __init__(self, step: int, batch_size: int):
+        self.batch_size = batch_size
+        self.last_time, self.last_step, self.last_wait = time.perf_counter(), step, 0.0
+
+    def since_last(self, step: int, wait_seconds: float) -> dict[str, float]:
+        now = time.perf_counter()
+        elapsed = max(now - self.last_time, 1e-9)
+        rates = {"samples_per_second": (step - self.last_step) * self.batch_size / elapsed,
+                 "input_wait_fraction": min((wait_seconds - self.last_wait) / elapsed, 1.0)}
+        self.last_time, self.last_step, self.last_wait = now, step, wait_seconds
+        return rates
+
+
+def _finish(run: _Run, state, start_step: int, step: int, status: str, log: MetricsLog) -> dict:
+    """The export of a finished run (process 0), the loss plot and the closing log line."""
+    config = run.config
     export_dir = None
-    if status == "finished" and config.export.enabled and is_main:
+    if status == "finished" and config.export.enabled and run.is_main:
         # A re-run or extended run replaces its own export (atomically, in pointvla_jax.policy.export).
-        export_dir = export_policy(os.path.join(workdir, "export"), model, placement.first_replica(state).params,
-                                   statistics, processor_dir, dtype=config.export.dtype, config=config,
-                                   overwrite=True, step=step)
-    if is_main and os.path.exists(log.path):
-        plot_metrics(workdir)
+        export_dir = _export(run, state, os.path.join(run.workdir, "export"), step)
+    if run.is_main and os.path.exists(log.path):
+        plot_metrics(run.workdir)
     if status == "finished":
-        logger.info("done at step %d; workdir %s; export %s", step, workdir, export_dir or "(disabled)")
+        logger.info("done at step %d; workdir %s; export %s", step, run.workdir, export_dir or "(disabled)")
     else:
         saved = "its checkpoint is saved" if step > start_step else "nothing new to save"
         logger.warning("stopped at step %d of %d (%s); %s: rerun the same command to resume", step,
                        config.num_steps, "SIGTERM" if status == "preempted" else "stop_after_steps", saved)
-    return {"step": step, "workdir": workdir, "export": export_dir, "status": status}
+    return {"step": step, "workdir": run.workdir, "export": export_dir, "status": status}
 
 
 def validation_metrics(eval_fn, params, batches: Iterable[dict], placement: Placement, seed: int) -> dict[str, float]:

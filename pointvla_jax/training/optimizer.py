@@ -26,6 +26,9 @@ TRAINABLE, FROZEN = "trainable", "frozen"
 # embodiment); the injector (point encoder included) is trained.
 POINTVLA_FROZEN = ("*",)
 POINTVLA_TRAINABLE = ("injector/*", "final_layer/*")
+# `config.freeze` may name one of these (or give a section of frozen / trainable globs).
+FREEZE_PRESETS = ("pointvla", "none")
+LR_DECAYS = ("cosine", "linear", "constant")
 
 
 def param_paths(params) -> dict:
@@ -96,8 +99,8 @@ def log_parameter_counts(params, labels, logger: logging.Logger | None = None) -
 def learning_rate_schedule(base_lr: float, total_steps: int, warmup_steps: int = 0,
                            decay: str = "cosine") -> optax.Schedule:
     """Linear warm-up to `base_lr`, then "cosine" (to 0), "linear" (to 0) or "constant"."""
-    if decay not in ("cosine", "linear", "constant"):
-        raise ValueError(f"unknown learning-rate decay {decay!r}; expected cosine, linear or constant")
+    if decay not in LR_DECAYS:
+        raise ValueError(f"unknown learning-rate decay {decay!r}; expected one of {LR_DECAYS}")
     decay_steps = max(total_steps - warmup_steps, 1)
     after = {
         "cosine": optax.cosine_decay_schedule(base_lr, decay_steps),

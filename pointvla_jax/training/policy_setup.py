@@ -19,9 +19,9 @@ import os
 import jax
 import ml_collections
 
-from pointvla_jax.config import model_dataclass_fields
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.models.config_builder import OPTION_FIELDS, build_pointvla_config
+from pointvla_jax.models.config_section import model_dataclass_fields
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig, Qwen2VLTextConfig, Qwen2VLVisionConfig

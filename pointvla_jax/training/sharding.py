@@ -13,15 +13,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from pointvla_jax.training import distributed
-
 DATA_AXIS, FSDP_AXIS = "data", "fsdp"
 BATCH_AXES = (DATA_AXIS, FSDP_AXIS)
-
-
-def initialize_distributed() -> bool:
-    """Starts a multi-process runtime when the environment describes one (see `training/distributed.py`)."""
-    return distributed.initialize_from_environment()
 
 
 def check_fsdp(fsdp: int, num_devices: int) -> None:

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pointvla_jax.losses import LossTerm, term_mean
+from pointvla_jax.core.losses import LossTerm, term_mean
 from pointvla_jax.training.optimizer import stop_gradient_frozen
 
 # loss_fn(params, batch, row_keys) -> {name: LossTerm}; row_keys (B, 2) uint32, one key per row of `batch`.

@@ -89,8 +89,19 @@ def config_differences(old: dict, new: dict, prefixes=None) -> list[tuple[str, o
     return differences
 
 
+def _camera_names(config: dict) -> dict:
+    """`data.cameras` as the list of camera names. Configs since the config split store there the reference to
+    `processor.camera_sizes` (a camera → size map, whose sizes `processor` already holds); earlier runs stored the
+    names, and both resume each other."""
+    data = config.get("data")
+    if not isinstance(data, dict) or not isinstance(data.get("cameras"), dict):
+        return config
+    return {**config, "data": {**data, "cameras": list(data["cameras"])}}
+
+
 def fixed_differences(old: dict, new: dict) -> list[tuple[str, object, object]]:
     """The differences a resume refuses: keys under RESUME_FIXED, except RESUME_FREE."""
+    old, new = _camera_names(old), _camera_names(new)
     return [d for d in config_differences(old, new, RESUME_FIXED) if not _under(d[0], RESUME_FREE)
             and not (d[0] in ADDED_WITH_DEFAULT and d[1] == "<absent>" and d[2] == ADDED_WITH_DEFAULT[d[0]])]
 

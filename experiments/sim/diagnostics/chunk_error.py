@@ -1,6 +1,6 @@
 """How close are a policy's chunks to the demo on its own training frames, and how much do they vary with the noise?
 
-    python docs/sim_experiment/diagnostics/chunk_error.py EXPORT DATASET_DIR
+    python experiments/sim/diagnostics/chunk_error.py EXPORT DATASET_DIR
 
 Per episode: mean |chunk - demo chunk| at frames 0, 50, 100, 200, 300; then, at frame 100 of the first
 episode, the per-dimension spread of the first chunk row over 4 noise seeds.

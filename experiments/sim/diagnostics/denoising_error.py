@@ -1,6 +1,6 @@
 """Where does a policy's chunk error come from: the denoiser at each noise level, or the sampler?
 
-    python docs/sim_experiment/diagnostics/denoising_error.py EXPORT DATASET_DIR
+    python experiments/sim/diagnostics/denoising_error.py EXPORT DATASET_DIR
 
 On frames 0, 50, 100, 200, 300 of the first 4 training episodes (normalised actions, [-1, 1]):
   * per training timestep t, the error of the clean chunk the expert implies in one step from
@@ -20,8 +20,8 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from pointvla_jax.action_sampling import sample_action_chunk
+from pointvla_jax.core.diffusion import dexvla_scheduler
 from pointvla_jax.data.normalization import normalize
-from pointvla_jax.diffusion import dexvla_scheduler
 from pointvla_jax.models.pointvla import fused_condition
 from pointvla_jax.models.scaledp import ScaleDP
 from pointvla_jax.policy import Policy

@@ -1,4 +1,4 @@
-"""Exact farthest-point sampling as a compiled numba kernel (releases the GIL); `pointvla_jax.points` calls it.
+"""Exact farthest-point sampling as a compiled numba kernel (releases the GIL); `pointvla_jax.core.points` calls it.
 
 Points are ordered along a Morton curve and cut into leaves of consecutive
 points, leaves into groups, each with a bounding box and the largest

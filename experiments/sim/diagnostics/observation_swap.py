@@ -1,7 +1,7 @@
 """Does a policy read its camera, or its point cloud? Chunks on training frames with their own input and
 with another episode's.
 
-    python docs/sim_experiment/diagnostics/observation_swap.py EXPORT DATASET_DIR [SWAP] [FRAME]
+    python experiments/sim/diagnostics/observation_swap.py EXPORT DATASET_DIR [SWAP] [FRAME]
 
 For each of 6 episodes, the chunk at FRAME (default 30) is sampled twice with the same state, prompt and
 noise: once with the frame's own input, once with the input SWAP names: `image` (default) or

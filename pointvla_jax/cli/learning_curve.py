@@ -1,0 +1,53 @@
+"""The main of `python -m pointvla_jax.eval.learning_curve` and `pointvla-learning-curve` (the tool itself:
+pointvla_jax/eval/learning_curve.py, whose docstring gives the flags)."""
+
+from __future__ import annotations
+
+import os
+
+from absl import app, flags
+from absl import logging as absl_logging
+from ml_collections import config_flags
+
+from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.cli.config import validate_config
+from pointvla_jax.eval.learning_curve import CURVE_FILE, CURVE_PLOT, run_learning_curve, step_exports
+
+
+def _main(argv) -> None:
+    if len(argv) > 1:
+        raise SystemExit(f"unexpected arguments: {argv[1:]}")
+    absl_logging.set_verbosity(absl_logging.INFO)
+    enable_compilation_cache()
+    values = flags.FLAGS
+    config = values.config
+    first_export = next(iter(step_exports(values.exports).values()))
+    with config.unlocked():
+        config.eval.mode = "sim"
+        config.output_dir = values.output_dir or config.output_dir
+        config.checkpoint = first_export  # validated like eval.py's; each step's export replaces it
+    try:
+        validate_config(config, "eval")
+    except ValueError as error:
+        raise SystemExit(f"learning_curve: bad config: {error}") from None
+    result = run_learning_curve(config, values.exports, config.output_dir)
+    for scene, rows in result["scenes"].items():
+        points = ", ".join(f"{step}: {row['successes']}/{row['num_episodes']} ({row['average_stages_completed']:.2f} "
+                           "stages)" for step, row in zip(result["steps"], rows))
+        print(f"{scene}: {points}")
+    print(f"wrote {os.path.join(config.output_dir, CURVE_FILE)} and {CURVE_PLOT}")
+
+
+def _define_flags() -> None:
+
+    config_flags.DEFINE_config_file("config", None, "The run's training config (configs/*.py) with eval keys.",
+                                    lock_config=True)
+    flags.DEFINE_string("exports", None, "WORKDIR/exports of a run trained with --config.export.every=N.")
+    flags.DEFINE_string("output_dir", "", "Where step_N/sim.json and the curve go (overrides config.output_dir).")
+    flags.mark_flags_as_required(["config", "exports"])
+
+
+def run() -> None:
+    """The console entry point: defines and parses the flags, then `_main`."""
+    _define_flags()
+    app.run(_main)

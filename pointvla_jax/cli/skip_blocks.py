@@ -1,0 +1,56 @@
+"""The main of `python -m pointvla_jax.eval.skip_blocks` and `pointvla-skip-blocks` (the analysis itself:
+pointvla_jax/eval/skip_blocks.py, whose docstring gives the flags)."""
+
+from __future__ import annotations
+
+import os
+
+from absl import app, flags
+from absl import logging as absl_logging
+from ml_collections import config_flags
+
+from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.eval.skip_blocks import METRICS, SKIP_FILE, SKIP_PLOT, run_analysis
+
+
+def _main(argv) -> None:
+    if len(argv) > 1:
+        raise SystemExit(f"unexpected arguments: {argv[1:]}")
+    absl_logging.set_verbosity(absl_logging.INFO)
+    enable_compilation_cache()  # as train.py and eval.py: a rerun loads its executables from disk
+    values = flags.FLAGS
+    config = values.config
+    with config.unlocked():
+        if values.checkpoint:
+            config.checkpoint = values.checkpoint
+        if values.output_dir:
+            config.output_dir = values.output_dir
+    result = run_analysis(config, values.metric, values.max_consecutive, values.tolerance, values.slack,
+                          values.start_block)
+    if not result["start_found"]:
+        print(f"no block is skippable within the tolerance; the least harmful is block {result['start_block']}")
+    print(f"critical prefix: blocks {result['critical_prefix']}; threshold {result['threshold']:.5g} "
+          f"(baseline {result['baseline']['error']:.5g})")
+    blocks = tuple(result["recommended_inject_blocks"])
+    print(f'recommended inject_blocks: --config.model.expert.inject_blocks="{blocks}"')
+    print(f"wrote {os.path.join(config.output_dir, SKIP_FILE)} and {SKIP_PLOT}")
+
+
+def _define_flags() -> None:
+
+    config_flags.DEFINE_config_file("config", None, "The checkpoint's training config (configs/*.py).",
+                                    lock_config=True)
+    flags.DEFINE_string("checkpoint", "", "Export directory (overrides config.checkpoint).")
+    flags.DEFINE_string("output_dir", "", "Where the JSON and PNG go (overrides config.output_dir).")
+    flags.DEFINE_enum("metric", "offline", list(METRICS), "offline action error or closed-loop failure rate.")
+    flags.DEFINE_integer("max_consecutive", 5, "K: the longest run of consecutive skipped blocks scored.")
+    flags.DEFINE_float("tolerance", None, "Skippable: error <= tolerance * baseline + slack.")
+    flags.DEFINE_float("slack", None, "See --tolerance.")
+    flags.DEFINE_integer("start_block", None, "First block of the consecutive runs (default: the rule's).")
+    flags.mark_flags_as_required(["config"])
+
+
+def run() -> None:
+    """The console entry point: defines and parses the flags, then `_main`."""
+    _define_flags()
+    app.run(_main)

@@ -1,0 +1,121 @@
+"""Train PointVLA (or its 2D DexVLA baseline) from a config file: the main of `python train.py` and `pointvla-train`.
+
+    python train.py --config configs/tiny.py      # or: pointvla-train --config configs/tiny.py
+
+Any config key can be overridden with --config.KEY=VALUE; a key the config does not
+have is an error naming it, and the whole config is checked once (pointvla_jax/cli/config.py)
+before any data is read. Checkpoints, statistics, logs, TensorBoard events and the
+final export go to config.workdir; a run restarted on the same workdir resumes (or
+extends, with a larger num_steps). Exit status: 0 finished (or stop_after_steps
+reached), 1 an error, 143 stopped by SIGTERM with a checkpoint saved (rerun to resume).
+--verbose also shows the libraries' INFO logs (orbax, tfds, absl).
+
+A config whose one dataset has no path (configs/tiny.py) trains on the synthetic task of
+pointvla_jax/data/synthetic.py, which it writes to WORKDIR/synthetic_data first (once).
+"""
+
+import logging
+import os
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # before TensorFlow is first imported
+
+import jax  # noqa: E402
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from pointvla_jax.cli.compilation_cache import enable_compilation_cache  # noqa: E402
+from pointvla_jax.cli.config import validate_config  # noqa: E402
+from pointvla_jax.training import distributed  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
+_VERBOSE = flags.DEFINE_bool("verbose", False, "Also log the libraries' INFO lines (orbax, tfds, absl).")
+SYNTHETIC_DIR = "synthetic_data"
+logger = logging.getLogger("pointvla_jax.train")
+
+
+def synthetic_dataset_path(config) -> str | None:
+    """WORKDIR/synthetic_data/NAME/VERSION when the config names no dataset (the quick start), else None."""
+    from pointvla_jax.data.synthetic import CAMERAS, NAME
+
+    datasets = config.data.datasets
+    if len(datasets) != 1 or next(iter(datasets.values())).path:
+        return None
+    name = next(iter(datasets.keys()))
+    missing = sorted(set(config.data.cameras) - set(CAMERAS))
+    if missing:
+        raise ValueError(f"config.data.datasets.{name}.path: empty, and the synthetic quick-start dataset has no "
+                         f"cameras {missing} (it has {list(CAMERAS)}); pass "
+                         f"--config.data.datasets.{name}.path=NAME/VERSION (an RLDS dataset folder)")
+    return os.path.join(os.path.abspath(config.workdir), SYNTHETIC_DIR, NAME, "1.0.0")
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    from pointvla_jax.training.loop import configure_logging
+
+    configure_logging(_VERBOSE.value)
+    enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
+    config = _CONFIG.value
+    if config.dry_run:
+        from pointvla_jax.training.dry_run_flags import set_cpu_dry_run_flags
+
+        # Before jax.distributed (or anything else) starts a backend: XLA reads XLA_FLAGS once.
+        added = set_cpu_dry_run_flags(os.environ)
+        if added:
+            logger.info("dry run on CPU: added to XLA_FLAGS %s (set them to other values to override)",
+                        " ".join(added))
+    try:  # before anything touches a device; bad JAX_* variables stop here
+        distributed.initialize_from_environment()
+    except ValueError as error:
+        sys.exit(f"train.py: {error}")
+    if config.dry_run:  # shapes only: no dataset is read or written
+        try:
+            validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
+        except ValueError as error:
+            sys.exit(f"train.py: bad config: {error}")
+        from pointvla_jax.training.dry_run import dry_run
+
+        dry_run(config)
+        return
+    try:
+        synthetic = synthetic_dataset_path(config)
+    except ValueError as error:
+        sys.exit(f"train.py: bad config: {error}")
+    if synthetic:
+        config.data.datasets[next(iter(config.data.datasets.keys()))].path = synthetic
+    # Everything but the device count (train() checks that after starting jax.distributed) and, for the
+    # quick start, the dataset that is not written yet.
+    try:
+        validate_config(config, "train", check_paths=not synthetic or os.path.isdir(synthetic))
+    except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
+        sys.exit(f"train.py: bad config: {error}")
+    if synthetic and not os.path.isdir(synthetic):
+        from pointvla_jax.data.synthetic import write_synthetic_dataset
+
+        logger.info("no dataset named (config.data.datasets.*.path): writing the synthetic task to %s", synthetic)
+        write_synthetic_dataset(os.path.dirname(os.path.dirname(synthetic)))
+    elif synthetic:
+        logger.info("no dataset named: training on the synthetic task in %s", synthetic)
+
+    from pointvla_jax.training.checkpoints import CheckpointMismatchError
+    from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, NonFiniteLossError, train
+    from pointvla_jax.training.workdir import WorkdirMismatchError
+
+    try:
+        result = train(config)
+    except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, PermissionError) as error:
+        sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
+    if result["status"] == "preempted":
+        sys.exit(PREEMPTED_EXIT_CODE)
+
+
+def run() -> None:
+    """The console entry point: parses the flags, then `main`."""
+    flags.mark_flags_as_required(["config"])
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()
