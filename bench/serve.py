@@ -38,8 +38,8 @@ from machine import cpu_model
 from tqdm import tqdm
 
 from pointvla_jax.policy import Policy
+from pointvla_jax.policy.observation import example_observation
 from pointvla_jax.serve.client import PolicyClient
-from pointvla_jax.serve.observation import example_observation
 from pointvla_jax.serve.server import PolicyServer
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

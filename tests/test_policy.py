@@ -14,7 +14,7 @@ from pointvla_jax.data.normalization import normalize, unnormalize
 from pointvla_jax.models.inference_layout import InferenceParams
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import sample_actions
-from pointvla_jax.policy import Policy
+from pointvla_jax.policy import BasePolicy, Policy
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import SPEC_FILE, spec_from_config
 
@@ -65,6 +65,19 @@ def test_metadata_describes_the_inputs(tiny):
     assert (meta["state_dim"], meta["action_dim"], meta["action_horizon"]) == (14, 14, 16)
     assert meta["point_cloud"] == {"point_dim": 3, "num_points": 256, "crop_low": [-0.6, -0.6, -0.05],
                                    "crop_high": [0.6, 0.6, 0.5], "sampling": "uniform"}
+
+
+def test_policy_is_a_base_policy_and_its_example_observation_samples(tiny):
+    policy = tiny["policy"]
+    assert isinstance(policy, BasePolicy)  # the protocol serve.PolicyClient follows too
+    example = policy.example_observation(seed=3)
+    assert {c: image.shape[:2] for c, image in example["images"].items()} == {
+        c: tuple(size) for c, size in policy.metadata["cameras"].items()}
+    assert policy.sample(example, rng=jax.random.PRNGKey(0)).shape == (
+        policy.metadata["action_horizon"], policy.metadata["action_dim"])
+    float_chw = dict(example, images={c: np.moveaxis(i, -1, 0) / np.float32(255) for c, i in example["images"].items()})
+    np.testing.assert_array_equal(policy.sample(float_chw, rng=jax.random.PRNGKey(0)),
+                                  policy.sample(example, rng=jax.random.PRNGKey(0)))
 
 
 def test_save_load_round_trip_gives_the_same_actions(tiny):

@@ -22,9 +22,11 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from pointvla_jax.policy import BasePolicy
+from pointvla_jax.policy.observation import example_observation
 from pointvla_jax.serve.client import PolicyClient
 from pointvla_jax.serve.msgpack_numpy import CodecError, packb, unpackb
-from pointvla_jax.serve.observation import example_observation, parse_camera_map
+from pointvla_jax.serve.observation import parse_camera_map
 from pointvla_jax.serve.server import PolicyServer
 
 TIMEOUT = 30.0
@@ -351,6 +353,7 @@ def test_policy_client_has_the_policy_interface(served):
 
     key = jax.random.PRNGKey(3)
     with PolicyClient(served["url"]) as client:
+        assert isinstance(client, BasePolicy)  # the protocol the in-process Policy follows too
         assert client.metadata["cameras"] == FakePolicy.metadata["cameras"]
         client.warmup()
         np.testing.assert_array_equal(client.sample(obs, rng=key), expected_actions(images, obs["state"]))

@@ -39,7 +39,7 @@ def summarize_episodes(episodes: list[dict]) -> dict:
 
 def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video_dir: str | None = None,
                progress: bool = True, on_scene_done=None) -> dict:
-    """Runs every scene's episodes with `policy` (a `rollout.Policy`); returns {scene name: summary + episodes}.
+    """Runs every scene's episodes with `policy` (a `rollout.EpisodePolicy`); returns {scene name: summary + episodes}.
 
     `sim_config` is `config.eval.sim` (seeds, episode length, execution, video settings).
     `on_scene_done(results)`, if given, is called with the scenes finished so far after each scene.

@@ -17,7 +17,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from pointvla_jax.policy import Policy
+from pointvla_jax.policy import BasePolicy, Policy
 
 
 def load_for_eval(config: ml_collections.ConfigDict) -> Policy:
@@ -31,7 +31,7 @@ def load_for_eval(config: ml_collections.ConfigDict) -> Policy:
                        max_new_tokens=ev.max_new_tokens or None)
 
 
-def policy_for_eval(config: ml_collections.ConfigDict):
+def policy_for_eval(config: ml_collections.ConfigDict) -> BasePolicy:
     """`load_for_eval(config)`, or with `config.eval.policy_server` a `PolicyClient` of that server: the same
     interface, and the adapter's keys travel with each query, so a rollout repeats the in-process one."""
     ev = config.eval
@@ -54,14 +54,15 @@ def policy_for_eval(config: ml_collections.ConfigDict):
 
 
 class VLAPolicy:
-    """A `pointvla_jax.sim.rollout.Policy` over a `Policy`: simulator observation → policy observation.
+    """A `pointvla_jax.sim.rollout.EpisodePolicy` over a `BasePolicy` (a `Policy` or a `PolicyClient`):
+    simulator observation → policy observation.
 
     `cameras` maps each policy camera to the simulator camera that renders it. The diffusion noise of
     query q of the episode with seed s is drawn from fold_in(fold_in(PRNGKey(policy.seed), s), q):
     rollouts repeat exactly.
     """
 
-    def __init__(self, policy: Policy, cameras: dict[str, str]):
+    def __init__(self, policy: BasePolicy, cameras: dict[str, str]):
         self.policy = policy
         self.cameras = dict(cameras)  # policy camera → observation camera
         missing = [c for c in policy.metadata["cameras"] if c not in self.cameras]

@@ -4,8 +4,9 @@
 
 An observation is a dict:
   state        float (state_dim,), robot units (any float dtype; finite)
-  images       {camera: uint8 (H, W, 3)} for exactly the policy's cameras ((3, H, W) is accepted too);
-               may be left out by a policy without cameras (the state-only reference)
+  images       {camera: image} for exactly the policy's cameras: uint8 (H, W, 3), or (3, H, W) (openpi's
+               clients), or float in [0, 1] of either layout (scaled by 255 and rounded); may be left out by
+               a policy without cameras (the state-only reference)
   prompt       str, the instruction
   point_cloud  float (N, 3) or (N, 6), world frame (iff the policy reads point clouds)
   point_mask   bool (N,), optional: False on entries that are not points (dropped before the crop)
@@ -42,6 +43,30 @@ def check_state(value, state_dim: int) -> np.ndarray:
     return state.astype(np.float32)
 
 
+def check_image(image, key: str) -> np.ndarray:
+    """An image as the processor takes it, uint8 (H, W, 3), from uint8 or [0, 1] float, (H, W, 3) or (3, H, W).
+
+    The one image check of the inference path: the policy's, and the server's for what clients send.
+    Raises ValueError naming `key` (e.g. "observation['images.top']") and what is wrong.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or 3 not in (image.shape[0], image.shape[-1]):
+        raise ValueError(f"{key}: expected an RGB image of shape (H, W, 3) or (3, H, W), got {_describe(image)}")
+    if image.shape[-1] != 3:  # channels first
+        image = np.moveaxis(image, 0, -1)
+    if image.dtype == np.uint8:
+        return np.ascontiguousarray(image)
+    if image.dtype.kind != "f":
+        raise ValueError(f"{key}: expected uint8, or float in [0, 1], got {_describe(image)}")
+    if not np.all(np.isfinite(image)):
+        raise ValueError(f"{key}: contains NaN or inf")
+    low, high = float(image.min(initial=0.0)), float(image.max(initial=0.0))
+    if low < 0.0 or high > 1.0:
+        raise ValueError(f"{key}: a float image must lie in [0, 1], got values in [{low:.3g}, {high:.3g}] "
+                         f"(send uint8 for 0..255)")
+    return np.round(image * 255.0).astype(np.uint8)
+
+
 def check_images(value, spec: PolicySpec) -> dict[str, np.ndarray]:
     cameras = list(spec.cameras)
     if not isinstance(value, Mapping):
@@ -53,11 +78,7 @@ def check_images(value, spec: PolicySpec) -> dict[str, np.ndarray]:
                      f"missing {missing}, unknown {unknown}")
     images = {}
     for camera in cameras:
-        image = np.asarray(value[camera])
-        if image.ndim == 3 and image.shape[0] == 3 and image.shape[-1] != 3:
-            image = np.moveaxis(image, 0, -1)  # openpi's clients send (3, H, W)
-        if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
-            raise _error(f"images.{camera}", "a uint8 array of shape (H, W, 3)", _describe(image))
+        image = check_image(value[camera], f"observation['images.{camera}']")
         # Without a processor size the image processor's own resize sets the token count: the size must be
         # the one the model was trained on, or the prompt would outgrow max_length.
         expected = spec.image_size if spec.cameras[camera] is None else None
@@ -93,6 +114,27 @@ def preprocess_points(observation: Mapping, spec: PolicySpec, seed) -> tuple[np.
         points = points[mask]
     return preprocess_point_cloud(points, points_spec.crop_low, points_spec.crop_high, points_spec.num_points,
                                   points_spec.point_dim, points_spec.sampling, seed, name="observation['point_cloud']")
+
+
+def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up the object") -> dict:
+    """A valid observation for a policy's `metadata` (warm-up, benchmarks, tests): random uint8 (H, W, 3) images
+    at the cameras' sizes, a float32 (state_dim,) state in [-0.5, 0.5] (robot units) and, when the policy reads
+    one, a float32 (2 * num_points, point_dim) cloud inside the crop box (colours in [0, 1])."""
+    open_sizes = sorted(c for c, size in metadata["cameras"].items() if not size)
+    if open_sizes:
+        raise ValueError(f"cameras {open_sizes} have no fixed size in the policy's metadata (the export leaves "
+                         f"the image size to the image processor): there is no single observation shape")
+    rng = np.random.default_rng(seed)
+    observation = {"images": {c: rng.integers(0, 256, (*size, 3), dtype=np.uint8)
+                              for c, size in metadata["cameras"].items()},
+                   "state": rng.uniform(-0.5, 0.5, metadata["state_dim"]).astype(np.float32), "prompt": prompt}
+    points = metadata.get("point_cloud")
+    if points is not None:
+        xyz = rng.uniform(np.asarray(points["crop_low"]), np.asarray(points["crop_high"]),
+                          (2 * int(points["num_points"]), 3))
+        colours = rng.uniform(0.0, 1.0, (xyz.shape[0], int(points["point_dim"]) - 3))
+        observation["point_cloud"] = np.concatenate([xyz, colours], -1).astype(np.float32)
+    return observation
 
 
 def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, point_seed) -> dict:

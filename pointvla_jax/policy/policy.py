@@ -35,7 +35,7 @@ from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import PolicySpec, read_export, write_export
-from pointvla_jax.policy.observation import observation_row
+from pointvla_jax.policy.observation import example_observation, observation_row
 
 _POINT_STREAM = 1  # fold_in tag of the point-sampling seed, apart from the diffusion noise's key
 
@@ -202,21 +202,9 @@ class Policy:
         """float32 (horizon, action_dim) action chunk in robot units for one observation."""
         return self.sample_batch([observation], rng)[0]
 
-    def example_observation(self) -> dict:
-        """A valid observation of this policy's shapes (black images, zero state, points inside the crop box)."""
-        sizes = self.metadata["cameras"]
-        if any(size is None for size in sizes.values()):
-            raise ValueError(f"cameras without a fixed size {sizes}: the export leaves image sizes open, so "
-                             f"there is no single shape to compile for")
-        observation = {"state": np.asarray(self._state_stats["mean"], np.float32),
-                       "images": {c: np.zeros((*size, 3), np.uint8) for c, size in sizes.items()}, "prompt": ""}
-        if self.use_points:
-            points = self.spec.point_cloud
-            low, high = np.asarray(points.crop_low, np.float32), np.asarray(points.crop_high, np.float32)
-            unit = np.random.default_rng(0).random((points.num_points, points.point_dim), dtype=np.float32)
-            unit[:, :3] = low + unit[:, :3] * (high - low)
-            observation["point_cloud"] = unit
-        return observation
+    def example_observation(self, seed: int = 0, prompt: str = "pick up the object") -> dict:
+        """A valid observation of this policy's shapes (`policy.observation.example_observation`)."""
+        return example_observation(self.metadata, seed, prompt)
 
     def warmup(self, batch_size: int = 1) -> None:
         """Compiles for `batch_size` rows (condition, reasoning and sampler), so the first real call is not

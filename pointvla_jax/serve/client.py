@@ -1,5 +1,5 @@
-"""A client of the policy server with the `Policy` interface, so a robot loop or `eval.py` can swap
-an in-process policy for a remote one.
+"""A client of the policy server that is a `pointvla_jax.policy.BasePolicy`, as `Policy` is, so a robot loop or
+`eval.py` can swap an in-process policy for a remote one.
 
     with PolicyClient("ws://localhost:8000") as policy:
         policy.metadata                           # what the server sent on connect

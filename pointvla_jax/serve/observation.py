@@ -8,8 +8,8 @@ preprocessing stay the policy's, exactly as in-process evaluation:
 
 * `images`: {client camera: image}; a camera is renamed by `camera_map` (client → policy name,
   an empty target drops it) or must already be a policy camera. An image is uint8 (H, W, 3) or
-  (3, H, W) (openpi's ALOHA clients send CHW), or float in [0, 1] of either layout; it reaches
-  the policy as uint8 (H, W, 3) (floats scaled by 255 and rounded).
+  (3, H, W) (openpi's ALOHA clients send CHW), or float in [0, 1] of either layout; the policy's
+  own check (`policy.observation.check_image`) makes it uint8 (H, W, 3).
 * `prompt`: a string; absent or "" → the server's default prompt (an error if there is none).
 * `state`, `point_cloud`, `point_mask`: passed on as numpy arrays; the policy checks them.
 * `rng` (optional, an extension of openpi's protocol): uint32 (2,) raw key data of a
@@ -23,6 +23,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
+
+from pointvla_jax.policy.observation import check_image
 
 RNG_KEY = "rng"
 PASSED_ARRAYS = ("state", "point_cloud", "point_mask")
@@ -39,45 +41,6 @@ def parse_camera_map(text: str) -> dict[str, str]:
                              f"got {item!r}")
         mapping[client.strip()] = policy.strip()
     return mapping
-
-
-def to_policy_image(image, name: str) -> np.ndarray:
-    """uint8 or [0, 1] float image, (H, W, 3) or (3, H, W) → uint8 (H, W, 3)."""
-    image = np.asarray(image)
-    if image.ndim != 3 or 3 not in (image.shape[0], image.shape[-1]):
-        raise ValueError(f"images[{name!r}]: expected an RGB image of shape (H, W, 3) or (3, H, W), "
-                         f"got shape {image.shape}")
-    if image.shape[-1] != 3:  # channels first
-        image = np.moveaxis(image, 0, -1)
-    if image.dtype == np.uint8:
-        return np.ascontiguousarray(image)
-    if image.dtype.kind != "f":
-        raise ValueError(f"images[{name!r}]: expected uint8 or float in [0, 1], got dtype {image.dtype}")
-    if not np.all(np.isfinite(image)):
-        raise ValueError(f"images[{name!r}]: contains NaN or inf")
-    low, high = float(image.min(initial=0.0)), float(image.max(initial=0.0))
-    if low < 0.0 or high > 1.0:
-        raise ValueError(f"images[{name!r}]: a float image must lie in [0, 1], got values in [{low:.3g}, "
-                         f"{high:.3g}] (send uint8 for 0..255)")
-    return np.round(image * 255.0).astype(np.uint8)
-
-
-def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up the object") -> dict:
-    """A plausible observation for a policy's `metadata` (warm-up, benchmarks): random uint8 (H, W, 3)
-    images at the camera sizes (224 x 224 where the policy leaves a size open: it resizes), a float32
-    state in [-0.5, 0.5], and, when the policy reads one, a float32 (2 * num_points, point_dim) cloud
-    inside the crop box (colours in [0, 1])."""
-    rng = np.random.default_rng(seed)
-    sizes = {c: tuple(size) if size else (224, 224) for c, size in metadata["cameras"].items()}
-    obs = {"images": {c: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for c, size in sizes.items()},
-           "state": rng.uniform(-0.5, 0.5, metadata["state_dim"]).astype(np.float32), "prompt": prompt}
-    points = metadata.get("point_cloud")
-    if points is not None:
-        xyz = rng.uniform(np.asarray(points["crop_low"]), np.asarray(points["crop_high"]),
-                          (2 * int(points["num_points"]), 3))
-        colours = rng.uniform(0.0, 1.0, (xyz.shape[0], int(points["point_dim"]) - 3))
-        obs["point_cloud"] = np.concatenate([xyz, colours], -1).astype(np.float32)
-    return obs
 
 
 class RequestAdapter:
@@ -132,7 +95,7 @@ class RequestAdapter:
                 continue
             if target in out:
                 raise ValueError(f"images: two cameras feed the policy camera {target!r}")
-            out[target] = to_policy_image(image, name)
+            out[target] = check_image(image, f"images[{name!r}]")
         missing = [c for c in self.policy_cameras if c not in out]
         if missing:
             sources = {c: [k for k, v in routes.items() if v == c] for c in missing}

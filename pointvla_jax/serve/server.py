@@ -38,8 +38,9 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 
+from pointvla_jax.policy.observation import example_observation
 from pointvla_jax.serve.msgpack_numpy import packb, unpackb
-from pointvla_jax.serve.observation import RNG_KEY, RequestAdapter, example_observation
+from pointvla_jax.serve.observation import RNG_KEY, RequestAdapter
 
 log = logging.getLogger("pointvla_jax.serve")
 HEALTH_PATH = "/healthz"

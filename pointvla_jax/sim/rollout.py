@@ -1,6 +1,7 @@
-"""The policy interface and the closed-loop episode loop an evaluation drives.
+"""The episode interface of a policy and the closed-loop episode loop an evaluation drives.
 
-Any checkpoint becomes a `Policy` by wrapping its inference in two methods:
+Any checkpoint becomes an `EpisodePolicy` by wrapping its inference in two methods (`eval.policy.VLAPolicy`
+does it for any `pointvla_jax.policy.BasePolicy`):
 
     class MyPolicy:
         def reset(self, seed: int) -> None: ...            # new episode (e.g. reseed diffusion noise)
@@ -29,7 +30,7 @@ from pointvla_jax.sim.tasks import ACTION_DIM
 
 
 @runtime_checkable
-class Policy(Protocol):
+class EpisodePolicy(Protocol):
     def reset(self, seed: int) -> None:
         """Called before every episode with the episode's seed."""
 
@@ -68,7 +69,7 @@ class EpisodeResult:
                 "return": float(self.rewards.sum()), "photo": self.photo}
 
 
-def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: ExecutionConfig | None = None,
+def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: ExecutionConfig | None = None,
                 max_steps: int | None = None, stop_on_success: bool = True, video_camera: str | None = None,
                 video_size: tuple[int, int] = (240, 320), video_every: int = 1,
                 photo_criterion: PhotoCriterion | None = None) -> EpisodeResult:
