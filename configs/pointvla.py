@@ -69,7 +69,7 @@ def get_config(arg=None):
     model.vlm_dtype = "bfloat16"  # bf16 compute, float32 master weights
     model.vision_per_row = True  # every row has the same cameras: attend within rows only
     # Rematerialisation of the ViT blocks, LM layers and expert blocks: "none", "full" (recompute each block in
-    # the backward pass) or "dots" (keep its matmul outputs); same numbers, less memory (README: dry run).
+    # the backward pass) or "dots" (keep its matmul outputs); same numbers, less memory (docs/scaling.md).
     model.remat = "none"
     model.attention = "xla"  # or "dot_product_attention" (jax.nn.dot_product_attention, JAX's kernel choice)
 

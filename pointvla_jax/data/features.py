@@ -117,7 +117,7 @@ def spec_from_info(info) -> DatasetSpec:
     cameras = tuple(sorted(k[len(IMAGE_PREFIX):] for k in keys if k.startswith(IMAGE_PREFIX)))
     if not cameras or "state" not in keys:
         raise ValueError(f"dataset {info.name}: not a PointVLA RLDS dataset (observation keys {keys}); a dataset "
-                         "of another RLDS schema is read for training through its entry's key_map (README)")
+                         "of another RLDS schema is read for training through its entry's key_map (docs/data.md)")
     first_image = observation[f"{IMAGE_PREFIX}{cameras[0]}"]
     point_dim = observation["point_cloud"].shape[-1] if "point_cloud" in keys else 0
     return DatasetSpec(

@@ -1,4 +1,4 @@
-"""Serving a policy over openpi's websocket protocol (see README "Serving").
+"""Serving a policy over openpi's websocket protocol (see docs/policy_and_serving.md).
 
 Modules: `msgpack_numpy` (the wire codec), `observation` (a request → the policy's observation:
 camera names, prompt, rng; images through the policy's own check), `server` (`PolicyServer`: websockets, /healthz, one
