@@ -92,13 +92,13 @@ def link_problems(path: Path, directory: Path | None = None) -> list[str]:
 
 def split_commands(text: str) -> list[list[str]]:
     """A bash block → its simple commands as token lists: continuation lines joined, comments dropped, split
-    at `;`, `&&`, `||` and `|`."""
+    at `;`, `&`, `&&`, `||` and `|`."""
     commands = [[]]
     for line in re.sub(r"\\\n", " ", text).split("\n"):
         for token in shlex.split(line, comments=True):
             if token.endswith(";") and len(token) > 1:
                 commands[-1].append(token[:-1])
-            if token in (";", "&&", "||", "|") or token.endswith(";"):
+            if token in (";", "&", "&&", "||", "|") or token.endswith(";"):
                 commands.append([])
             else:
                 commands[-1].append(token)
