@@ -19,6 +19,7 @@ from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import validate_config
+from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -33,6 +34,8 @@ def main(argv):
         validate_config(_CONFIG.value, "eval")
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
         sys.exit(f"eval.py: bad config: {error}")
+    # One evaluation per output directory: a second one is refused before the checkpoint is loaded.
+    lock_or_exit(DirectoryLock.for_workdir(_CONFIG.value.output_dir, "eval.py"), "eval.py")
     result = evaluate(_CONFIG.value)
     if result["mode"] == "sim":
         summary = {name: {k: v for k, v in scene.items() if k != "episodes"}

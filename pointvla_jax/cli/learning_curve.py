@@ -11,6 +11,7 @@ from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import validate_config
+from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval.learning_curve import CURVE_FILE, CURVE_PLOT, run_learning_curve, step_exports
 
 
@@ -30,6 +31,8 @@ def _main(argv) -> None:
         validate_config(config, "eval")
     except ValueError as error:
         raise SystemExit(f"learning_curve: bad config: {error}") from None
+    # One curve per output directory: a second one is refused before it rolls out an episode.
+    lock_or_exit(DirectoryLock.for_workdir(config.output_dir, "learning_curve"), "learning_curve")
     result = run_learning_curve(config, values.exports, config.output_dir)
     for scene, rows in result["scenes"].items():
         points = ", ".join(f"{step}: {row['successes']}/{row['num_episodes']} ({row['average_stages_completed']:.2f} "

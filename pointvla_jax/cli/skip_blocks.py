@@ -10,6 +10,7 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval.skip_blocks import METRICS, SKIP_FILE, SKIP_PLOT, run_analysis
 
 
@@ -25,6 +26,8 @@ def _main(argv) -> None:
             config.checkpoint = values.checkpoint
         if values.output_dir:
             config.output_dir = values.output_dir
+    # One analysis per output directory: a second one is refused before it scores a block.
+    lock_or_exit(DirectoryLock.for_workdir(config.output_dir, "skip_blocks"), "skip_blocks")
     result = run_analysis(config, values.metric, values.max_consecutive, values.tolerance, values.slack,
                           values.start_block)
     if not result["start_found"]:

@@ -83,6 +83,7 @@ def main(argv):
         synthetic = synthetic_dataset_path(config)
     except ValueError as error:
         sys.exit(f"train.py: bad config: {error}")
+    lock = _lock_workdir(config.workdir)  # before the quick start's dataset is written into the workdir
     if synthetic:
         config.data.datasets[next(iter(config.data.datasets.keys()))].path = synthetic
     # Everything but the device count (train() checks that after starting jax.distributed) and, for the
@@ -104,11 +105,26 @@ def main(argv):
     from pointvla_jax.training.workdir import WorkdirMismatchError
 
     try:
-        result = train(config)
+        result = train(config, lock=lock)
     except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, PermissionError) as error:
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)
+
+
+def _lock_workdir(workdir: str):
+    """Process 0 takes the workdir's lock (held until exit) or exits naming the run that holds it; None on the
+    other processes, which write nothing into the workdir."""
+    from pointvla_jax.core.run_lock import DirectoryBusyError, DirectoryLock
+    from pointvla_jax.training.workdir import check_writable
+
+    if jax.process_index() != 0:
+        return None
+    try:
+        check_writable(os.path.abspath(workdir))
+        return DirectoryLock.for_workdir(workdir, "train.py").acquire()
+    except (DirectoryBusyError, PermissionError) as error:
+        sys.exit(f"error: {error}")
 
 
 def run() -> None:

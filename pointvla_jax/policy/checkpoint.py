@@ -25,6 +25,7 @@ from pathlib import Path
 import orbax.checkpoint as ocp
 
 from pointvla_jax.core.errors import CheckpointError
+from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.models.config_builder import build_pointvla_config, scaledp_config_from_fields
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
@@ -68,20 +69,22 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
       metadata: more config.json entries.
     Raises:
       CheckpointError: `directory` exists (without overwrite), or is something else.
+      DirectoryBusyError: another process is writing `directory` now (`core.run_lock`).
     """
-    directory = check_output_dir(directory, overwrite)
-    parent, name = os.path.split(directory)
-    staging = make_staging_dir(parent, name, "convert")
-    try:
-        checkpointer = ocp.StandardCheckpointer()
-        checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
-        checkpointer.wait_until_finished()
-        description = {"scaledp": dataclasses.asdict(scaledp_config), **metadata}
-        with open(os.path.join(staging, CONFIG_FILE), "w") as handle:
-            json.dump(description, handle, indent=2, default=list)
-        replace_directory(staging, directory)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+    with DirectoryLock.for_output(directory, "a checkpoint save"):  # one writer: a second one is refused at once
+        directory = check_output_dir(directory, overwrite)
+        parent, name = os.path.split(directory)
+        staging = make_staging_dir(parent, name, "convert")
+        try:
+            checkpointer = ocp.StandardCheckpointer()
+            checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
+            checkpointer.wait_until_finished()
+            description = {"scaledp": dataclasses.asdict(scaledp_config), **metadata}
+            with open(os.path.join(staging, CONFIG_FILE), "w") as handle:
+                json.dump(description, handle, indent=2, default=list)
+            replace_directory(staging, directory)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     return directory
 
 

@@ -9,6 +9,7 @@ and resumed run therefore computes the same losses as an uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import itertools
@@ -23,6 +24,7 @@ import ml_collections
 import numpy as np
 
 from pointvla_jax.core.diffusion import dexvla_scheduler
+from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.data.processor import VLAProcessor
@@ -40,7 +42,11 @@ from pointvla_jax.training.optimizer import learning_rate_schedule, log_paramete
 from pointvla_jax.training.parallel import Placement, make_placement
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_processor, policy_config
 from pointvla_jax.training.train_step import pooled_metrics
-from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
+from pointvla_jax.training.workdir import (
+    check_stored_statistics,
+    check_writable,
+    prepare_workdir,
+)
 
 logger = logging.getLogger(__name__)
 # A run stopped by SIGTERM (checkpoint saved, not finished) exits with 128 + 15, as a shell reports a
@@ -99,18 +105,20 @@ def _progress(total: int, initial: int, enabled: bool):
     return tqdm(total=total, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True)
 
 
-def train(config: ml_collections.ConfigDict) -> dict:
+def train(config: ml_collections.ConfigDict, lock: DirectoryLock | None = None) -> dict:
     """Runs (or resumes, or extends) the training the config describes.
 
     The config is one `pointvla_jax.cli.config.validate_config` passed (train.py checks it before any work);
     only the split of the batch over the devices and hosts, which jax.distributed must know first, is
-    checked here.
+    checked here. Process 0 holds the workdir's lock (`core.run_lock`) for the whole run: `lock`, when the
+    caller took it already (train.py does, before writing the quick start's dataset), else its own.
 
     Returns:
       {"step": last step, "workdir": ..., "export": path or None, "status": "finished" (num_steps
       reached), "preempted" (SIGTERM: checkpoint saved, exit with PREEMPTED_EXIT_CODE) or
       "stopped" (stop_after_steps reached, checkpoint saved)}.
     Raises:
+      DirectoryBusyError: another run holds the workdir (nothing was read or written).
       WorkdirMismatchError: the workdir's run has another model, data or optimizer config.
       NonFiniteLossError: a step's loss or gradient norm is NaN or infinite (nothing after the
         last finite step is saved).
@@ -119,6 +127,15 @@ def train(config: ml_collections.ConfigDict) -> dict:
     check_device_split(config, jax.device_count(), jax.process_count())
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
+    with contextlib.ExitStack() as held:
+        if is_main and not (lock and lock.held):  # one run per workdir, before anything in it is read
+            check_writable(workdir)
+            held.enter_context(DirectoryLock.for_workdir(workdir, "train.py"))
+        return _train_in_workdir(config, workdir, is_main)
+
+
+def _train_in_workdir(config: ml_collections.ConfigDict, workdir: str, is_main: bool) -> dict:
+    """`train`'s run, with the workdir's lock held."""
     with PreemptionGuard() as guard:
         resumes = prepare_workdir(workdir, config, write=is_main)
         check_stored_statistics(workdir, config, resumes, write=is_main)
