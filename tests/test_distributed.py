@@ -109,7 +109,7 @@ def train_run(tmp_path_factory):
     command = [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "tiny.py"),
                f"--config.workdir={root / 'multi'}", f"--config.data.datasets.main.path={dataset}",
                f"--config.num_steps={STEPS}", "--config.batch_size=8", "--config.log_every=1",
-               f"--config.checkpoint_every={STEPS}", "--config.eval_every=0", "--config.export.enabled=false",
+               f"--config.checkpoint_every={STEPS}", "--config.eval_every=0",
                "--config.model.expert.inject_blocks=()"]
     return root / "multi", _two_processes(command, root)
 
@@ -123,6 +123,18 @@ def test_train_py_runs_as_two_processes(train_run):
     losses = {r["step"]: r["loss"] for r in read_metrics(str(workdir)) if r["split"] == "train"}
     assert sorted(losses) == list(range(1, STEPS + 1)) and all(np.isfinite(list(losses.values())))
     assert os.listdir(workdir / "checkpoints") == [str(STEPS)]
+
+
+def test_two_processes_export_once_and_the_export_loads(train_run):
+    from pointvla_jax.policy import Policy
+
+    workdir, logs = train_run
+    assert f"export {workdir / 'export'}" in logs[0] and "export (written by process 0)" in logs[1]
+    assert not [name for name in os.listdir(workdir) if ".staging-" in name]  # one writer, nothing left behind
+    with open(workdir / "export" / "config.json") as handle:
+        assert json.load(handle)["step"] == STEPS
+    policy = Policy.load(str(workdir / "export"))
+    assert policy.metadata["state_dim"] == 14
 
 
 def test_train_py_stops_on_bad_variables_before_any_work(tmp_path):

@@ -87,6 +87,28 @@ def test_eval_offline_writes_per_step_and_per_dim_errors(export):
     assert (out / "offline_errors.png").stat().st_size > 0
 
 
+def test_offline_eval_preprocesses_as_the_export_says(export):
+    import configs.tiny
+    from pointvla_jax.eval.offline import adopt_export_preprocessing
+
+    spec = json.loads((export["root"] / "train" / "export" / "policy.json").read_text())["point_cloud"]
+    refused = export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}",
+                            f"--config.output_dir={export['root'] / 'offline_override'}", "--config.eval.mode=offline",
+                            export["data_flag"], "--config.data.point_cloud.num_points=32", check=False)
+    assert refused.returncode == 1, refused.stderr[-4000:]
+    assert (f"--config.data.point_cloud.num_points=32 disagrees with the export's policy.json "
+            f"({spec['num_points']} in") in refused.stderr and "Traceback" not in refused.stderr
+
+    # A config file's own value (no flag) is replaced by the export's: offline sees what closed loop sees.
+    config = configs.tiny.get_config()
+    config.checkpoint = export["dir"]
+    config.data.point_cloud.num_points = 32
+    config.data.point_cloud.crop_high = (9.0, 9.0, 9.0)
+    adopt_export_preprocessing(config)
+    assert config.data.point_cloud.num_points == spec["num_points"]
+    assert tuple(config.data.point_cloud.crop_high) == tuple(spec["crop_high"])
+
+
 def test_skip_blocks_curves_and_recommendation(export):
     from pointvla_jax.eval.skip_blocks import recommend, skippable
 

@@ -12,12 +12,14 @@ import os
 import shutil
 import subprocess
 
+import ml_collections
 import pytest
 from train_runs import run_train, subprocess_env
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
 from pointvla_jax.training.metrics_log import read_metrics
+from pointvla_jax.training.workdir import FINGERPRINT_FILE, check_dataset_fingerprints
 
 STEPS = 3
 
@@ -127,6 +129,31 @@ def test_resume_refuses_another_dataset(harness):
     refused = harness["train"]("rewritten")
     assert refused.returncode == 1
     assert "8 episodes now, the statistics were computed over 5" in refused.stderr
+
+
+def test_resume_refuses_a_dataset_rewritten_with_the_same_episode_count(harness):
+    reference = harness["root"] / "reference"
+    stored = json.loads((reference / FINGERPRINT_FILE).read_text())["datasets"]["main"]
+    assert stored["path"] == os.path.abspath(harness["dataset"]) and stored["files"]
+
+    # The reference run, pointed at a copy of its dataset (new modification times: hashed again, and equal).
+    dataset = str(harness["root"] / "rewritten_same_count" / "synthetic_lift" / "1.0.0")
+    shutil.copytree(harness["dataset"], dataset, copy_function=shutil.copy)
+    workdir = harness["root"] / "rewritten_same_count_run"
+    (workdir / "checkpoints" / "3").mkdir(parents=True)
+    for name in ("config.json", "dataset_statistics.json", FINGERPRINT_FILE):
+        text = (reference / name).read_text().replace(os.path.abspath(harness["dataset"]), dataset)
+        (workdir / name).write_text(text.replace(harness["dataset"], dataset))
+    config = ml_collections.ConfigDict({"data": {"datasets": {"main": {"path": dataset}}}})
+    check_dataset_fingerprints(str(workdir), config, resumes=True)  # the same bytes: accepted
+
+    # Rewritten in place: the same 8 episodes of other numbers (the statistics' episode count matches).
+    write_synthetic_dataset(str(harness["root"] / "rewritten_same_count"), num_episodes=8, steps=20,
+                            num_points=128, seed=1, overwrite=True)
+    refused = harness["train"]("rewritten_same_count_run", f"--config.data.datasets.main.path={dataset}")
+    assert refused.returncode == 1, refused.stderr[-4000:]
+    assert "the datasets changed since the run" in refused.stderr and "tfrecord" in refused.stderr
+    assert "changed" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_nan_loss_stops_the_run_naming_the_step(harness):

@@ -102,6 +102,10 @@ def test_bad_inputs_raise_clear_errors(tiny_point_params, tiny_point_config, tin
                                 inputs["state"], points)
     with pytest.raises(ValueError, match="empty point cloud"):
         model.apply(variables, noisy, t, cond, state, np.zeros((3, 0, 3), np.float32))
+    with pytest.raises(ValueError, match=r"points: expected a batch of clouds \(B, N, C\), got shape \(64, 3\)"):
+        sample_action_chunk(tiny_point_config, tiny_point_params, jax.random.PRNGKey(0), cond, state, points[0])
+    with pytest.raises(ValueError, match=r"disagree on the batch size: cond \(3, 48\), state \(3, 14\), points \(1,"):
+        sample_action_chunk(tiny_point_config, tiny_point_params, jax.random.PRNGKey(0), cond, state, points[:1])
 
 
 def test_config_errors():

@@ -273,6 +273,8 @@ BAD_REQUESTS = {
                                                        "wrist": np.zeros((4, 4, 3), np.uint8)})), ["'top'", "shape"]),
     "float image out of range": (pack_like_openpi(valid(images={"top": np.full((4, 4, 3), 2.0, np.float32),
                                                                 "wrist": np.zeros((4, 4, 3), np.uint8)})), ["[0, 1]"]),
+    "empty image": (pack_like_openpi(valid(images={"top": np.zeros((0, 56, 3), np.uint8),
+                                                   "wrist": np.zeros((4, 4, 3), np.uint8)})), ["'top'", "empty"]),
     "NaN image": (pack_like_openpi(valid(images={"top": np.full((4, 4, 3), np.nan, np.float32),
                                                  "wrist": np.zeros((4, 4, 3), np.uint8)})), ["'top'", "NaN"]),
     "unknown key": (pack_like_openpi(valid(stat=np.zeros(14, np.float32))), ["'stat'"]),
@@ -493,8 +495,8 @@ def test_eval_policy_server_key_is_checked(real):
 def test_cli_refuses_a_missing_checkpoint_in_one_line_after_enabling_the_compilation_cache(tmp_path):
     cache = tmp_path / "jax_cache"
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "POINTVLA_JAX_CACHE_DIR": str(cache)}
-    run = subprocess.run([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", str(tmp_path / "missing")],
-                         capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    run = subprocess.run([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", str(tmp_path / "missing"),
+                          "--port", "0"], capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
     assert run.returncode == 1 and "Traceback" not in run.stderr
     assert "python -m pointvla_jax.serve:" in run.stderr and "missing" in run.stderr
     assert cache.is_dir(), "the server did not turn on the persistent compilation cache"
@@ -508,3 +510,32 @@ def test_cli_names_an_unusable_cache_folder_in_one_line(tmp_path):
                          capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
     assert run.returncode == 1 and "Traceback" not in run.stderr
     assert "cannot be created" in run.stderr and "POINTVLA_JAX_CACHE_DIR" in run.stderr
+
+
+def test_cli_port_in_use_is_one_line_before_the_policy_loads(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "POINTVLA_JAX_CACHE_DIR": str(tmp_path)}
+        # The checkpoint is missing too: the port is checked first, before anything is loaded.
+        run = subprocess.run([sys.executable, "-m", "pointvla_jax.serve", "--checkpoint", str(tmp_path / "missing"),
+                              "--host", "127.0.0.1", "--port", str(port)],
+                             capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    assert run.returncode == 1 and "Traceback" not in run.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in run.stderr and "--port" in run.stderr
+
+
+def test_a_frame_over_the_limit_closes_with_code_1009_naming_the_limit():
+    server = PolicyServer(FakePolicy(), camera_map={"cam_high": "top", "cam_left_wrist": "wrist", "cam_low": ""},
+                          max_frame_bytes=4096)
+    with server.running() as url:
+        connection, _ = open_connection(url)
+        with connection:
+            connection.send(b"\0" * 5000)
+            with pytest.raises(ConnectionClosed) as closed:
+                connection.recv(timeout=TIMEOUT)
+        assert closed.value.rcvd.code == 1009 and "4096" in closed.value.rcvd.reason
+        small, _ = open_connection(url)  # the server serves on
+        with small:
+            assert ask(small, observation(9)[0])["actions"].shape == (HORIZON, ACTION_DIM)

@@ -23,6 +23,7 @@ changes both (`tie_config_keys`):
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
 import ml_collections
@@ -144,3 +145,49 @@ def parse_config_arg(arg: str | None, config_file: str, options: Sequence[str], 
         if first in given and second in given:
             raise ValueError(f"{config_file}: `{first}` and `{second}` exclude each other")
     return given, (others[0] if others else None)
+
+
+def config_from_flag(holder, program: str, verbose: bool = False) -> ml_collections.ConfigDict:
+    """`holder.value` (a DEFINE_config_file flag), or SystemExit with one line saying what is wrong with it.
+
+    ml_collections loads the file and applies the --config.KEY=VALUE overrides when the value is first read;
+    a missing or failing file and a key the config lacks surface there as tracebacks of its own frames.
+    `verbose` lets them through.
+    """
+    try:
+        value = holder.value
+        value.keys()  # a file that failed to load is a stand-in whose every attribute raises the error
+        return value
+    except (AttributeError, KeyError, OSError, ValueError, TypeError) as error:
+        if verbose:
+            raise
+        raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
+
+
+def flags_parser(program: str):
+    """A `flags_parser` for absl's `app.run`: an override of a key the config lacks, which ml_collections
+    raises while the flags are parsed (before main), is one line naming the key unless --verbose is given."""
+    from absl import app
+
+    def parse(argv):
+        try:
+            return app.parse_flags_with_usage(argv)
+        except (AttributeError, KeyError, ValueError, TypeError) as error:
+            if "--verbose" in argv or "--verbose=true" in argv:
+                raise
+            raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
+
+    return parse
+
+
+def _config_flag_problem(error: Exception) -> str:
+    """One line for an error ml_collections raised while loading a config file or applying an override."""
+    lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
+    if isinstance(error, AttributeError | KeyError) and len(lines) == 1:
+        key = lines[0].strip("\"'")
+        given = [arg.split("=")[0] for arg in sys.argv[1:] if arg.startswith("--config.") and key in arg.split("=")[0]]
+        return (f"no config key {key!r} (in {', '.join(given) or 'an override'}): check its spelling against the "
+                "config file")
+    if isinstance(error, OSError) and lines and "Failed loading config file" in " ".join(lines):
+        return f"cannot load the config file: {lines[-1]}"
+    return " ".join(lines)

@@ -18,9 +18,10 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
-from pointvla_jax.cli.config import validate_config
+from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config
 from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval import evaluate
+from pointvla_jax.eval.offline import adopt_export_preprocessing
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
 
@@ -30,13 +31,19 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
+    config_from_flag(_CONFIG, "eval.py")  # a typo or a missing file: one line
     try:
         validate_config(_CONFIG.value, "eval")
+        if _CONFIG.value.eval.mode == "offline":  # the export's preprocessing; a disagreeing flag is refused
+            adopt_export_preprocessing(_CONFIG.value, config_flags.get_override_values(flags.FLAGS["config"]))
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
         sys.exit(f"eval.py: bad config: {error}")
     # One evaluation per output directory: a second one is refused before the checkpoint is loaded.
     lock_or_exit(DirectoryLock.for_workdir(_CONFIG.value.output_dir, "eval.py"), "eval.py")
-    result = evaluate(_CONFIG.value)
+    try:
+        result = evaluate(_CONFIG.value)
+    except (ValueError, FileNotFoundError, ConnectionError) as error:  # a path, an export, a server: one line
+        sys.exit(f"eval.py: {error}")
     if result["mode"] == "sim":
         summary = {name: {k: v for k, v in scene.items() if k != "episodes"}
                    for name, scene in result["scenes"].items()}
@@ -49,7 +56,7 @@ def main(argv):
 def run() -> None:
     """The console entry point: parses the flags, then `main`."""
     flags.mark_flags_as_required(["config"])
-    app.run(main)
+    app.run(main, flags_parser=flags_parser("eval.py"))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
-from pointvla_jax.cli.config import validate_config
+from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config
 from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval.learning_curve import CURVE_FILE, CURVE_PLOT, run_learning_curve, step_exports
 
@@ -21,7 +21,7 @@ def _main(argv) -> None:
     absl_logging.set_verbosity(absl_logging.INFO)
     enable_compilation_cache()
     values = flags.FLAGS
-    config = values.config
+    config = config_from_flag(flags.FLAGS["config"], "learning_curve")  # a typo or a missing file: one line
     first_export = next(iter(step_exports(values.exports).values()))
     with config.unlocked():
         config.eval.mode = "sim"
@@ -53,4 +53,4 @@ def _define_flags() -> None:
 def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
     _define_flags()
-    app.run(_main)
+    app.run(_main, flags_parser=flags_parser("learning_curve"))

@@ -4,11 +4,12 @@
     python -m pointvla_jax.serve --checkpoint /tmp/pointvla_tiny/export --port 8000 \
         [--host 0.0.0.0] [--default_prompt "lift the box"] \
         [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] \
-        [--reasoning true|false] [--max_new_tokens N] [--seed 0]
+        [--reasoning true|false] [--max_new_tokens N] [--seed 0] [--max_frame_mb 64]
 
 `--camera_map` renames the cameras clients send (openpi's ALOHA names cam_high, cam_low,
 cam_left_wrist, cam_right_wrist) to the policy's; `NAME=` drops a camera the policy does not use.
-The policy is compiled before the port opens; `curl http://HOST:PORT/healthz` then answers OK.
+The port is bound first (one in use is an error at once), the policy then loaded and compiled, and only then
+does the server listen; `curl http://HOST:PORT/healthz` then answers OK.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="generate reasoning before the actions (default: as the export says)")
     parser.add_argument("--max_new_tokens", type=int, default=0, help="reasoning length limit (0: the model's)")
     parser.add_argument("--seed", type=int, default=0, help="the server's key sequence for requests without rng")
+    parser.add_argument("--max_frame_mb", type=float, default=64.0,
+                        help="largest request frame read, in MiB (0: no limit); a larger one closes its "
+                             "connection with code 1009")
     return parser.parse_args(argv)
 
 
@@ -45,17 +49,23 @@ def main(argv=None) -> None:
         enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     except ValueError as error:
         raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
+    from pointvla_jax.serve.server import PolicyServer, bind_socket
+
+    try:  # before the policy loads and compiles: a port in use is said at once
+        sock = bind_socket(args.host, args.port)
+    except OSError as error:
+        raise SystemExit(f"python -m pointvla_jax.serve: {error.strerror}") from None
     from pointvla_jax.policy import Policy
-    from pointvla_jax.serve.server import PolicyServer
 
     reasoning = None if args.reasoning is None else args.reasoning == "true"
     try:
         policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
                              max_new_tokens=args.max_new_tokens or None)
-        server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed)
+        server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed,
+                              max_frame_bytes=int(args.max_frame_mb * 2**20) or None)
     except (ValueError, OSError) as error:  # a wrong directory, export or flag: say so, no traceback
         raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
-    server.run(host=args.host, port=args.port)
+    server.run(host=args.host, port=args.port, sock=sock)
 
 
 if __name__ == "__main__":

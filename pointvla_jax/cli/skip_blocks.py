@@ -10,6 +10,7 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.cli.config import config_from_flag, flags_parser
 from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval.skip_blocks import METRICS, SKIP_FILE, SKIP_PLOT, run_analysis
 
@@ -20,7 +21,7 @@ def _main(argv) -> None:
     absl_logging.set_verbosity(absl_logging.INFO)
     enable_compilation_cache()  # as train.py and eval.py: a rerun loads its executables from disk
     values = flags.FLAGS
-    config = values.config
+    config = config_from_flag(flags.FLAGS["config"], "skip_blocks")  # a typo or a missing file: one line
     with config.unlocked():
         if values.checkpoint:
             config.checkpoint = values.checkpoint
@@ -56,4 +57,4 @@ def _define_flags() -> None:
 def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
     _define_flags()
-    app.run(_main)
+    app.run(_main, flags_parser=flags_parser("skip_blocks"))

@@ -25,7 +25,7 @@ from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache  # noqa: E402
-from pointvla_jax.cli.config import validate_config  # noqa: E402
+from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config  # noqa: E402
 from pointvla_jax.training import distributed  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -57,7 +57,7 @@ def main(argv):
 
     configure_logging(_VERBOSE.value)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
-    config = _CONFIG.value
+    config = config_from_flag(_CONFIG, "train.py", _VERBOSE.value)  # a typo or missing file: one line
     if config.dry_run:
         from pointvla_jax.training.dry_run_flags import set_cpu_dry_run_flags
 
@@ -108,6 +108,10 @@ def main(argv):
         result = train(config, lock=lock)
     except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, PermissionError) as error:
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
+    except ValueError as error:  # the user's to fix (the device split, a dataset's shapes): one line
+        if _VERBOSE.value:
+            raise
+        sys.exit(f"error: {error} (--verbose shows where)")
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)
 
@@ -130,7 +134,7 @@ def _lock_workdir(workdir: str):
 def run() -> None:
     """The console entry point: parses the flags, then `main`."""
     flags.mark_flags_as_required(["config"])
-    app.run(main)
+    app.run(main, flags_parser=flags_parser("train.py"))
 
 
 if __name__ == "__main__":

@@ -11,14 +11,19 @@ dimension weighted alike: the skip-block analysis scores with it). The VLM's con
 depend on the expert, so it is computed once and every expert variant is scored on the same
 condition, the same batches and the same diffusion noise (fold_in(PRNGKey(seed), batch index)).
 
+The episodes are preprocessed as the export's `policy.json` says (points cropped and sampled, images resized),
+as closed loop and the server do: `adopt_export_preprocessing` sets those config keys from it, and refuses
+a command-line value that disagrees, naming both.
+
 This module reads RLDS through TensorFlow: never run it in a process that renders with MuJoCo.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from typing import NamedTuple
 
 import jax
@@ -30,6 +35,7 @@ from pointvla_jax.models.sampling import prepare_inference_params, sample_action
 from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 
+logger = logging.getLogger(__name__)
 OFFLINE_FILE = "offline.json"
 OFFLINE_PLOT = "offline_errors.png"
 ROW_KEYS = ("images", "language_instruction", "state", "actions", "is_pad", "point_cloud", "point_mask",
@@ -190,10 +196,59 @@ def plot_errors(metrics: dict, path: str, title: str = "") -> str:
     return path
 
 
+def _export_preprocessing(directory: str) -> dict:
+    """{config key: value} of the preprocessing an export's policy.json records ({} for an export without one)."""
+    from pointvla_jax.policy.export import SPEC_FILE, PolicySpec
+
+    path = os.path.join(directory, SPEC_FILE)
+    if not os.path.isfile(path):
+        return {}
+    with open(path) as handle:
+        spec = PolicySpec.from_json(json.load(handle), path)
+    values = {"data.image_size": tuple(spec.image_size or ())}
+    if spec.point_cloud is not None:
+        points = spec.point_cloud
+        values.update({"data.point_cloud.num_points": points.num_points,
+                       "data.point_cloud.crop_low": tuple(points.crop_low),
+                       "data.point_cloud.crop_high": tuple(points.crop_high),
+                       "data.point_cloud.sampling": points.sampling})
+    return values
+
+
+def _as_comparable(value):
+    return tuple(float(v) for v in value) if isinstance(value, list | tuple) else value
+
+
+def adopt_export_preprocessing(config, overridden: Collection[str] = ()) -> None:
+    """Sets the data keys of the preprocessing (`data.image_size`, `data.point_cloud.*`) to the export's.
+
+    Args:
+      config: an eval config whose `checkpoint` is an export (changed in place).
+      overridden: the dotted keys the command line set (`config_flags.get_override_values`): one of them
+        that disagrees with the export is a ValueError naming both values; any other is replaced (logged).
+    """
+    for key, exported in _export_preprocessing(config.checkpoint).items():
+        *parents, leaf = key.split(".")
+        section = config
+        for name in parents:
+            section = section[name]
+        if _as_comparable(section[leaf]) == _as_comparable(exported):
+            continue
+        if key in overridden:
+            raise ValueError(f"--config.{key}={section[leaf]!r} disagrees with the export's policy.json "
+                             f"({exported!r} in {config.checkpoint}): the model was trained with that preprocessing "
+                             "and closed loop and the server use it; drop the override")
+        logger.info("config.%s: %r → %r, as the export's policy.json says", key, section[leaf], exported)
+        section[leaf] = exported
+
+
 def evaluate_offline(config) -> dict:
-    """Offline evaluation of `config.checkpoint`; writes OUTPUT_DIR/offline.json and offline_errors.png."""
+    """Offline evaluation of `config.checkpoint`; writes OUTPUT_DIR/offline.json and offline_errors.png.
+
+    The data keys of the preprocessing are the export's (`adopt_export_preprocessing`)."""
     from pointvla_jax.eval.policy import load_for_eval
 
+    adopt_export_preprocessing(config)
     loaded = load_for_eval(config)
     data = prepare_offline_data(loaded, config)
     metrics = score_expert(loaded.model.config.expert, loaded.params["expert"], data, loaded.statistics,

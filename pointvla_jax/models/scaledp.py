@@ -312,6 +312,7 @@ class ScaleDP(nn.Module):
         block_modulations, final_modulation = self.modulations(c)
         point_embedding = has_points = None
         require_points(self.config, points)
+        check_expert_batch(cond, state, points)
         if self.config.inject_blocks:
             point_embedding, has_points = self.encode_points(points, points_mask)
         return DenoiseContext(block_modulations, final_modulation, point_embedding, has_points)
@@ -440,6 +441,19 @@ def check_expert_points(config: ScaleDPConfig, points, points_mask) -> None:
         points = np.where(np.asarray(points_mask, bool)[..., None], np.asarray(points), 0.0)
         points_mask = None
     check_point_cloud(points, points_mask, point_dim=config.point_dim)
+
+
+def check_expert_batch(cond, state, points) -> None:
+    """The expert's inputs share one batch, and a point cloud is batched (B, N, C): otherwise a ValueError
+    naming both shapes, where the network would fail inside Flax (a param shape error, a concatenation)."""
+    if points is not None and len(points.shape) != 3:
+        raise ValueError(f"points: expected a batch of clouds (B, N, C), got shape {tuple(points.shape)} "
+                         "(add the batch axis: points[None])")
+    inputs = {"cond": cond, "state": state, **({"points": points} if points is not None else {})}
+    batches = {name: value.shape[0] for name, value in inputs.items() if len(value.shape) >= 1}
+    if len(set(batches.values())) > 1:
+        shapes = ", ".join(f"{name} {tuple(inputs[name].shape)}" for name in batches)
+        raise ValueError(f"the expert's inputs disagree on the batch size: {shapes}")
 
 
 def init_scaledp(config: ScaleDPConfig, rng: jax.Array, batch_size: int = 1, num_points: int = 16) -> dict:

@@ -76,7 +76,7 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
         parent, name = os.path.split(directory)
         staging = make_staging_dir(parent, name, "convert")
         try:
-            checkpointer = ocp.StandardCheckpointer()
+            checkpointer = ocp.StandardCheckpointer(multiprocessing_options=_this_process_only())
             checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
             checkpointer.wait_until_finished()
             description = {"scaledp": dataclasses.asdict(scaledp_config), **metadata}
@@ -88,17 +88,40 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
     return directory
 
 
+def _this_process_only() -> ocp.options.MultiprocessingOptions:
+    """Orbax options for a save that this process makes alone (of host arrays), even in a multi-process job:
+    by default orbax makes every process meet at its barriers, and the others never join a policy's save."""
+    import jax
+
+    if jax.process_count() == 1:
+        return ocp.options.MultiprocessingOptions()
+    index = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=index, active_processes={index},
+                                              barrier_sync_key_prefix=f"save_params_{index}")
+
+
+def _workdir_hint(directory: str) -> str:
+    """'; it looks like a training workdir: ...' for a directory train.py wrote, else ''."""
+    export = os.path.join(directory, "export")
+    if not os.path.isdir(os.path.join(directory, "checkpoints")) and not os.path.isdir(export):
+        return ""
+    if os.path.isdir(export):
+        return f"; it looks like a training workdir: its export is {export}"
+    return "; it looks like a training workdir without an export yet (train.py writes WORKDIR/export at the end)"
+
+
 def read_description(directory: str) -> dict:
     """The config.json of a checkpoint directory (checked to be one of this format)."""
     directory = os.path.abspath(directory)
     config_path = os.path.join(directory, CONFIG_FILE)
     if not os.path.isfile(config_path):
-        hint = ""
-        if os.path.isdir(os.path.join(directory, "export")):
-            hint = f"; it looks like a training workdir: its export is {os.path.join(directory, 'export')}"
-        raise FileNotFoundError(f"{directory} is not a converted checkpoint: no {CONFIG_FILE}{hint}")
+        raise FileNotFoundError(f"{directory} is not a converted checkpoint: no {CONFIG_FILE}"
+                                f"{_workdir_hint(directory)}")
     with open(config_path) as handle:
         description = json.load(handle)
+    hint = _workdir_hint(directory)
+    if hint and "scaledp" not in description:  # a training workdir's config.json is the training config
+        raise CheckpointError(f"{directory} is not a checkpoint{hint}")
     if "scaledp" not in description or not os.path.isdir(os.path.join(directory, PARAMS_DIR)):
         raise CheckpointError(
             f"{directory} is not a converted checkpoint (its {CONFIG_FILE} has no 'scaledp' entry or there is no "

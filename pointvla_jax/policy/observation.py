@@ -52,6 +52,8 @@ def check_image(image, key: str) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim != 3 or 3 not in (image.shape[0], image.shape[-1]):
         raise ValueError(f"{key}: expected an RGB image of shape (H, W, 3) or (3, H, W), got {_describe(image)}")
+    if 0 in image.shape:  # would pass as a black image of the camera's size after the resize
+        raise ValueError(f"{key}: an empty image ({_describe(image)}): the camera sent no pixels")
     if image.shape[-1] != 3:  # channels first
         image = np.moveaxis(image, 0, -1)
     if image.dtype == np.uint8:

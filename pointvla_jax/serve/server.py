@@ -27,6 +27,7 @@ import contextlib
 import gc
 import http
 import logging
+import socket
 import statistics
 import threading
 import time
@@ -46,6 +47,11 @@ log = logging.getLogger("pointvla_jax.serve")
 HEALTH_PATH = "/healthz"
 
 
+# The largest request frame read by default: float32 frames of three 480x640 cameras and a 640x480 depth
+# camera's (N, 6) float32 cloud are about 22 MB; a frame far past that is a client bug, not an observation.
+DEFAULT_MAX_FRAME_BYTES = 64 * 2**20
+
+
 class PolicyServer:
     """Serves `policy` (`metadata`, `sample(observation, rng)`) over websockets.
 
@@ -53,8 +59,11 @@ class PolicyServer:
     """
 
     def __init__(self, policy, *, camera_map: dict[str, str] | None = None, default_prompt: str | None = None,
-                 seed: int = 0):
+                 seed: int = 0, max_frame_bytes: int | None = DEFAULT_MAX_FRAME_BYTES):
         self.policy = policy
+        # A client frame larger than this closes its connection with code 1009 (message too big) and the
+        # limit in the reason, before the frame is read into memory; None: no limit.
+        self.max_frame_bytes = max_frame_bytes
         # Requests without an rng (openpi's clients) get fold_in(PRNGKey(seed), n) for the n-th of them:
         # the policy is always called with an explicit key, one code path, warmed up once.
         self._base_key = jax.random.PRNGKey(seed)
@@ -157,9 +166,13 @@ class PolicyServer:
             else:
                 log.info("%s closed", peer)
 
-    async def serve(self, host: str, port: int, *, started=None, stop: asyncio.Future | None = None) -> None:
-        """Listens until `stop` resolves (forever if None); calls `started(port)` once listening."""
-        async with serve(self._handle, host, port, compression=None, max_size=None,
+    async def serve(self, host: str, port: int, *, started=None, stop: asyncio.Future | None = None,
+                    sock: socket.socket | None = None) -> None:
+        """Listens until `stop` resolves (forever if None); calls `started(port)` once listening.
+
+        `sock`: a socket bound already (`bind_socket`), listened on instead of binding `host`:`port`."""
+        where = dict(sock=sock) if sock is not None else dict(host=host, port=port)
+        async with serve(self._handle, **where, compression=None, max_size=self.max_frame_bytes,
                          process_request=self._health) as server:
             bound = server.sockets[0].getsockname()[1]
             log.info("serving on ws://%s:%d (health: http://%s:%d%s)", host, bound, host, bound, HEALTH_PATH)
@@ -167,25 +180,25 @@ class PolicyServer:
                 started(bound)
             await (stop if stop is not None else asyncio.get_running_loop().create_future())
 
-    def run(self, host: str = "0.0.0.0", port: int = 8000) -> None:
-        """Compiles, then serves until interrupted (Ctrl-C / SIGTERM)."""
+    def run(self, host: str = "0.0.0.0", port: int = 8000, sock: socket.socket | None = None) -> None:
+        """Compiles, then serves until interrupted (Ctrl-C / SIGTERM); on `sock` if given (bound before loading)."""
         self.warmup()
         try:
-            asyncio.run(self._serve_until_signal(host, port))
+            asyncio.run(self._serve_until_signal(host, port, sock))
         except KeyboardInterrupt:
             pass
         finally:
             self._worker.shutdown(wait=False, cancel_futures=True)
             log.info("stopped after %d requests", self.requests_served)
 
-    async def _serve_until_signal(self, host: str, port: int) -> None:
+    async def _serve_until_signal(self, host: str, port: int, sock: socket.socket | None = None) -> None:
         import signal
 
         loop = asyncio.get_running_loop()
         stop = loop.create_future()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
-        await self.serve(host, port, stop=stop)
+        await self.serve(host, port, stop=stop, sock=sock)
 
     @contextlib.contextmanager
     def running(self, host: str = "127.0.0.1", port: int = 0, timeout: float = 30.0):
@@ -215,3 +228,21 @@ class PolicyServer:
             thread.join(timeout=timeout)
             if errors:
                 raise errors[0]
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to `host`:`port` (not listening yet: clients are refused until the policy is compiled).
+
+    Bound before the policy is loaded, so a port in use is a one-line error at once, not after the loading
+    and compilation. Raises OSError saying which port and what to do.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a restarted server rebinds at once
+    try:
+        sock.bind((host, port))
+    except OSError as error:
+        sock.close()
+        raise OSError(error.errno, f"cannot listen on {host}:{port} ({error.strerror}): another process (a server "
+                                   "still running?) uses that port; stop it or pass another --port") from None
+    return sock

@@ -43,6 +43,7 @@ from pointvla_jax.training.parallel import Placement, make_placement
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_processor, policy_config
 from pointvla_jax.training.train_step import pooled_metrics
 from pointvla_jax.training.workdir import (
+    check_dataset_fingerprints,
     check_stored_statistics,
     check_writable,
     prepare_workdir,
@@ -139,6 +140,7 @@ def _train_in_workdir(config: ml_collections.ConfigDict, workdir: str, is_main: 
     with PreemptionGuard() as guard:
         resumes = prepare_workdir(workdir, config, write=is_main)
         check_stored_statistics(workdir, config, resumes, write=is_main)
+        check_dataset_fingerprints(workdir, config, resumes, write=is_main)
         run, setup = _prepare_run(config, workdir, is_main)
         state, start_step, consumed = _initial_state(run, setup)
         del setup  # an init_checkpoint's host copy is on the devices now
@@ -271,15 +273,29 @@ def _save(run: _Run, state, step: int, consumed: int) -> None:
     run.checkpointer.save(step, run.placement.first_replica(state),
                           {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps,
                            "warmup_steps": config.optimizer.warmup_steps}, force=True)
-    if config.export.every and step % config.export.every == 0 and run.is_main:
+    if config.export.every and step % config.export.every == 0:
         # Kept beside the checkpoints (which rotate) so a learning curve can be evaluated later.
         _export(run, state, os.path.join(run.workdir, "exports", f"step_{step}"), step)
 
 
-def _export(run: _Run, state, directory: str, step: int) -> str:
-    return export_policy(directory, run.model, run.placement.first_replica(state).params, run.statistics,
-                         run.processor_dir, dtype=run.config.export.dtype, config=run.config, overwrite=True,
-                         step=step)
+def _export(run: _Run, state, directory: str, step: int) -> str | None:
+    """Every process calls it; process 0 writes the export (the directory; None elsewhere).
+
+    With several processes the params are gathered to every host first (a collective: each process holds
+    only its shards), process 0 writes them alone (an orbax save of host arrays, `policy.checkpoint`), and
+    the others wait at a barrier so that none exits, or trains on, before the export is complete.
+    """
+    params = run.placement.first_replica(state).params
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        params = multihost_utils.process_allgather(params, tiled=True)
+    written = None
+    if run.is_main:
+        written = export_policy(directory, run.model, params, run.statistics, run.processor_dir,
+                                dtype=run.config.export.dtype, config=run.config, overwrite=True, step=step)
+    distributed.wait_for_all_processes(f"export_{step}_{os.path.basename(directory)}")
+    return written
 
 
 def _run_steps(run: _Run, state, start_step: int, consumed: int, guard: PreemptionGuard,
@@ -354,13 +370,14 @@ def _finish(run: _Run, state, start_step: int, step: int, status: str, log: Metr
     """The export of a finished run (process 0), the loss plot and the closing log line."""
     config = run.config
     export_dir = None
-    if status == "finished" and config.export.enabled and run.is_main:
+    if status == "finished" and config.export.enabled:  # every process joins; process 0 writes
         # A re-run or extended run replaces its own export (atomically, in pointvla_jax.policy.export).
         export_dir = _export(run, state, os.path.join(run.workdir, "export"), step)
     if run.is_main and os.path.exists(log.path):
         plot_metrics(run.workdir)
     if status == "finished":
-        logger.info("done at step %d; workdir %s; export %s", step, run.workdir, export_dir or "(disabled)")
+        written = export_dir or ("(written by process 0)" if config.export.enabled else "(disabled)")
+        logger.info("done at step %d; workdir %s; export %s", step, run.workdir, written)
     else:
         saved = "its checkpoint is saved" if step > start_step else "nothing new to save"
         logger.warning("stopped at step %d of %d (%s); %s: rerun the same command to resume", step,

@@ -11,7 +11,9 @@ compared with `config.json` and the statistics with the datasets:
   old → new, and how to go on (another workdir, or the old values);
 * every other key (run length, cadence, parallel layout, export, eval) may;
 * a dataset whose episode count no longer matches the statistics the run
-  normalised with is refused the same way.
+  normalised with is refused the same way, and so is one whose files changed
+  (`dataset_fingerprint.json`: every file's size and SHA-256, so a dataset
+  rewritten in place with the same episode count is caught too).
 
 A workdir without a checkpoint has trained nothing: a changed config there
 starts afresh, discarding the derived statistics and tokenizer.
@@ -19,6 +21,7 @@ starts afresh, discarding the derived statistics and tokenizer.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -33,6 +36,7 @@ CONFIG_FILE = "config.json"
 STATISTICS_FILE = "dataset_statistics.json"
 PROCESSOR_DIR = "processor"
 CHECKPOINT_DIR = "checkpoints"
+FINGERPRINT_FILE = "dataset_fingerprint.json"
 
 # Dotted prefixes of the keys a resumed run must share with its workdir.
 RESUME_FIXED = ("model", "processor", "data", "freeze", "optimizer", "seed", "batch_size", "use_reasoning")
@@ -45,6 +49,8 @@ RESUME_FREE = ("data.num_parallel_calls", "data.num_threads", "data.prefetch", "
 ADDED_WITH_DEFAULT = {"data.frame_stride": 1}
 # The keys whose change makes the stored statistics and tokenizer stale.
 DERIVED_FROM = ("data.datasets", "data.normalization", "processor")
+# Files of a TFDS folder that change when nothing of the data does (tfds rewrites them on load).
+FINGERPRINT_SKIPS = (".lock",)
 
 
 class WorkdirMismatchError(ValueError):
@@ -182,7 +188,8 @@ def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, write: bool
 def _discard_derived(workdir: str, config: ml_collections.ConfigDict) -> None:
     """Removes the statistics, and the tokenizer when the run trains its own (processor.path "")."""
     generated_processor = not config.get("processor", {}).get("path", "")
-    for name in (STATISTICS_FILE, PROCESSOR_DIR) if generated_processor else (STATISTICS_FILE,):
+    derived = (STATISTICS_FILE, FINGERPRINT_FILE)
+    for name in derived + (PROCESSOR_DIR,) if generated_processor else derived:
         path = os.path.join(workdir, name)
         if os.path.isdir(path):
             shutil.rmtree(path)
@@ -243,3 +250,82 @@ def _statistics_problems(statistics: dict, data_config: ml_collections.ConfigDic
             problems.append(f"  dataset {name!r} at {entry.path}: {episodes} episodes now, the statistics were "
                             f"computed over {stored['num_episodes']}")
     return problems
+
+
+def dataset_fingerprint(path: str, known: dict | None = None) -> dict:
+    """{relative file name: {"size", "mtime_ns", "sha256"}} of every file under the dataset folder `path`.
+
+    A file whose size and modification time equal those in `known` (an earlier fingerprint) keeps its known
+    checksum instead of being read again, so a resume of an untouched dataset reads no data; a file copied
+    or rewritten since is hashed anew (a copy of the same bytes then still matches).
+    """
+    known = known or {}
+    files = {}
+    for root, dirs, names in os.walk(path):
+        dirs.sort()
+        for name in sorted(names):
+            if name in FINGERPRINT_SKIPS:
+                continue
+            full = os.path.join(root, name)
+            stat = os.stat(full)
+            relative = os.path.relpath(full, path)
+            before = known.get(relative, {})
+            if before.get("size") == stat.st_size and before.get("mtime_ns") == stat.st_mtime_ns:
+                digest = before["sha256"]
+            else:
+                digest = _sha256(full)
+            files[relative] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": digest}
+    return files
+
+
+def _sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _fingerprint_changes(stored: dict, current: dict) -> list[str]:
+    """The files that differ between two fingerprints: changed, added or removed."""
+    changed = [name for name in sorted(set(stored) & set(current)) if stored[name]["sha256"] != current[name]["sha256"]]
+    added, removed = sorted(set(current) - set(stored)), sorted(set(stored) - set(current))
+    return ([f"{name} changed" for name in changed] + [f"{name} added" for name in added]
+            + [f"{name} removed" for name in removed])
+
+
+def check_dataset_fingerprints(workdir: str, config: ml_collections.ConfigDict, resumes: bool,
+                               write: bool = True) -> None:
+    """Refuses a resume on datasets whose files changed since the run started; records them (`write`) otherwise.
+
+    `dataset_fingerprint.json` holds each dataset's path and `dataset_fingerprint`. A fresh run (or a resumed
+    workdir recorded before fingerprints existed) writes it; a resume compares every file's checksum.
+
+    Raises:
+      WorkdirMismatchError: `resumes` and a dataset's files differ from the recorded ones (each file named).
+    """
+    path = os.path.join(workdir, FINGERPRINT_FILE)
+    stored = {}
+    if os.path.isfile(path):
+        with open(path) as handle:
+            stored = json.load(handle).get("datasets", {})
+    current, problems = {}, []
+    for name, entry in config.data.datasets.items():
+        if not os.path.isdir(entry.path):
+            continue  # the data config's check names a missing dataset
+        before = stored.get(name, {})
+        same_path = os.path.abspath(before.get("path", "")) == os.path.abspath(entry.path)
+        files = dataset_fingerprint(entry.path, before.get("files") if same_path else None)
+        current[name] = {"path": os.path.abspath(entry.path), "files": files}
+        if resumes and same_path:
+            changes = _fingerprint_changes(before["files"], files)
+            if changes:
+                shown = "; ".join(changes[:5]) + (f"; and {len(changes) - 5} more" if len(changes) > 5 else "")
+                problems.append(f"  dataset {name!r} at {entry.path}: {shown}")
+    if problems:
+        raise WorkdirMismatchError(
+            f"the datasets changed since the run in workdir {workdir} started (their files' checksums differ "
+            f"from {path}):\n" + "\n".join(problems) + "\nThe run normalised with the old data's statistics: "
+            "restore the dataset, or train on the new one in another workdir (--config.workdir=NEW_DIR).")
+    if write and current != stored:
+        _write_json(path, {"datasets": current})
