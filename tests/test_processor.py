@@ -394,3 +394,16 @@ def test_tokenizer_directory_errors_name_the_file(tiny_dir, tmp_path, case):
     (path / "tokenizer_config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match=match):
         VLAProcessor(path, CAMERAS)
+
+
+def test_copies_and_pickles_give_the_same_batches(tiny_dir):
+    """The training input feed gives each worker thread a deep copy of the processor."""
+    import copy
+    import pickle
+
+    proc = VLAProcessor(tiny_dir[0], CAMERAS, max_length=96, pad_to_max_length=True)
+    images = [_images(np.random.default_rng(8)) for _ in INSTRUCTIONS]
+    expected = proc(images, INSTRUCTIONS, ["grasp the cube.", None], train=True)
+    for other in (copy.deepcopy(proc), pickle.loads(pickle.dumps(proc))):
+        assert other.tokenizer is not proc.tokenizer
+        assert_same_batch(other(images, INSTRUCTIONS, ["grasp the cube.", None], train=True), expected)

@@ -204,40 +204,19 @@ class ChatTemplate:
     a `tojson` filter that does not escape HTML (json.dumps), `raise_exception(message)`,
     `strftime_now(format)`, and `{% generation %}` blocks rendered as their body. The template sees
     `messages`, `tools` and `documents` (None), `add_generation_prompt` and the named special tokens.
+    Copies and pickles carry the source and compile it again (a compiled jinja2 template is neither).
     """
 
-    def __init__(self, template: str, special_tokens: Mapping[str, str]):
-        import jinja2
-        import jinja2.ext
-        from jinja2.sandbox import ImmutableSandboxedEnvironment
-
-        class GenerationBlock(jinja2.ext.Extension):
-            """`{% generation %}...{% endgeneration %}` marks assistant text for training masks; rendered as is."""
-
-            tags = {"generation"}
-
-            def parse(self, parser):
-                lineno = next(parser.stream).lineno
-                body = parser.parse_statements(("name:endgeneration",), drop_needle=True)
-                return jinja2.nodes.CallBlock(self.call_method("_body"), [], [], body).set_lineno(lineno)
-
-            def _body(self, caller):
-                return caller()
-
-        def raise_exception(message):
-            raise jinja2.exceptions.TemplateError(message)
-
-        def tojson(value, ensure_ascii=False, indent=None, separators=None, sort_keys=False):
-            return json.dumps(value, ensure_ascii=ensure_ascii, indent=indent, separators=separators,
-                              sort_keys=sort_keys)
-
-        environment = ImmutableSandboxedEnvironment(trim_blocks=True, lstrip_blocks=True,
-                                                    extensions=[GenerationBlock, jinja2.ext.loopcontrols])
-        environment.filters["tojson"] = tojson
-        environment.globals["raise_exception"] = raise_exception
-        environment.globals["strftime_now"] = lambda date_format: datetime.now().strftime(date_format)
-        self._template = environment.from_string(template)
+    def __init__(self, source: str, special_tokens: Mapping[str, str]):
+        self.source = source
         self.special_tokens = dict(special_tokens)
+        self._template = _compile_chat_template(source)
+
+    def __getstate__(self) -> dict:
+        return {"source": self.source, "special_tokens": self.special_tokens}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["source"], state["special_tokens"])
 
     def render(self, messages: Sequence[Mapping], *, add_generation_prompt: bool = False) -> str:
         """The prompt text of `messages` (dicts with "role" and "content"; keys whose value is None are dropped,
@@ -245,6 +224,39 @@ class ChatTemplate:
         messages = [{key: value for key, value in message.items() if value is not None} for message in messages]
         return self._template.render(**self.special_tokens, messages=messages, tools=None, documents=None,
                                      add_generation_prompt=add_generation_prompt)
+
+
+def _compile_chat_template(source: str):
+    """`source` compiled in the environment `ChatTemplate` describes (a jinja2.Template)."""
+    import jinja2
+    import jinja2.ext
+    from jinja2.sandbox import ImmutableSandboxedEnvironment
+
+    class GenerationBlock(jinja2.ext.Extension):
+        """`{% generation %}...{% endgeneration %}` marks assistant text for training masks; rendered as is."""
+
+        tags = {"generation"}
+
+        def parse(self, parser):
+            lineno = next(parser.stream).lineno
+            body = parser.parse_statements(("name:endgeneration",), drop_needle=True)
+            return jinja2.nodes.CallBlock(self.call_method("_body"), [], [], body).set_lineno(lineno)
+
+        def _body(self, caller):
+            return caller()
+
+    def raise_exception(message):
+        raise jinja2.exceptions.TemplateError(message)
+
+    def tojson(value, ensure_ascii=False, indent=None, separators=None, sort_keys=False):
+        return json.dumps(value, ensure_ascii=ensure_ascii, indent=indent, separators=separators, sort_keys=sort_keys)
+
+    environment = ImmutableSandboxedEnvironment(trim_blocks=True, lstrip_blocks=True,
+                                                extensions=[GenerationBlock, jinja2.ext.loopcontrols])
+    environment.filters["tojson"] = tojson
+    environment.globals["raise_exception"] = raise_exception
+    environment.globals["strftime_now"] = lambda date_format: datetime.now().strftime(date_format)
+    return environment.from_string(source)
 
 
 def build_tiny_processor_dir(out_dir: str | Path, texts: Iterable[str], *, vocab_size: int = 512,
