@@ -83,5 +83,6 @@ def enable_compilation_cache(
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_secs))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     jax.config.update("jax_compilation_cache_max_size", int(max_size_bytes))
-    logger.info("persistent compilation cache in %s", cache_dir)
+    # On by default and documented: a line at every start would only repeat the README.
+    logger.debug("persistent compilation cache in %s", cache_dir)
     return cache_dir

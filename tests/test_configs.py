@@ -5,6 +5,7 @@ before any work, with a message that says how to fix them; the one-command quick
 import importlib
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -349,3 +350,9 @@ def test_quick_start_is_one_command(tmp_path):
     assert f"export {workdir / 'export'}" in result.stderr
     assert json.loads((workdir / "config.json").read_text())["data"]["datasets"]["main"]["path"] == str(dataset)
     assert (workdir / "export" / "config.json").is_file() and (dataset / "dataset_info.json").is_file()
+    # The console is the progress bar and this project's few lines: no library's warning or deprecation notice
+    # (absl's "W" lines, Python's warnings), and no line for the compilation cache being on, as by default.
+    noisy = [line for line in result.stderr.splitlines()
+             if re.search(r"warning|deprecat", line, re.IGNORECASE) or re.match(r"W\d{4} ", line)]
+    assert not noisy, "\n".join(noisy)
+    assert "persistent compilation cache" not in result.stderr

@@ -21,6 +21,8 @@ then keeps every stride-th step, T -> ceil(T / stride)):
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import tensorflow as tf
 
@@ -141,6 +143,19 @@ def _resize(image, size):
     return tf.ensure_shape(image, (*size, 3))
 
 
+class _QuietTfdsDtypeDeprecation(logging.Filter):
+    """Drops TFDS's warning that `FeatureConnector.dtype` is deprecated, which TFDS's own
+    `Tensor.decode_example` (tensorflow-datasets 4.9) sets off whenever it decodes a bytes-encoded
+    tensor such as the point clouds: it reads its deprecated `self.dtype` there. This project reads
+    only `np_dtype` and `tf_dtype`; any other TFDS warning still shows."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("`FeatureConnector.dtype` is deprecated")
+
+
+_QUIET_TFDS_DTYPE_DEPRECATION = _QuietTfdsDtypeDeprecation()
+
+
 def process_point_cloud(
     frame: dict,
     point_feature,
@@ -163,6 +178,7 @@ def process_point_cloud(
       on padding repeats) and point_cloud_valid bool () True.
     """
     frame = dict(frame)
+    logging.getLogger("absl").addFilter(_QUIET_TFDS_DTYPE_DEPRECATION)  # adds it once
     points = point_feature.decode_example(frame["point_cloud"])
     num_points, point_dim = int(point_config.num_points), int(point_config.point_dim)
     low = np.asarray(point_config.crop_low, np.float32)

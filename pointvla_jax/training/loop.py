@@ -81,13 +81,17 @@ class _QuietSaveWaits(logging.Filter):
 
 def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
     """Every distinct instruction and reasoning of the datasets (to train a tiny tokenizer on)."""
+    import tensorflow_datasets as tfds
+
     texts = set()
     for name, entry in data_config.datasets.items():
         builder, dataset_keys = entry_keys(entry, name)  # a key-mapped dataset's language key
-        steps = builder.as_dataset(split="train").flat_map(lambda e: e["steps"])
         keys = [k for k in (dataset_keys.language, dataset_keys.reasoning) if k]
-        for step in steps.map(lambda s, keys=keys: {k: s[k] for k in keys}).as_numpy_iterator():
-            texts.update(as_text(step[k]) for k in keys)
+        # Steps undecoded, as the pipeline reads them: a text is its stored string, and the images and point
+        # clouds are not decoded only to be dropped.
+        episodes = builder.as_dataset(split="train", decoders={"steps": tfds.decode.SkipDecoding()})
+        for episode in episodes.map(lambda e, keys=keys: {k: e["steps"][k] for k in keys}).as_numpy_iterator():
+            texts.update(as_text(text) for k in keys for text in episode[k])
     return sorted(t for t in texts if t)
 
 
