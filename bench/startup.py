@@ -18,8 +18,8 @@ terminated (SIGTERM) once its --until line appears, e.g. the server's "policy co
   python bench/startup.py --until "policy compiled" --stop_at_until -- \\
       python -m pointvla_jax.serve --checkpoint EXPORT --port 8123
 
-Prints the CPU, every run, the medians and the first/second ratio; writes
-bench/results/startup.json.
+Prints the CPU, every run (with the 1-minute load average as it began: the machine may be
+shared), the medians and the first/second ratio; writes bench/results/startup.json.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ def timed_run(command: list[str], cache_dir: str, until: re.Pattern | None, stop
     `stop_at_until`: terminate the process at that line (for servers); its exit time is then None.
     """
     env = {**os.environ, "POINTVLA_JAX_CACHE_DIR": cache_dir}
+    load_average = os.getloadavg()[0]
     start = time.perf_counter()
     matched = None
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
@@ -54,14 +55,14 @@ def timed_run(command: list[str], cache_dir: str, until: re.Pattern | None, stop
             if stop_at_until:
                 process.terminate()
                 process.wait()
-                return {"until_s": matched, "exit_s": None}
+                return {"until_s": matched, "exit_s": None, "load_average": load_average}
     code = process.wait()
     total = time.perf_counter() - start
     if code != 0:
         raise SystemExit(f"command failed with exit code {code}; last lines:\n{''.join(tail)}")
     if until is not None and matched is None:
         raise SystemExit(f"no output line matched --until {until.pattern!r}; last lines:\n{''.join(tail)}")
-    return {"until_s": matched, "exit_s": total}
+    return {"until_s": matched, "exit_s": total, "load_average": load_average}
 
 
 def exit_text(seconds: float | None) -> str:
@@ -96,8 +97,8 @@ def main() -> None:
                                 args.stop_at_until)
                 kind_runs.append(run)
                 shown = f"{run['until_s']:.1f} s to --until, " if until else ""
-                print(f"round {repeat + 1}/{args.repeats} {kind} start: {shown}{exit_text(run['exit_s'])}",
-                      flush=True)
+                print(f"round {repeat + 1}/{args.repeats} {kind} start: {shown}{exit_text(run['exit_s'])} "
+                      f"(load average {run['load_average']:.2f} as it began)", flush=True)
 
     key = "until_s" if until else "exit_s"
     medians = {kind: {k: statistics.median(r[k] for r in rs) if rs[0][k] is not None else None
@@ -110,6 +111,8 @@ def main() -> None:
         shown = f"{m['until_s']:.1f} s to --until, " if until else ""
         print(f"{kind} start (median of {args.repeats}): {shown}{exit_text(m['exit_s'])}")
     print(f"first / second ({'to --until' if until else 'to exit'}): {ratio:.2f}x")
+    loads = [run["load_average"] for kind_runs in runs.values() for run in kind_runs]
+    print(f"1-minute load average as the runs began: {min(loads):.2f} to {max(loads):.2f}")
     result = {"command": command, "until": args.until, "repeats": args.repeats, "runs": runs, "medians": medians,
               "first_over_second": ratio, "machine": machine}
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
