@@ -12,7 +12,13 @@ import pytest
 import tokenizers  # noqa: F401
 import transformers  # noqa: F401  (the oracle; must be installed)
 
-from pointvla_jax.data.processor import VLAProcessor, length_buckets_by, smart_resize
+from pointvla_jax.data.processor import (
+    ImageProcessorConfig,
+    VLAProcessor,
+    image_patches,
+    length_buckets_by,
+    smart_resize,
+)
 from pointvla_jax.data.tokenizer import SPECIAL_TOKENS, QwenTokenizer, build_tiny_processor_dir
 
 INSTRUCTIONS = ["pick up the red cube", "fold the towel and put it in the basket"]
@@ -314,6 +320,25 @@ def test_smart_resize_equals_transformers():
                 assert smart_resize(height, width, 28, min_pixels, max_pixels) == expected, (height, width)
     with pytest.raises(ValueError, match="aspect ratio 201.0 is over 200"):
         smart_resize(10, 2010, 28, 28 * 28, 28 * 28 * 1280)
+
+
+@pytest.mark.parametrize("settings", [{}, {"do_rescale": False}, {"do_normalize": False},
+                                      {"do_rescale": False, "do_normalize": False}, {"do_resize": False},
+                                      {"rescale_factor": 0.01, "image_mean": (0.5, 0.25, 0.0),
+                                       "image_std": (0.5, 2.0, 0.3), "resample": 2}])
+def test_image_settings_give_transformers_pixels(settings):
+    """Each preprocessor_config.json switch and value, against transformers' PIL image processor built with it
+    (the pixel table stands for whichever of rescaling and normalising is on)."""
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    bounds = {"min_pixels": 56 * 56, "max_pixels": 28 * 28 * 20}
+    size = (70, 131) if settings.get("do_resize", True) else (84, 112)  # unresized sides must be multiples of 28
+    image = np.random.default_rng(9).integers(0, 256, (*size, 3), np.uint8)
+    reference = Qwen2VLImageProcessorPil(**bounds, **settings)(images=[image], return_tensors="np")
+    patches, grid = image_patches(image, ImageProcessorConfig(**bounds, **settings))
+    np.testing.assert_array_equal(grid, reference["image_grid_thw"][0])
+    assert patches.dtype == reference["pixel_values"].dtype == np.float32
+    assert np.array_equal(patches, reference["pixel_values"]), np.abs(patches - reference["pixel_values"]).max()
 
 
 @pytest.mark.parametrize("layout", ["tiny", "checkpoint_style"])

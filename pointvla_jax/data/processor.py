@@ -20,6 +20,7 @@ without reasoning) is tokenised separately and appended; `labels` hold its ids a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -110,6 +111,26 @@ class ImageProcessorConfig:
                     raise ValueError(f"{path}: {name} {value} must have {CHANNELS} entries (RGB)")
         return cls(min_pixels=int(min_pixels), max_pixels=int(max_pixels), **values)
 
+    @functools.cached_property
+    def pixel_table(self) -> np.ndarray:
+        """float32 (256, 3): what rescaling and normalising make of each uint8 value in each channel.
+
+        Both steps act on each value of each channel alone, so looking pixels up here gives exactly what
+        computing them gives (the table is computed by that very arithmetic), several times faster.
+        """
+        every_value = np.repeat(np.arange(256, dtype=np.uint8)[:, None], CHANNELS, axis=1)
+        return self.rescale_and_normalize(every_value)
+
+    def rescale_and_normalize(self, pixels: np.ndarray) -> np.ndarray:
+        """uint8 (..., 3) → float32 (..., 3) as transformers' PIL image processor computes it: the rescale as a
+        float64 product cast to float32, then (x - mean) / std in float32 with float32 mean and std."""
+        if self.do_rescale:
+            pixels = (pixels.astype(np.float64) * self.rescale_factor).astype(np.float32)
+        if self.do_normalize:
+            pixels = pixels if np.issubdtype(pixels.dtype, np.floating) else pixels.astype(np.float32)
+            pixels = (pixels - np.asarray(self.image_mean, pixels.dtype)) / np.asarray(self.image_std, pixels.dtype)
+        return pixels.astype(np.float32, copy=False)
+
     @property
     def factor(self) -> int:
         """Resized sides are multiples of this: one merged patch (28 pixels for Qwen2-VL)."""
@@ -152,9 +173,9 @@ def image_patches(image: np.ndarray, config: ImageProcessorConfig) -> tuple[np.n
     """One uint8 (H, W, 3) image → (patches float32 (grid_h * grid_w, patch_dim), its grid (1, grid_h, grid_w)).
 
     Qwen2-VL's preprocessing, step for step as transformers' PIL image processor: smart resize (PIL,
-    `config.resample`), rescale (the product in float64, then float32), normalise in float32 with
-    float32 mean and std, then patches in merge order — for each 2x2 group of 14-pixel patches, row by
-    row, each patch laid out (channel, frame, row, column) with the still image repeated as both frames.
+    `config.resample`), rescale and normalise (`ImageProcessorConfig.rescale_and_normalize`, through its
+    table), then patches in merge order — for each 2x2 group of 14-pixel patches, row by row, each
+    patch laid out (channel, frame, row, column) with the still image repeated as both frames.
     """
     height, width = image.shape[:2]
     if config.do_resize:
@@ -163,13 +184,9 @@ def image_patches(image: np.ndarray, config: ImageProcessorConfig) -> tuple[np.n
     if height % config.factor or width % config.factor:
         raise ValueError(f"image {height}x{width}: sides must be multiples of {config.factor} (patch_size x "
                          "merge_size) when preprocessor_config.json turns do_resize off")
-    pixels = image
-    if config.do_rescale:
-        pixels = (pixels.astype(np.float64) * config.rescale_factor).astype(np.float32)
-    if config.do_normalize:
-        pixels = pixels if np.issubdtype(pixels.dtype, np.floating) else pixels.astype(np.float32)
-        pixels = (pixels - np.asarray(config.image_mean, pixels.dtype)) / np.asarray(config.image_std, pixels.dtype)
-    pixels = pixels.astype(np.float32, copy=False)
+    pixels = np.empty(image.shape, np.float32)
+    for channel in range(CHANNELS):
+        np.take(config.pixel_table[:, channel], image[..., channel], out=pixels[..., channel])
     patch, merge, frames = config.patch_size, config.merge_size, config.temporal_patch_size
     grid_h, grid_w = height // patch, width // patch
     # (H, W, C) → (merged rows, merged columns, row in group, column in group, C, patch row, patch column)
