@@ -19,6 +19,7 @@ from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import validate_config
+from pointvla_jax.core.tensorflow_env import quiet_tensorflow
 from pointvla_jax.eval import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -28,6 +29,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    quiet_tensorflow()  # offline evaluation reads its dataset through TensorFlow
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     try:
         validate_config(_CONFIG.value, "eval")

@@ -18,7 +18,9 @@ import logging
 import os
 import sys
 
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # before TensorFlow is first imported
+from pointvla_jax.core.tensorflow_env import quiet_tensorflow  # noqa: E402
+
+quiet_tensorflow()  # before TensorFlow is first imported
 
 import jax  # noqa: E402
 from absl import app, flags  # noqa: E402
