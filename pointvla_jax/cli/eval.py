@@ -19,6 +19,7 @@ from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import validate_config
+from pointvla_jax.cli.config_path import add_config_package_to_path
 from pointvla_jax.core.tensorflow_env import quiet_tensorflow
 from pointvla_jax.eval import evaluate
 
@@ -47,6 +48,7 @@ def main(argv):
 
 def run() -> None:
     """The console entry point: parses the flags, then `main`."""
+    add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
     app.run(main)
 

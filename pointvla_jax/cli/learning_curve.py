@@ -11,6 +11,7 @@ from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import validate_config
+from pointvla_jax.cli.config_path import add_config_package_to_path
 from pointvla_jax.eval.learning_curve import CURVE_FILE, CURVE_PLOT, run_learning_curve, step_exports
 
 
@@ -49,5 +50,6 @@ def _define_flags() -> None:
 
 def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
+    add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     _define_flags()
     app.run(_main)

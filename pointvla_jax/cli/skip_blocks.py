@@ -10,6 +10,7 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.cli.config_path import add_config_package_to_path
 from pointvla_jax.eval.skip_blocks import METRICS, SKIP_FILE, SKIP_PLOT, run_analysis
 
 
@@ -52,5 +53,6 @@ def _define_flags() -> None:
 
 def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
+    add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     _define_flags()
     app.run(_main)

@@ -18,7 +18,7 @@ import logging
 import os
 import sys
 
-from pointvla_jax.core.tensorflow_env import quiet_tensorflow  # noqa: E402
+from pointvla_jax.core.tensorflow_env import quiet_tensorflow
 
 quiet_tensorflow()  # before TensorFlow is first imported
 
@@ -28,6 +28,7 @@ from ml_collections import config_flags  # noqa: E402
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache  # noqa: E402
 from pointvla_jax.cli.config import validate_config  # noqa: E402
+from pointvla_jax.cli.config_path import add_config_package_to_path  # noqa: E402
 from pointvla_jax.training import distributed  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
@@ -115,6 +116,7 @@ def main(argv):
 
 def run() -> None:
     """The console entry point: parses the flags, then `main`."""
+    add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
     app.run(main)
 
