@@ -19,7 +19,9 @@ from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config
+from pointvla_jax.cli.config_path import add_config_package_to_path
 from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
+from pointvla_jax.core.tensorflow_env import quiet_tensorflow
 from pointvla_jax.eval import evaluate
 from pointvla_jax.eval.offline import adopt_export_preprocessing
 
@@ -30,6 +32,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.INFO)
+    quiet_tensorflow()  # offline evaluation reads its dataset through TensorFlow
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config_from_flag(_CONFIG, "eval.py")  # a typo or a missing file: one line
     try:
@@ -55,6 +58,7 @@ def main(argv):
 
 def run() -> None:
     """The console entry point: parses the flags, then `main`."""
+    add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
     app.run(main, flags_parser=flags_parser("eval.py"))
 

@@ -11,11 +11,11 @@ point cloud, and the action chunk that starts at the step.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import numpy as np
 
+from pointvla_jax.core.tensorflow_env import quiet_tensorflow
 from pointvla_jax.data.features import IMAGE_PREFIX, spec_from_info
 from pointvla_jax.data.normalization import compute_statistics
 from pointvla_jax.data.paths import open_dataset
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     parser.add_argument("--chunk-size", type=int, default=50)
     parser.add_argument("--output", default=None, help="PNG path (default: ./inspect_<NAME>.png)")
     args = parser.parse_args(argv)
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    quiet_tensorflow()
     try:
         builder = open_dataset(args.dir, "DIR")
         description = describe(builder)
