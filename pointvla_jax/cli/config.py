@@ -182,12 +182,18 @@ def flags_parser(program: str):
 
 def _config_flag_problem(error: Exception) -> str:
     """One line for an error ml_collections raised while loading a config file or applying an override."""
-    lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
-    if isinstance(error, AttributeError | KeyError) and len(lines) == 1:
+    # ml_collections wraps a missing key's KeyError in an AttributeError: str() of either is a repr.
+    while isinstance(error, AttributeError | KeyError) and error.args and isinstance(error.args[0], BaseException):
+        error = error.args[0]
+    keyed = isinstance(error, KeyError) and error.args and isinstance(error.args[0], str)
+    text = error.args[0] if keyed else str(error)
+    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    if isinstance(error, AttributeError | KeyError) and lines and len(lines[0].split()) == 1:
         key = lines[0].strip("\"'")
         given = [arg.split("=")[0] for arg in sys.argv[1:] if arg.startswith("--config.") and key in arg.split("=")[0]]
-        return (f"no config key {key!r} (in {', '.join(given) or 'an override'}): check its spelling against the "
-                "config file")
+        suggestion = f" ({' '.join(lines[1:])})" if len(lines) > 1 else ""
+        return (f"no config key {key!r} (in {', '.join(given) or 'an override'}){suggestion}: check its spelling "
+                "against the config file")
     if isinstance(error, OSError) and lines and "Failed loading config file" in " ".join(lines):
         return f"cannot load the config file: {lines[-1]}"
     return " ".join(lines)

@@ -4,6 +4,6 @@
   losses                  loss terms as (sum, count), so any split of a batch divides once
   points                  point-cloud checks, depth → points, crop and sampling (+ farthest_point_kernel)
   staging                 directories written all or nothing (staged beside, swapped in)
-  errors                  errors raised by more than one layer
+  errors                  errors raised by more than one layer (and the hint for a workdir given as an export)
   tensorflow_env          TensorFlow's environment, set before its import (quiet, oneDNN off)
 """

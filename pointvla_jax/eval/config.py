@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 import ml_collections
 
 from pointvla_jax.core.config_checks import check_config_keys
+from pointvla_jax.core.errors import training_workdir_hint
 
 if TYPE_CHECKING:  # imported by the functions that build scenes only
     from pointvla_jax.sim.config import SimConfig, Variant
@@ -96,6 +97,9 @@ def validate_eval_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError("config.checkpoint: empty; set it to an export directory (train.py writes WORKDIR/export)")
     elif not os.path.isdir(config.checkpoint):
         raise ValueError(f"config.checkpoint: directory {config.checkpoint!r} does not exist")
+    elif training_workdir_hint(config.checkpoint):  # its config.json is the training config, not an export's
+        raise ValueError(f"config.checkpoint: {config.checkpoint} is not a checkpoint"
+                         f"{training_workdir_hint(config.checkpoint)}")
     elif not os.path.isfile(os.path.join(config.checkpoint, "config.json")):
         raise ValueError(f"config.checkpoint: {config.checkpoint!r} has no config.json; pass an export "
                          f"directory (WORKDIR/export)")

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import orbax.checkpoint as ocp
 
-from pointvla_jax.core.errors import CheckpointError
+from pointvla_jax.core.errors import CheckpointError, training_workdir_hint
 from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.models.config_builder import build_pointvla_config, scaledp_config_from_fields
@@ -100,26 +100,16 @@ def _this_process_only() -> ocp.options.MultiprocessingOptions:
                                               barrier_sync_key_prefix=f"save_params_{index}")
 
 
-def _workdir_hint(directory: str) -> str:
-    """'; it looks like a training workdir: ...' for a directory train.py wrote, else ''."""
-    export = os.path.join(directory, "export")
-    if not os.path.isdir(os.path.join(directory, "checkpoints")) and not os.path.isdir(export):
-        return ""
-    if os.path.isdir(export):
-        return f"; it looks like a training workdir: its export is {export}"
-    return "; it looks like a training workdir without an export yet (train.py writes WORKDIR/export at the end)"
-
-
 def read_description(directory: str) -> dict:
     """The config.json of a checkpoint directory (checked to be one of this format)."""
     directory = os.path.abspath(directory)
     config_path = os.path.join(directory, CONFIG_FILE)
     if not os.path.isfile(config_path):
         raise FileNotFoundError(f"{directory} is not a converted checkpoint: no {CONFIG_FILE}"
-                                f"{_workdir_hint(directory)}")
+                                f"{training_workdir_hint(directory)}")
     with open(config_path) as handle:
         description = json.load(handle)
-    hint = _workdir_hint(directory)
+    hint = training_workdir_hint(directory)
     if hint and "scaledp" not in description:  # a training workdir's config.json is the training config
         raise CheckpointError(f"{directory} is not a checkpoint{hint}")
     if "scaledp" not in description or not os.path.isdir(os.path.join(directory, PARAMS_DIR)):
