@@ -103,13 +103,17 @@ def main(argv):
     elif synthetic:
         logger.info("no dataset named: training on the synthetic task in %s", synthetic)
 
-    from pointvla_jax.training.checkpoints import CheckpointMismatchError
+    from pointvla_jax.core.errors import DiskFullError
+    from pointvla_jax.training.checkpoints import CheckpointDamagedError, CheckpointMismatchError
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, NonFiniteLossError, train
     from pointvla_jax.training.workdir import WorkdirMismatchError
 
     try:
         result = train(config, lock=lock)
-    except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, PermissionError) as error:
+    except (WorkdirMismatchError, CheckpointMismatchError, CheckpointDamagedError, NonFiniteLossError,
+            PermissionError, DiskFullError) as error:
+        if _VERBOSE.value and isinstance(error, CheckpointDamagedError | DiskFullError):
+            raise
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
     except ValueError as error:  # the user's to fix (the device split, a dataset's shapes): one line
         if _VERBOSE.value:

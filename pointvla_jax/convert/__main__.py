@@ -27,6 +27,7 @@ import time
 
 from pointvla_jax.convert.scaledp import scaledp_config_from_torch, scaledp_params_from_torch
 from pointvla_jax.convert.torch_io import CheckpointError, load_state_dict
+from pointvla_jax.core.errors import DiskFullError
 from pointvla_jax.core.run_lock import DirectoryBusyError
 from pointvla_jax.models.parameters import parameter_count
 from pointvla_jax.policy.checkpoint import check_output_dir, save_params
@@ -92,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         args.run(args)
-    except (CheckpointError, FileNotFoundError, DirectoryBusyError) as error:
+    except (CheckpointError, FileNotFoundError, DirectoryBusyError, DiskFullError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0

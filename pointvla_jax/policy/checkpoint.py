@@ -24,7 +24,13 @@ from pathlib import Path
 
 import orbax.checkpoint as ocp
 
-from pointvla_jax.core.errors import CheckpointError, training_workdir_hint
+from pointvla_jax.core.errors import (
+    CheckpointError,
+    DiskFullError,
+    disk_full_cause,
+    space_report,
+    training_workdir_hint,
+)
 from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.models.config_builder import build_pointvla_config, scaledp_config_from_fields
@@ -70,6 +76,7 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
     Raises:
       CheckpointError: `directory` exists (without overwrite), or is something else.
       DirectoryBusyError: another process is writing `directory` now (`core.run_lock`).
+      DiskFullError: the disk filled up (one line; an existing checkpoint at `directory` is unchanged).
     """
     with DirectoryLock.for_output(directory, "a checkpoint save"):  # one writer: a second one is refused at once
         directory = check_output_dir(directory, overwrite)
@@ -83,6 +90,16 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
             with open(os.path.join(staging, CONFIG_FILE), "w") as handle:
                 json.dump(description, handle, indent=2, default=list)
             replace_directory(staging, directory)
+        except Exception as error:
+            cause = disk_full_cause(error)
+            if cause is None:
+                raise
+            import jax
+
+            needed = sum(int(getattr(leaf, "nbytes", 0)) for leaf in jax.tree_util.tree_leaves(params))
+            before = "the previous checkpoint there is unchanged" if os.path.isdir(directory) else "nothing was written"
+            raise DiskFullError(f"no space left on device while writing {directory} ({space_report(parent, needed)}; "
+                                f"{cause}); {before}: free space and run it again") from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return directory

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from pointvla_jax.core.errors import CheckpointError
+from pointvla_jax.core.errors import CheckpointError, DiskFullError, disk_full_cause, space_report
 from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.data.normalization import STATISTICS_FILE, load_statistics, save_statistics
@@ -111,20 +111,30 @@ def write_export(directory: str, model: PointVLA, params, statistics: dict, proc
     All or nothing: the export is assembled in a staging folder beside `directory` and swapped in when
     complete, so an existing export stays whole until then (and may even be the one `processor_dir` is
     read from). An existing `directory` needs `overwrite=True`, and must be a checkpoint of this format.
-    A second process exporting to `directory` at the same time gets DirectoryBusyError (`core.run_lock`).
+    A second process exporting to `directory` at the same time gets DirectoryBusyError (`core.run_lock`);
+    a full disk is a DiskFullError of one line (the previous export, if any, is untouched).
     """
     with DirectoryLock.for_output(directory, "an export"):  # one writer: a second one is refused at once
         directory = check_output_dir(directory, overwrite)
         parent, name = os.path.split(directory)
         staging = make_staging_dir(parent, name, "export")
+        cast = cast_params(params, dtype)
         try:
-            staged = save_pointvla(os.path.join(staging, name), model, cast_params(params, dtype),
-                                   export_dtype=dtype, **metadata)
+            staged = save_pointvla(os.path.join(staging, name), model, cast, export_dtype=dtype, **metadata)
             save_statistics(statistics, os.path.join(staged, STATISTICS_FILE))
             shutil.copytree(processor_dir, os.path.join(staged, PROCESSOR_DIR))
             with open(os.path.join(staged, SPEC_FILE), "w") as handle:
                 json.dump(spec.to_json(), handle, indent=2)
             replace_directory(staged, directory)
+        except Exception as error:
+            cause = disk_full_cause(error)
+            if cause is None:
+                raise
+            needed = sum(leaf.nbytes for leaf in jax.tree_util.tree_leaves(cast))
+            before = ("the previous export there is unchanged" if os.path.isdir(directory)
+                      else "nothing was written there")
+            raise DiskFullError(f"no space left on device while writing the export {directory} "
+                                f"({space_report(parent, needed)}; {cause}); {before}") from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return directory

@@ -12,6 +12,8 @@
   init_checkpoint    a converted DexVLA or an export to start from; "": random
   use_reasoning      train the LM on "<reasoning>Next action:" answers
   stop_after_steps   stop (with a checkpoint) after this many steps in this process; 0: never
+  resume_from_step   resume from this checkpoint, not the latest (later ones are moved to
+                     WORKDIR/checkpoints_set_aside; for a damaged latest checkpoint); 0: the latest
   dry_run            compile the train step from shapes, write WORKDIR/dry_run.json and exit
   optimizer.*        AdamW and its schedule: learning_rate, warmup_steps, decay (cosine, linear,
                      constant), b1, b2, weight_decay (kernels only), clip_grad_norm (0: none)
@@ -40,7 +42,7 @@ def get_training_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         workdir="/tmp/pointvla", num_steps=1000, batch_size=8, seed=0, checkpoint_every=1000, keep_checkpoints=3,
         log_every=50, eval_every=0, val_batches=1, init_checkpoint="", use_reasoning=True, stop_after_steps=0,
-        dry_run=False,
+        resume_from_step=0, dry_run=False,
         optimizer=dict(learning_rate=1e-4, warmup_steps=0, decay="cosine", b1=0.9, b2=0.95, weight_decay=1e-3,
                        clip_grad_norm=1.0),
         freeze="none",
@@ -64,6 +66,8 @@ def validate_training_config(config: ml_collections.ConfigDict) -> None:
                   meaning="0: no validation")
     check_integer(config, "stop_after_steps", "config", "steps in this process before a stop", minimum=0,
                   meaning="0: never")
+    check_integer(config, "resume_from_step", "config", "a step of WORKDIR/checkpoints", minimum=0,
+                  meaning="0: the latest checkpoint")
     if config.eval_every:
         check_integer(config, "val_batches", "config", "batches per validation pass (or --config.eval_every=0)")
     if config.init_checkpoint and not os.path.isdir(config.init_checkpoint):

@@ -24,6 +24,7 @@ import ml_collections
 import numpy as np
 
 from pointvla_jax.core.diffusion import dexvla_scheduler
+from pointvla_jax.core.errors import DiskFullError, disk_full_cause
 from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
@@ -32,7 +33,7 @@ from pointvla_jax.data.text import as_text
 from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.training import distributed, sharding
-from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard
+from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, set_aside_later_checkpoints
 from pointvla_jax.training.config import check_device_split
 from pointvla_jax.training.export import export_policy
 from pointvla_jax.training.initial_state import TrainingSetup, random_params, training_setup
@@ -73,6 +74,7 @@ def configure_logging(verbose: bool = False) -> None:
         logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
     if not verbose and not any(isinstance(f, _QuietSaveWaits) for f in logging.getLogger("absl").filters):
         logging.getLogger("absl").addFilter(_QuietSaveWaits())
+        logging.getLogger("absl").addFilter(_QuietDiskFull())
     logging.getLogger("pointvla_jax").setLevel(logging.INFO)
 
 
@@ -86,6 +88,17 @@ class _QuietSaveWaits(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return not str(record.msg).startswith("Waiting for previous save to complete")
+
+
+class _QuietDiskFull(logging.Filter):
+    """Drops orbax's error records (each a traceback of ~100 lines, from every thread of the failed save)
+    about a full disk: the save's error is then raised as one `DiskFullError` line saying the same."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.ERROR:
+            return True
+        error = record.exc_info[1] if record.exc_info else None
+        return disk_full_cause(error) is None and disk_full_cause(RuntimeError(record.getMessage())) is None
 
 
 def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
@@ -127,6 +140,10 @@ def train(config: ml_collections.ConfigDict, lock: DirectoryLock | None = None) 
       WorkdirMismatchError: the workdir's run has another model, data or optimizer config.
       NonFiniteLossError: a step's loss or gradient norm is NaN or infinite (nothing after the
         last finite step is saved).
+      DiskFullError: a checkpoint or the export ran out of space (one line; earlier checkpoints and the
+        previous export are intact).
+      CheckpointDamagedError: the checkpoint resumed from cannot be read (the earlier ones are named;
+        `resume_from_step` picks one).
     """
     distributed.initialize_from_environment()  # a no-op when train.py started it or the job is one process
     check_device_split(config, jax.device_count(), jax.process_count())
@@ -142,6 +159,9 @@ def train(config: ml_collections.ConfigDict, lock: DirectoryLock | None = None) 
 def _train_in_workdir(config: ml_collections.ConfigDict, workdir: str, is_main: bool) -> dict:
     """`train`'s run, with the workdir's lock held."""
     with PreemptionGuard() as guard:
+        if config.get("resume_from_step", 0) and is_main:  # before orbax lists the steps: N is the latest
+            set_aside_later_checkpoints(workdir, config.resume_from_step)
+        distributed.wait_for_all_processes("resume_step_chosen")
         resumes = prepare_workdir(workdir, config, write=is_main)
         check_stored_statistics(workdir, config, resumes, write=is_main)
         check_dataset_fingerprints(workdir, config, resumes, write=is_main)
@@ -296,8 +316,14 @@ def _export(run: _Run, state, directory: str, step: int) -> str | None:
         params = multihost_utils.process_allgather(params, tiled=True)
     written = None
     if run.is_main:
-        written = export_policy(directory, run.model, params, run.statistics, run.processor_dir,
-                                dtype=run.config.export.dtype, config=run.config, overwrite=True, step=step)
+        try:
+            written = export_policy(directory, run.model, params, run.statistics, run.processor_dir,
+                                    dtype=run.config.export.dtype, config=run.config, overwrite=True, step=step)
+        except DiskFullError as error:
+            committed = run.checkpointer.committed_steps()
+            last = (f"the last good checkpoint is step {committed[-1]}: free space, then rerun the same command "
+                    "(it resumes there and exports)" if committed else "no checkpoint was committed")
+            raise DiskFullError(f"{error}; {last}") from None
     distributed.wait_for_all_processes(f"export_{step}_{os.path.basename(directory)}")
     return written
 
