@@ -16,9 +16,12 @@ def test_inspect_prints_counts_and_writes_png(data_root, tmp_path, capsys, name)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_inspect_rejects_a_missing_episode(data_root, tmp_path):
-    with pytest.raises(ValueError, match="--episode 9"):
-        main([data_root["pc"]["dir"], "--episode", "9", "--output", str(tmp_path / "x.png")])
+def test_inspect_rejects_a_missing_episode_or_step_in_one_line(data_root, tmp_path, capsys):
+    assert main([data_root["pc"]["dir"], "--episode", "9", "--output", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err.strip() == "error: --episode 9: the dataset has episodes 0..3"
+    assert main([data_root["pc"]["dir"], "--step", "999", "--output", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err.strip().startswith("error: --step 999: episode 0 has steps 0..")
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_wrong_directories_say_what_was_expected_and_where_it_is(data_root, tmp_path, capsys):

@@ -109,6 +109,19 @@ def test_offline_eval_preprocesses_as_the_export_says(export):
     assert tuple(config.data.point_cloud.crop_high) == tuple(spec["crop_high"])
 
 
+def test_offline_eval_names_a_dataset_of_another_width_before_reading_it(data_root):
+    import ml_collections
+    from data_helpers import ACTION_DIM, STATE_DIM
+
+    from pointvla_jax.eval.offline import check_dataset_widths
+
+    data = ml_collections.ConfigDict({"datasets": {"main": {"path": data_root["pc"]["dir"], "key_map": None}}})
+    check_dataset_widths(types.SimpleNamespace(state_dim=STATE_DIM, action_dim=ACTION_DIM), data)
+    with pytest.raises(ValueError, match=rf"dataset 'main' \(.*\) has state vectors of {STATE_DIM} values, the "
+                                         rf"export's expert {STATE_DIM + 7}: evaluate on data of the robot"):
+        check_dataset_widths(types.SimpleNamespace(state_dim=STATE_DIM + 7, action_dim=ACTION_DIM), data)
+
+
 def test_skip_blocks_curves_and_recommendation(export):
     from pointvla_jax.eval.skip_blocks import recommend, skippable
 

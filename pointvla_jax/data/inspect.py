@@ -105,16 +105,16 @@ def main(argv=None) -> int:
     parser.add_argument("--output", default=None, help="PNG path (default: ./inspect_<NAME>.png)")
     args = parser.parse_args(argv)
     quiet_tensorflow()
-    try:
+    try:  # a missing folder, an episode or step out of range: one line (exit 2), no traceback
         builder = open_dataset(args.dir, "DIR")
         description = describe(builder)
+        print(description)
+        steps = load_steps(builder, args.episode)
+        if not 0 <= args.step < len(steps):
+            raise ValueError(f"--step {args.step}: episode {args.episode} has steps 0..{len(steps) - 1}")
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(description)
-    steps = load_steps(builder, args.episode)
-    if not 0 <= args.step < len(steps):
-        raise ValueError(f"--step {args.step}: episode {args.episode} has steps 0..{len(steps) - 1}")
     spec = spec_from_info(builder.info)
     if spec.has_point_cloud:
         print(f"episode {args.episode}: {point_summary(steps)}")

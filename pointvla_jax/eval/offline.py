@@ -105,6 +105,7 @@ def prepare_offline_data(loaded, config, reasoning: bool | None = None) -> list[
 
     offline = config.eval.offline
     reasoning = config.eval.reasoning if reasoning is None else reasoning
+    check_dataset_widths(loaded.model.config.expert, config.data)
     dataset = pipeline.make_dataset(config.data, offline.split, loaded.statistics)
     size = config.data.batch_size // jax.process_count()
     out = []
@@ -121,6 +122,21 @@ def prepare_offline_data(loaded, config, reasoning: bool | None = None) -> list[
     if not out:
         raise ValueError(f"no {offline.split} frames to evaluate on (config.eval.offline, config.data)")
     return out
+
+
+def check_dataset_widths(expert, data_config) -> None:
+    """Each dataset's state and action widths are the export's expert's, else a ValueError naming both (before
+    TensorFlow would fail to broadcast the export's statistics over the frames, deep in its graph)."""
+    from pointvla_jax.data.key_map import entry_keys
+
+    for name, entry in data_config.datasets.items():
+        _, keys = entry_keys(entry, name)
+        for quantity, width, expected in (("state", keys.state_dim, expert.state_dim),
+                                          ("action", keys.action_dim, expert.action_dim)):
+            if width != expected:
+                raise ValueError(f"dataset {name!r} ({entry.path}) has {quantity} vectors of {width} values, the "
+                                 f"export's expert {expected}: evaluate on data of the robot it was trained for "
+                                 f"(or map another {quantity} key: config.data.datasets.{name}.key_map.{quantity})")
 
 
 def _unnormalize_rows(values: np.ndarray, dataset_index: np.ndarray, statistics: dict) -> np.ndarray:
