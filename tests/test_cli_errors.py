@@ -12,6 +12,8 @@ import pytest
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 
+pytestmark = pytest.mark.e2e  # every case starts a CLI
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(REPO, "configs", "tiny.py")
 

@@ -125,6 +125,7 @@ def test_train_py_runs_as_two_processes(train_run):
     assert os.listdir(workdir / "checkpoints") == [str(STEPS)]
 
 
+@pytest.mark.e2e
 def test_two_processes_export_once_and_the_export_loads(train_run):
     from pointvla_jax.policy import Policy
 

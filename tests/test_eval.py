@@ -87,6 +87,7 @@ def test_eval_offline_writes_per_step_and_per_dim_errors(export):
     assert (out / "offline_errors.png").stat().st_size > 0
 
 
+@pytest.mark.e2e
 def test_offline_eval_preprocesses_as_the_export_says(export):
     import configs.tiny
     from pointvla_jax.eval.offline import adopt_export_preprocessing

@@ -131,6 +131,7 @@ def test_resume_refuses_another_dataset(harness):
     assert "8 episodes now, the statistics were computed over 5" in refused.stderr
 
 
+@pytest.mark.e2e
 def test_resume_refuses_a_dataset_rewritten_with_the_same_episode_count(harness):
     reference = harness["root"] / "reference"
     stored = json.loads((reference / FINGERPRINT_FILE).read_text())["datasets"]["main"]

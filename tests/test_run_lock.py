@@ -26,6 +26,7 @@ def test_a_second_lock_is_refused_naming_the_holder_and_freed_on_release(tmp_pat
         assert second.held
 
 
+@pytest.mark.e2e
 def test_a_killed_holder_leaves_nothing_to_clean(tmp_path):
     holder = textwrap.dedent(f"""
         import sys, time
@@ -66,6 +67,23 @@ def _snapshot(directory) -> dict:
     return files
 
 
+def test_train_into_a_held_workdir_is_refused_before_reading_it_in_process(tmp_path):
+    import configs.tiny
+    from pointvla_jax.training.loop import train
+
+    workdir = tmp_path / "w"
+    (workdir / "checkpoints" / "2").mkdir(parents=True)
+    (workdir / "metrics.jsonl").write_text('{"step": 2, "split": "train", "loss": 0.9}\n')
+    before = _snapshot(workdir)
+    config = configs.tiny.get_config()
+    config.workdir, config.data.datasets.main.path = str(workdir), str(tmp_path / "no_dataset_read")
+    with DirectoryLock.for_workdir(str(workdir), "train.py"):
+        with pytest.raises(DirectoryBusyError, match=rf"{workdir} is in use by train.py \(pid {os.getpid()} on host"):
+            train(config)
+    assert _snapshot(workdir) == before
+
+
+@pytest.mark.e2e
 @pytest.mark.parametrize("command", ["identical", "resume_with_more_steps"])
 def test_train_into_a_running_workdir_exits_at_once_naming_the_run(tmp_path, command):
     workdir = tmp_path / "w"

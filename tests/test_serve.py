@@ -512,6 +512,7 @@ def test_cli_names_an_unusable_cache_folder_in_one_line(tmp_path):
     assert "cannot be created" in run.stderr and "POINTVLA_JAX_CACHE_DIR" in run.stderr
 
 
+@pytest.mark.e2e
 def test_cli_port_in_use_is_one_line_before_the_policy_loads(tmp_path):
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
