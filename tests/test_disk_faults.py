@@ -117,6 +117,9 @@ def test_a_damaged_latest_checkpoint_names_the_intact_one_and_resume_from_step_u
     resumed.save(2, _state(5.0), {"step": 2}, force=True)  # the run goes on from there
     resumed.close()
     assert resumed.committed_steps() == [1, 2]
+    # The same command rerun (after a preemption, say) keeps what was saved since.
+    assert set_aside_later_checkpoints(str(tmp_path), 1) == []
+    assert Checkpointer(str(tmp_path), save_every=1).committed_steps() == [1, 2]
 
 
 def test_resume_from_step_is_checked_with_the_config():

@@ -175,6 +175,7 @@ class CheckpointDamagedError(ValueError):
 
 # Where `set_aside_later_checkpoints` moves the checkpoints after the one a run resumes from (WORKDIR/...).
 SET_ASIDE_DIR = "checkpoints_set_aside"
+RESUMED_FROM_FILE = "resumed_from.json"
 
 
 def committed_steps(checkpoints_dir: str) -> list[int]:
@@ -190,21 +191,33 @@ def set_aside_later_checkpoints(workdir: str, step: int) -> list[int]:
     """Makes checkpoint `step` the latest: moves every later one to WORKDIR/checkpoints_set_aside/STEP
     (kept, not deleted: a damaged one may still be inspected). Returns the steps moved.
 
+    Done once per `step`: WORKDIR/checkpoints_set_aside/resumed_from.json records it, and a later run with the
+    same `resume_from_step` (the same command rerun after a preemption) keeps the checkpoints saved since.
+
     Raises ValueError when `step` has no committed checkpoint (naming those there are).
     """
+    aside = os.path.join(workdir, SET_ASIDE_DIR)
+    record = os.path.join(aside, RESUMED_FROM_FILE)
+    if os.path.isfile(record):
+        with open(record) as handle:
+            if json.load(handle).get("step") == step:
+                logger.info("resume_from_step=%d was applied before (%s): the checkpoints since are kept", step,
+                            record)
+                return []
     checkpoints_dir = os.path.join(workdir, "checkpoints")
     steps = committed_steps(checkpoints_dir)
     if step not in steps:
         raise ValueError(f"config.resume_from_step={step}: no checkpoint of that step in {checkpoints_dir} "
                          f"(there are: {', '.join(map(str, steps)) or 'none'})")
     later = [s for s in steps if s > step]
-    aside = os.path.join(workdir, SET_ASIDE_DIR)
+    os.makedirs(aside, exist_ok=True)
     for moved in later:
-        os.makedirs(aside, exist_ok=True)
         target = os.path.join(aside, str(moved))
         if os.path.exists(target):  # set aside before: the older copy goes, this one is kept
             shutil.rmtree(target)
         os.replace(os.path.join(checkpoints_dir, str(moved)), target)
+    with open(record, "w") as handle:
+        json.dump({"step": step, "set_aside": later}, handle)
     if later:
         logger.warning("resuming from step %d: moved the later checkpoints %s to %s", step,
                        ", ".join(map(str, later)), aside)
