@@ -26,6 +26,7 @@ from pointvla_jax.eval import evaluate
 from pointvla_jax.eval.offline import adopt_export_preprocessing
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
+_VERBOSE = flags.DEFINE_bool("verbose", False, "Show the traceback of an error instead of its one line.")
 
 
 def main(argv):
@@ -34,19 +35,23 @@ def main(argv):
     logging.set_verbosity(logging.INFO)
     quiet_tensorflow()  # offline evaluation reads its dataset through TensorFlow
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
-    config_from_flag(_CONFIG, "eval.py")  # a typo or a missing file: one line
+    config_from_flag(_CONFIG, "eval.py", _VERBOSE.value)  # a typo or a missing file: one line
     try:
         validate_config(_CONFIG.value, "eval")
         if _CONFIG.value.eval.mode == "offline":  # the export's preprocessing; a disagreeing flag is refused
             adopt_export_preprocessing(_CONFIG.value, config_flags.get_override_values(flags.FLAGS["config"]))
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
+        if _VERBOSE.value:
+            raise
         sys.exit(f"eval.py: bad config: {error}")
     # One evaluation per output directory: a second one is refused before the checkpoint is loaded.
     lock_or_exit(DirectoryLock.for_workdir(_CONFIG.value.output_dir, "eval.py"), "eval.py")
     try:
         result = evaluate(_CONFIG.value)
     except (ValueError, FileNotFoundError, ConnectionError) as error:  # a path, an export, a server: one line
-        sys.exit(f"eval.py: {error}")
+        if _VERBOSE.value:
+            raise
+        sys.exit(f"eval.py: {error} (--verbose shows where)")
     if result["mode"] == "sim":
         summary = {name: {k: v for k, v in scene.items() if k != "episodes"}
                    for name, scene in result["scenes"].items()}

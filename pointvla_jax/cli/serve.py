@@ -4,7 +4,7 @@
     python -m pointvla_jax.serve --checkpoint /tmp/pointvla_tiny/export --port 8000 \
         [--host 0.0.0.0] [--default_prompt "lift the box"] \
         [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] \
-        [--reasoning true|false] [--max_new_tokens N] [--seed 0] [--max_frame_mb 64]
+        [--reasoning true|false] [--max_new_tokens N] [--seed 0] [--max_frame_mb 64] [--verbose]
 
 `--camera_map` renames the cameras clients send (openpi's ALOHA names cam_high, cam_low,
 cam_left_wrist, cam_right_wrist) to the policy's; `NAME=` drops a camera the policy does not use.
@@ -37,6 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--max_frame_mb", type=float, default=64.0,
                         help="largest request frame read, in MiB (0: no limit); a larger one closes its "
                              "connection with code 1009")
+    parser.add_argument("--verbose", action="store_true", help="show the traceback of an error, not its one line")
     return parser.parse_args(argv)
 
 
@@ -64,6 +65,8 @@ def main(argv=None) -> None:
         server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed,
                               max_frame_bytes=int(args.max_frame_mb * 2**20) or None)
     except (ValueError, OSError) as error:  # a wrong directory, export or flag: say so, no traceback
+        if args.verbose:
+            raise
         raise SystemExit(f"python -m pointvla_jax.serve: {error}") from None
     server.run(host=args.host, port=args.port, sock=sock)
 
