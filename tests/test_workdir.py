@@ -41,3 +41,25 @@ def test_a_dataset_rewritten_with_the_same_episode_count_is_refused_by_name_a_co
     assert f"dataset 'main' at {dataset}: " in message and ".tfrecord" in message and " changed" in message
     assert "--config.workdir=NEW_DIR" in message
 
+
+
+def test_a_training_workdir_given_as_an_export_or_init_checkpoint_names_its_export(tmp_path):
+    import json
+
+    from pointvla_jax.core.errors import CheckpointError
+    from pointvla_jax.policy import Policy
+    from pointvla_jax.policy.checkpoint import read_description
+
+    workdir = tmp_path / "w"
+    (workdir / "checkpoints" / "3").mkdir(parents=True)
+    (workdir / "export").mkdir()
+    (workdir / "processor").mkdir()
+    (workdir / "config.json").write_text(json.dumps({"model": {}, "num_steps": 3}))  # the training config
+    (workdir / "dataset_statistics.json").write_text("{}")
+    expected = f"{workdir} is not a checkpoint; it looks like a training workdir: its export is {workdir / 'export'}"
+    with pytest.raises(CheckpointError) as as_init:  # init_checkpoint=W reads it so
+        read_description(str(workdir))
+    with pytest.raises(CheckpointError) as as_export:  # serve --checkpoint W
+        Policy.load(str(workdir))
+    for raised in (as_init, as_export):
+        assert str(raised.value) == expected and "convert" not in str(raised.value)
