@@ -60,12 +60,14 @@ def _clean_env(root, devices: int) -> dict:
     return env
 
 
-def _two_processes(command, root) -> list[str]:
-    """Runs `command` as processes 0 and 1 of a localhost job (4 CPU devices each); returns their stderr."""
+def _two_processes(command, root, extra_env=({}, {}), returncode: int = 0) -> list[str]:
+    """Runs `command` as processes 0 and 1 of a localhost job (4 CPU devices each), process i with
+    `extra_env[i]` added; checks both exit with `returncode`; returns their stderr."""
     port = _free_port()
     processes = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-                                  env=dict(_clean_env(root, 4), **launch(coordinator_address=f"127.0.0.1:{port}",
-                                                                         num_processes="2", process_id=str(i))))
+                                  env=dict(_clean_env(root, 4), **extra_env[i],
+                                           **launch(coordinator_address=f"127.0.0.1:{port}", num_processes="2",
+                                                    process_id=str(i))))
                  for i in range(2)]
     outputs = []
     try:
@@ -76,7 +78,7 @@ def _two_processes(command, root) -> list[str]:
             if process.poll() is None:
                 process.kill()
     for process, stderr in zip(processes, outputs):
-        assert process.returncode == 0, stderr[-4000:]
+        assert process.returncode == returncode, stderr[-4000:]
     return outputs
 
 
@@ -106,12 +108,14 @@ def train_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("distributed")
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
-    command = [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "tiny.py"),
-               f"--config.workdir={root / 'multi'}", f"--config.data.datasets.main.path={dataset}",
-               f"--config.num_steps={STEPS}", "--config.batch_size=8", "--config.log_every=1",
-               f"--config.checkpoint_every={STEPS}", "--config.eval_every=0",
-               "--config.model.expert.inject_blocks=()"]
-    return root / "multi", _two_processes(command, root)
+    return root / "multi", _two_processes(_train_command(root / "multi", dataset, STEPS), root)
+
+
+def _train_command(workdir, dataset: str, steps: int, script: str = "train.py") -> list[str]:
+    return [sys.executable, os.path.join(REPO, script), "--config", os.path.join(REPO, "configs", "tiny.py"),
+            f"--config.workdir={workdir}", f"--config.data.datasets.main.path={dataset}",
+            f"--config.num_steps={steps}", "--config.batch_size=8", "--config.log_every=1",
+            f"--config.checkpoint_every={steps}", "--config.eval_every=0", "--config.model.expert.inject_blocks=()"]
 
 
 def test_train_py_runs_as_two_processes(train_run):
@@ -136,6 +140,20 @@ def test_two_processes_export_once_and_the_export_loads(train_run):
         assert json.load(handle)["step"] == STEPS
     policy = Policy.load(str(workdir / "export"))
     assert policy.metadata["state_dim"] == 14
+
+
+@pytest.mark.e2e
+def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(train_run):
+    from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
+
+    workdir, _ = train_run
+    root = workdir.parent  # the train_run's compilation cache: the same shapes, nothing to compile
+    dataset = str(root / "data" / "synthetic_lift" / "1.0.0")
+    stopped = root / "sigterm"
+    logs = _two_processes(_train_command(stopped, dataset, 6, script=os.path.join("tests", "fault_train.py")), root,
+                          extra_env=({}, {"POINTVLA_FAULT": "sigterm_after_step:1"}), returncode=PREEMPTED_EXIT_CODE)
+    assert "stopped at step 1 of 6 (SIGTERM)" in logs[0] and "stopped at step 1 of 6 (SIGTERM)" in logs[1]
+    assert os.listdir(stopped / "checkpoints") == ["1"]
 
 
 def test_train_py_stops_on_bad_variables_before_any_work(tmp_path):

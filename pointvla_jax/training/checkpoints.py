@@ -273,10 +273,14 @@ class PreemptionGuard:
         return self._flag.is_set()
 
     def should_stop(self, step: int) -> bool:
-        if self._flag.is_set():
-            return True
-        if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
+        """Whether to save and stop after `step`. With several processes every one must agree (each then
+        joins the collective save): a SIGTERM to any one process stops all of them at the same step, as does
+        jax's preemption notice. Every process calls it once per step, so the collectives line up."""
+        if jax.process_count() == 1:
+            return self._flag.is_set()
+        import numpy as np
+        from jax.experimental import multihost_utils
 
-            return bool(multihost_utils.reached_preemption_sync_point(step))
-        return False
+        signalled = multihost_utils.process_allgather(np.asarray(self._flag.is_set(), np.int32))
+        preempted = bool(multihost_utils.reached_preemption_sync_point(step))
+        return bool(np.any(signalled)) or preempted

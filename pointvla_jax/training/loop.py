@@ -347,7 +347,7 @@ def _run_steps(run: _Run, state, start_step: int, consumed: int, guard: Preempti
     unchecked = None  # (step, metrics) of the step whose loss is checked once the next step is queued
     with _progress(config.num_steps, start_step, run.is_main) as progress:
         try:
-            preempted = guard.requested  # a SIGTERM during setup: nothing new to save
+            preempted = guard.should_stop(start_step)  # a SIGTERM during setup (to any process): nothing new to save
             while step < config.num_steps and not preempted:
                 state, metrics = run.step_fn(state, next(feed))
                 step, consumed = step + 1, consumed + 1
