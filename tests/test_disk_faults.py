@@ -127,3 +127,14 @@ def test_resume_from_step_is_checked_with_the_config():
     config.resume_from_step = -1
     with pytest.raises(ValueError, match="config.resume_from_step"):
         validate_training_config(config)
+
+
+def test_a_dataset_conversion_on_a_full_disk_is_one_line(capsys):
+    from pointvla_jax.data.conversion import run_conversion
+
+    def convert():
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    assert run_conversion(convert) == 2
+    assert capsys.readouterr().err.strip() == ("error: the disk filled up while writing the dataset ([Errno 28] No "
+                                               "space left on device): free space and run it again")

@@ -181,15 +181,24 @@ def dataset_name(args) -> str:
 def run_conversion(convert: Callable[[], ConversionReport], input_errors=()) -> int:
     """Runs a CLI's conversion: prints the report and returns the exit status (module doc of the CLIs).
 
-    Input errors (a missing or wrong input, an existing dataset, and `input_errors`) print
-    `error: ...` on stderr and give 2.
+    Input errors (a missing or wrong input, an existing dataset, and `input_errors`) and a full disk
+    print `error: ...` on stderr and give 2.
     """
     import sys
+
+    from pointvla_jax.core.errors import disk_full_cause
 
     try:
         report = convert()
     except (FileNotFoundError, FileExistsError, *input_errors) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # a full disk (Python's OSError or TensorFlow's text of it): one line too
+        cause = disk_full_cause(e)
+        if cause is None:
+            raise
+        print(f"error: the disk filled up while writing the dataset ({cause}): free space and run it again",
+              file=sys.stderr)
         return 2
     print(report.summary())
     return exit_status(report)
