@@ -61,8 +61,9 @@ def inject(kind: str, at_step: int) -> None:
 
 
 if __name__ == "__main__":
-    fault, step = os.environ["POINTVLA_FAULT"].split(":")
-    inject(fault, int(step))
+    if os.environ.get("POINTVLA_FAULT"):  # unset: train.py as it is (the other processes of a multi-process job)
+        fault, step = os.environ["POINTVLA_FAULT"].split(":")
+        inject(fault, int(step))
     sys.argv = [os.path.join(REPO, "train.py"), *sys.argv[1:]]
     sys.path[0] = REPO  # as `python train.py` would have it (configs/ is imported from the repository root)
     runpy.run_path(sys.argv[0], run_name="__main__")

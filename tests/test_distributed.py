@@ -143,12 +143,12 @@ def test_two_processes_export_once_and_the_export_loads(train_run):
 
 
 @pytest.mark.e2e
-def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(train_run):
+def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path):
+    from pointvla_jax.data.synthetic import write_synthetic_dataset
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
 
-    workdir, _ = train_run
-    root = workdir.parent  # the train_run's compilation cache: the same shapes, nothing to compile
-    dataset = str(root / "data" / "synthetic_lift" / "1.0.0")
+    root = tmp_path
+    dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
     stopped = root / "sigterm"
     logs = _two_processes(_train_command(stopped, dataset, 6, script=os.path.join("tests", "fault_train.py")), root,
                           extra_env=({}, {"POINTVLA_FAULT": "sigterm_after_step:1"}), returncode=PREEMPTED_EXIT_CODE)
