@@ -61,7 +61,7 @@ def test_checkpoint_save_on_a_full_disk_is_one_line_naming_the_last_good_step(tm
     message = str(raised.value)
     assert "\n" not in message and "RESOURCE_EXHAUSTED" not in message
     assert message.startswith(f"no space left on device while saving the checkpoint of step 2 to {tmp_path}")
-    assert "it needs about" in message and "MB free" in message
+    assert "it needs up to" in message and "MB free" in message
     assert "the last good checkpoint is step 1" in message and "rerun the same command" in message
     checkpointer.close()  # after the reported failure: no second error
     monkeypatch.undo()
@@ -82,7 +82,7 @@ def test_export_on_a_full_disk_leaves_the_previous_export(tmp_path, monkeypatch)
         export_module.write_export(str(previous), None, {"w": np.zeros((1000,), np.float32)}, {}, str(tmp_path),
                                    None, overwrite=True)
     message = str(raised.value)
-    assert message.startswith(f"no space left on device while writing the export {previous} (it needs about 0.0 MB")
+    assert message.startswith(f"no space left on device while writing the export {previous} (it needs up to 0.0 MB")
     assert "the previous export there is unchanged" in message and "\n" not in message
     assert (previous / "config.json").read_text() == '{"scaledp": {}, "step": 3}'
     assert sorted(os.listdir(tmp_path)) == [".export.lock", "export"]  # the staging folder is gone

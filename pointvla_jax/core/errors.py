@@ -56,7 +56,7 @@ def disk_full_cause(error: BaseException) -> str | None:
 
 
 def space_report(directory: str, needed_bytes: int | None = None) -> str:
-    """'it needs about 12.3 MB, 0.2 MB free on /mnt' (the free part alone when the need is unknown)."""
+    """'it needs up to 12.3 MB, 0.2 MB free' (the uncompressed size; the free part alone when it is unknown)."""
     import os
     import shutil
 
@@ -67,4 +67,4 @@ def space_report(directory: str, needed_bytes: int | None = None) -> str:
         free = f"{shutil.disk_usage(probe or '/').free / 1e6:.1f} MB free"
     except OSError:
         free = "free space unknown"
-    return f"it needs about {needed_bytes / 1e6:.1f} MB, {free}" if needed_bytes else free
+    return f"it needs up to {needed_bytes / 1e6:.1f} MB, {free}" if needed_bytes else free
