@@ -86,7 +86,6 @@ def main(argv):
         synthetic = synthetic_dataset_path(config)
     except ValueError as error:
         sys.exit(f"train.py: bad config: {error}")
-    lock = _lock_workdir(config.workdir)  # before the quick start's dataset is written into the workdir
     if synthetic:
         config.data.datasets[next(iter(config.data.datasets.keys()))].path = synthetic
     # Everything but the device count (train() checks that after starting jax.distributed) and, for the
@@ -95,6 +94,9 @@ def main(argv):
         validate_config(config, "train", check_paths=not synthetic or os.path.isdir(synthetic))
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
         sys.exit(f"train.py: bad config: {error}")
+    # After the config's checks (a refused config creates no workdir), before the quick start's dataset is
+    # written into the workdir and before anything in it is read.
+    lock = _lock_workdir(config.workdir)
     if synthetic and not os.path.isdir(synthetic):
         from pointvla_jax.data.synthetic import write_synthetic_dataset
 
@@ -119,6 +121,17 @@ def main(argv):
         if _VERBOSE.value:
             raise
         sys.exit(f"error: {error} (--verbose shows where)")
+    except Exception as error:  # a full disk anywhere else (the metrics log, TensorBoard's events): one line
+        from pointvla_jax.core.errors import disk_full_cause
+        from pointvla_jax.training.checkpoints import committed_steps
+
+        cause = disk_full_cause(error)
+        if cause is None or _VERBOSE.value:
+            raise
+        steps = committed_steps(os.path.join(os.path.abspath(config.workdir), "checkpoints"))
+        last = f"the last good checkpoint is step {steps[-1]}" if steps else "no checkpoint was committed"
+        sys.exit(f"error: no space left on device while writing into {os.path.abspath(config.workdir)} ({cause}); "
+                 f"{last}: free space, then rerun the same command to resume")
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)
 

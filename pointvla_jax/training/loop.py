@@ -404,7 +404,13 @@ def _finish(run: _Run, state, start_step: int, step: int, status: str, log: Metr
         # A re-run or extended run replaces its own export (atomically, in pointvla_jax.policy.export).
         export_dir = _export(run, state, os.path.join(run.workdir, "export"), step)
     if run.is_main and os.path.exists(log.path):
-        plot_metrics(run.workdir)
+        try:
+            plot_metrics(run.workdir)
+        except OSError as error:  # the run itself is complete: a full disk costs only the picture
+            if disk_full_cause(error) is None:
+                raise
+            logger.warning("could not write the loss plot into %s (%s); the checkpoints%s are complete",
+                           run.workdir, disk_full_cause(error), " and the export" if export_dir else "")
     if status == "finished":
         written = export_dir or ("(written by process 0)" if config.export.enabled else "(disabled)")
         logger.info("done at step %d; workdir %s; export %s", step, run.workdir, written)
