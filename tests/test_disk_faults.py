@@ -25,9 +25,11 @@ from pointvla_jax.training.checkpoints import (
 )
 from pointvla_jax.training.config import get_training_config, validate_training_config
 
-ORBAX_DISK_FULL = ('RESOURCE_EXHAUSTED: Error writing "a/0" in OCDBT database at local file "/w/checkpoints/2.orbax-'
-                   'checkpoint-tmp/state/ocdbt.process_0/": Failed to write 2400000 bytes to file 7: No space left '
-                   "on device [os_error_code='28']")
+ORBAX_DISK_FULL = (
+    'RESOURCE_EXHAUSTED: Error writing "a/0" in OCDBT database at local file "/w/checkpoints/2.orbax-'
+    'checkpoint-tmp/state/ocdbt.process_0/": Failed to write 2400000 bytes to file 7: No space left '
+    "on device [os_error_code='28']"
+)
 
 
 def _state(value: float) -> dict:
@@ -43,7 +45,8 @@ def test_a_full_disk_is_recognised_inside_wrapped_errors():
     except RuntimeError as wrapped:
         assert disk_full_cause(wrapped) == "No space left on device (writing 2.4 MB)"
     assert disk_full_cause(ExceptionGroup("saves", [OSError(errno.ENOSPC, "No space left on device")])) == (
-        "[Errno 28] No space left on device")
+        "[Errno 28] No space left on device"
+    )
     assert disk_full_cause(ValueError("Truncated Zstd-compressed stream")) is None
 
 
@@ -79,8 +82,9 @@ def test_export_on_a_full_disk_leaves_the_previous_export(tmp_path, monkeypatch)
 
     monkeypatch.setattr(export_module, "save_pointvla", disk_full)
     with pytest.raises(DiskFullError) as raised:
-        export_module.write_export(str(previous), None, {"w": np.zeros((1000,), np.float32)}, {}, str(tmp_path),
-                                   None, overwrite=True)
+        export_module.write_export(
+            str(previous), None, {"w": np.zeros((1000,), np.float32)}, {}, str(tmp_path), None, overwrite=True
+        )
     message = str(raised.value)
     assert message.startswith(f"no space left on device while writing the export {previous} (it needs up to 0.0 MB")
     assert "the previous export there is unchanged" in message and "\n" not in message
@@ -94,8 +98,12 @@ def test_a_damaged_latest_checkpoint_names_the_intact_one_and_resume_from_step_u
         checkpointer.save(step, _state(float(step)), {"step": step}, force=True)
     checkpointer.close()
     data = tmp_path / "checkpoints" / "2" / "state"
-    files = [os.path.join(root, name) for root, _, names in os.walk(data) for name in names
-             if os.sep + "d" + os.sep in os.path.join(root, name)]
+    files = [
+        os.path.join(root, name)
+        for root, _, names in os.walk(data)
+        for name in names
+        if os.sep + "d" + os.sep in os.path.join(root, name)
+    ]
     assert files, sorted(os.walk(data))
     for path in files:  # every data file of step 2 truncated, as an interrupted copy leaves it
         with open(path, "r+b") as handle:
@@ -136,5 +144,7 @@ def test_a_dataset_conversion_on_a_full_disk_is_one_line(capsys):
         raise OSError(errno.ENOSPC, "No space left on device")
 
     assert run_conversion(convert) == 2
-    assert capsys.readouterr().err.strip() == ("error: the disk filled up while writing the dataset ([Errno 28] No "
-                                               "space left on device): free space and run it again")
+    assert capsys.readouterr().err.strip() == (
+        "error: the disk filled up while writing the dataset ([Errno 28] No "
+        "space left on device): free space and run it again"
+    )

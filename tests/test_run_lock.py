@@ -88,8 +88,9 @@ def test_train_into_a_held_workdir_is_refused_before_reading_it_in_process(tmp_p
 def test_train_into_a_running_workdir_exits_at_once_naming_the_run(tmp_path, command):
     workdir = tmp_path / "w"
     (workdir / "checkpoints" / "2").mkdir(parents=True)  # the running run's state so far
-    (workdir / "metrics.jsonl").write_text('{"step": 1, "split": "train", "loss": 1.0}\n'
-                                           '{"step": 2, "split": "train", "loss": 0.9}\n')
+    (workdir / "metrics.jsonl").write_text(
+        '{"step": 1, "split": "train", "loss": 1.0}\n{"step": 2, "split": "train", "loss": 0.9}\n'
+    )
     (workdir / "config.json").write_text("{}")
     before = _snapshot(workdir)
     overrides = ["--config.num_steps=44"] if command == "resume_with_more_steps" else ["--config.num_steps=40"]

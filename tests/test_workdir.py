@@ -32,15 +32,15 @@ def test_a_dataset_rewritten_with_the_same_episode_count_is_refused_by_name_a_co
     assert hashed == [touched]
 
     # The same 2 episodes with other numbers, written over the old ones at the same path.
-    write_synthetic_dataset(str(tmp_path / "data"), num_episodes=2, steps=4, image_size=8, num_points=8, seed=1,
-                            overwrite=True)
+    write_synthetic_dataset(
+        str(tmp_path / "data"), num_episodes=2, steps=4, image_size=8, num_points=8, seed=1, overwrite=True
+    )
     with pytest.raises(WorkdirMismatchError) as refused:
         check_dataset_fingerprints(workdir, _config(dataset), resumes=True)
     message = str(refused.value)
     assert f"the datasets changed since the run in workdir {workdir} started" in message
     assert f"dataset 'main' at {dataset}: " in message and ".tfrecord" in message and " changed" in message
     assert "--config.workdir=NEW_DIR" in message
-
 
 
 def test_a_training_workdir_given_as_an_export_or_init_checkpoint_names_its_export(tmp_path):

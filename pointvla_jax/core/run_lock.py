@@ -63,8 +63,10 @@ class DirectoryLock:
             os.makedirs(os.path.dirname(self.path), exist_ok=True)
             handle = open(self.path, "a+")
         except OSError as error:
-            raise PermissionError(f"{self.directory}: cannot create the lock file {self.path} "
-                                  f"({error.strerror or error}); pass a writable directory") from error
+            raise PermissionError(
+                f"{self.directory}: cannot create the lock file {self.path} "
+                f"({error.strerror or error}); pass a writable directory"
+            ) from error
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -73,16 +75,26 @@ class DirectoryLock:
             handle.close()
             raise DirectoryBusyError(
                 f"{self.directory} is in use by {holder}: wait for that run to end, or use another "
-                "directory (two writers would overwrite each other's checkpoints, logs and exports)") from None
+                "directory (two writers would overwrite each other's checkpoints, logs and exports)"
+            ) from None
         except OSError as error:  # a filesystem without locks (some network mounts)
             handle.close()
-            raise PermissionError(f"{self.directory}: cannot lock {self.path} ({error.strerror or error}); "
-                                  "use a directory on a filesystem with file locks") from error
+            raise PermissionError(
+                f"{self.directory}: cannot lock {self.path} ({error.strerror or error}); "
+                "use a directory on a filesystem with file locks"
+            ) from error
         handle.seek(0)
         handle.truncate()
-        json.dump({"host": socket.gethostname(), "pid": os.getpid(), "purpose": self.purpose,
-                   "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                   "command": " ".join(sys.argv)}, handle)
+        json.dump(
+            {
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "purpose": self.purpose,
+                "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "command": " ".join(sys.argv),
+            },
+            handle,
+        )
         handle.flush()
         self._handle = handle
         return self
@@ -105,8 +117,10 @@ def _describe_holder(text: str) -> str:
     """'PURPOSE (pid P on host H, started T)' from the lock file's record, or a plain phrase without one."""
     try:
         record = json.loads(text)
-        return (f"{record['purpose']} (pid {record['pid']} on host {record['host']}, started {record['started']}: "
-                f"{record['command']})")
+        return (
+            f"{record['purpose']} (pid {record['pid']} on host {record['host']}, started {record['started']}: "
+            f"{record['command']})"
+        )
     except (ValueError, KeyError, TypeError):  # the holder has locked but not yet written its record
         return "another process (it is just starting)"
 
