@@ -148,3 +148,24 @@ def test_a_dataset_conversion_on_a_full_disk_is_one_line(capsys):
         "error: the disk filled up while writing the dataset ([Errno 28] No "
         "space left on device): free space and run it again"
     )
+
+
+def test_a_loss_plot_that_does_not_fit_is_a_warning_once_the_run_is_complete(tmp_path, monkeypatch, caplog):
+    import types
+
+    from pointvla_jax.training import loop
+
+    def disk_full(workdir):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(loop, "plot_metrics", disk_full)
+    (tmp_path / "metrics.jsonl").write_text("{}\n")
+    run = types.SimpleNamespace(
+        config=ml_collections.ConfigDict({"export": {"enabled": False}, "num_steps": 1}),
+        workdir=str(tmp_path),
+        is_main=True,
+    )
+    with caplog.at_level("WARNING", logger="pointvla_jax"):
+        result = loop._finish(run, None, 0, 1, "finished", types.SimpleNamespace(path=str(tmp_path / "metrics.jsonl")))
+    assert result["status"] == "finished"
+    assert f"could not write the loss plot into {tmp_path} ([Errno 28] No space left on device)" in caplog.text
