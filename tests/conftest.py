@@ -15,11 +15,43 @@ atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
 os.environ["POINTVLA_JAX_CACHE_DIR"] = _JAX_CACHE
 
 import functools  # noqa: E402
+import re  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_scaledp  # noqa: E402
+
+PYTHON_PROGRAM = re.compile(r"python[0-9.]*")
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """A test without the `e2e` mark may not start a Python program: that is what e2e means
+    (docs/development.md#test-tiers), and it keeps `-m "not e2e"` fast. Checked from the test's setup
+    (its fixtures, session-scoped ones included) to its teardown."""
+    if item.get_closest_marker("e2e"):
+        return (yield)
+    start = subprocess.Popen.__init__
+
+    def refuse_python(popen, args, *rest, **options):
+        words = [args] if isinstance(args, str | bytes | os.PathLike) else list(args)
+        words = [os.fsdecode(word) for word in words]
+        if options.get("shell"):
+            words = " ".join(words).split()
+        if any(word == sys.executable or PYTHON_PROGRAM.fullmatch(os.path.basename(word)) for word in words):
+            pytest.fail(f"{item.nodeid} starts a Python program ({' '.join(words)[:120]}): mark it "
+                        "@pytest.mark.e2e (docs/development.md#test-tiers)", pytrace=False)
+        start(popen, args, *rest, **options)
+
+    subprocess.Popen.__init__ = refuse_python
+    try:
+        return (yield)
+    finally:
+        subprocess.Popen.__init__ = start
+
 
 TINY_EXPERT = dict(depth=4, width=64, num_heads=4, action_dim=14, state_dim=14, cond_dim=48, horizon=10,
                    combine_hidden_dim=96)

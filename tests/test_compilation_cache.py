@@ -36,6 +36,7 @@ def test_default_cache_dir_follows_the_environment(tmp_path):
     assert default_cache_dir({"POINTVLA_JAX_CACHE_DIR": "off"}) is None
 
 
+@pytest.mark.e2e
 def test_a_second_process_loads_from_the_cache(tmp_path):
     cache = tmp_path / "jax_cache"
     env = {**os.environ, "PYTHONPATH": REPO, "XLA_FLAGS": ""}

@@ -334,6 +334,7 @@ def run_train(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
                           text=True, env=env, cwd=REPO, timeout=timeout)
 
 
+@pytest.mark.e2e
 def test_train_refuses_a_bad_config_before_any_work(tmp_path):
     workdir = tmp_path / "run"
     result = run_train(f"--config.workdir={workdir}", "--config.num_steps=0", timeout=120)
@@ -342,6 +343,7 @@ def test_train_refuses_a_bad_config_before_any_work(tmp_path):
     assert "Traceback" not in result.stderr and not workdir.exists()  # no synthetic data, no statistics
 
 
+@pytest.mark.e2e
 def test_quick_start_is_one_command(tmp_path):
     """`python train.py --config configs/tiny.py` on a fresh machine: makes the synthetic data, trains, exports."""
     workdir = tmp_path / "run"

@@ -131,6 +131,7 @@ def test_truncated_and_corrupt_files_raise(tmp_path, checkpoint_dirs):
         load_state_dict(str(lost))
 
 
+@pytest.mark.e2e
 def test_cli_writes_an_orbax_checkpoint_that_reproduces_torch(tmp_path, checkpoint_dirs, torch_head):
     out = tmp_path / "converted"
     result = subprocess.run(
@@ -152,6 +153,7 @@ def test_cli_writes_an_orbax_checkpoint_that_reproduces_torch(tmp_path, checkpoi
     np.testing.assert_allclose(np.asarray(ours), expected, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.e2e
 def test_cli_reports_checkpoint_errors(tmp_path):
     (tmp_path / "model.safetensors").write_bytes(b"\x00" * 4)
     result = subprocess.run([sys.executable, "-m", "pointvla_jax.convert", "scaledp", "--checkpoint",
@@ -192,6 +194,7 @@ def test_nan_and_inf_weights_are_refused_by_name(state_dict, config):
         params_from_state_dict(tensors, shapes, what="fusion")
 
 
+@pytest.mark.e2e
 def test_cli_refuses_an_existing_out_unless_overwrite_and_replaces_it_whole(tmp_path, checkpoint_dirs):
     out = tmp_path / "converted"
     args = [sys.executable, "-m", "pointvla_jax.convert", "scaledp", "--checkpoint",

@@ -95,6 +95,7 @@ def test_own_schema_needs_no_key_map(data_root):
     assert keys.reasoning == "reasoning" and keys.point_dim == 6
 
 
+@pytest.mark.e2e
 def test_one_training_step_on_the_openx_dataset_with_the_key_map_from_the_command_line(openx):
     workdir = openx["root"] / "train"
     images = repr(dict(OPENX_KEY_MAP["images"]))

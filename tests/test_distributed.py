@@ -80,6 +80,7 @@ def _two_processes(command, root) -> list[str]:
     return outputs
 
 
+@pytest.mark.e2e
 def test_step_over_two_processes_equals_one_device(tmp_path):
     """The real FSDP step over 2 processes x 4 devices, each feeding its own rows (of different reasoning
     lengths), gives the losses and gradient norms of one device running the whole batch."""
@@ -114,6 +115,7 @@ def train_run(tmp_path_factory):
     return root / "multi", _two_processes(command, root)
 
 
+@pytest.mark.e2e
 def test_train_py_runs_as_two_processes(train_run):
     from pointvla_jax.training.metrics_log import read_metrics
 
@@ -125,6 +127,7 @@ def test_train_py_runs_as_two_processes(train_run):
     assert os.listdir(workdir / "checkpoints") == [str(STEPS)]
 
 
+@pytest.mark.e2e
 def test_train_py_stops_on_bad_variables_before_any_work(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env.update(JAX_PLATFORMS="cpu", **launch(num_processes="2", process_id="1"))

@@ -44,6 +44,7 @@ def export(tmp_path_factory):
     return dict(root=root, dir=str(root / "train" / "export"), run=run, data_flag=data_flag)
 
 
+@pytest.mark.e2e
 def test_sim_process_does_not_import_tensorflow(export):
     code = ("import sys; import pointvla_jax.eval, pointvla_jax.eval.closed_loop, pointvla_jax.eval.policy, "
             "pointvla_jax.sim.env, pointvla_jax.sim.rollout, configs.tiny; "
@@ -51,6 +52,7 @@ def test_sim_process_does_not_import_tensorflow(export):
     export["run"]("-c", code)
 
 
+@pytest.mark.e2e
 def test_eval_runs_short_closed_loop_episodes(export):
     out = export["root"] / "sim"
     export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}", "--config.num_episodes=1",
@@ -72,6 +74,7 @@ def test_eval_runs_short_closed_loop_episodes(export):
     assert set(photo["photo"]) == {"criterion_met_rate", "average_reaches", "average_grasp_attempts"}
 
 
+@pytest.mark.e2e
 def test_eval_offline_writes_per_step_and_per_dim_errors(export):
     out = export["root"] / "offline"
     export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}", f"--config.output_dir={out}",
@@ -87,6 +90,7 @@ def test_eval_offline_writes_per_step_and_per_dim_errors(export):
     assert (out / "offline_errors.png").stat().st_size > 0
 
 
+@pytest.mark.e2e
 def test_skip_blocks_curves_and_recommendation(export):
     from pointvla_jax.eval.skip_blocks import recommend, skippable
 
@@ -113,6 +117,7 @@ def test_skip_blocks_curves_and_recommendation(export):
     assert f'inject_blocks="{expected}"' in done.stdout
 
 
+@pytest.mark.e2e
 def test_skip_blocks_sim_metric_refuses_a_model_that_never_succeeds(export):
     # The tiny random model cannot succeed in 6 steps: the baseline is scored first and stops the run.
     out = export["root"] / "skip_sim"
@@ -190,6 +195,7 @@ def test_bad_evaluation_inputs(tmp_path):
         VLAPolicy(policy, {"top": "top"})
 
 
+@pytest.mark.e2e
 def test_learning_curve_evaluates_each_step_export_once(export):
     import shutil
 

@@ -19,6 +19,8 @@ from pointvla_jax.data.synthetic import write_synthetic_dataset
 from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
 from pointvla_jax.training.metrics_log import read_metrics
 
+pytestmark = pytest.mark.e2e  # every case runs train.py in a subprocess
+
 STEPS = 3
 
 

@@ -428,6 +428,7 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+@pytest.mark.e2e
 def test_cli_server_and_eval_through_it_give_the_in_process_numbers(real):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
     env.pop("XLA_FLAGS", None)
@@ -490,6 +491,7 @@ def test_eval_policy_server_key_is_checked(real):
             assert client.metadata["cameras"] == real["policy"].metadata["cameras"]
 
 
+@pytest.mark.e2e
 def test_cli_refuses_a_missing_checkpoint_in_one_line_after_enabling_the_compilation_cache(tmp_path):
     cache = tmp_path / "jax_cache"
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "POINTVLA_JAX_CACHE_DIR": str(cache)}
@@ -500,6 +502,7 @@ def test_cli_refuses_a_missing_checkpoint_in_one_line_after_enabling_the_compila
     assert cache.is_dir(), "the server did not turn on the persistent compilation cache"
 
 
+@pytest.mark.e2e
 def test_cli_names_an_unusable_cache_folder_in_one_line(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")

@@ -80,6 +80,7 @@ def test_run_episode_with_a_trivial_policy(sim, mode, tmp_path):
     assert all(cloud == (256, 3) and image == (48, 64, 3) for _, cloud, image in out["seen"])
 
 
+@pytest.mark.e2e
 def test_make_demos_writes_a_loadable_rlds_dataset(tmp_path):
     command = [sys.executable, "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube",
                "--episodes-per-task", "1", "--output", str(tmp_path), "--name", "demo", "--cameras", "top",

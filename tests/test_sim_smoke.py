@@ -12,6 +12,8 @@ import os
 import pytest
 from command_helpers import REPO, command_runner
 
+pytestmark = pytest.mark.e2e  # make_demos, train.py and eval.py as a user runs them
+
 SMOKE = os.path.join(REPO, "configs", "sim_2d.py") + ":smoke"
 
 

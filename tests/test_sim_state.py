@@ -131,6 +131,7 @@ def test_make_demos_object_state_needs_one_state_width():
     assert parse_args(["--tasks", "insertion", "--object-state", "--output", "/tmp/unused"]).object_state
 
 
+@pytest.mark.e2e
 def test_state_only_demos_train_and_one_closed_loop_episode(tmp_path):
     """The reference's three commands on configs/sim_state.py:smoke: 1 demo with object state, 3 training
     steps, one 20-step closed-loop episode without cameras (a smoke test, not a success test)."""

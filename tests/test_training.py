@@ -11,6 +11,8 @@ from train_runs import run_train, subprocess_env
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 from pointvla_jax.training.metrics_log import read_metrics
 
+pytestmark = pytest.mark.e2e  # every case runs train.py in a subprocess
+
 STEPS = 4
 
 
