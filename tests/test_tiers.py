@@ -11,9 +11,13 @@ that starts a Python program is e2e by definition (tests/conftest.py fails it wi
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 import tomllib
 from functools import cache
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = REPO / "tests"
@@ -74,9 +78,12 @@ def statement_imports(statements: list[ast.stmt], module: str, is_package: bool)
 
 
 def body_imports(function: ast.FunctionDef, module: str) -> set[str]:
-    """Every import anywhere in a function (its nested functions included)."""
-    return {name for node in ast.walk(function) if isinstance(node, ast.Import | ast.ImportFrom)
-            for name in imported_names(node, module, False)}
+    """Every import anywhere in a function (its nested functions and decorators included), and every string that
+    names a module (importlib.import_module("configs.tiny"), a parametrized module name)."""
+    loaded = {name for node in ast.walk(function) if isinstance(node, ast.Import | ast.ImportFrom)
+              for name in imported_names(node, module, False)}
+    named = {node.value for node in ast.walk(function) if isinstance(node, ast.Constant) and node.value in MODULES}
+    return loaded | {".".join(name.split(".")[: i + 1]) for name in named for i in range(name.count(".") + 1)}
 
 
 @cache
@@ -170,6 +177,19 @@ def test_the_e2e_marker_is_registered_and_markers_are_strict():
     assert any(marker.split(":")[0].strip() == "e2e" for marker in options["markers"])
     addopts = options["addopts"]
     assert "--strict-markers" in (addopts.split() if isinstance(addopts, str) else addopts)
+
+
+def test_a_test_without_the_mark_may_not_start_a_python_program():
+    with pytest.raises(pytest.fail.Exception, match="starts a Python program .*: mark it @pytest.mark.e2e"):
+        subprocess.run([sys.executable, "-c", "pass"])
+    with pytest.raises(pytest.fail.Exception, match="mark it @pytest.mark.e2e"):
+        subprocess.run("exec python3 -c pass", shell=True)
+    assert subprocess.run(["true"]).returncode == 0  # other programs may run
+
+
+@pytest.mark.e2e
+def test_a_test_with_the_mark_may():
+    assert subprocess.run([sys.executable, "-c", "pass"]).returncode == 0
 
 
 def test_the_reach_follows_marks_fixtures_and_module_imports():
