@@ -8,6 +8,7 @@ import tempfile
 # Must happen before jax is imported anywhere.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # as the CLIs set it (core.tensorflow_env)
 # The CLIs run here (often as subprocesses) enable JAX's persistent compilation cache: point it at a
 # folder of this test session, never the user's cache (it also lets repeated CLI runs share compilations).
 _JAX_CACHE = tempfile.mkdtemp(prefix="pointvla_test_jax_cache_")
