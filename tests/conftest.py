@@ -28,6 +28,19 @@ from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_scaledp  # 
 PYTHON_PROGRAM = re.compile(r"python[0-9.]*")
 
 
+def is_python_script(word: str) -> bool:
+    """A program whose `#!` line runs Python: pip's console scripts (`pointvla-train`), `./train.py`."""
+    path = shutil.which(word) if os.sep not in word else word
+    if not path or not os.path.isfile(path):
+        return False
+    try:
+        with open(path, "rb") as program:
+            first_line = program.readline(256)
+    except OSError:
+        return False
+    return first_line.startswith(b"#!") and b"python" in first_line
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """A test without the `e2e` mark may not start a Python program: that is what e2e means
@@ -42,7 +55,8 @@ def pytest_runtest_protocol(item, nextitem):
         words = [os.fsdecode(word) for word in words]
         if options.get("shell"):
             words = " ".join(words).split()
-        if any(word == sys.executable or PYTHON_PROGRAM.fullmatch(os.path.basename(word)) for word in words):
+        if any(word == sys.executable or PYTHON_PROGRAM.fullmatch(os.path.basename(word)) or is_python_script(word)
+               for word in words):
             pytest.fail(f"{item.nodeid} starts a Python program ({' '.join(words)[:120]}): mark it "
                         "@pytest.mark.e2e (docs/development.md#test-tiers)", pytrace=False)
         start(popen, args, *rest, **options)

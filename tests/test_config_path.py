@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 from command_helpers import REPO
 
 from pointvla_jax.cli.config_path import add_config_package_to_path, config_file_arg
@@ -25,6 +26,7 @@ def test_the_parent_of_the_config_folder_goes_first_once():
     assert path == [REPO, "/elsewhere"]
 
 
+@pytest.mark.e2e
 def test_the_console_script_loads_a_project_config_from_another_folder(tmp_path):
     """`pointvla-train` (pip's entry point, not `python train.py`) reads configs/tiny.py, which imports configs."""
     script = os.path.join(os.path.dirname(sys.executable), "pointvla-train")

@@ -12,7 +12,10 @@ import subprocess
 import sys
 import time
 
+import pytest
 from command_helpers import REPO
+
+pytestmark = pytest.mark.e2e  # both start a CLI as users do, under python -X importtime
 
 HEAVY = {"tensorflow", "torch", "transformers"}
 EXPORT = os.path.join(REPO, "experiments", "sim", "export_2d")

@@ -179,11 +179,16 @@ def test_the_e2e_marker_is_registered_and_markers_are_strict():
     assert "--strict-markers" in (addopts.split() if isinstance(addopts, str) else addopts)
 
 
-def test_a_test_without_the_mark_may_not_start_a_python_program():
+def test_a_test_without_the_mark_may_not_start_a_python_program(tmp_path):
     with pytest.raises(pytest.fail.Exception, match="starts a Python program .*: mark it @pytest.mark.e2e"):
         subprocess.run([sys.executable, "-c", "pass"])
     with pytest.raises(pytest.fail.Exception, match="mark it @pytest.mark.e2e"):
         subprocess.run("exec python3 -c pass", shell=True)
+    script = tmp_path / "console-script"  # as pip writes one (pointvla-train)
+    script.write_text(f"#!{sys.executable}\nprint('hi')\n")
+    script.chmod(0o755)
+    with pytest.raises(pytest.fail.Exception, match="mark it @pytest.mark.e2e"):
+        subprocess.run([script, "--help"])
     assert subprocess.run(["true"]).returncode == 0  # other programs may run
 
 
