@@ -6,6 +6,15 @@ import subprocess
 import sys
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The tests' XLA:CPU flags (tests/conftest.py): skip LLVM's optimisation of the generated kernels, which is most of
+# a tiny program's compile, as a CPU dry run does (pointvla_jax/training/dry_run_flags.py).
+FAST_COMPILE_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+
+
+def xla_flags(devices: int = 1) -> str:
+    """XLA_FLAGS of a test's subprocess: `devices` virtual CPU devices (1: as a user's laptop), compiled fast."""
+    count = [f"--xla_force_host_platform_device_count={devices}"] if devices > 1 else []
+    return " ".join([*count, *FAST_COMPILE_XLA_FLAGS])
 
 
 def command_runner(tmp_path):
@@ -13,7 +22,7 @@ def command_runner(tmp_path):
     fails the test with the command's stderr tail when it exits non-zero."""
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"), "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": REPO, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()
 
     def run(*args):
         done = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=REPO, timeout=600)

@@ -5,8 +5,12 @@ import os
 import shutil
 import tempfile
 
-# Must happen before jax is imported anywhere.
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+from command_helpers import FAST_COMPILE_XLA_FLAGS  # noqa: E402  (imports neither jax nor the package)
+
+# Must happen before jax is imported anywhere. The tests' programs are tiny, so most of their time is XLA:CPU
+# compiling: LLVM's optimisation of the generated kernels is skipped (FAST_COMPILE_XLA_FLAGS), as a CPU dry run
+# does: the HLO programs stay as they are (fast math stays off), and a compile takes about a third less.
+os.environ.setdefault("XLA_FLAGS", " ".join(["--xla_force_host_platform_device_count=8", *FAST_COMPILE_XLA_FLAGS]))
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # as the CLIs set it (core.tensorflow_env)
 # The CLIs run here (often as subprocesses) enable JAX's persistent compilation cache: point it at a

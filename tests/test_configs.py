@@ -12,6 +12,7 @@ import sys
 import ml_collections
 import pytest
 from absl import flags
+from command_helpers import xla_flags
 from ml_collections import config_flags
 
 from pointvla_jax.cli.config import validate_config
@@ -330,7 +331,7 @@ def test_tiny_eval_defaults_fit_and_long_prompts_are_refused(fake_tiny_export):
 
 def run_train(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)  # one CPU device, as a user's laptop
+    env["XLA_FLAGS"] = xla_flags()  # one CPU device, as a user's laptop
     return subprocess.run([sys.executable, "train.py", "--config", "configs/tiny.py", *args], capture_output=True,
                           text=True, env=env, cwd=REPO, timeout=timeout)
 

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from command_helpers import xla_flags
 
 from pointvla_jax.training.distributed import ProcessGroup, explicit_process_group, platform_launcher
 
@@ -54,7 +55,7 @@ def _free_port() -> int:
 
 def _clean_env(root, devices: int) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(devices),
                JAX_COMPILATION_CACHE_DIR=str(root / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                PYTHONPATH=os.pathsep.join(filter(None, [REPO, os.environ.get("PYTHONPATH")])))
     return env

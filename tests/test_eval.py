@@ -12,6 +12,7 @@ import types
 
 import numpy as np
 import pytest
+from command_helpers import xla_flags
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 
@@ -29,7 +30,7 @@ def export(tmp_path_factory):
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=6, steps=20, num_points=128)
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(root / "jax_cache"),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()
 
     def run(*args, check=True):
         result = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=REPO,

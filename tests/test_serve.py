@@ -19,6 +19,7 @@ import urllib.request
 import msgpack
 import numpy as np
 import pytest
+from command_helpers import xla_flags
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -431,7 +432,7 @@ def free_port() -> int:
 @pytest.mark.e2e
 def test_cli_server_and_eval_through_it_give_the_in_process_numbers(real):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()
     port = free_port()
     log_path = real["root"] / "server.log"
     with open(log_path, "w") as log:

@@ -8,6 +8,8 @@ import os
 import subprocess
 import sys
 
+from command_helpers import xla_flags
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -18,9 +20,7 @@ def subprocess_env(devices: int = 1, **extra: str) -> dict:
     so every run of the session shares compilations.
     """
     env = {**os.environ, "JAX_PLATFORMS": "cpu", **extra}
-    env.pop("XLA_FLAGS", None)  # one CPU device unless asked, as a user's laptop
-    if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = xla_flags(devices)  # one CPU device unless asked, as a user's laptop
     return env
 
 
