@@ -61,7 +61,10 @@ def run(mesh, rows: slice, step_args: tuple, state, processor, config) -> tuple[
 
 def main(processor_dir: str, out_path: str) -> None:
     config = tiny.get_config()
-    config.model.expert.inject_blocks = ()
+    # One LM layer and a 2-block expert: the check is of the step's layout over processes, which depth does not
+    # change, and both processes compile two steps (multi-process and one device).
+    config.model.vlm.text.num_hidden_layers = 1
+    config.model.expert.depth, config.model.expert.inject_blocks = 2, ()
     processor = make_processor(config, processor_dir)
     policy = policy_config(config, processor)
     from pointvla_jax.models.pointvla import PointVLA

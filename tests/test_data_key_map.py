@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from command_helpers import xla_flags
 from data_helpers import OPENX_KEY_MAP, write_openx_dataset
+from train_runs import SMALL_MODEL
 
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import resolve_keys
@@ -106,7 +107,8 @@ def test_one_training_step_on_the_openx_dataset_with_the_key_map_from_the_comman
     args = [sys.executable, os.path.join(REPO, "train.py"), "--config", os.path.join(REPO, "configs", "tiny.py"),
             f"--config.workdir={workdir}", f"--config.data.datasets.main.path={openx['dir']}", *key_map,
             "--config.num_steps=1", "--config.batch_size=2", "--config.eval_every=0", "--config.log_every=1",
-            "--config.checkpoint_every=1", "--config.export.enabled=false", "--config.data.point_cloud.num_points=32"]
+            "--config.checkpoint_every=1", "--config.export.enabled=false", "--config.data.point_cloud.num_points=32",
+            *SMALL_MODEL]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": xla_flags()}
     result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=REPO, timeout=900)
     assert result.returncode == 0, result.stderr[-4000:]

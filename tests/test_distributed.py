@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 from command_helpers import xla_flags
+from train_runs import SMALL_MODEL
 
 from pointvla_jax.training.distributed import ProcessGroup, explicit_process_group, platform_launcher
 
@@ -112,7 +113,7 @@ def train_run(tmp_path_factory):
                f"--config.workdir={root / 'multi'}", f"--config.data.datasets.main.path={dataset}",
                f"--config.num_steps={STEPS}", "--config.batch_size=8", "--config.log_every=1",
                f"--config.checkpoint_every={STEPS}", "--config.eval_every=0", "--config.export.enabled=false",
-               "--config.model.expert.inject_blocks=()"]
+               "--config.model.expert.inject_blocks=()", *SMALL_MODEL]
     return root / "multi", _two_processes(command, root)
 
 

@@ -27,9 +27,19 @@ REASONINGS = ["", "The red box is on the table.", "The", "The red box", "", "The
 VALID_STEPS = [10, 7, 10, 3, 9, 10, 5, 8]  # the chunk's unpadded steps per row
 
 
+def parallel_config():
+    """configs/tiny.py with one LM layer and a 2-block expert (points into block 1): what these tests compare
+    (layouts, accumulation, remat and attention options) does not depend on depth, and each of them compiles a
+    train step, which takes time in proportion to the layers."""
+    config = get_config()
+    config.model.vlm.text.num_hidden_layers = 1
+    config.model.expert.depth, config.model.expert.inject_blocks = 2, (1,)
+    return config
+
+
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    config = get_config()
+    config = parallel_config()
     processor_dir = str(tmp_path_factory.mktemp("processor"))
     config.processor.path = processor_dir
     processor, model, params = random_policy(config, processor_dir)
@@ -153,7 +163,7 @@ def test_state_is_created_in_its_shardings(setup):
     from pointvla_jax.training.initial_state import random_params, training_setup
 
     model = setup["model"]
-    built = training_setup(get_config(), model, random_params(model.config, jax.random.PRNGKey(0)))
+    built = training_setup(parallel_config(), model, random_params(model.config, jax.random.PRNGKey(0)))
     placement = JitPlacement(sharding.make_mesh(fsdp=4), built.abstract_state, min_shard_bytes=1024)
     state = placement.create_state(built.init_state)
     leaves, shardings = jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(placement.state_shardings)

@@ -106,7 +106,7 @@ def test_export_loads_and_samples_actions(runs):
 
 def test_pointvla_from_2d_export_keeps_the_frozen_expert(runs):
     source = runs["root"] / "full" / "export"
-    runs["train"]("pointvla", f"--config.init_checkpoint={source}", "--config.model.expert.inject_blocks=(2,)",
+    runs["train"]("pointvla", f"--config.init_checkpoint={source}", "--config.model.expert.inject_blocks=(1,)",
                   "--config.freeze=pointvla", "--config.stop_after_steps=0")
     from pointvla_jax.policy import load_pointvla
 
@@ -123,7 +123,7 @@ def test_pointvla_from_2d_export_keeps_the_frozen_expert(runs):
         else:
             np.testing.assert_array_equal(leaf, flat_before[path], err_msg=name)
     assert all(changed) and changed
-    adapter = after["expert"]["injector"]["blocks_2"]["adapter_out"]["kernel"]
+    adapter = after["expert"]["injector"]["blocks_1"]["adapter_out"]["kernel"]
     assert np.abs(adapter).max() > 0  # the zero-initialised adapter has learned
 
 
