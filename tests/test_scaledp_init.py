@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jitted_expert
 
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPBlock, init_scaledp
 
@@ -40,9 +41,10 @@ def test_untrained_expert_predicts_zero_noise_but_its_output_layer_learns(params
               jax.random.normal(keys[1], (2, cfg.cond_dim)), jax.random.normal(keys[2], (2, cfg.state_dim)),
               jax.random.normal(keys[3], (2, 16, cfg.point_dim)))
     model = ScaleDP(cfg)
-    np.testing.assert_array_equal(model.apply({"params": params}, *inputs), 0.0)
+    np.testing.assert_array_equal(jitted_expert(cfg)(params, *inputs), 0.0)
     noise = jax.random.normal(keys[4], (2, cfg.horizon, cfg.action_dim))
-    grads = jax.grad(lambda p: jnp.mean((model.apply({"params": p}, *inputs) - noise) ** 2))(params)
+    # Under jit: one compile instead of one per operation (eager, the test took 23 s on the 2 shared cores).
+    grads = jax.jit(jax.grad(lambda p: jnp.mean((model.apply({"params": p}, *inputs) - noise) ** 2)))(params)
     # adaLN-Zero: only the zero output layer gets a gradient on the first step; it then opens the rest.
     assert np.abs(grads["final_layer"]["linear"]["kernel"]).max() > 1e-3
     assert not np.any(grads["blocks_0"]["attn"]["qkv"]["kernel"])
