@@ -108,7 +108,7 @@ def test_one_training_step_on_the_openx_dataset_with_the_key_map_from_the_comman
             f"--config.workdir={workdir}", f"--config.data.datasets.main.path={openx['dir']}", *key_map,
             "--config.num_steps=1", "--config.batch_size=2", "--config.eval_every=0", "--config.log_every=1",
             "--config.checkpoint_every=1", "--config.export.enabled=false", "--config.data.point_cloud.num_points=32",
-            *SMALL_MODEL]
+            *SMALL_MODEL, "--config.model.expert.inject_blocks=(1,)"]  # the points into the smaller expert
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": xla_flags()}
     result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=REPO, timeout=900)
     assert result.returncode == 0, result.stderr[-4000:]
