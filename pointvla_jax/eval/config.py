@@ -14,8 +14,9 @@ its `processor` and `data` sections say how observations reach the model.
   eval.policy_server  ws://HOST:PORT of a policy server (pointvla_jax.serve) to run the closed loop
                     through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
-  eval.sim.*        tasks, variants, platform_heights, cameras, image_size, point_cloud_cameras,
-                    object_state, max_steps, execution, execute_steps, query_every, decay, first_seed, video, ...
+  eval.sim.*        tasks, variants, platform_heights, platform_height_range, cameras, image_size,
+                    depth_size, point_cloud_cameras, remove_robot_points, object_state, max_steps, execution,
+                    execute_steps, query_every, decay, first_seed, video, ...
 
 Nothing here imports MuJoCo or TensorFlow; the simulation's (MuJoCo-free) config modules are
 imported only by the functions that build scenes, so training configs load without the sim extra.
@@ -53,11 +54,17 @@ def get_eval_config() -> ml_collections.ConfigDict:
         offline=dict(split="val", max_batches=0, frame_stride=1),
         sim=dict(
             tasks=("transfer_cube", "insertion"),
-            variants=("standard",),  # any of "standard", "height" (one per platform height), "photo"
+            # any of "standard", "height" (one per platform height), "height_range", "photo"
+            variants=("standard",),
             platform_heights=(0.052,),  # metres (paper: 3 mm in training, 52 mm at test)
+            # metres (low, high): "height_range" draws each episode's height uniformly from it, from the
+            # episode's seed (the same scenes for every model; 0 is the table)
+            platform_height_range=(0.0, 0.1),
             cameras={},  # policy camera → scene camera; {}: the same names
             image_size=(120, 160),  # (H, W) rendered; the processor resizes to its camera sizes
+            depth_size=(),  # (H, W) of the point cloud's depth renders; (): image_size (make_demos --depth-size)
             point_cloud_cameras=("top",),  # depth cameras of the point cloud (a 2D policy renders none)
+            remove_robot_points=False,  # drop the arms' points from the cloud (make_demos --remove-robot-points)
             object_state=False,  # the state continues with the objects' poses (SimConfig.object_state)
             max_steps=0,  # 0: the task's episode length (400)
             execution="chunk",  # or "temporal_ensemble"
@@ -143,6 +150,9 @@ def scene_variants(config: ml_collections.ConfigDict) -> list[Variant]:
             if not sim.platform_heights:
                 raise ValueError("config.eval.sim.variants has 'height' but platform_heights is empty")
             variants += [Variant("height", platform_height=float(h)) for h in sim.platform_heights]
+        elif kind == "height_range":
+            variants.append(Variant("height_range", platform_height_range=tuple(float(h) for h in
+                                                                                 sim.platform_height_range)))
         else:
             variants.append(Variant(kind))
     if not variants:
@@ -177,8 +187,9 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: i
     cameras = tuple(dict.fromkeys(camera_map(config).values()))  # in order, each scene camera once
     if use_points and not sim.point_cloud_cameras:
         raise ValueError("the policy reads point clouds but config.eval.sim.point_cloud_cameras is empty")
-    common = dict(cameras=cameras, image_size=tuple(sim.image_size),
+    common = dict(cameras=cameras, image_size=tuple(sim.image_size), depth_size=tuple(sim.depth_size) or None,
                   point_cloud_cameras=tuple(sim.point_cloud_cameras) if use_points else (),
+                  remove_robot_points=bool(sim.remove_robot_points),
                   num_points=points.num_points, point_dim=points.point_dim, sampling=points.sampling,
                   crop_low=tuple(points.crop_low), crop_high=tuple(points.crop_high),
                   episode_len=sim.max_steps or None, object_state=bool(sim.object_state))

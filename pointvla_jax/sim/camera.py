@@ -1,4 +1,4 @@
-"""MuJoCo cameras: intrinsics, extrinsics, RGB and depth rendering, depth → world point cloud.
+"""MuJoCo cameras: intrinsics, extrinsics, RGB, depth and segmentation rendering, depth → world point cloud.
 
 MuJoCo cameras look along their −z axis with +y up (OpenGL convention); `cam_xmat`'s
 columns are the camera axes in the world frame. The vertical field of view `fovy` and the
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import mujoco
 import numpy as np
 
 from pointvla_jax.points import depth_to_points
@@ -59,8 +60,17 @@ def render_depth(physics, camera: str, size: Sequence[int]) -> np.ndarray:
                                      depth=True), np.float32)
 
 
+def render_segmentation(physics, camera: str, size: Sequence[int]) -> np.ndarray:
+    """(H, W) int32 id of the geom seen at each pixel of `camera` at size (H, W), -1 where none is."""
+    height, width = size
+    labels = np.asarray(physics.render(height=height, width=width, camera_id=camera_id(physics, camera),
+                                       segmentation=True))
+    return np.where(labels[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, labels[..., 0], -1).astype(np.int32)
+
+
 def world_points(physics, cameras: Sequence[str], size: Sequence[int],
-                 images: Mapping[str, np.ndarray] | None = None, max_depth: float = 3.0) -> np.ndarray:
+                 images: Mapping[str, np.ndarray] | None = None, max_depth: float = 3.0,
+                 exclude_geoms: Sequence[int] = ()) -> np.ndarray:
     """Back-projects each camera's depth render into the world frame and concatenates the clouds.
 
     Args:
@@ -69,12 +79,17 @@ def world_points(physics, cameras: Sequence[str], size: Sequence[int],
       images: {camera: (H, W, 3) uint8} registered RGB renders of the same size; when given for
         every camera, rgb in [0, 1] is appended to each point.
       max_depth: depths beyond it (the background, beyond the far wall) are dropped, metres.
+      exclude_geoms: geom ids whose pixels give no point (a segmentation render of the same size
+        tells them; e.g. the robot's own geoms, `scenes.robot_geoms`).
     Returns:
       (M, 3) float32 xyz, or (M, 6) with rgb.
     """
     clouds = []
     for camera in cameras:
         depth = render_depth(physics, camera, size)
+        if len(exclude_geoms):
+            # depth_to_points keeps no point where the depth is 0 (no measurement).
+            depth = np.where(np.isin(render_segmentation(physics, camera, size), exclude_geoms), 0.0, depth)
         rgb = None if images is None else images[camera]
         clouds.append(depth_to_points(depth, intrinsics(physics, camera, *size), extrinsics(physics, camera),
                                       rgb=rgb, convention="opengl", max_depth=max_depth))

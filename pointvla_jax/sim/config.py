@@ -13,40 +13,91 @@ import numpy as np
 from pointvla_jax.points import SAMPLING_METHODS
 from pointvla_jax.sim.tasks import get_task, state_names
 
-VARIANT_KINDS = ("standard", "height", "photo")
+VARIANT_KINDS = ("standard", "height", "height_range", "photo")
+PLATFORM_KINDS = ("height", "height_range")  # the variants whose objects stand on platforms
+# Platform heights are metres: a larger one is taken for millimetres given by mistake.
+MAX_PLATFORM_HEIGHT = 0.5
+# Mixed into the episode seed to draw its platform height: a stream of its own, independent of the
+# object poses that gym-aloha draws from the same seed.
+PLATFORM_HEIGHT_STREAM = 0x50_1A7F
 
 
 @dataclasses.dataclass(frozen=True)
 class Variant:
-    """A scene variant: "standard", "height" (objects on a platform) or "photo" (flat visual-only
-    plates); `pointvla_jax.sim.scenes` describes how each is built. Lengths in metres."""
+    """A scene variant: "standard", "height" (objects on a platform of one height), "height_range"
+    (a platform height per episode, drawn from its seed) or "photo" (flat visual-only plates);
+    `pointvla_jax.sim.scenes` describes how each is built. Lengths in metres.
+
+    Attributes:
+      platform_height: the "height" variant's platform height, in (0, MAX_PLATFORM_HEIGHT].
+      platform_height_range: the "height_range" variant's (low, high), 0 <= low < high <=
+        MAX_PLATFORM_HEIGHT: each episode's height is uniform in [low, high) (`platform_height_for`);
+        a height of 0 puts the objects on the table (the platform is switched off).
+      platform_margin: added to each side of the object's footprint to make the platform's.
+      photo_thickness: the photo variant's plate thickness, in (0, 0.01).
+    """
 
     kind: str = "standard"
     platform_height: float = 0.0
+    platform_height_range: tuple[float, float] | None = None
     platform_margin: float = 0.0
     photo_thickness: float = 0.001
 
     def __post_init__(self):
         if self.kind not in VARIANT_KINDS:
             raise ValueError(f"unknown scene variant {self.kind!r}; expected one of {VARIANT_KINDS}")
-        if self.kind == "height" and not self.platform_height > 0:
-            raise ValueError(f"the height variant needs platform_height > 0 (metres), got {self.platform_height}")
+        if self.kind == "height" and not 0 < self.platform_height <= MAX_PLATFORM_HEIGHT:
+            raise ValueError(f"the height variant needs platform_height > 0 and at most {MAX_PLATFORM_HEIGHT} "
+                             f"(metres), got {self.platform_height}")
         if self.kind != "height" and self.platform_height:
             raise ValueError(f"platform_height={self.platform_height} is only used by the height variant, "
                              f"not {self.kind!r}")
+        if self.kind == "height_range":
+            bounds = self.platform_height_range
+            if bounds is None or len(bounds) != 2:
+                raise ValueError(f"the height_range variant needs platform_height_range=(low, high) in metres, "
+                                 f"got {bounds}")
+            low, high = (float(b) for b in bounds)
+            if not 0 <= low < high <= MAX_PLATFORM_HEIGHT:
+                raise ValueError(f"platform_height_range: expected 0 <= low < high <= {MAX_PLATFORM_HEIGHT} "
+                                 f"(metres), got ({low}, {high})")
+            object.__setattr__(self, "platform_height_range", (low, high))
+        elif self.platform_height_range is not None:
+            raise ValueError(f"platform_height_range={self.platform_height_range} is only used by the "
+                             f"height_range variant, not {self.kind!r}")
         if self.platform_margin < 0 or not 0 < self.photo_thickness < 0.01:
             raise ValueError(f"bad variant sizes: platform_margin {self.platform_margin} (>= 0), "
                              f"photo_thickness {self.photo_thickness} (in (0, 0.01) m)")
 
     @property
     def name(self) -> str:
-        return f"height_{self.platform_height * 1000:g}mm" if self.kind == "height" else self.kind
+        if self.kind == "height":
+            return f"height_{self.platform_height * 1000:g}mm"
+        if self.kind == "height_range":
+            low, high = self.platform_height_range
+            return f"height_{low * 1000:g}-{high * 1000:g}mm"
+        return self.kind
+
+    @property
+    def has_platforms(self) -> bool:
+        return self.kind in PLATFORM_KINDS
+
+    def platform_height_for(self, seed: int) -> float:
+        """The platform height (metres) of the episode with `seed`: 0 without platforms, the height
+        variant's own, or for "height_range" a uniform draw in [low, high) from the seed alone (the same
+        seed gives the same height in demonstrations, scripted checks and closed loop)."""
+        if self.kind == "height":
+            return self.platform_height
+        if self.kind != "height_range":
+            return 0.0
+        low, high = self.platform_height_range
+        return float(np.random.default_rng([PLATFORM_HEIGHT_STREAM, int(seed)]).uniform(low, high))
 
 
 SCENE_CAMERAS = ("top", "angle", "left_pillar", "right_pillar", "front_close", "left_wrist", "right_wrist")
 # Table area in front of the robots, world frame (metres): x across, y away from the robots'
 # bases, z up. The lower z keeps the table plane out of the cloud (it is at z = 0 and would
-# take most of the points); the platform of the height variant stays in it.
+# take most of the points); the platforms of the height variants stay in it.
 DEFAULT_CROP_LOW = (-0.45, 0.15, 0.002)
 DEFAULT_CROP_HIGH = (0.45, 1.05, 0.60)
 
@@ -65,6 +116,9 @@ class SimConfig:
       point_dim: 3 (xyz) or 6 (xyz + rgb in [0, 1]; the rgb cameras must be among `cameras`).
       sampling: "uniform" or "farthest".
       crop_low, crop_high: the workspace box, world frame, metres.
+      remove_robot_points: the arms' own geoms give no point (a segmentation render of geom ids beside the
+        depth: the stand-in for a real robot's self-filtering by forward kinematics), in demonstrations and
+        closed loop alike.
       variant: the scene variant (`Variant`).
       episode_len: steps of an episode; None: the task's (400).
       shadow_size, offsamples: MuJoCo render quality (see `scenes.build_physics`).
@@ -83,6 +137,7 @@ class SimConfig:
     sampling: str = "uniform"
     crop_low: tuple[float, float, float] = DEFAULT_CROP_LOW
     crop_high: tuple[float, float, float] = DEFAULT_CROP_HIGH
+    remove_robot_points: bool = False
     variant: Variant = Variant()
     episode_len: int | None = None
     shadow_size: int = 0
@@ -135,3 +190,34 @@ class SimConfig:
     def state_dim(self) -> int:
         """Length of an observation's state: 14 (robot), + 7 per task object with `object_state`."""
         return len(state_names(get_task(self.task), self.object_state))
+
+
+FILE_PATH_SCHEME = "sim://"
+
+
+def demo_file_path(config: SimConfig, seed: int, platform_height: float) -> str:
+    """The `episode_metadata/file_path` of the demonstration of `seed`: "sim://TASK/VARIANT/seed=SEED", and in
+    the height_range variant "sim://TASK/VARIANT/seed=SEED/platform_height=H" (H metres, Python's shortest
+    repr, which reads back to the same float; the seed alone also redraws it, `Variant.platform_height_for`)."""
+    path = f"{FILE_PATH_SCHEME}{config.task}/{config.variant.name}/seed={seed}"
+    if config.variant.kind == "height_range":
+        path += f"/platform_height={float(platform_height)!r}"
+    return path
+
+
+def parse_demo_file_path(path: str) -> dict:
+    """Reads a demonstration's `file_path` back: {"task", "variant" (its name), "seed" int,
+    "platform_height" float metres (only when the path records one)}; a ValueError names a bad path."""
+    if not path.startswith(FILE_PATH_SCHEME):
+        raise ValueError(f"not a simulated demonstration's file_path (expected {FILE_PATH_SCHEME}...): {path!r}")
+    parts = path[len(FILE_PATH_SCHEME):].split("/")
+    if len(parts) not in (3, 4) or not parts[2].startswith("seed=") or (
+            len(parts) == 4 and not parts[3].startswith("platform_height=")):
+        raise ValueError(f"file_path {path!r}: expected sim://TASK/VARIANT/seed=SEED[/platform_height=H]")
+    try:
+        out = {"task": parts[0], "variant": parts[1], "seed": int(parts[2][len("seed="):])}
+        if len(parts) == 4:
+            out["platform_height"] = float(parts[3][len("platform_height="):])
+    except ValueError:
+        raise ValueError(f"file_path {path!r}: the seed must be an int and the platform height a float") from None
+    return out

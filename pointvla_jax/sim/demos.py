@@ -4,6 +4,10 @@ Per seed: plan in the mocap scene (`scripted`), replay the joint trajectory in t
 scene without rendering to check it succeeds, and only then replay it again rendering an
 observation at every step (physics is deterministic, so the two replays agree; the recorded
 one is checked too). Failed demonstrations are counted and skipped, never written.
+
+An episode's `file_path` (its RLDS `episode_metadata`) names its task, variant, seed and, in the
+height_range variant, its platform height (`config.demo_file_path`, read back by
+`config.parse_demo_file_path`).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import time
 
 import numpy as np
 
-from pointvla_jax.sim.config import SimConfig
+from pointvla_jax.sim.config import SimConfig, demo_file_path
 from pointvla_jax.sim.env import AlohaSimEnv
 from pointvla_jax.sim.photo import PhotoMonitor
 from pointvla_jax.sim.scripted import ScriptedDemonstrator
@@ -21,9 +25,11 @@ from pointvla_jax.sim.scripted import ScriptedDemonstrator
 
 @dataclasses.dataclass(frozen=True)
 class DemoAttempt:
-    """How one scripted attempt went: the seed, whether it succeeded, its stage, and the seconds spent."""
+    """How one scripted attempt went: the seed, its platform height (metres, 0 without platforms),
+    whether it succeeded, its stage, and the seconds spent."""
 
     seed: int
+    platform_height: float
     success: bool
     stages_completed: int
     plan_seconds: float
@@ -31,12 +37,16 @@ class DemoAttempt:
 
 
 class DemoRecorder:
-    """Makes episodes of one task (and scene variant) from seeds."""
+    """Makes episodes of one task (and scene variant) from seeds.
 
-    def __init__(self, config: SimConfig):
+    `assumed_platform_height` makes the scripted policy height-blind (`ScriptedDemonstrator`); only
+    for checks (`check`): such demonstrations are not recorded.
+    """
+
+    def __init__(self, config: SimConfig, assumed_platform_height: float | None = None):
         self.config = config
         self.env = AlohaSimEnv(config)
-        self.demonstrator = ScriptedDemonstrator(config)
+        self.demonstrator = ScriptedDemonstrator(config, assumed_platform_height)
 
     def _replay(self, actions: np.ndarray, seed: int, record: bool):
         """Returns the observations (if recorded), the highest reward stage, and the photo
@@ -67,8 +77,11 @@ class DemoRecorder:
         plan = self.demonstrator.plan(seed)
         _, stages, photo_success = self._replay(plan.joint_actions, seed, record=False)
         success = stages >= self.env.task.max_reward if photo_success is None else photo_success
-        attempt = DemoAttempt(seed=seed, success=success, stages_completed=stages,
-                              plan_seconds=time.perf_counter() - start, record_seconds=0.0)
+        if self.env.platform_height != plan.platform_height:  # both draw it from the seed
+            raise RuntimeError(f"seed {seed}: the replay's platform height {self.env.platform_height} is not the "
+                               f"plan's {plan.platform_height}")
+        attempt = DemoAttempt(seed=seed, platform_height=plan.platform_height, success=success,
+                              stages_completed=stages, plan_seconds=time.perf_counter() - start, record_seconds=0.0)
         return plan.joint_actions, attempt
 
     def record(self, seed: int) -> tuple[dict | None, DemoAttempt]:
@@ -78,26 +91,29 @@ class DemoRecorder:
           (episode, attempt): episode is None when the demonstration failed, else the writer's
           dict: images {camera: uint8 (T, H, W, 3)}, state float32 (T, config.state_dim: 14, + the object
           poses with `object_state`), action float32 (T, 14), point_cloud: T float32 (N_t, C) (absent
-          without point cloud cameras), language_instruction str, file_path "sim://TASK/VARIANT/seed=SEED".
+          without point cloud cameras), language_instruction str, file_path (`config.demo_file_path`).
         """
+        if self.demonstrator.assumed_platform_height is not None:
+            raise ValueError("a height-blind scripted policy (assumed_platform_height) is for checks only: its "
+                             "demonstrations are not recorded")
         actions, attempt = self.check(seed)
         if not attempt.success:
             return None, attempt
         start = time.perf_counter()
         observations, stages, _ = self._replay(actions, seed, record=True)
         success = stages >= self.env.task.max_reward
-        episode = self._episode(observations, actions, seed) if success else None
+        episode = self._episode(observations, actions, seed, attempt.platform_height) if success else None
         return episode, dataclasses.replace(attempt, success=success, stages_completed=stages,
                                             record_seconds=time.perf_counter() - start)
 
-    def _episode(self, observations, actions: np.ndarray, seed: int) -> dict:
+    def _episode(self, observations, actions: np.ndarray, seed: int, platform_height: float) -> dict:
         config = self.config
         episode = {
             "images": {c: np.stack([o.images[c] for o in observations]) for c in config.cameras},
             "state": np.stack([o.state for o in observations]).astype(np.float32),
             "action": np.asarray(actions, np.float32),
             "language_instruction": self.env.instruction,
-            "file_path": f"sim://{config.task}/{config.variant.name}/seed={seed}",
+            "file_path": demo_file_path(config, seed, platform_height),
         }
         if config.has_point_cloud:
             # Only the sampled points themselves (no padding repeats): N varies per step, as the schema allows.

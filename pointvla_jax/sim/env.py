@@ -106,14 +106,15 @@ class EndEffectorTask(_ArrangedTask, BimanualViperXEndEffectorTask):
         return observation
 
 
-def make_environment(config: SimConfig, poses_fn, end_effector: bool = False) -> control.Environment:
+def make_environment(config: SimConfig, layout_fn, end_effector: bool = False) -> control.Environment:
     """A dm_control Environment of the task's scene (joint space, or its mocap twin) with the variant.
 
-    `poses_fn()` returns the (K, 7) object poses of the next episode (variant applied).
+    `layout_fn()` returns the next episode's (object poses (K, 7) with the variant applied, platform
+    height in metres).
     """
     task = get_task(config.task)
     physics = scenes.build_physics(task, config.variant, end_effector, config.shadow_size, config.offsamples)
-    arrange = lambda p: scenes.arrange(p, task, config.variant, poses_fn())  # noqa: E731
+    arrange = lambda p: scenes.arrange(p, task, config.variant, *layout_fn())  # noqa: E731
     supports = scenes.support_geoms(task, config.variant)
     task_cls = EndEffectorTask if end_effector else JointSpaceTask
     # The time limit is the caller's (episode_len), as gym-aloha does with its step counter.
@@ -128,8 +129,10 @@ class AlohaSimEnv:
         self.config = config
         self.task = get_task(config.task)
         self._poses = None
-        self._env = make_environment(config, lambda: self._poses)
+        self.platform_height = 0.0  # the current episode's (metres; `Variant.platform_height_for`)
+        self._env = make_environment(config, lambda: (self._poses, self.platform_height))
         self._object_slices = scenes.object_qpos_slices(self.physics, self.task)
+        self._excluded_geoms = scenes.robot_geoms(self.physics) if config.remove_robot_points else ()
         self._seed = 0
         self.steps = 0
         self.last_state = None
@@ -144,14 +147,28 @@ class AlohaSimEnv:
 
     def object_poses(self, seed: int) -> np.ndarray:
         """The (K, 7) float64 object poses an episode with `seed` starts from (variant applied)."""
-        return scenes.initial_poses(self.task, self.config.variant, sample_object_poses(self.task, seed))
+        variant = self.config.variant
+        return scenes.initial_poses(self.task, variant, sample_object_poses(self.task, seed),
+                                    variant.platform_height_for(seed))
 
-    def reset(self, seed: int, observe: bool = True) -> Observation | None:
-        """Starts an episode: gym-aloha's object poses for `seed`, the arms at their start pose."""
+    def reset(self, seed: int, observe: bool = True, platform_height: float | None = None) -> Observation | None:
+        """Starts an episode: gym-aloha's object poses for `seed`, the arms at their start pose, and
+        the platforms (height variants) at the seed's height (`platform_height`).
+
+        Args:
+          platform_height: metres, instead of the seed's (e.g. one scene at several heights); only in
+            the height_range variant, whose platforms are resized at reset.
+        """
         if not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
             raise ValueError(f"seed must be an int in [0, 2**32), got {seed!r}")
+        variant = self.config.variant
+        if platform_height is not None and variant.kind != "height_range":
+            raise ValueError(f"reset(platform_height=...) needs the height_range variant, not {variant.name!r}")
         self._seed = int(seed)
-        self._poses = self.object_poses(self._seed)
+        self.platform_height = variant.platform_height_for(self._seed) if platform_height is None \
+            else float(platform_height)
+        sampled = sample_object_poses(self.task, self._seed)
+        self._poses = scenes.initial_poses(self.task, variant, sampled, self.platform_height)
         timestep = self._env.reset()
         self.steps = 0
         self.last_state = timestep.observation["qpos"].astype(np.float32)
@@ -200,7 +217,8 @@ class AlohaSimEnv:
             if config.point_dim == 6:  # registered RGB: reuse the observation's images when sizes match
                 colours = {c: images[c] if depth_size == config.image_size
                            else cam.render_rgb(self.physics, c, depth_size) for c in config.point_cloud_cameras}
-            raw = cam.world_points(self.physics, config.point_cloud_cameras, depth_size, images=colours)
+            raw = cam.world_points(self.physics, config.point_cloud_cameras, depth_size, images=colours,
+                                   exclude_geoms=self._excluded_geoms)
             # The sampling seed is (episode seed, step): rollouts are reproducible without hidden RNG state.
             point_cloud, point_mask = preprocess_point_cloud(
                 raw, config.crop_low, config.crop_high, config.num_points,

@@ -7,7 +7,12 @@ demonstrations, and DIR/NAME/1.0.0/demos_summary.json with the scripted policy's
 rate per task, every attempt's seed and the time spent. Attempt k of task i (in --tasks
 order) uses seed SEED * 100000 + i * 10000 + k, so datasets made with different --seed
 values never share an initial scene. The height variant is available for demonstrations
-(`--variant height --platform-height 0.003` is the paper's training height).
+(`--variant height --platform-height 0.003` is the paper's training height), and so is a height per
+episode: `--variant height_range --platform-height-range 0 0.1` draws each attempt's platform height
+uniformly in [0, 0.1) m from its own seed (`Variant.platform_height_for`, as closed loop does), records
+it in the episode's `episode_metadata/file_path` (".../seed=SEED/platform_height=H") and in every
+attempt of demos_summary.json's attempt_log. `--check-only --assume-platform-height H` checks a
+height-blind scripted policy that plans every grasp for a platform of height H (0: the table).
 
 With --object-state every step's `observation/state` continues after the robot's 14 entries with
 the task objects' poses (per object xyz and quaternion w, x, y, z, world frame: TransferCube 21
@@ -32,7 +37,7 @@ import time
 import traceback
 
 # Only the MuJoCo-free modules here: this process imports TensorFlow (see the docstring).
-from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW, SimConfig, Variant
+from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW, VARIANT_KINDS, SimConfig, Variant
 from pointvla_jax.sim.tasks import TASKS, state_names
 
 SEED_STRIDE_TASK = 10_000
@@ -64,10 +69,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--sampling", default="uniform", choices=("uniform", "farthest"))
     parser.add_argument("--crop-low", nargs=3, type=float, default=list(DEFAULT_CROP_LOW))
     parser.add_argument("--crop-high", nargs=3, type=float, default=list(DEFAULT_CROP_HIGH))
-    parser.add_argument("--variant", default="standard", choices=("standard", "height", "photo"),
+    parser.add_argument("--remove-robot-points", action="store_true",
+                        help="the arms' own geoms give no point (segmentation of the depth render; SimConfig)")
+    parser.add_argument("--variant", default="standard", choices=VARIANT_KINDS,
                         help="photo only with --check-only, judged by the photo criterion (the scripted "
                              "policy grasps at the photo, so it fails)")
     parser.add_argument("--platform-height", type=float, default=0.0, help="metres (height variant)")
+    parser.add_argument("--platform-height-range", nargs=2, type=float, default=None, metavar=("LOW", "HIGH"),
+                        help="metres (height_range variant): each episode's platform height is uniform in "
+                             "[LOW, HIGH), drawn from its seed; 0 is the table")
+    parser.add_argument("--platform-margin", type=float, default=0.0,
+                        help="metres added to each side of the object's footprint to make a platform's")
+    parser.add_argument("--depth-size", nargs=2, type=int, default=None, metavar=("H", "W"),
+                        help="size of the depth renders the point cloud is made from (default: --image-size)")
+    parser.add_argument("--assume-platform-height", type=float, default=None, metavar="H",
+                        help="with --check-only: a height-blind scripted policy that plans every grasp for a "
+                             "platform of H metres (0: the table), whatever the episode's height")
     parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
     parser.add_argument("--object-state", action="store_true",
                         help="append the task objects' poses (7 per object) to the recorded state, for the "
@@ -81,6 +98,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--episodes-per-task must be positive")
     if args.variant == "photo" and not args.check_only:
         parser.error("demonstrations of the photo variant cannot succeed; use it with --check-only")
+    if (args.platform_height_range is not None) != (args.variant == "height_range"):
+        parser.error("--platform-height-range goes with --variant height_range, and that variant needs it")
+    if args.assume_platform_height is not None and not args.check_only:
+        parser.error("--assume-platform-height (a height-blind scripted policy) only with --check-only: its "
+                     "demonstrations are not recorded")
     if args.object_state:
         widths = {task: len(state_names(TASKS[task], object_state=True)) for task in args.tasks}
         if len(set(widths.values())) > 1:
@@ -89,11 +111,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def _record(configs, episodes_per_task: int, max_attempts: int, base_seed: int, check_only: bool, queue) -> None:
+def _record(configs, episodes_per_task: int, max_attempts: int, base_seed: int, check_only: bool,
+            assumed_platform_height: float | None, queue) -> None:
     """Worker process: records demonstrations task by task and sends ("attempt", task, attempt dict,
     episode or None) messages, then ("done",); ("error", traceback) if anything fails. Only plain
     data crosses: unpickling a class of the simulation would import MuJoCo's renderer here.
-    With `check_only`, every attempt is only checked (no rendering, no episode)."""
+    With `check_only`, every attempt is only checked (no rendering, no episode), by a height-blind
+    scripted policy when `assumed_platform_height` is given."""
     parent = multiprocessing.parent_process()
 
     def send(message):
@@ -109,7 +133,7 @@ def _record(configs, episodes_per_task: int, max_attempts: int, base_seed: int, 
         from pointvla_jax.sim.demos import DemoRecorder
 
         for index, config in enumerate(configs):
-            recorder, kept, attempts = DemoRecorder(config), 0, 0
+            recorder, kept, attempts = DemoRecorder(config, assumed_platform_height), 0, 0
             while kept < episodes_per_task and attempts < max_attempts:
                 seed = episode_seed(base_seed, index, attempts)
                 episode, attempt = (None, recorder.check(seed)[1]) if check_only else recorder.record(seed)
@@ -129,11 +153,16 @@ def main(argv=None) -> int:
     from pointvla_jax.data.writer import dataset_dir, write_dataset
 
     try:
-        variant = Variant(args.variant, platform_height=args.platform_height)
+        height_range = tuple(args.platform_height_range) if args.platform_height_range is not None else None
+        variant = Variant(args.variant, platform_height=args.platform_height, platform_height_range=height_range,
+                          platform_margin=args.platform_margin)
+        depth_size = tuple(args.depth_size) if args.depth_size is not None else None
         configs = [SimConfig(task=task, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
+                             depth_size=depth_size,
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),
-                             crop_high=tuple(args.crop_high), variant=variant, object_state=args.object_state)
+                             crop_high=tuple(args.crop_high), remove_robot_points=args.remove_robot_points,
+                             variant=variant, object_state=args.object_state)
                    for task in args.tasks]
         spec = DatasetSpec(name=args.name, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
                            state_dim=configs[0].state_dim,
@@ -150,7 +179,8 @@ def main(argv=None) -> int:
     context = multiprocessing.get_context("spawn")
     queue = context.Queue(maxsize=2)
     worker = context.Process(target=_record, daemon=True, args=(configs, args.episodes_per_task, max_attempts,
-                                                                args.seed, args.check_only, queue))
+                                                                args.seed, args.check_only,
+                                                                args.assume_platform_height, queue))
     attempts = {task: [] for task in args.tasks}
     started = time.perf_counter()
     progress = tqdm(total=args.episodes_per_task * len(configs), desc="demos", unit="episode")
@@ -188,6 +218,8 @@ def main(argv=None) -> int:
         progress.close()
         worker.join(timeout=10)
     summary = {"command": " ".join(sys.argv), "variant": variant.name, "seconds": time.perf_counter() - started,
+               "platform_height_range": list(height_range) if height_range else None,
+               "assumed_platform_height": args.assume_platform_height,
                "object_state": args.object_state,
                "state_names": {c.task: list(state_names(TASKS[c.task], c.object_state)) for c in configs},
                "tasks": {}}

@@ -48,6 +48,7 @@ class EpisodeResult:
       length: control steps executed.
       num_queries: policy calls.
       seed: the episode's seed.
+      platform_height: the episode's platform height in metres (0 without platforms).
       photo: the photo monitor's report (photo variant only), else None.
       frames: (F, H, W, 3) uint8 video frames when a video camera was given, else None.
     """
@@ -58,6 +59,7 @@ class EpisodeResult:
     length: int
     num_queries: int
     seed: int
+    platform_height: float = 0.0
     photo: dict | None = None
     frames: np.ndarray | None = None
 
@@ -65,7 +67,8 @@ class EpisodeResult:
         """JSON-ready fields (no frames, no per-step rewards)."""
         return {"success": bool(self.success), "stages_completed": int(self.stages_completed),
                 "length": int(self.length), "num_queries": int(self.num_queries), "seed": int(self.seed),
-                "return": float(self.rewards.sum()), "photo": self.photo}
+                "platform_height": float(self.platform_height), "return": float(self.rewards.sum()),
+                "photo": self.photo}
 
 
 def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: ExecutionConfig | None = None,
@@ -106,7 +109,8 @@ def run_episode(env: AlohaSimEnv, policy: Policy, seed: int, execution: Executio
     stages = int(rewards.max(initial=0))
     success = monitor.success if photo else stages >= env.task.max_reward
     return EpisodeResult(success=bool(success), stages_completed=stages, rewards=rewards, length=len(rewards),
-                         num_queries=queries, seed=seed, photo=monitor.report() if photo else None,
+                         num_queries=queries, seed=seed, platform_height=env.platform_height,
+                         photo=monitor.report() if photo else None,
                          frames=np.stack(frames) if frames else None)
 
 

@@ -11,6 +11,12 @@ Variants (`Variant.kind`):
               is the object's (plus `platform_margin`, default 0, on each side: the fingers
               then reach down beside it); it is moved under the object at every reset (a
               mocap body) and counts as the table in the rewards.
+  "height_range": the same platforms, their height drawn per episode from its seed
+              (`Variant.platform_height_for`). The scene is compiled once; at every reset
+              `set_platform_height` resizes the platform geoms in place and updates what
+              MuJoCo derives from their size, so the model equals, field for field, the one
+              compiled at that height (tests/test_sim_height.py). At height 0 the platforms
+              are switched off: no collisions, not drawn, the objects on the table.
   "photo":    every task object is replaced by a flat plate, `photo_thickness` thick, with
               the object's footprint and the colour of its top face: from the top camera it
               looks like the object, but it has no volume and no collision geometry
@@ -25,8 +31,8 @@ import numpy as np
 from dm_control import mujoco as dm_mujoco
 from gym_aloha.constants import ASSETS_DIR
 
-from pointvla_jax.sim.config import Variant
-from pointvla_jax.sim.tasks import TaskSpec
+from pointvla_jax.sim.config import MAX_PLATFORM_HEIGHT, Variant
+from pointvla_jax.sim.tasks import ARMS, TaskSpec
 
 TABLE_GEOM = "table"
 TABLE_TOP_Z = 0.0  # the tabletop mesh's upper face (a 4 cm cube rests with its centre at z = 0.02)
@@ -43,9 +49,16 @@ def photo_geom(obj: str) -> str:
     return f"{obj}_photo"
 
 
+def robot_geoms(physics) -> np.ndarray:
+    """(G,) int ids of the arms' own geoms: every geom of the bodies under gym-aloha's two arm roots."""
+    model = physics.model
+    roots = [model.name2id(f"vx300s_{arm}", "body") for arm in ARMS]
+    return np.flatnonzero(np.isin(model.body_rootid[model.geom_bodyid], roots))
+
+
 def support_geoms(task: TaskSpec, variant: Variant) -> tuple[str, ...]:
     """The geoms that count as the table in the rewards."""
-    if variant.kind == "height":
+    if variant.has_platforms:
         return (TABLE_GEOM,) + tuple(platform_geom(o) for o in task.objects)
     return (TABLE_GEOM,)
 
@@ -65,10 +78,15 @@ def _footprint(geoms) -> tuple[np.ndarray, np.ndarray]:
     return half, bottom
 
 
+def compiled_platform_height(variant: Variant) -> float:
+    """The height the platforms are compiled at: the height variant's, the top of a range (resized at reset)."""
+    return variant.platform_height if variant.kind == "height" else variant.platform_height_range[1]
+
+
 def _add_platforms(spec: mujoco.MjSpec, task: TaskSpec, variant: Variant) -> None:
     for obj in task.objects:
         half, _ = _footprint(_box_geoms(spec, obj))
-        size = [*(half + variant.platform_margin), variant.platform_height / 2]
+        size = [*(half + variant.platform_margin), compiled_platform_height(variant) / 2]
         # A mocap body, so that `arrange` can move it under the object at every reset: MuJoCo's
         # collision structures of the world body are built once, at compile time, and would
         # miss a world geom moved later. Added after gym-aloha's two arm mocaps, whose
@@ -137,20 +155,23 @@ def build_physics(task: TaskSpec, variant: Variant, end_effector: bool = False, 
     spec.visual.quality.offsamples = int(offsamples)
     if end_effector:
         _weld_mocaps_exactly(spec)
-    if variant.kind == "height":
+    if variant.has_platforms:
         _add_platforms(spec, task, variant)
     elif variant.kind == "photo":
         _replace_by_photos(spec, task, variant)
     return dm_mujoco.Physics.from_model(dm_mujoco.wrapper.MjModel(spec.compile()))
 
 
-def initial_poses(task: TaskSpec, variant: Variant, poses: np.ndarray) -> np.ndarray:
+def initial_poses(task: TaskSpec, variant: Variant, poses: np.ndarray, platform_height: float = 0.0) -> np.ndarray:
     """The sampled object poses (K, 7) made to rest on their support: the table, the platform, or flat (photo).
 
     gym-aloha drops its objects from z = 0.05; here they start at rest (same x, y), so the
     first observation already shows the scene as it will be and the scripted waypoints can
     be computed from it.
 
+    Args:
+      platform_height: the episode's platform height (`Variant.platform_height_for`), metres;
+        ignored without platforms.
     Returns:
       (K, 7) float64.
     """
@@ -160,7 +181,7 @@ def initial_poses(task: TaskSpec, variant: Variant, poses: np.ndarray) -> np.nda
     if variant.kind == "photo":
         poses[:, 2] = TABLE_TOP_Z + variant.photo_thickness / 2 + PHOTO_LIFT
     else:
-        support = variant.platform_height if variant.kind == "height" else 0.0
+        support = platform_height if variant.has_platforms else 0.0
         poses[:, 2] = TABLE_TOP_Z + support + np.asarray(task.rest_heights)
     return poses
 
@@ -176,11 +197,65 @@ def object_qpos_slices(physics, task: TaskSpec) -> list[slice]:
     return slices
 
 
-def arrange(physics, task: TaskSpec, variant: Variant, poses: np.ndarray) -> None:
-    """Sets the objects' poses (from `initial_poses`) and moves the platforms under them."""
+# A switched-off platform is in a geom group that renders leave out (mjvOption shows groups 0-2).
+HIDDEN_GEOM_GROUP = 3
+
+
+def platform_height_now(physics, task: TaskSpec) -> float:
+    """The platforms' current height in metres (0 when switched off)."""
+    model = physics.model.ptr
+    geom = model.geom(platform_geom(task.objects[0]))
+    return 0.0 if geom.contype[0] == 0 else 2.0 * float(geom.size[2])
+
+
+def set_platform_height(physics, task: TaskSpec, variant: Variant, height: float) -> None:
+    """Resizes every platform to `height` metres in place, with what MuJoCo derives from its size.
+
+    The compiler derives from a platform box's half height: its bounding sphere (`geom_rbound`),
+    its local bounding box (`geom_aabb`) and its body's bounding-volume node (`bvh_aabb`, centred
+    on the body's inertial frame, which for this massless mocap body sits at the box centre), the
+    body's rest position and inertial frame (`body_pos`, `body_ipos`, the keyframes' `key_mpos`)
+    and the model statistics (`stat`), which `mj_setConst` recomputes as the compiler does. The
+    mocap position itself is set by `arrange`. Height 0 restores the compiled size and switches the
+    platforms off (contype = conaffinity = 0, a hidden geom group). Call it at reset, before
+    `arrange`, then let MuJoCo recompute the state (`reset_context` does).
+    """
+    if not variant.has_platforms:
+        return
+    if not 0 <= height <= MAX_PLATFORM_HEIGHT:
+        raise ValueError(f"platform height {height} outside [0, {MAX_PLATFORM_HEIGHT}] (metres)")
+    model = physics.model.ptr
+    size_height = height if height > 0 else compiled_platform_height(variant)
+    half = size_height / 2
+    for obj in task.objects:
+        geom, body = model.geom(platform_geom(obj)), model.body(platform_geom(obj))
+        g, b = geom.id, body.id
+        model.geom_size[g, 2] = half
+        sx, sy, sz = (float(v) for v in model.geom_size[g])
+        model.geom_rbound[g] = np.sqrt(sx * sx + sy * sy + sz * sz)  # the compiler's box bound
+        model.geom_aabb[g, 5] = half
+        node = model.body_bvhadr[b]
+        model.bvh_aabb[node, 2], model.bvh_aabb[node, 5] = -half, half
+        model.body_pos[b, 2] = TABLE_TOP_Z + half
+        model.body_ipos[b, 2] = half
+        mocap = model.body_mocapid[b]
+        model.key_mpos.reshape(model.nkey, model.nmocap, 3)[:, mocap, 2] = TABLE_TOP_Z + half
+        on = 1 if height > 0 else 0
+        model.geom_contype[g] = model.geom_conaffinity[g] = on  # MuJoCo's default, as the table's
+        model.geom_group[g] = 0 if on else HIDDEN_GEOM_GROUP
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+
+
+def arrange(physics, task: TaskSpec, variant: Variant, poses: np.ndarray, platform_height: float = 0.0) -> None:
+    """Sets the objects' poses (from `initial_poses`) and moves the platforms under them, resized to
+    `platform_height` when it is not their current height (`set_platform_height`)."""
+    if variant.has_platforms and platform_height != platform_height_now(physics, task):
+        set_platform_height(physics, task, variant, platform_height)
     for pose, where in zip(poses, object_qpos_slices(physics, task)):
         physics.data.qpos[where] = pose
-    if variant.kind == "height":
+    if variant.has_platforms:
+        model = physics.model
         for obj, pose in zip(task.objects, poses):
-            mocap = physics.model.body_mocapid[physics.model.name2id(platform_geom(obj), "body")]
-            physics.data.mocap_pos[mocap, :2] = pose[:2]
+            body = model.name2id(platform_geom(obj), "body")
+            # z too: a platform resized after the data reset still has its old rest height there.
+            physics.data.mocap_pos[model.body_mocapid[body]] = [*pose[:2], model.body_pos[body, 2]]

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 
 from pointvla_jax.sim import scenes
-from pointvla_jax.sim.config import SimConfig
+from pointvla_jax.sim.config import MAX_PLATFORM_HEIGHT, SimConfig
 from pointvla_jax.sim.env import make_environment
 from pointvla_jax.sim.tasks import ARMS, GRASP_OFFSET, TaskSpec, get_task, grasp_point, sample_object_poses
 
@@ -179,28 +179,47 @@ def mocap_path(waypoints: Waypoints, length: int, relative: np.ndarray) -> np.nd
 
 @dataclasses.dataclass(frozen=True)
 class ScriptedPlan:
-    """A scripted episode: joint_actions (T, 14) float32 for the joint-space scene, and how the
-    end-effector rollout that produced them went (stages_completed 0..4, success)."""
+    """A scripted episode: joint_actions (T, 14) float32 for the joint-space scene, how the
+    end-effector rollout that produced them went (stages_completed 0..4, success), and the
+    episode's platform height (metres, 0 without platforms)."""
 
     seed: int
     joint_actions: np.ndarray
     stages_completed: int
     success: bool
+    platform_height: float = 0.0
 
 
 class ScriptedDemonstrator:
-    """Plans scripted episodes in the task's mocap scene (variant included), without rendering."""
+    """Plans scripted episodes in the task's mocap scene (variant included), without rendering.
 
-    def __init__(self, config: SimConfig):
+    With `assumed_platform_height` (metres) the policy is *height-blind*: it plans every grasp as if
+    the objects stood on a platform of that height (0: on the table), whatever the episode's is, as a
+    policy that cannot see the height would (the x, y it reads are the true ones, and so is the
+    replan, made once the object is held). None: it reads the true poses.
+    """
+
+    def __init__(self, config: SimConfig, assumed_platform_height: float | None = None):
+        if assumed_platform_height is not None and not 0 <= assumed_platform_height <= MAX_PLATFORM_HEIGHT:
+            raise ValueError(f"assumed_platform_height {assumed_platform_height} outside [0, "
+                             f"{MAX_PLATFORM_HEIGHT}] (metres)")
         self.config = config
+        self.assumed_platform_height = assumed_platform_height
         self.task: TaskSpec = get_task(config.task)
-        self._poses = None
-        self._env = make_environment(config, lambda: self._poses, end_effector=True)
+        self._layout = None
+        self._env = make_environment(config, lambda: self._layout, end_effector=True)
 
     def plan(self, seed: int) -> ScriptedPlan:
         """Follows the waypoints from the object poses of `seed` and returns the joint trajectory."""
         length = self.config.max_steps
-        self._poses = scenes.initial_poses(self.task, self.config.variant, sample_object_poses(self.task, seed))
+        variant = self.config.variant
+        height = variant.platform_height_for(seed)
+        sampled = sample_object_poses(self.task, seed)
+        self._layout = scenes.initial_poses(self.task, variant, sampled, height), height
+        planned_poses = self._layout[0]
+        if self.assumed_platform_height is not None:
+            planned_poses = planned_poses.copy()
+            planned_poses[:, 2] = self.assumed_platform_height + np.asarray(self.task.rest_heights)
         first = self._env.reset().observation
         physics = self._env.physics
         start = {arm: np.concatenate([grasp_point(physics, arm), first[f"mocap_pose_{arm}"][3:]]) for arm in ARMS}
@@ -210,7 +229,7 @@ class ScriptedDemonstrator:
             return np.concatenate([mocap_path(w, length, weld_rotation(physics, arm))
                                    for arm, w in zip(ARMS, (left, right))], axis=1)  # (T, 16)
 
-        mocap = mocap_plan(self._poses, {})
+        mocap = mocap_plan(planned_poses, {})
         replan_step, holders = REPLANS[self.task.name]
         slices = scenes.object_qpos_slices(physics, self.task)
         actions, best = np.empty((length, 14), np.float32), 0
@@ -228,4 +247,4 @@ class ScriptedDemonstrator:
             # (the reached opening stops at the object's width and would never squeeze it).
             actions[t] = np.concatenate([qpos[:6], mocap[t, 7:8], qpos[7:13], mocap[t, 15:16]])
         return ScriptedPlan(seed=seed, joint_actions=actions, stages_completed=best,
-                            success=best >= self.task.max_reward)
+                            success=best >= self.task.max_reward, platform_height=height)

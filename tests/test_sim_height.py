@@ -1,0 +1,357 @@
+"""Per-episode platform heights (the height_range variant), the height-blind scripted policy and the
+robot-free point cloud (issue 24).
+
+The MuJoCo work runs in one spawned worker process (TensorFlow, imported by other tests of the session
+and by the dataset check here, and MuJoCo's EGL renderer crash when they share one); the worker
+functions are this module's, and return plain numpy data.
+"""
+
+import concurrent.futures
+import json
+import multiprocessing
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pointvla_jax.sim.config import (
+    MAX_PLATFORM_HEIGHT,
+    SimConfig,
+    Variant,
+    demo_file_path,
+    parse_demo_file_path,
+)
+
+TINY = dict(cameras=("top",), image_size=(48, 64), point_cloud_cameras=())
+RANGE = Variant("height_range", platform_height_range=(0.0, 0.25))
+
+
+def model_fields(model) -> dict:
+    """Every array of a `mujoco.MjModel` and every number of its `stat` (the model statistics)."""
+    fields = {}
+    for name in dir(model):
+        if not name.startswith("_"):
+            try:
+                value = getattr(model, name)
+            except Exception:  # noqa: BLE001 - a few attributes are not readable plain values
+                continue
+            if isinstance(value, np.ndarray):
+                fields[name] = value.copy()
+    for name in dir(model.stat):
+        value = getattr(model.stat, name)
+        if not name.startswith("_") and isinstance(value, (float, int, np.ndarray)):
+            fields[f"stat.{name}"] = np.array(value)
+    return fields
+
+
+def differing(a: dict, b: dict) -> list[str]:
+    return sorted(k for k in a if a[k].shape != b[k].shape or not np.array_equal(a[k], b[k]))
+
+
+def resized_against_compiled(heights) -> dict:
+    """Worker: the height_range scene resized to each height (in this order, so every resize starts from
+    another height) against the height variant compiled at that height: the model fields that differ."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pointvla_jax.sim import scenes
+    from pointvla_jax.sim.env import AlohaSimEnv
+
+    env = AlohaSimEnv(SimConfig(task="transfer_cube", variant=RANGE, **TINY))
+    out = {"diffs": {}}
+    for height in heights:
+        env.reset(7, observe=False, platform_height=height)
+        fields = model_fields(env.physics.model.ptr)
+        compiled = scenes.build_physics(env.task, Variant("height", platform_height=height))
+        out["diffs"][height] = differing(fields, model_fields(compiled.model.ptr))
+        out["count"] = len(fields)
+    other = scenes.build_physics(env.task, Variant("height", platform_height=heights[0] / 2))
+    out["control"] = differing(model_fields(env.physics.model.ptr), model_fields(other.model.ptr))
+    return out
+
+
+def rollouts_against_compiled(seed: int, height: float) -> dict:
+    """Worker: a scripted plan replayed in the height_range scene resized to `height` (after an episode at
+    another height) and in the scene compiled at it (the standard scene for 0): qpos at every step, the top
+    camera's image and depth at steps 0 and 200, in both."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pointvla_jax.sim import camera
+    from pointvla_jax.sim.env import AlohaSimEnv
+    from pointvla_jax.sim.rollout import HoldPolicy, ReplayPolicy, run_episode
+    from pointvla_jax.sim.scripted import ScriptedDemonstrator
+
+    fixed = SimConfig(task="transfer_cube", variant=Variant("height", platform_height=height) if height else Variant(),
+                      **TINY)
+    plan = ScriptedDemonstrator(fixed).plan(seed)
+    resized = AlohaSimEnv(SimConfig(task="transfer_cube", variant=RANGE, **TINY))
+    resized.reset(seed + 1, observe=False, platform_height=0.2)
+    out = {}
+    for name, env, kwargs in (("compiled", AlohaSimEnv(fixed), {}), ("resized", resized,
+                                                                       {"platform_height": height})):
+        env.reset(seed, observe=False, **kwargs)
+        qpos, renders = [env.physics.data.qpos.copy()], []
+        for step, action in enumerate(plan.joint_actions):
+            if step in (0, 200):
+                renders.append((camera.render_rgb(env.physics, "top", (240, 320)),
+                                camera.render_depth(env.physics, "top", (240, 320))))
+            env.step(action)
+            qpos.append(env.physics.data.qpos.copy())
+        out[name] = {"qpos": np.stack(qpos), "renders": renders, "platform_height": env.platform_height}
+    out["summary"] = run_episode(AlohaSimEnv(fixed), ReplayPolicy(plan.joint_actions), seed).summary()
+    out["range_summary"] = run_episode(resized, HoldPolicy(), seed, max_steps=5).summary()
+    out["planned_success"] = plan.success
+    return out
+
+
+def demo_replayed_from_its_metadata(seed: int) -> dict:
+    """Worker: a height_range demonstration, then its actions replayed in the height variant compiled at the
+    height its file_path records, observed at every step."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pointvla_jax.sim.demos import DemoRecorder
+    from pointvla_jax.sim.env import AlohaSimEnv
+
+    config = SimConfig(task="transfer_cube", variant=Variant("height_range", platform_height_range=(0.0, 0.1)),
+                       **TINY)
+    episode, attempt = DemoRecorder(config).record(seed)
+    assert episode is not None, attempt
+    height = parse_demo_file_path(episode["file_path"])["platform_height"]
+    env = AlohaSimEnv(SimConfig(task="transfer_cube", variant=Variant("height", platform_height=height), **TINY))
+    observation, states, images = env.reset(seed), [], []
+    for action in episode["action"]:
+        states.append(observation.state)
+        images.append(observation.images["top"])
+        env.step(action)
+        observation = env.observe()
+    return {"episode": episode, "attempt_height": attempt.platform_height, "states": np.stack(states),
+            "images": np.stack(images)}
+
+
+def blind_plans(seed: int) -> dict:
+    """Worker: the scripted plan on a 100 mm platform, sighted and height-blind at the true height; a blind plan
+    for 50 mm on a 140 mm platform."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    from pointvla_jax.sim.demos import DemoRecorder
+    from pointvla_jax.sim.scripted import ScriptedDemonstrator
+
+    at_100 = SimConfig(task="transfer_cube", variant=Variant("height", platform_height=0.1), **TINY)
+    at_140 = SimConfig(task="transfer_cube", variant=Variant("height", platform_height=0.14), **TINY)
+    try:
+        DemoRecorder(at_100, assumed_platform_height=0.1).record(seed)
+        record_error = None
+    except ValueError as error:
+        record_error = str(error)
+    return {"sighted": ScriptedDemonstrator(at_100).plan(seed).joint_actions,
+            "blind_right": ScriptedDemonstrator(at_100, assumed_platform_height=0.1).plan(seed).joint_actions,
+            "blind_wrong": dataclasses.asdict(DemoRecorder(at_140, assumed_platform_height=0.05).check(seed)[1]),
+            "sighted_140": dataclasses.asdict(DemoRecorder(at_140).check(seed)[1]), "record_error": record_error}
+
+
+def robot_free_cloud(seed: int) -> dict:
+    """Worker: the top camera's raw cloud with and without the arms' geoms, the segmentation's pixel counts,
+    and two observations of the same state with robot points removed."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pointvla_jax.sim import camera, scenes
+    from pointvla_jax.sim.env import AlohaSimEnv
+
+    config = SimConfig(task="transfer_cube", cameras=("top",), image_size=(48, 64), num_points=256,
+                       depth_size=(240, 320), remove_robot_points=True)
+    env = AlohaSimEnv(config)
+    first = env.reset(seed)
+    robot = scenes.robot_geoms(env.physics)
+    labels = camera.render_segmentation(env.physics, "top", (240, 320))
+    depth = camera.render_depth(env.physics, "top", (240, 320))
+    measured = (depth > 0) & (depth <= 3.0)
+    box = env.physics.model.name2id("red_box", "geom")
+    return {"robot_names": [env.physics.model.id2name(int(g), "geom") for g in robot],
+            "robot_pixels": int((np.isin(labels, robot) & measured).sum()), "box_pixels": int((labels == box).sum()),
+            "all": camera.world_points(env.physics, ["top"], (240, 320)),
+            "robot_free": camera.world_points(env.physics, ["top"], (240, 320), exclude_geoms=robot),
+            "box": env.physics.named.data.xpos["box"].copy(),
+            "clouds": [(o.point_cloud, o.point_mask) for o in (first, env.observe())]}
+
+
+@pytest.fixture(scope="module")
+def sim():
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=600)
+
+
+# --- configuration (no MuJoCo) ---
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(kind="height_range"), "needs platform_height_range"),
+    (dict(kind="height_range", platform_height_range=(0.1, 0.05)), "low < high"),
+    (dict(kind="height_range", platform_height_range=(-0.01, 0.05)), "0 <= low"),
+    (dict(kind="height_range", platform_height_range=(0, 52)), "metres"),
+    (dict(kind="height_range", platform_height_range=(0, 0.1), platform_height=0.05), "only used by the height "),
+    (dict(kind="height", platform_height=0.052, platform_height_range=(0, 0.1)), "only used by the height_range"),
+    (dict(kind="height", platform_height=52.0), "metres"),
+])
+def test_bad_height_variants_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Variant(**kwargs)
+
+
+def test_platform_height_is_drawn_from_the_seed_alone():
+    variant = Variant("height_range", platform_height_range=(0.0, 0.1))
+    assert variant.name == "height_0-100mm" and variant.has_platforms
+    heights = [variant.platform_height_for(seed) for seed in range(900_000, 900_400)]
+    again = [Variant("height_range", platform_height_range=(0, 0.1)).platform_height_for(seed)
+             for seed in range(900_000, 900_400)]
+    assert heights == again and all(isinstance(h, float) for h in heights)
+    assert min(heights) >= 0.0 and max(heights) < 0.1 and len(set(heights)) == len(heights)
+    # Uniform: each tenth of the range holds about a tenth of 400 draws.
+    counts = np.histogram(heights, bins=10, range=(0, 0.1))[0]
+    assert counts.min() > 20 and counts.max() < 60
+    assert Variant("height", platform_height=0.052).platform_height_for(3) == 0.052
+    assert Variant().platform_height_for(3) == 0.0 == Variant("photo").platform_height_for(3)
+    assert MAX_PLATFORM_HEIGHT >= 0.25
+
+
+def test_demo_file_path_records_the_height_exactly():
+    config = SimConfig(task="transfer_cube", variant=Variant("height_range", platform_height_range=(0, 0.1)))
+    height = config.variant.platform_height_for(4242000)
+    path = demo_file_path(config, 4242000, np.float64(height))
+    assert path == f"sim://transfer_cube/height_0-100mm/seed=4242000/platform_height={height!r}"
+    assert parse_demo_file_path(path) == {"task": "transfer_cube", "variant": "height_0-100mm", "seed": 4242000,
+                                          "platform_height": height}
+    standard = demo_file_path(SimConfig(), 3, 0.0)
+    assert standard == "sim://transfer_cube/standard/seed=3"
+    assert parse_demo_file_path(standard) == {"task": "transfer_cube", "variant": "standard", "seed": 3}
+    for bad in ("file:///x", "sim://transfer_cube/standard", "sim://transfer_cube/standard/seed=x",
+                "sim://transfer_cube/height_0-100mm/seed=1/height=0.1"):
+        with pytest.raises(ValueError, match="file_path"):
+            parse_demo_file_path(bad)
+
+
+def test_eval_keys_select_the_height_range_scene():
+    from configs import sim_pointvla
+    from pointvla_jax.eval.config import sim_scenes
+
+    config = sim_pointvla.get_config("/tmp/unused_export,top")
+    config.eval.sim.variants = ("standard", "height", "height_range")
+    config.eval.sim.platform_heights = (0.025, 0.14)
+    config.eval.sim.platform_height_range = (0.0, 0.1)
+    config.eval.sim.depth_size = (240, 320)
+    config.eval.sim.remove_robot_points = True
+    scenes = sim_scenes(config, use_points=True)
+    assert [s.name for s in scenes] == ["transfer_cube/standard", "transfer_cube/height_25mm",
+                                        "transfer_cube/height_140mm", "transfer_cube/height_0-100mm"]
+    assert scenes[-1].sim.variant == Variant("height_range", platform_height_range=(0.0, 0.1))
+    assert all(s.sim.depth_size == (240, 320) and s.sim.remove_robot_points for s in scenes)
+    config.eval.sim.depth_size = ()
+    assert sim_scenes(config, use_points=True)[0].sim.depth_size is None
+    config.eval.sim.platform_height_range = (0.1, 0.0)
+    with pytest.raises(ValueError, match="low < high"):
+        sim_scenes(config, use_points=True)
+
+
+# --- the simulator (spawned worker) ---
+
+
+def test_resized_platform_equals_the_scene_compiled_at_that_height(sim):
+    heights = (0.14, 0.03, 0.1234567, 0.25, 0.003)
+    out = sim(resized_against_compiled, heights)
+    assert out["count"] > 300  # every array of the model is compared
+    assert out["diffs"] == {h: [] for h in heights}
+    # The comparison sees a platform of another height: its size and what derives from it.
+    assert {"geom_size", "geom_rbound", "geom_aabb", "bvh_aabb", "body_pos"} <= set(out["control"])
+
+
+@pytest.mark.parametrize("height", [0.0734, 0.0])
+def test_resized_platform_gives_the_same_rollout_and_renders(sim, height):
+    out = sim(rollouts_against_compiled, 4242000, height)
+    compiled, resized = out["compiled"], out["resized"]
+    assert resized["platform_height"] == compiled["platform_height"] == height
+    assert compiled["qpos"].shape == (401, 23)
+    np.testing.assert_array_equal(resized["qpos"], compiled["qpos"])  # bit for bit, 400 steps
+    for (rgb_a, depth_a), (rgb_b, depth_b) in zip(resized["renders"], compiled["renders"]):
+        np.testing.assert_array_equal(rgb_a, rgb_b)
+        np.testing.assert_array_equal(depth_a, depth_b)
+    # The cube rests on the platform at the start, and the plan transfers it.
+    assert compiled["qpos"][0, 18] == pytest.approx(height + 0.02)
+    assert out["planned_success"] and out["summary"]["success"]
+    assert out["summary"]["platform_height"] == height
+    # A closed-loop episode of the height_range scene reports the height its seed drew.
+    assert out["range_summary"]["platform_height"] == RANGE.platform_height_for(4242000)
+
+
+def test_height_range_demo_is_replayed_exactly_from_its_metadata(sim):
+    seed = 4242003
+    out = sim(demo_replayed_from_its_metadata, seed)
+    episode = out["episode"]
+    drawn = Variant("height_range", platform_height_range=(0.0, 0.1)).platform_height_for(seed)
+    assert episode["file_path"] == f"sim://transfer_cube/height_0-100mm/seed={seed}/platform_height={drawn!r}"
+    assert out["attempt_height"] == drawn
+    assert episode["state"][0].shape == (14,)
+    np.testing.assert_array_equal(out["states"], episode["state"])
+    np.testing.assert_array_equal(out["images"], episode["images"]["top"])
+
+
+def test_height_blind_scripted_policy(sim):
+    out = sim(blind_plans, 4242000)
+    # Blind at the true height is the sighted policy; blind at 50 mm on a 140 mm platform fails where the
+    # sighted one succeeds (its approach sweeps through the cube).
+    np.testing.assert_array_equal(out["blind_right"], out["sighted"])
+    assert out["sighted_140"]["success"] and out["sighted_140"]["platform_height"] == 0.14
+    assert not out["blind_wrong"]["success"] and out["blind_wrong"]["platform_height"] == 0.14
+    assert "checks only" in out["record_error"]
+
+
+def test_robot_points_are_removed_by_segmentation(sim):
+    out = sim(robot_free_cloud, 4242000)
+    assert len(out["robot_names"]) == 22 and all(n.startswith("vx300s_") for n in out["robot_names"])
+    assert out["robot_pixels"] > 100 and out["box_pixels"] > 10
+    assert len(out["robot_free"]) == len(out["all"]) - out["robot_pixels"]
+    # The cube's top face is still there: points within 1 cm of its centre's x, y at its top.
+    top = out["robot_free"][np.all(np.abs(out["robot_free"][:, :2] - out["box"][:2]) < 0.01, axis=1)]
+    assert len(top) > 3 and np.allclose(top[:, 2], out["box"][2] + 0.02, atol=0.002)
+    # One code path for demonstrations and closed loop: the same state gives the same cloud.
+    # Without the arms, the cube is all the workspace box holds at reset (fewer points than asked: padded).
+    (first, mask), (again, mask_again) = out["clouds"]
+    assert first.shape == (256, 3) and 50 < mask.sum() < 256
+    assert np.all(np.abs(first[mask] - out["box"]) <= 0.021)
+    # One code path for demonstrations and closed loop: the same state gives the same cloud.
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(mask, mask_again)
+
+
+def test_make_demos_records_the_platform_height_per_episode(tmp_path):
+    command = [sys.executable, "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube",
+               "--episodes-per-task", "1", "--output", str(tmp_path), "--name", "demo", "--cameras", "top",
+               "--image-size", "48", "64", "--num-points", "128", "--variant", "height_range",
+               "--platform-height-range", "0", "0.1", "--remove-robot-points", "--depth-size", "96", "128"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert done.returncode == 0, done.stderr[-3000:]
+    path = tmp_path / "demo" / "1.0.0"
+    summary = json.loads((path / "demos_summary.json").read_text())
+    drawn = Variant("height_range", platform_height_range=(0, 0.1)).platform_height_for(0)
+    assert summary["variant"] == "height_0-100mm" and summary["platform_height_range"] == [0.0, 0.1]
+    assert summary["tasks"]["transfer_cube"]["attempt_log"][0]["platform_height"] == drawn
+
+    import tensorflow_datasets as tfds
+
+    episodes = list(tfds.builder_from_directory(str(path)).as_dataset(split="train"))
+    recorded = episodes[0]["episode_metadata"]["file_path"].numpy().decode()
+    assert parse_demo_file_path(recorded) == {"task": "transfer_cube", "variant": "height_0-100mm", "seed": 0,
+                                              "platform_height": drawn}
+    # Without the arms the workspace box holds only the cube at reset: fewer points than asked, all stored.
+    first = next(episodes[0]["steps"].as_numpy_iterator())
+    assert 0 < len(first["observation"]["point_cloud"]) < 128
+
+
+def test_make_demos_refuses_inconsistent_height_flags():
+    from pointvla_jax.sim.make_demos import parse_args
+
+    base = ["--output", "/tmp/unused", "--tasks", "transfer_cube"]
+    for argv in (base + ["--platform-height-range", "0", "0.1"], base + ["--variant", "height_range"],
+                 base + ["--assume-platform-height", "0.05"]):
+        with pytest.raises(SystemExit):
+            parse_args(argv)
+    args = parse_args(base + ["--variant", "height_range", "--platform-height-range", "0", "0.1", "--check-only",
+                              "--assume-platform-height", "0.05"])
+    assert args.platform_height_range == [0.0, 0.1] and args.assume_platform_height == 0.05
