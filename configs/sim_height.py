@@ -1,0 +1,106 @@
+"""The height scene's two arms (issue 24): PointVLA by the paper's recipe against its equal-budget 2D control,
+both from the shipped 2D policy, on TransferCube demos whose platform height varies per episode.
+
+NOT YET RUN: no result is claimed for these recipes. What was measured before training them (2D control and
+scripted policies per height, what the point branch sees) is in experiments/sim/README.md, "The height scene".
+
+    # demos: platform heights uniform in [0, 100) mm drawn from each seed, the arms' points removed
+    python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
+        --variant height_range --platform-height-range 0 0.1 --remove-robot-points --depth-size 240 320 \
+        --output /tmp/sim_demos_height --name aloha_sim_height
+    python train.py --config configs/sim_height.py               # PointVLA: /tmp/pointvla_sim_height/export
+    python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
+    python eval.py --config configs/sim_height.py --config.checkpoint=/tmp/pointvla_sim_height/export
+    python eval.py --config configs/sim_height.py:control --config.checkpoint=/tmp/pointvla_sim_height_2d/export
+    python -m pointvla_jax.eval.compare control=/tmp/sim_eval_height_2d PointVLA=/tmp/sim_eval_height \
+        --output_dir /tmp/sim_compare_height
+
+The argument after the colon is `init_checkpoint` (default: the shipped experiments/sim/export_2d, the 2D policy
+that plays the pre-trained VLA), then any OPTIONS.
+
+The recipe (the paper's skip-block section: the pre-trained model is not retrained):
+- PointVLA: the VLM and the expert frozen except the expert's final layer; the point encoder and the injector
+  trained, injecting into 5 blocks (1-5), the paper's count. In this 8-block expert the skip-block tool found no
+  skippable block and block 1 the least harmful (experiments/sim/README.md), so 1-5 starts there; the choice of
+  5 is the paper's, not measured here.
+- control: the same steps, batch, optimizer and init, the expert's final layer alone trained, no point branch.
+- points: the top camera's depth at 240x320 with the arms' own points removed (their pose is in the state),
+  farthest-point sampled to 256 (at reset such a cloud has about 110 distinct points: cube and platform).
+- the base's optimizer settings (AdamW 3e-4, 100 warm-up steps, cosine decay to the last step, batch 32).
+- dataset statistics are computed from the height demos, not taken from the init export.
+
+Overrides that matter: --config.num_steps, --config.data.datasets.main.path, --config.model.expert.inject_blocks,
+--config.eval.sim.first_seed=N, --config.eval.sim.variants="('height',)" (or "('height_range',)" for heights drawn
+per seed from --config.eval.sim.platform_height_range) and --config.eval.sim.platform_heights="(0.06, 0.08)"
+(metres). The default evaluation: 50 episodes on 20, 50 and 80 mm platforms (inside the demos' range) and 140 mm
+(beyond it), seeds 4300000-4300049, which no demo has (make_demos' seeds are 0-199 at --seed 0).
+"""
+
+import os
+
+import ml_collections
+
+from configs import sim_2d
+from pointvla_jax.cli.config import parse_config_arg
+
+OPTIONS = ("control", "smoke")
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
+DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
+HEIGHT_RANGE = (0.0, 0.1)  # metres: the demos' platform heights (make_demos --platform-height-range)
+TEST_HEIGHTS = (0.02, 0.05, 0.08, 0.14)  # metres: three inside HEIGHT_RANGE, one beyond it
+FIRST_TEST_SEED = 4_300_000
+INJECT_BLOCKS = (1, 2, 3, 4, 5)
+
+
+def get_config(arg=None):
+    """`configs/sim_height.py[:EXPORT][,OPTION...]`, OPTIONS (comma-separated, any order):
+
+      control  the equal-budget 2D control: the expert's final layer alone trained, no point branch
+      smoke    the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
+               episode at 50 mm; for make_demos data made with `--cameras top --image-size 48 64`
+    """
+    options, init_checkpoint = parse_config_arg(arg, "configs/sim_height.py", OPTIONS, path="init_checkpoint")
+    config = sim_2d.get_config("top")
+    config.init_checkpoint = init_checkpoint or DEFAULT_INIT_CHECKPOINT
+    config.workdir = "/tmp/pointvla_sim_height"
+    config.output_dir = "/tmp/sim_eval_height"
+    config.num_steps = 4000
+    config.data.datasets.main.path = DEMOS
+
+    config.data.point_cloud.num_points = 256
+    config.data.point_cloud.sampling = "farthest"
+    config.model.expert.inject_blocks = INJECT_BLOCKS
+    # The paper's recipe: nothing of the pre-trained model trains but the expert's final layer.
+    config.freeze = ml_collections.ConfigDict({"frozen": ("*",),
+                                               "trainable": ("expert/injector/*", "expert/final_layer/*")})
+
+    sim = config.eval.sim
+    sim.variants = ("height",)
+    sim.platform_heights = TEST_HEIGHTS
+    sim.platform_height_range = HEIGHT_RANGE
+    sim.first_seed = FIRST_TEST_SEED
+    sim.depth_size = (240, 320)
+    sim.remove_robot_points = True
+    config.num_episodes = 50
+
+    if "control" in options:
+        config.model.expert.inject_blocks = ()
+        config.freeze.trainable = ("expert/final_layer/*",)
+        config.workdir = "/tmp/pointvla_sim_height_2d"
+        config.output_dir = "/tmp/sim_eval_height_2d"
+    if "smoke" in options:
+        config.workdir += "_smoke"
+        config.output_dir += "_smoke"
+        config.num_steps, config.batch_size, config.log_every = 2, 2, 1
+        config.checkpoint_every, config.eval_every, config.export.every = 2, 0, 0
+        config.data.val_fraction = 0.0
+        config.data.shuffle_buffer_size = 64
+        config.data.point_cloud.num_points = 64
+        config.optimizer.warmup_steps = 1
+        sim.platform_heights = (0.05,)
+        sim.image_size = (48, 64)
+        sim.depth_size = (96, 128)
+        sim.max_steps, sim.execute_steps = 20, 10
+        config.num_episodes = 1
+    return config
