@@ -72,6 +72,7 @@ def get_config(arg=None):
     config.data.point_cloud.sampling = "farthest"
     config.model.expert.inject_blocks = INJECT_BLOCKS
     # The paper's recipe: nothing of the pre-trained model trains but the expert's final layer.
+    del config["freeze"]  # a string in sim_2d ("none"); a section here
     config.freeze = ml_collections.ConfigDict({"frozen": ("*",),
                                                "trainable": ("expert/injector/*", "expert/final_layer/*")})
 

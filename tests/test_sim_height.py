@@ -105,10 +105,11 @@ def rollouts_against_compiled(seed: int, height: float) -> dict:
 
 def demo_replayed_from_its_metadata(seed: int) -> dict:
     """Worker: a height_range demonstration, then its actions replayed in the height variant compiled at the
-    height its file_path records, observed at every step."""
+    height its file_path records, observed at every step, and replayed as a closed-loop policy."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from pointvla_jax.sim.demos import DemoRecorder
     from pointvla_jax.sim.env import AlohaSimEnv
+    from pointvla_jax.sim.rollout import ReplayPolicy, run_episode
 
     config = SimConfig(task="transfer_cube", variant=Variant("height_range", platform_height_range=(0.0, 0.1)),
                        **TINY)
@@ -122,8 +123,11 @@ def demo_replayed_from_its_metadata(seed: int) -> dict:
         images.append(observation.images["top"])
         env.step(action)
         observation = env.observe()
+    # The recorded actions as a closed-loop policy (chunk execution, an observation per query) in the
+    # height_range scene, whose seed draws the height again.
+    closed_loop = run_episode(AlohaSimEnv(config), ReplayPolicy(episode["action"]), seed).summary()
     return {"episode": episode, "attempt_height": attempt.platform_height, "states": np.stack(states),
-            "images": np.stack(images)}
+            "images": np.stack(images), "closed_loop": closed_loop}
 
 
 def blind_plans(seed: int) -> dict:
@@ -289,6 +293,10 @@ def test_height_range_demo_is_replayed_exactly_from_its_metadata(sim):
     assert episode["state"][0].shape == (14,)
     np.testing.assert_array_equal(out["states"], episode["state"])
     np.testing.assert_array_equal(out["images"], episode["images"]["top"])
+    # The demo at its height replays to success through the closed loop, on the platform its seed drew.
+    closed_loop = out["closed_loop"]
+    assert closed_loop["success"] and closed_loop["platform_height"] == drawn
+    assert closed_loop["num_queries"] >= 2 and closed_loop["length"] < len(episode["action"]) + 1
 
 
 def test_height_blind_scripted_policy(sim):

@@ -1,0 +1,50 @@
+"""CI smoke test of configs/sim_height.py's commands (issue 24): height_range demos with the arms' points removed
+→ train.py from the shipped 2D export (the paper's recipe, and its control) → one closed-loop episode on a platform.
+
+Checks the commands run end to end at CI size (configs/sim_height.py:smoke) and that the recipe trains what it says,
+not that the policy succeeds. Every step runs in its own process, as the commands do.
+"""
+
+import json
+import os
+
+import pytest
+from command_helpers import REPO, command_runner
+
+from configs import sim_height
+
+CONFIG = os.path.join(REPO, "configs", "sim_height.py")
+
+
+def test_recipe_and_control_train_the_parts_they_name():
+    pointvla, control = sim_height.get_config(), sim_height.get_config("control")
+    assert pointvla.model.expert.inject_blocks == (1, 2, 3, 4, 5) and control.model.expert.inject_blocks == ()
+    assert tuple(pointvla.freeze.frozen) == tuple(control.freeze.frozen) == ("*",)
+    assert tuple(control.freeze.trainable) == ("expert/final_layer/*",)
+    assert set(pointvla.freeze.trainable) == {"expert/injector/*", "expert/final_layer/*"}
+    for key in ("num_steps", "batch_size", "init_checkpoint", "num_episodes"):  # the equal budget
+        assert pointvla[key] == control[key], key
+    assert pointvla.optimizer.to_dict() == control.optimizer.to_dict()
+    assert pointvla.eval.sim.to_dict() == control.eval.sim.to_dict()
+    assert pointvla.eval.sim.variants == ("height",) and pointvla.eval.sim.platform_heights == sim_height.TEST_HEIGHTS
+    assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir
+
+
+@pytest.mark.parametrize("option", ["smoke", "control,smoke"])
+def test_height_demos_train_and_one_closed_loop_episode(tmp_path, option):
+    run = command_runner(tmp_path)
+    run("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
+        "--output", str(tmp_path), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
+        "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
+        "--platform-height-range", "0", "0.1", "--remove-robot-points", "--depth-size", "96", "128")
+    config = f"{CONFIG}:{option}"
+    run("train.py", "--config", config, f"--config.workdir={tmp_path / 'train'}",
+        f"--config.data.datasets.main.path={tmp_path / 'demos' / '1.0.0'}")
+    export = tmp_path / "train" / "export"
+    run("eval.py", "--config", config, f"--config.checkpoint={export}", f"--config.output_dir={tmp_path / 'eval'}")
+
+    result = json.loads((tmp_path / "eval" / "sim.json").read_text())
+    assert result["complete"] and result["uses_point_cloud"] == (option == "smoke")
+    assert list(result["scenes"]) == ["transfer_cube/height_50mm"]
+    episode, = result["scenes"]["transfer_cube/height_50mm"]["episodes"]
+    assert episode["length"] == 20 and episode["num_queries"] == 2 and episode["platform_height"] == 0.05
