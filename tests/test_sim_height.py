@@ -327,6 +327,7 @@ def test_robot_points_are_removed_by_segmentation(sim):
     np.testing.assert_array_equal(mask, mask_again)
 
 
+@pytest.mark.e2e  # make_demos in a subprocess
 def test_make_demos_records_the_platform_height_per_episode(tmp_path):
     command = [sys.executable, "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube",
                "--episodes-per-task", "1", "--output", str(tmp_path), "--name", "demo", "--cameras", "top",

@@ -30,6 +30,7 @@ def test_recipe_and_control_train_the_parts_they_name():
     assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir
 
 
+@pytest.mark.e2e  # make_demos, train.py and eval.py in subprocesses
 @pytest.mark.parametrize("option", ["smoke", "control,smoke"])
 def test_height_demos_train_and_one_closed_loop_episode(tmp_path, option):
     run = command_runner(tmp_path)
