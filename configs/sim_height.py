@@ -43,7 +43,7 @@ import ml_collections
 from configs import sim_2d
 from pointvla_jax.cli.config import parse_config_arg
 
-OPTIONS = ("control", "smoke")
+OPTIONS = ("control", "train_vlm", "smoke")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
 DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
@@ -56,9 +56,11 @@ INJECT_BLOCKS = (1, 2, 3, 4, 5)
 def get_config(arg=None):
     """`configs/sim_height.py[:EXPORT][,OPTION...]`, OPTIONS (comma-separated, any order):
 
-      control  the equal-budget 2D control: the expert's final layer alone trained, no point branch
-      smoke    the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
-               episode at 50 mm; for make_demos data made with `--cameras top --image-size 48 64`
+      control    the equal-budget 2D control: the expert's final layer alone trained, no point branch
+      train_vlm  the VLM trained too (configs/sim_pointvla.py's split: the expert frozen but its final layer and
+                 the injector); with control, its control (the VLM and the final layer). Own workdir, output_dir
+      smoke      the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
+                 episode at 50 mm; for make_demos data made with `--cameras top --image-size 48 64`
     """
     options, init_checkpoint = parse_config_arg(arg, "configs/sim_height.py", OPTIONS, path="init_checkpoint")
     config = sim_2d.get_config("top")
@@ -90,6 +92,12 @@ def get_config(arg=None):
         config.freeze.trainable = ("expert/final_layer/*",)
         config.workdir = "/tmp/pointvla_sim_height_2d"
         config.output_dir = "/tmp/sim_eval_height_2d"
+    if "train_vlm" in options:
+        # The variant that trains the VLM beside the paper's recipe: the image path adapts as well.
+        del config["freeze"]
+        config.freeze = "pointvla"
+        config.workdir += "_vlm"
+        config.output_dir += "_vlm"
     if "smoke" in options:
         config.workdir += "_smoke"
         config.output_dir += "_smoke"

@@ -30,6 +30,19 @@ def test_recipe_and_control_train_the_parts_they_name():
     assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir
 
 
+def test_train_vlm_arm_and_its_control_differ_from_the_recipe_by_the_vlm_alone():
+    vlm, vlm_control = sim_height.get_config("train_vlm"), sim_height.get_config("train_vlm,control")
+    recipe = sim_height.get_config()
+    assert vlm.freeze == vlm_control.freeze == "pointvla"  # the expert frozen but its final layer; the VLM trained
+    assert vlm.model.expert.inject_blocks == recipe.model.expert.inject_blocks
+    assert not vlm_control.model.expert.inject_blocks
+    for key in ("num_steps", "batch_size", "init_checkpoint", "num_episodes"):
+        assert vlm[key] == vlm_control[key] == recipe[key], key
+    assert vlm.eval.sim.to_dict() == vlm_control.eval.sim.to_dict() == recipe.eval.sim.to_dict()
+    assert len({c.workdir for c in (vlm, vlm_control, recipe)}) == 3
+    assert len({c.output_dir for c in (vlm, vlm_control, recipe)}) == 3
+
+
 @pytest.mark.e2e  # make_demos, train.py and eval.py in subprocesses
 @pytest.mark.parametrize("option", ["smoke", "control,smoke"])
 def test_height_demos_train_and_one_closed_loop_episode(tmp_path, option):

@@ -77,7 +77,8 @@ def main(argv=None) -> None:
         with open(args.scripted) as f:
             scripted = json.load(f)
         for name, rows in scripted["policies"].items():
-            table[f"scripted {name}"] = {h: {k: v for k, v in row.items() if k != "outcomes"} for h, row in rows.items()}
+            table[f"scripted {name}"] = {h: {k: v for k, v in row.items() if k != "outcomes"}
+                                         for h, row in rows.items()}
     for name, path in parse_named_paths(args.runs).items():
         table[name] = eval_rows(load_sim_results(path))
     if not table:
