@@ -1,8 +1,11 @@
-"""The height scene's two arms (issue 24): PointVLA by the paper's recipe against its equal-budget 2D control,
-both from the shipped 2D policy, on TransferCube demos whose platform height varies per episode.
+"""The height scene's arms (issue 24): PointVLA by the paper's recipe against its equal-budget 2D control, and
+(`:train_vlm`) the same pair with the VLM trained too, all from the shipped 2D policy, on TransferCube demos whose
+platform height varies per episode.
 
-NOT YET RUN: no result is claimed for these recipes. What was measured before training them (2D control and
-scripted policies per height, what the point branch sees) is in experiments/sim/README.md, "The height scene".
+NOT YET RUN: no training time or result is claimed for these recipes. What was measured before training them (the
+2D export and scripted policies per height, what the point branch sees) is in experiments/sim/README.md, "The
+height scene". Measured there: the demos' make_demos command below took 263 s per episode (3 episodes, 3/3
+attempts kept, 801 s in all, on 2 shared AMD EPYC cores at load average 10-13); at that rate the 100 demos take ~7 h.
 
     # demos: platform heights uniform in [0, 100) mm drawn from each seed, the arms' points removed
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
@@ -12,6 +15,8 @@ scripted policies per height, what the point branch sees) is in experiments/sim/
     python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
     python eval.py --config configs/sim_height.py --config.checkpoint=/tmp/pointvla_sim_height/export
     python eval.py --config configs/sim_height.py:control --config.checkpoint=/tmp/pointvla_sim_height_2d/export
+    python train.py --config configs/sim_height.py:train_vlm           # /tmp/pointvla_sim_height_vlm/export
+    python train.py --config configs/sim_height.py:train_vlm,control   # /tmp/pointvla_sim_height_2d_vlm/export
     python -m pointvla_jax.eval.compare control=/tmp/sim_eval_height_2d PointVLA=/tmp/sim_eval_height \
         --output_dir /tmp/sim_compare_height
 
@@ -25,7 +30,8 @@ The recipe (the paper's skip-block section: the pre-trained model is not retrain
   5 is the paper's, not measured here.
 - control: the same steps, batch, optimizer and init, the expert's final layer alone trained, no point branch.
 - points: the top camera's depth at 240x320 with the arms' own points removed (their pose is in the state),
-  farthest-point sampled to 256 (at reset such a cloud has about 110 distinct points: cube and platform).
+  farthest-point sampled to 256 (at reset such a cloud has 106 distinct points on average over 20 seeds, 97 of
+  them within 3 cm of the cube; at 120x160, 27: experiments/sim/README.md).
 - the base's optimizer settings (AdamW 3e-4, 100 warm-up steps, cosine decay to the last step, batch 32).
 - dataset statistics are computed from the height demos, not taken from the init export.
 

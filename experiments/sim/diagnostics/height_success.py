@@ -71,7 +71,7 @@ def main(argv=None) -> None:
     parser.add_argument("output_dir")
     parser.add_argument("--scripted", default="", help="a height_scripted.json")
     parser.add_argument("runs", nargs="*", help="NAME=PATH of eval.py outputs (a sim.json or its directory)")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # the runs may come after --scripted
     table = {}
     if args.scripted:
         with open(args.scripted) as f:
