@@ -43,17 +43,26 @@ def test_train_vlm_arm_and_its_control_differ_from_the_recipe_by_the_vlm_alone()
     assert len({c.output_dir for c in (vlm, vlm_control, recipe)}) == 3
 
 
-@pytest.mark.e2e  # make_demos, train.py and eval.py in subprocesses
-@pytest.mark.parametrize("option", ["smoke", "control,smoke"])
-def test_height_demos_train_and_one_closed_loop_episode(tmp_path, option):
-    run = command_runner(tmp_path)
-    run("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
-        "--output", str(tmp_path), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
+@pytest.fixture(scope="module")
+def height_demos(tmp_path_factory):
+    """One height_range demo, arms' points removed, shared by both arms' smoke runs: (dataset path, shared dir)."""
+    shared = tmp_path_factory.mktemp("height_demos")
+    command_runner(shared)(
+        "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
+        "--output", str(shared), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
         "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
         "--platform-height-range", "0", "0.1", "--remove-robot-points", "--depth-size", "96", "128")
+    return shared / "demos" / "1.0.0", shared
+
+
+@pytest.mark.e2e  # make_demos, train.py and eval.py in subprocesses
+@pytest.mark.parametrize("option", ["smoke", "control,smoke"])
+def test_height_demos_train_and_one_closed_loop_episode(tmp_path, height_demos, option):
+    dataset, shared = height_demos
+    run = command_runner(shared)  # one compilation cache for both arms' runs
     config = f"{CONFIG}:{option}"
     run("train.py", "--config", config, f"--config.workdir={tmp_path / 'train'}",
-        f"--config.data.datasets.main.path={tmp_path / 'demos' / '1.0.0'}")
+        f"--config.data.datasets.main.path={dataset}")
     export = tmp_path / "train" / "export"
     run("eval.py", "--config", config, f"--config.checkpoint={export}", f"--config.output_dir={tmp_path / 'eval'}")
 
