@@ -12,6 +12,7 @@ import types
 
 import numpy as np
 import pytest
+from command_helpers import xla_flags
 
 from pointvla_jax.data.synthetic import write_synthetic_dataset
 
@@ -29,7 +30,7 @@ def export(tmp_path_factory):
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=6, steps=20, num_points=128)
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(root / "jax_cache"),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()
 
     def run(*args, check=True):
         result = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=REPO,
@@ -44,6 +45,7 @@ def export(tmp_path_factory):
     return dict(root=root, dir=str(root / "train" / "export"), run=run, data_flag=data_flag)
 
 
+@pytest.mark.e2e
 def test_sim_process_does_not_import_tensorflow(export):
     code = ("import sys; import pointvla_jax.eval, pointvla_jax.eval.closed_loop, pointvla_jax.eval.policy, "
             "pointvla_jax.sim.env, pointvla_jax.sim.rollout, configs.tiny; "
@@ -51,6 +53,7 @@ def test_sim_process_does_not_import_tensorflow(export):
     export["run"]("-c", code)
 
 
+@pytest.mark.e2e
 def test_eval_runs_short_closed_loop_episodes(export):
     out = export["root"] / "sim"
     export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}", "--config.num_episodes=1",
@@ -72,6 +75,7 @@ def test_eval_runs_short_closed_loop_episodes(export):
     assert set(photo["photo"]) == {"criterion_met_rate", "average_reaches", "average_grasp_attempts"}
 
 
+@pytest.mark.e2e
 def test_eval_offline_writes_per_step_and_per_dim_errors(export):
     out = export["root"] / "offline"
     export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}", f"--config.output_dir={out}",
@@ -123,6 +127,7 @@ def test_offline_eval_names_a_dataset_of_another_width_before_reading_it(data_ro
         check_dataset_widths(types.SimpleNamespace(state_dim=STATE_DIM + 7, action_dim=ACTION_DIM), data)
 
 
+@pytest.mark.e2e
 def test_skip_blocks_curves_and_recommendation(export):
     from pointvla_jax.eval.skip_blocks import recommend, skippable
 
@@ -149,6 +154,7 @@ def test_skip_blocks_curves_and_recommendation(export):
     assert f'inject_blocks="{expected}"' in done.stdout
 
 
+@pytest.mark.e2e
 def test_skip_blocks_sim_metric_refuses_a_model_that_never_succeeds(export):
     # The tiny random model cannot succeed in 6 steps: the baseline is scored first and stops the run.
     out = export["root"] / "skip_sim"
@@ -226,6 +232,7 @@ def test_bad_evaluation_inputs(tmp_path):
         VLAPolicy(policy, {"top": "top"})
 
 
+@pytest.mark.e2e
 def test_learning_curve_evaluates_each_step_export_once(export):
     import shutil
 

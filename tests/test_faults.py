@@ -21,6 +21,8 @@ from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
 from pointvla_jax.training.metrics_log import read_metrics
 from pointvla_jax.training.workdir import FINGERPRINT_FILE, check_dataset_fingerprints
 
+pytestmark = pytest.mark.e2e  # every case runs train.py in a subprocess
+
 STEPS = 3
 
 
