@@ -89,7 +89,7 @@ def test_export_on_a_full_disk_leaves_the_previous_export(tmp_path, monkeypatch)
     assert message.startswith(f"no space left on device while writing the export {previous} (it needs up to 0.0 MB")
     assert "the previous export there is unchanged" in message and "\n" not in message
     assert (previous / "config.json").read_text() == '{"scaledp": {}, "step": 3}'
-    assert sorted(os.listdir(tmp_path)) == [".export.lock", "export"]  # the staging folder is gone
+    assert sorted(os.listdir(tmp_path)) == ["export"]  # the staging folder and the lock file are gone
 
 
 def test_a_damaged_latest_checkpoint_names_the_intact_one_and_resume_from_step_uses_it(tmp_path):

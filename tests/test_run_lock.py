@@ -52,8 +52,34 @@ def test_an_output_being_written_is_refused_to_a_second_writer(tmp_path, tiny_co
     with DirectoryLock.for_output(out, "convert"):
         with pytest.raises(DirectoryBusyError, match="in use by convert"):
             save_params(out, {"w": [0.0]}, tiny_config)
-    assert not os.path.exists(out)
-    assert os.path.isfile(os.path.join(tmp_path, f".converted{LOCK_FILE}"))  # beside the output, not in it
+        assert os.listdir(tmp_path) == [f".converted{LOCK_FILE}"]  # beside the output, not in it
+    assert os.listdir(tmp_path) == []  # removed when the write ends: nothing is left beside the output
+    save_params(out, {"w": [0.0]}, tiny_config)  # the next writer takes it
+    assert os.listdir(tmp_path) == ["converted"]
+
+
+def test_an_output_lock_removed_by_its_holder_is_not_taken_on_the_unlinked_file(tmp_path):
+    out = str(tmp_path / "export")
+    first = DirectoryLock.for_output(out, "first").acquire()
+    stale = open(first.path)  # a second writer that opened the file just before the first one released it
+    first.release()
+    second = DirectoryLock.for_output(out, "second")
+    assert not os.path.exists(second.path)
+    original_open = open
+
+    def open_the_stale_file_first(path, *args, **kwargs):
+        # The second writer's first attempt gets the removed file (as the race would give it), then the real one.
+        return stale if path == second.path and not stale.closed else original_open(path, *args, **kwargs)
+
+    import builtins
+
+    builtins.open = open_the_stale_file_first
+    try:
+        second.acquire()
+    finally:
+        builtins.open = original_open
+    assert stale.closed and second.held and os.path.isfile(second.path)  # retried on the file now at the path
+    second.release()
 
 
 def _snapshot(directory) -> dict:

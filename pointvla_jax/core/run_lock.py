@@ -5,7 +5,8 @@
     with DirectoryLock.for_output(export_dir, "convert"):       # PARENT/.NAME.lock, beside the output
 
 The lock is `fcntl.flock` on a small file, so the kernel releases it when the holder exits however it
-exits (kill -9 included): nothing is left to clean up, and the file may stay. While held, the file names
+exits (kill -9 included): nothing is left to clean up. A workdir's file stays; an output's is removed
+when its write ends (a killed writer leaves it, harmless, for the next writer to take). While held, the file names
 the holder (host, PID, start time, command), which a second writer's error repeats. A second writer
 never waits: it raises `DirectoryBusyError` at once, before it reads or writes anything of the directory.
 
@@ -15,6 +16,7 @@ process, so a caller that already holds it passes it down instead (`training.loo
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import fcntl
 import json
@@ -32,8 +34,10 @@ class DirectoryBusyError(RuntimeError):
 class DirectoryLock:
     """An exclusive, non-blocking lock on `path` (a lock file); a context manager, or `acquire`/`release`."""
 
-    def __init__(self, path: str, directory: str, purpose: str):
+    def __init__(self, path: str, directory: str, purpose: str, remove_on_release: bool = False):
         self.path, self.directory, self.purpose = path, directory, purpose
+        # An output's lock file sits beside the output: removed when the write ends, so nothing is left.
+        self.remove_on_release = remove_on_release
         self._handle = None
 
     @classmethod
@@ -48,7 +52,7 @@ class DirectoryLock:
         beside it, so the output itself holds only what its writer puts there."""
         directory = os.path.abspath(directory)
         parent, name = os.path.split(directory)
-        return cls(os.path.join(parent, f".{name}{LOCK_FILE}"), directory, purpose)
+        return cls(os.path.join(parent, f".{name}{LOCK_FILE}"), directory, purpose, remove_on_release=True)
 
     @property
     def held(self) -> bool:
@@ -59,6 +63,13 @@ class DirectoryLock:
         cannot be created."""
         if self.held:
             return self
+        while not self._try_acquire():  # the file was removed by a releasing holder after we opened it
+            pass
+        return self
+
+    def _try_acquire(self) -> bool:
+        """One attempt: True with the lock held, False when the locked file is no longer at `path` (a holder
+        removed it on release between our open and our lock: locking an unlinked file excludes no one)."""
         try:
             os.makedirs(os.path.dirname(self.path), exist_ok=True)
             handle = open(self.path, "a+")
@@ -83,6 +94,13 @@ class DirectoryLock:
                 f"{self.directory}: cannot lock {self.path} ({error.strerror or error}); "
                 "use a directory on a filesystem with file locks"
             ) from error
+        try:
+            same_file = os.fstat(handle.fileno()).st_ino == os.stat(self.path).st_ino
+        except FileNotFoundError:
+            same_file = False
+        if not same_file:
+            handle.close()
+            return False
         handle.seek(0)
         handle.truncate()
         json.dump(
@@ -97,11 +115,14 @@ class DirectoryLock:
         )
         handle.flush()
         self._handle = handle
-        return self
+        return True
 
     def release(self) -> None:
         """Lets the lock go (the file stays; it names no one once unlocked)."""
         if self._handle is not None:
+            if self.remove_on_release:  # unlinked while still locked: a waiter that opened it retries
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
             fcntl.flock(self._handle, fcntl.LOCK_UN)
             self._handle.close()
             self._handle = None
