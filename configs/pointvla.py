@@ -65,7 +65,7 @@ def get_config(arg=None):
                         prediction_type="epsilon")  # DexVLA's checkpoints predict the noise
     model.using_film = True
     model.llm_loss_weight = 1.0
-    model.max_reasoning_tokens = 60
+    model.max_reasoning_tokens = 256
     model.vlm_dtype = "bfloat16"  # bf16 compute, float32 master weights
     model.vision_per_row = True  # every row has the same cameras: attend within rows only
     # Rematerialisation of the ViT blocks, LM layers and expert blocks: "none", "full" (recompute each block in

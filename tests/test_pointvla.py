@@ -159,3 +159,38 @@ def test_cli_converts_whole_checkpoint(dexvla, policy, tmp_path, capsys):
     for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(ref_params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert convert_main(["dexvla", "--checkpoint", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+
+
+def _checkpoint_with_head_config(dexvla, tmp_path, **head_config):
+    """The fixture's checkpoint with `policy_head_config` entries replaced (weights linked, not copied)."""
+    path = tmp_path / "ckpt"
+    path.mkdir(parents=True)
+    (path / "model.safetensors").symlink_to(dexvla["path"] / "model.safetensors")
+    config = json.loads((dexvla["path"] / "config.json").read_text())
+    config["policy_head_config"].update(head_config)
+    (path / "config.json").write_text(json.dumps(config))
+    return path
+
+
+def test_converter_reads_the_train_timesteps_of_the_checkpoint(dexvla, policy, tmp_path):
+    from pointvla_jax.convert.torch_io import CheckpointError
+    from pointvla_jax.models.sampling import expert_scheduler
+
+    assert policy[0].config.expert.num_train_timesteps == 100  # absent from the config: DexVLA's default
+    model, _ = load_dexvla(_checkpoint_with_head_config(dexvla, tmp_path / "fifty", num_train_timesteps=50))
+    assert model.config.expert.num_train_timesteps == 50
+    scheduler = expert_scheduler(model.config.expert)
+    assert scheduler.num_train_timesteps == 50 and list(scheduler.timesteps()) == list(range(45, -1, -5))
+    for refused in (5, 7.5, "100", True):  # shorter than the 10 inference steps, not an integer
+        path = _checkpoint_with_head_config(dexvla, tmp_path / f"refused_{refused}", num_train_timesteps=refused)
+        with pytest.raises(CheckpointError, match="num_train_timesteps"):
+            load_dexvla(path)
+
+
+def test_reasoning_length_defaults_to_dexvla_evaluate(policy):
+    """DexVLA's `evaluate` calls `generate(..., max_new_tokens=256)`; a converted policy decodes as long."""
+    import importlib
+
+    assert policy[0].config.max_reasoning_tokens == 256
+    paper = importlib.import_module("configs.pointvla").get_config()
+    assert paper.model.max_reasoning_tokens == 256

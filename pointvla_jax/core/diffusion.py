@@ -207,10 +207,12 @@ class DDPMScheduler(_Schedule):
 Scheduler = DDIMScheduler | DDPMScheduler
 
 
-def dexvla_scheduler(prediction_type: PredictionType = "epsilon") -> DDIMScheduler:
+def dexvla_scheduler(prediction_type: PredictionType = "epsilon", num_train_timesteps: int = 100) -> DDIMScheduler:
     """The DDIM schedule DexVLA's ScaleDP head trains and samples with; its checkpoints predict "epsilon"
-    (an expert trained here may predict the clean "sample" or "v_prediction" on the same schedule)."""
-    return DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+    (an expert trained here may predict the clean "sample" or "v_prediction" on the same schedule).
+    `num_train_timesteps` is DexVLA's `ScaleDPPolicyConfig.num_train_timesteps` (100 by default; a converted
+    checkpoint's value lives in `ScaleDPConfig.num_train_timesteps`)."""
+    return DDIMScheduler(num_train_timesteps=num_train_timesteps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                          set_alpha_to_one=True, steps_offset=0, prediction_type=prediction_type,
                          num_inference_steps=10)
 

@@ -32,7 +32,6 @@ from jaxtyping import Array, Bool, Float, Int
 from pointvla_jax.core.diffusion import (
     Scheduler,
     check_prediction_type,
-    dexvla_scheduler,
     masked_epsilon_sse,
     training_draws,
     training_target,
@@ -44,7 +43,7 @@ from pointvla_jax.models.inference_layout import flax_params
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.remat import check_remat_policy
-from pointvla_jax.models.sampling import sample_action_chunk
+from pointvla_jax.models.sampling import expert_scheduler, sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig
 from pointvla_jax.models.tokens import IGNORE_INDEX, QWEN2_VL_EOS_TOKEN_ID, QWEN2_VL_PAD_TOKEN_ID
 
@@ -55,7 +54,7 @@ class PointVLAConfig:
     expert: ScaleDPConfig
     using_film: bool = True
     llm_loss_weight: float = 1.0
-    max_reasoning_tokens: int = 60  # DexVLA's evaluate generates up to 60 tokens
+    max_reasoning_tokens: int = 256  # DexVLA's `evaluate` generates up to 256 (`max_new_tokens=256`)
     eos_token_id: int = QWEN2_VL_EOS_TOKEN_ID  # <|im_end|>
     pad_token_id: int = QWEN2_VL_PAD_TOKEN_ID  # <|endoftext|>
     vlm_dtype: str = "float32"
@@ -166,7 +165,7 @@ def pointvla_loss_terms(model: PointVLA, params, batch: dict, row_keys: Array,
     Row b's noise and timestep come from its own key `row_keys[b]` ((B, 2) uint32, `diffusion.training_draws`).
     The train step divides the totals, added over the global batch, by the global counts (`losses.LossTerm`).
     """
-    scheduler = scheduler or dexvla_scheduler(model.config.expert.prediction_type)
+    scheduler = scheduler or expert_scheduler(model.config.expert)
     horizon, action_dim = batch["actions"].shape[1:]
     noise, timesteps = training_draws(row_keys, horizon, action_dim, scheduler.num_train_timesteps)
     return _loss_terms(model, params, batch, noise, timesteps, scheduler)
@@ -179,7 +178,7 @@ def pointvla_loss(model: PointVLA, params, rng: jax.Array, batch: dict, schedule
     a batch may carry its own `noise` (B, T, A) f32 and `timesteps` (B,) int32 instead (rng unused then).
     Training runs `pointvla_loss_terms` instead, whose means are over the global batch.
     """
-    scheduler = scheduler or dexvla_scheduler(model.config.expert.prediction_type)
+    scheduler = scheduler or expert_scheduler(model.config.expert)
     actions = batch["actions"]
     if "noise" in batch:
         noise, timesteps = batch["noise"], batch["timesteps"]

@@ -32,6 +32,11 @@ from pointvla_jax.models.inference_layout import (
 from pointvla_jax.models.scaledp import DenoiseContext, ScaleDP, ScaleDPConfig, check_expert_arguments
 
 
+def expert_scheduler(config: ScaleDPConfig) -> DDIMScheduler:
+    """DexVLA's DDIM schedule with this expert's `num_train_timesteps`, reading its `prediction_type`."""
+    return dexvla_scheduler(config.prediction_type, config.num_train_timesteps)
+
+
 @functools.lru_cache(maxsize=32)
 def chunk_sampler(config: ScaleDPConfig, scheduler: Scheduler, eta: float = 0.0):
     """A jitted `(params, rng, cond, state, points, points_mask, initial_noise) -> (B, T, A)` for this expert
@@ -77,13 +82,13 @@ def sample_action_chunk(
 ) -> Float[Array, "B T A"]:
     """Denoises a (B, horizon, action_dim) float32 chunk from Gaussian noise (or `initial_noise`).
 
-    The default schedule is DexVLA's (DDIM, 100 train steps, 10 inference steps), reading the output as
-    the expert's `prediction_type`; a given `scheduler` must read it the same way. Inputs are validated
-    here, outside the compiled function, so bad shapes or NaN points raise a clear error rather than
-    producing NaN actions. `params` are the expert's tree, or the same made once by
+    The default schedule is DexVLA's (DDIM over the expert's `num_train_timesteps`, 100 for DexVLA, 10 inference
+    steps), reading the output as the expert's `prediction_type`; a given `scheduler` must read it the same way.
+    Inputs are validated here, outside the compiled function, so bad shapes or NaN points raise a clear error
+    rather than producing NaN actions. `params` are the expert's tree, or the same made once by
     `prepare_inference_params` (faster: no per-call transposes).
     """
-    scheduler = scheduler or dexvla_scheduler(config.prediction_type)
+    scheduler = scheduler or expert_scheduler(config)
     check_prediction_type(scheduler, config.prediction_type)
     batch = cond.shape[0]
     noise_shape = tuple(initial_noise.shape) if initial_noise is not None else (
@@ -96,4 +101,5 @@ def sample_action_chunk(
     return sampler(params, rng, cond, state, points, points_mask, initial_noise)
 
 
-__all__ = ["DenoiseContext", "InferenceParams", "chunk_sampler", "prepare_inference_params", "sample_action_chunk"]
+__all__ = ["DenoiseContext", "InferenceParams", "chunk_sampler", "expert_scheduler", "prepare_inference_params",
+           "sample_action_chunk"]

@@ -76,6 +76,9 @@ class ScaleDPConfig:
     # condition alone decides the chunk, are learnt as fast as the rest (experiments/sim/README.md);
     # "v_prediction" is Salimans & Ho's v. Training and sampling both read it.
     prediction_type: str = "epsilon"
+    # Length of the diffusion schedule the expert was trained on (DexVLA's `num_train_timesteps`, 100);
+    # training draws timesteps below it and sampling strides through it (`models.sampling.expert_scheduler`).
+    num_train_timesteps: int = 100
 
     def __post_init__(self):
         object.__setattr__(self, "inject_blocks", tuple(int(i) for i in self.inject_blocks))
@@ -96,6 +99,9 @@ class ScaleDPConfig:
             raise ValueError(f"point_dim must be 3 (xyz) or 6 (xyz+rgb), got {self.point_dim}")
         if self.dtype not in COMPUTE_DTYPES:
             raise ValueError(f"dtype must be one of {COMPUTE_DTYPES}, got {self.dtype!r}")
+        if isinstance(self.num_train_timesteps, bool) or not isinstance(self.num_train_timesteps, int) \
+                or self.num_train_timesteps < 1:
+            raise ValueError(f"num_train_timesteps must be a positive integer, got {self.num_train_timesteps!r}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
 

@@ -39,10 +39,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from pointvla_jax.core.diffusion import dexvla_scheduler
 from pointvla_jax.data.processor import check_length_buckets
 from pointvla_jax.data.tokenizer import SPECIAL_TOKENS
 from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
+from pointvla_jax.models.sampling import expert_scheduler
 from pointvla_jax.policy.batches import flatten_images
 from pointvla_jax.training import sharding
 from pointvla_jax.training.dry_run_flags import KEEP_REMAT_FLAG
@@ -230,7 +230,7 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
     params, labels, optimizer, schedule = setup.abstract_params, setup.labels, setup.optimizer, setup.schedule
     state = setup.abstract_state
     counts = count_parameters(params, labels)
-    scheduler = dexvla_scheduler(model.config.expert.prediction_type)
+    scheduler = expert_scheduler(model.config.expert)
     loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
     # The longest a batch is padded to: processor.max_length, the last of its length buckets.
     seq_len = config.processor.max_length

@@ -22,12 +22,12 @@ import jax
 import ml_collections
 import numpy as np
 
-from pointvla_jax.core.diffusion import dexvla_scheduler
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.data.text import as_text
 from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
+from pointvla_jax.models.sampling import expert_scheduler
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.training import distributed, sharding
 from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard
@@ -172,7 +172,7 @@ def _prepare_run(config: ml_collections.ConfigDict, workdir: str, is_main: bool)
     pipeline.check_statistics_dimensions(statistics, expert.state_dim, expert.action_dim)
     setup = training_setup(config, model, make_params, *host_params)
     counts = log_parameter_counts(setup.abstract_params, setup.labels, logger)
-    scheduler = dexvla_scheduler(expert.prediction_type)
+    scheduler = expert_scheduler(expert)
     loss_fn = lambda p, batch, keys: pointvla_loss_terms(model, p, flatten_images(batch), keys, scheduler)
 
     parallel = config.parallel
