@@ -7,7 +7,21 @@ DexVLA's stage-2 hyper-parameters, starting from a converted DexVLA checkpoint:
         --config.data.datasets.main.path=/data/my_3d_task/1.0.0 --config.processor.path=/ckpt/dexvla_stage1_hf
 
 The argument after the colon is `init_checkpoint` (a `convert dexvla` output or a 2D export of
-configs/dexvla_2d.py). Overrides that matter: --config.model.expert.inject_blocks (the blocks
+configs/dexvla_2d.py) and/or one recipe, comma-separated (`configs/pointvla.py:/ckpt/dexvla_stage1,lora`;
+`configs/pointvla.py:lora` alone for a dry run):
+
+  (none)       the expert frozen except its final layer; the VLM, the fusion, the point encoder and the
+               injectors trained (the paper's real-robot runs, which teach the VLM new instructions)
+  inject_only  the paper's PointVLA stage: the VLM, the fusion and the expert frozen except the expert's
+               final layer; the point encoder and the injectors trained. No backward pass reaches the VLM.
+  lora         inject_only + LoRA rank 16 (alpha 16) on every attention and MLP projection of the LM
+  full         DexVLA stage 2: everything trained (float32 master weights and moments for all 3.2 B)
+
+Frozen leaves are stored in bfloat16 (`frozen_param_dtype`; the bf16 compute rounds them so anyway) and
+carry no optimizer state; trained ones keep float32 weights and moments. Memory and FLOPs of each
+recipe on one device (dry run, sequence bucket 384) are in docs/scaling.md ("One-GPU fine-tuning").
+
+Overrides that matter: --config.model.expert.inject_blocks (the blocks
 `python -m pointvla_jax.eval.skip_blocks` recommends), --config.data.point_cloud.crop_low/crop_high
 (the workspace box), --config.parallel.fsdp.
 
@@ -31,16 +45,40 @@ calls. Stage 3 (scripts/stage3_train.sh) differs only by a cosine decay after a 
 
 import ml_collections
 
-from pointvla_jax.cli.config import reference_config, tie_config_keys
+from pointvla_jax.cli.config import parse_config_arg, reference_config, tie_config_keys
 from pointvla_jax.data.processor import length_buckets_by
 
 CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+RECIPES = ("inject_only", "lora", "full")
+# The paper's PointVLA stage: only the point branch and the expert's final layer learn.
+INJECT_ONLY_TRAINABLE = ("expert/injector/*", "expert/final_layer/*")
+LORA_TRAINABLE = ("vlm/*lora_*",)
+
+
+def apply_recipe(config: ml_collections.ConfigDict, recipe: str | None) -> ml_collections.ConfigDict:
+    """Sets the freeze, LoRA and storage keys of `recipe` (RECIPES, or None for the default) on `config`."""
+    if recipe is None:
+        return config
+    if recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; known: {RECIPES}")
+    del config["freeze"]  # a preset name by default; a section of globs for the frozen-VLM recipes
+    if recipe == "full":
+        config.freeze = "none"
+        return config
+    trainable = INJECT_ONLY_TRAINABLE + (LORA_TRAINABLE if recipe == "lora" else ())
+    config.freeze = ml_collections.ConfigDict(dict(frozen=("*",), trainable=trainable))
+    if recipe == "lora":
+        config.model.lora_rank, config.model.lora_alpha = 16, 16.0
+    return config
 
 
 def get_config(arg=None):
+    recipes, init_checkpoint = parse_config_arg(arg, "configs/pointvla.py", RECIPES, path="init_checkpoint",
+                                                exclusive=[(a, b) for i, a in enumerate(RECIPES)
+                                                           for b in RECIPES[i + 1:]])
     config = reference_config()  # every section's keys with their defaults, the eval keys among them
     config.workdir = "/tmp/pointvla"
-    config.init_checkpoint = arg or ""
+    config.init_checkpoint = init_checkpoint or ""
     config.num_steps = 20_000
     config.batch_size = 32  # global, over all devices and hosts
     config.seed = 0
@@ -70,7 +108,8 @@ def get_config(arg=None):
     model.vision_per_row = True  # every row has the same cameras: attend within rows only
     # Rematerialisation of the ViT blocks, LM layers and expert blocks: "none", "full" (recompute each block in
     # the backward pass) or "dots" (keep its matmul outputs); same numbers, less memory (docs/scaling.md).
-    model.remat = "none"
+    # "dots" by default: DexVLA's 12 samples per device need it to fit 40 GiB on 8 devices (docs/scaling.md).
+    model.remat = "dots"
     model.attention = "xla"  # or "dot_product_attention" (jax.nn.dot_product_attention, JAX's kernel choice)
 
     # DexVLA's 320x240 images, rounded to the 28-pixel grid of Qwen2-VL's merged patches.
@@ -97,8 +136,9 @@ def get_config(arg=None):
     opt.b1, opt.b2, opt.weight_decay = 0.9, 0.98, 0.0  # train_vla.py's TrainingArguments; --weight_decay 0.
     opt.clip_grad_norm = 1.0
     config.freeze = "pointvla"  # the expert frozen except final_layer; "none": everything trained
+    config.frozen_param_dtype = "bfloat16"  # frozen leaves' storage; trained ones stay float32
     config.parallel = ml_collections.ConfigDict(dict(mode="jit", fsdp=1, grad_accum_steps=1))
-    config.export = ml_collections.ConfigDict(dict(enabled=True, dtype="bfloat16", every=0))
+    config.export = ml_collections.ConfigDict(dict(enabled=True, dtype="bfloat16", every=0, merge_lora=True))
 
     # Evaluation (eval.py): the keys of pointvla_jax/eval/config.py. In the simulator
     # (--config.eval.mode=sim) the ALOHA cameras render DexVLA's three views.
@@ -106,4 +146,4 @@ def get_config(arg=None):
         {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"})
     config.eval.sim.image_size = (240, 320)
     config.eval.reasoning = True
-    return config
+    return apply_recipe(config, next(iter(recipes), None))

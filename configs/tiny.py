@@ -51,6 +51,7 @@ def get_config(arg=None):
     expert.prediction_type = "epsilon"  # DexVLA's; "sample" or "v_prediction" for an expert trained here
     model.max_reasoning_tokens = 16
     model.vlm_dtype = "float32"
+    model.remat = "none"  # tiny activations: nothing to save by recomputing them
 
     config.processor.path = ""  # a tiny tokenizer trained on the datasets' texts into workdir/processor
     config.processor.camera_sizes = ml_collections.ConfigDict({"top": (56, 56), "wrist": (28, 28)})
@@ -70,6 +71,7 @@ def get_config(arg=None):
     opt.warmup_steps = 2
     opt.decay = "cosine"
     config.freeze = "none"  # "pointvla": the expert frozen except final_layer (configs/pointvla.py)
+    config.frozen_param_dtype = "float32"  # frozen leaves as trained (configs/pointvla.py stores them in bf16)
     config.export.dtype = "float32"
 
     # In the simulator the tiny policy's two cameras are rendered by the scene's top and left wrist cameras.

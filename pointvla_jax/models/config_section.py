@@ -6,6 +6,7 @@
   model.remat                rematerialisation of the ViT blocks, LM layers and expert blocks: none, full, dots
   model.attention            attention implementation: xla (einsums) or dot_product_attention (jax.nn's)
   model.vision_per_image     each image attends alone in the ViT (all processor.camera_sizes equal)
+  model.lora_rank / lora_alpha / lora_targets   LoRA on the LM's projections (models/lora.py); rank 0: none
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import ml_collections
 
 from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.config_builder import dataclass_kwargs, scaledp_config_from_fields
+from pointvla_jax.models.lora import LM_PROJECTIONS, LoRAConfig
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLTextConfig, Qwen2VLVisionConfig
 from pointvla_jax.models.remat import check_remat_policy
 from pointvla_jax.models.scaledp import COMPUTE_DTYPES, ScaleDPConfig
@@ -27,7 +29,7 @@ def get_model_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         vlm=dict(text={}, vision={}, tie_word_embeddings=True), expert={}, using_film=True, llm_loss_weight=1.0,
         max_reasoning_tokens=16, vlm_dtype="float32", vision_per_row=False, vision_per_image=False, remat="none",
-        attention="xla"))
+        attention="xla", lora_rank=0, lora_alpha=16.0, lora_targets=LM_PROJECTIONS))
 
 
 def model_dataclass_fields(model: ml_collections.ConfigDict) -> tuple[dict, dict, dict]:
@@ -52,6 +54,10 @@ def validate_model_config(model: ml_collections.ConfigDict) -> None:
     if expert.get("horizon", 1) < 1:
         raise ValueError(f"config.model.expert.horizon={expert.horizon}: must be >= 1 (the action chunk length)")
     check_remat_policy(model.remat, "config.model.remat")
+    try:
+        LoRAConfig(model.lora_rank, model.lora_alpha, tuple(model.lora_targets))
+    except ValueError as error:
+        raise ValueError(f"config.model.{error}") from None
     check_attention_implementation(model.attention, "config.model.attention")
     for key, dtype in (("config.model.vlm_dtype", model.vlm_dtype),
                        ("config.model.expert.dtype", expert.get("dtype", "float32"))):

@@ -40,6 +40,7 @@ from pointvla_jax.core.losses import LossTerm, term_mean, weighted_means
 from pointvla_jax.models.attention import check_attention_implementation
 from pointvla_jax.models.fusion import DexVLAFusion, generation_masks, prompt_reasoning_masks
 from pointvla_jax.models.inference_layout import flax_params
+from pointvla_jax.models.lora import LM_PROJECTIONS, LoRAConfig
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.remat import check_remat_policy
@@ -62,8 +63,14 @@ class PointVLAConfig:
     vision_per_image: bool = False  # see Qwen2VL.vision_per_image
     remat: str = "none"  # of the ViT blocks, LM layers and expert blocks: models.remat.REMAT_POLICIES
     attention: str = "xla"  # of the ViT, the LM and the expert: models.attention.ATTENTION_IMPLEMENTATIONS
+    # LoRA on the LM's projections (models/lora.py): rank 0 = none; the update is (alpha / rank) · x A B.
+    lora_rank: int = 0
+    lora_alpha: float = 16.0
+    lora_targets: tuple[str, ...] = LM_PROJECTIONS
 
     def __post_init__(self):
+        object.__setattr__(self, "lora_targets", tuple(self.lora_targets))
+        self.lora  # noqa: B018  (LoRAConfig checks rank, alpha and targets)
         check_remat_policy(self.remat, "PointVLAConfig.remat")
         check_attention_implementation(self.attention, "PointVLAConfig.attention")
         if self.expert.cond_dim != self.vlm.text_config.hidden_size:
@@ -71,9 +78,13 @@ class PointVLAConfig:
                              f"{self.vlm.text_config.hidden_size}")
 
     @property
+    def lora(self) -> LoRAConfig:
+        return LoRAConfig(self.lora_rank, self.lora_alpha, self.lora_targets)
+
+    @property
     def vlm_module(self) -> Qwen2VL:
         return Qwen2VL(self.vlm, jnp.dtype(self.vlm_dtype), self.vision_per_row, self.remat, self.attention,
-                       self.vision_per_image)
+                       self.vision_per_image, self.lora if self.lora_rank else None)
 
 
 class PointVLA(nn.Module):

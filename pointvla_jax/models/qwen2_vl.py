@@ -22,6 +22,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from pointvla_jax.models.attention import causal_padding_mask
 from pointvla_jax.models.inference_layout import flax_params
+from pointvla_jax.models.lora import LoRAConfig
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.qwen2_vl_lm import KVCache, TextModel
 from pointvla_jax.models.qwen2_vl_vision import VisionTower
@@ -81,10 +82,11 @@ class Qwen2VL(nn.Module):
     # Every image of the batch has the same size (t·h·w patches; fixed camera sizes all equal): each image
     # attends alone, images-per-row times less attention memory and compute again than `vision_per_row`.
     vision_per_image: bool = False
+    lora: LoRAConfig | None = None  # LoRA on the LM's projections (models/lora.py); None or rank 0: none
 
     def setup(self):
         self.visual = VisionTower(self.config.vision_config, self.dtype, self.remat, self.attention)
-        self.model = TextModel(self.config.text_config, self.dtype, self.remat, self.attention)
+        self.model = TextModel(self.config.text_config, self.dtype, self.remat, self.attention, self.lora)
         if not self.config.tie_word_embeddings:
             self.lm_head = nn.Dense(self.config.text_config.vocab_size, use_bias=False, dtype=self.dtype)
 

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from pointvla_jax.models.attention import attention
+from pointvla_jax.models.lora import LoRAConfig, lora_dense
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLTextConfig, activation
 from pointvla_jax.models.remat import remat_block
 from pointvla_jax.models.rope import apply_rotary
@@ -55,6 +56,7 @@ class Attention(nn.Module):
     config: Qwen2VLTextConfig
     dtype: jnp.dtype = jnp.float32
     implementation: str = "xla"  # attention.ATTENTION_IMPLEMENTATIONS
+    lora: LoRAConfig | None = None  # adapters on the projections it targets (models/lora.py)
 
     @nn.compact
     def __call__(self, x: Float[Array, "B T D"], cos: Float[Array, "B T H"], sin: Float[Array, "B T H"],
@@ -63,17 +65,18 @@ class Attention(nn.Module):
         cfg = self.config
         batch, length, _ = x.shape
         n, k_heads, h = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
-        q = nn.Dense(n * h, dtype=self.dtype, name="q_proj")(x).reshape(batch, length, n, h)
-        k = nn.Dense(k_heads * h, dtype=self.dtype, name="k_proj")(x).reshape(batch, length, k_heads, h)
-        v = nn.Dense(k_heads * h, dtype=self.dtype, name="v_proj")(x).reshape(batch, length, k_heads, h)
+        dense = lambda width, name, bias=True: lora_dense(self.lora, name, width, use_bias=bias,  # noqa: E731
+                                                          dtype=self.dtype)
+        q = dense(n * h, "q_proj")(x).reshape(batch, length, n, h)
+        k = dense(k_heads * h, "k_proj")(x).reshape(batch, length, k_heads, h)
+        v = dense(k_heads * h, "v_proj")(x).reshape(batch, length, k_heads, h)
         q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
         if cache is not None:
             k = jax.lax.dynamic_update_slice(cache[0], k.astype(cache[0].dtype), (0, index, 0, 0))
             v = jax.lax.dynamic_update_slice(cache[1], v.astype(cache[1].dtype), (0, index, 0, 0))
             cache = (k, v)
         out = attention(q, k.astype(q.dtype), v.astype(q.dtype), mask, self.implementation)
-        out = nn.Dense(cfg.hidden_size, use_bias=False, dtype=self.dtype, name="o_proj")(
-            out.reshape(batch, length, n * h))
+        out = dense(cfg.hidden_size, "o_proj", bias=False)(out.reshape(batch, length, n * h))
         return out, cache
 
 
@@ -82,11 +85,12 @@ class Mlp(nn.Module):
 
     config: Qwen2VLTextConfig
     dtype: jnp.dtype = jnp.float32
+    lora: LoRAConfig | None = None
 
     @nn.compact
     def __call__(self, x: Float[Array, "B T D"]) -> Float[Array, "B T D"]:
         cfg = self.config
-        dense = lambda width, name: nn.Dense(width, use_bias=False, dtype=self.dtype, name=name)  # noqa: E731
+        dense = lambda width, name: lora_dense(self.lora, name, width, use_bias=False, dtype=self.dtype)  # noqa: E731
         gated = activation(cfg.hidden_act)(dense(cfg.intermediate_size, "gate_proj")(x))
         return dense(cfg.hidden_size, "down_proj")(gated * dense(cfg.intermediate_size, "up_proj")(x))
 
@@ -95,14 +99,16 @@ class DecoderLayer(nn.Module):
     config: Qwen2VLTextConfig
     dtype: jnp.dtype = jnp.float32
     attention: str = "xla"
+    lora: LoRAConfig | None = None
 
     @nn.compact
     def __call__(self, x, cos, sin, mask, cache=None, index=None):
         eps = self.config.rms_norm_eps
-        attn_out, cache = Attention(self.config, self.dtype, self.attention, name="self_attn")(
+        attn_out, cache = Attention(self.config, self.dtype, self.attention, self.lora, name="self_attn")(
             RMSNorm(eps, self.dtype, name="input_layernorm")(x), cos, sin, mask, cache, index)
         x = x + attn_out
-        x = x + Mlp(self.config, self.dtype, name="mlp")(RMSNorm(eps, self.dtype, name="post_attention_layernorm")(x))
+        mlp = Mlp(self.config, self.dtype, self.lora, name="mlp")
+        x = x + mlp(RMSNorm(eps, self.dtype, name="post_attention_layernorm")(x))
         return x, cache
 
 
@@ -117,12 +123,14 @@ class TextModel(nn.Module):
     dtype: jnp.dtype = jnp.float32
     remat: str = "none"
     attention: str = "xla"
+    lora: LoRAConfig | None = None  # LoRA on the decoder layers' projections (models/lora.py)
 
     def setup(self):
         cfg = self.config
         self.embed_tokens = nn.Embed(cfg.vocab_size, cfg.hidden_size, dtype=self.dtype)
         layer = remat_block(DecoderLayer, self.remat)
-        self.layers = [layer(cfg, self.dtype, self.attention) for _ in range(cfg.num_hidden_layers)]  # layers_{i}
+        # layers_{i}
+        self.layers = [layer(cfg, self.dtype, self.attention, self.lora) for _ in range(cfg.num_hidden_layers)]
         self.norm = RMSNorm(cfg.rms_norm_eps, self.dtype)
 
     def embed(self, ids: Int[Array, "B T"]) -> Float[Array, "B T D"]:

@@ -13,14 +13,19 @@
   use_reasoning      train the LM on "<reasoning>Next action:" answers
   stop_after_steps   stop (with a checkpoint) after this many steps in this process; 0: never
   dry_run            compile the train step from shapes, write WORKDIR/dry_run.json and exit
+  device_memory_gib  the memory of one device (e.g. 24): the dry run says whether the step fits and what to
+                     change if not; 0: not checked
   optimizer.*        AdamW and its schedule: learning_rate, warmup_steps, decay (cosine, linear,
                      constant), b1, b2, weight_decay (kernels only), clip_grad_norm (0: none)
   freeze             "pointvla" (the expert frozen but its final layer), "none", or
                      {frozen: [globs], trainable: [globs]} over parameter paths
+  frozen_param_dtype what frozen leaves are stored in: "float32" or "bfloat16" (trainable leaves and their
+                     Adam moments are float32 whatever it says)
   parallel.*         mode ("jit": one program over a (data, fsdp) mesh; "pmap"), fsdp, grad_accum_steps
   export.*           enabled, dtype ("float32" or "bfloat16") of WORKDIR/export; every: also export
                      each checkpoint whose step is a multiple of it to WORKDIR/exports/step_N (0: none;
-                     for learning curves through eval.py)
+                     for learning curves through eval.py); merge_lora: write LoRA adapters merged into the
+                     LM kernels (default) or apart
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import ml_collections
 
 from pointvla_jax.core.config_checks import check_integer
 from pointvla_jax.policy.export import EXPORT_DTYPES
-from pointvla_jax.training.optimizer import FREEZE_PRESETS, LR_DECAYS
+from pointvla_jax.training.optimizer import FREEZE_PRESETS, FROZEN_PARAM_DTYPES, LR_DECAYS
 from pointvla_jax.training.parallel import MODES as PARALLEL_MODES
 
 
@@ -40,12 +45,12 @@ def get_training_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         workdir="/tmp/pointvla", num_steps=1000, batch_size=8, seed=0, checkpoint_every=1000, keep_checkpoints=3,
         log_every=50, eval_every=0, val_batches=1, init_checkpoint="", use_reasoning=True, stop_after_steps=0,
-        dry_run=False,
+        dry_run=False, device_memory_gib=0.0,
         optimizer=dict(learning_rate=1e-4, warmup_steps=0, decay="cosine", b1=0.9, b2=0.95, weight_decay=1e-3,
                        clip_grad_norm=1.0),
-        freeze="none",
+        freeze="none", frozen_param_dtype="float32",
         parallel=dict(mode="jit", fsdp=1, grad_accum_steps=1),
-        export=dict(enabled=True, dtype="float32", every=0),
+        export=dict(enabled=True, dtype="float32", every=0, merge_lora=True),
     ))
 
 
@@ -89,6 +94,13 @@ def validate_training_config(config: ml_collections.ConfigDict) -> None:
     elif freeze not in FREEZE_PRESETS:
         raise ValueError(f"config.freeze={freeze!r}: expected one of {FREEZE_PRESETS} or a section "
                          f"{{frozen: [globs], trainable: [globs]}}")
+
+    if not config.device_memory_gib >= 0:
+        raise ValueError(f"config.device_memory_gib={config.device_memory_gib!r}: the memory of one device in GiB "
+                         "(0: not checked)")
+    if config.frozen_param_dtype not in FROZEN_PARAM_DTYPES:
+        raise ValueError(f"config.frozen_param_dtype={config.frozen_param_dtype!r}: expected one of "
+                         f"{FROZEN_PARAM_DTYPES}")
 
     parallel = config.parallel
     if parallel.mode not in PARALLEL_MODES:

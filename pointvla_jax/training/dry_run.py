@@ -13,6 +13,11 @@ the current devices and mesh, and writes WORKDIR/dry_run.json:
   global_batch, seq_len
   params, trainable_params
   per_device_bytes   {arguments, outputs, temp, aliased, total}; total = arguments + outputs + temp - aliased
+  per_device_parts   the same total by role: frozen_params, trainable_params, optimizer_state (the
+                     train state's shards on one device, from its shardings), batch, and
+                     activations_and_temp (XLA's temp: activations kept for the backward pass and scratch)
+  fits               with config.device_memory_gib > 0: {device_memory_gib, fits, advice}; advice lists
+                     the changes that cut the largest parts (batch, remat, LoRA / a frozen VLM, fsdp)
   flops_per_step     XLA's count for the whole step over all devices (per device x devices)
   flops_per_device
   analytic_flops_per_step  6 N tokens for trained, 4 N tokens for frozen parameters (`analytic_flops`)
@@ -47,7 +52,7 @@ from pointvla_jax.policy.batches import flatten_images
 from pointvla_jax.training import sharding
 from pointvla_jax.training.dry_run_flags import KEEP_REMAT_FLAG
 from pointvla_jax.training.initial_state import random_params, training_setup
-from pointvla_jax.training.optimizer import count_parameters
+from pointvla_jax.training.optimizer import FROZEN, count_parameters
 from pointvla_jax.training.parallel import MODES, JitPlacement, PmapPlacement
 from pointvla_jax.training.policy_setup import policy_config
 
@@ -209,6 +214,98 @@ def _flops(compiled) -> float:
     return float((costs or {}).get("flops", 0.0))
 
 
+def _device_bytes(leaf) -> int:
+    """Bytes of one device's shard of a ShapeDtypeStruct (its whole size without a sharding)."""
+    shape = leaf.sharding.shard_shape(leaf.shape) if getattr(leaf, "sharding", None) is not None else leaf.shape
+    return int(np.prod(shape, dtype=np.int64)) * jnp.dtype(leaf.dtype).itemsize
+
+
+def memory_parts(state, labels, batch, temp_bytes: int) -> dict[str, int]:
+    """Per-device bytes by role: frozen and trainable params (by the freeze labels), the optimizer state, the
+    batch and XLA's temp; `state` and `batch` ShapeDtypeStructs with their shardings (one device's view for pmap)."""
+    frozen = trainable = 0
+    for leaf, label in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(labels)):
+        if label == FROZEN:
+            frozen += _device_bytes(leaf)
+        else:
+            trainable += _device_bytes(leaf)
+    return dict(frozen_params=frozen, trainable_params=trainable,
+                optimizer_state=sum(_device_bytes(x) for x in jax.tree_util.tree_leaves(state.opt_state)),
+                batch=sum(_device_bytes(x) for x in jax.tree_util.tree_leaves(batch)),
+                activations_and_temp=int(temp_bytes))
+
+
+def fit_advice(config: ml_collections.ConfigDict, parts: dict[str, int], total: int, limit_gib: float,
+               devices: int) -> list[str]:
+    """What to change so the step fits `limit_gib` per device, largest part first; [] when it fits."""
+    gib = 1 << 30
+    if total <= limit_gib * gib:
+        return []
+    advice = []
+    per_device = config.batch_size // max(devices, 1)
+    temp = parts["activations_and_temp"]
+    if temp > 0.25 * total and per_device > 1:
+        advice.append(f"lower --config.batch_size (now {config.batch_size}, {per_device} per device; activations "
+                      f"and temp are {temp / gib:.1f} GiB and shrink about in proportion), or keep the batch with "
+                      f"--config.parallel.grad_accum_steps=N")
+    if temp > 0.25 * total and config.model.remat != "full":
+        advice.append(f"--config.model.remat={'dots' if config.model.remat == 'none' else 'full'} (recompute the "
+                      f"blocks' activations in the backward pass; now {config.model.remat!r})")
+    state = parts["trainable_params"] + parts["optimizer_state"]
+    if state > 0.25 * total:
+        advice.append(f"train fewer parameters: trained weights and their Adam moments take {state / gib:.1f} GiB; "
+                      "configs/pointvla.py:lora (LoRA on the LM, VLM frozen) or :inject_only (the paper's stage)")
+    if parts["frozen_params"] > 0.2 * total and config.frozen_param_dtype != "bfloat16":
+        advice.append(f"--config.frozen_param_dtype=bfloat16 (frozen params take {parts['frozen_params'] / gib:.1f} "
+                      "GiB in float32)")
+    if devices > 1 and config.parallel.fsdp < devices:
+        advice.append(f"--config.parallel.fsdp={devices} (shard params and moments over all {devices} devices)")
+    return advice or [f"no single change is enough: the step needs {total / gib:.1f} GiB per device"]
+
+
+def fit_report(config: ml_collections.ConfigDict, parts: dict[str, int], total: int, devices: int) -> dict | None:
+    """{device_memory_gib, fits, advice} for `config.device_memory_gib` > 0, else None."""
+    limit = float(config.get("device_memory_gib", 0) or 0)
+    if limit <= 0:
+        return None
+    advice = fit_advice(config, parts, total, limit, devices)
+    return dict(device_memory_gib=limit, fits=not advice, advice=advice)
+
+
+def fit_message(report: dict, total: int) -> str:
+    """One line for the log (and for a run refused up front)."""
+    gib = 1 << 30
+    if report["fits"]:
+        return f"fits: {total / gib:.2f} GiB per device of {report['device_memory_gib']:g} GiB"
+    return (f"does not fit: {total / gib:.2f} GiB per device > {report['device_memory_gib']:g} GiB; try: "
+            + "; ".join(report["advice"]))
+
+
+class MemoryPlanError(ValueError):
+    """The train step needs more memory per device than `config.device_memory_gib`."""
+
+
+def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPlacement, setup) -> dict:
+    """Before a real run: compiles `step` (the loop's jitted train step) for the abstract state and the longest
+    batch (`processor.max_length`), and raises MemoryPlanError with the dry run's advice when it cannot fit
+    `config.device_memory_gib`; returns the fit report otherwise."""
+    mesh = placement.mesh
+    batch = abstract_batch(config, config.batch_size, config.processor.max_length)
+    batch = _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch))
+    state = placement.abstract_state(setup.abstract_state)
+    memory = step.lower(state, batch).compile().memory_analysis()
+    total = int(memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
+                - memory.alias_size_in_bytes)
+    parts = memory_parts(state, setup.labels, batch, int(memory.temp_size_in_bytes))
+    report = fit_report(config, parts, total, mesh.size)
+    if report is not None and not report["fits"]:
+        raise MemoryPlanError(f"config.device_memory_gib={config.device_memory_gib:g}: the train step "
+                              + fit_message(report, total))
+    if report is not None:
+        logger.info("memory plan: %s", fit_message(report, total))
+    return report
+
+
 def warn_if_cpu_drops_remat(remat: str) -> None:
     flag_set = KEEP_REMAT_FLAG in os.environ.get("XLA_FLAGS", "")
     if remat != "none" and jax.devices()[0].platform == "cpu" and not flag_set:
@@ -246,11 +343,15 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
         args = (placement.abstract_state(state),
                 _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch)))
         devices, layout = mesh.size, {axis: int(n) for axis, n in mesh.shape.items()}
+        device_state, device_batch = args
     elif parallel.mode == "pmap":
         devices = jax.local_device_count()
         step = PmapPlacement().train_step(loss_fn, optimizer, labels, schedule, parallel.grad_accum_steps)
         args = (_stacked(state, devices, split=False), _stacked(batch, devices, split=True))
         layout = {"devices": devices}
+        # One device's view: the whole state (replicated) and its share of the batch.
+        device_state, device_batch = state, jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                                                                   args[1])
     else:
         raise ValueError(f"config.parallel.mode must be one of {MODES}, got {parallel.mode!r}")
     logger.info("dry run: compiling the train step (%s params, batch %d, sequence %d) for %d devices %s",
@@ -260,17 +361,21 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
     sizes = dict(arguments=int(memory.argument_size_in_bytes), outputs=int(memory.output_size_in_bytes),
                  temp=int(memory.temp_size_in_bytes), aliased=int(memory.alias_size_in_bytes))
     sizes["total"] = sizes["arguments"] + sizes["outputs"] + sizes["temp"] - sizes["aliased"]
+    parts = memory_parts(device_state, labels, device_batch, sizes["temp"])
+    fits = fit_report(config, parts, sizes["total"], devices)
     # jit (SPMD) and pmap both compile one device's program: XLA's count is per device.
     per_device = _flops(compiled)
     report = dict(mode=parallel.mode, devices=devices, mesh=layout,
                   platform=jax.devices()[0].platform, global_batch=config.batch_size, seq_len=seq_len,
                   grad_accum_steps=parallel.grad_accum_steps, params=counts["total"],
-                  trainable_params=counts["trainable"], per_device_bytes=sizes,
+                  trainable_params=counts["trainable"], per_device_bytes=sizes, per_device_parts=parts,
                   flops_per_step=per_device * devices, flops_per_device=per_device,
                   analytic_flops_per_step=analytic_flops(config, params, labels, config.batch_size, seq_len),
                   compile_seconds=round(time.perf_counter() - start, 1),
                   compile_cpu_seconds=round(time.process_time() - start_cpu, 1),
                   xla_flags=os.environ.get("XLA_FLAGS", ""))
+    if fits is not None:
+        report["fits"] = fits
     if jax.process_index() == 0:
         workdir = os.path.abspath(config.workdir)
         os.makedirs(workdir, exist_ok=True)
@@ -282,5 +387,8 @@ def dry_run(config: ml_collections.ConfigDict) -> dict:
                     "%.3g FLOPs per step; written to %s", sizes["total"] / gib, sizes["arguments"] / gib,
                     sizes["outputs"] / gib, sizes["temp"] / gib, sizes["aliased"] / gib, report["flops_per_step"],
                     os.path.join(workdir, DRY_RUN_FILE))
+        logger.info("dry run: per device by role: %s", ", ".join(f"{k} {v / gib:.2f} GiB" for k, v in parts.items()))
+        if fits is not None:
+            (logger.info if fits["fits"] else logger.warning)("dry run: %s", fit_message(fits, sizes["total"]))
     return report
 

@@ -24,7 +24,7 @@ import ml_collections
 import optax
 
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla
-from pointvla_jax.training.optimizer import learning_rate_schedule, make_optimizer
+from pointvla_jax.training.optimizer import cast_frozen, learning_rate_schedule, make_optimizer
 from pointvla_jax.training.policy_setup import make_freeze_labels
 from pointvla_jax.training.train_step import TrainState, init_train_state
 
@@ -53,12 +53,18 @@ def random_params(policy_config: PointVLAConfig, rng: jax.Array) -> Callable[[],
 
 def training_setup(config: ml_collections.ConfigDict, model: PointVLA, make_params: Callable[..., dict],
                    *host_params) -> TrainingSetup:
-    """Freeze labels, optimizer and the abstract train state of `config` for params `make_params(*host_params)`."""
-    abstract_params = jax.eval_shape(make_params, *host_params)
-    labels = make_freeze_labels(config, abstract_params)
+    """Freeze labels, optimizer and the abstract train state of `config` for params `make_params(*host_params)`.
+
+    Frozen leaves are stored in `config.frozen_param_dtype`: the cast runs once, inside the compiled function
+    that creates the state (a float32 checkpoint's frozen leaves are cast as they enter the devices), and the
+    abstract state a resume restores into has the same dtypes.
+    """
+    labels = make_freeze_labels(config, jax.eval_shape(make_params, *host_params))
+    stored_params = lambda *args: cast_frozen(make_params(*args), labels, config.frozen_param_dtype)  # noqa: E731
+    abstract_params = jax.eval_shape(stored_params, *host_params)
     opt = config.optimizer
     schedule = learning_rate_schedule(opt.learning_rate, config.num_steps, opt.warmup_steps, opt.decay)
     optimizer = make_optimizer(labels, schedule, opt.b1, opt.b2, opt.weight_decay, opt.clip_grad_norm or None)
-    init_state = lambda *args: init_train_state(make_params(*args), optimizer, config.seed)
+    init_state = lambda *args: init_train_state(stored_params(*args), optimizer, config.seed)
     return TrainingSetup(model, labels, schedule, optimizer, abstract_params,
                          jax.eval_shape(init_state, *host_params), init_state, host_params)

@@ -187,6 +187,10 @@ def _prepare_run(config: ml_collections.ConfigDict, workdir: str, is_main: bool)
                checkpointer=Checkpointer(workdir, save_every=config.checkpoint_every,
                                          max_to_keep=config.keep_checkpoints),
                parameter_counts=counts)
+    if config.device_memory_gib and parallel.mode == "jit" and jax.devices()[0].platform != "cpu":
+        from pointvla_jax.training.dry_run import check_memory_plan
+
+        check_memory_plan(config, run.step_fn, placement, setup)  # refuses a plan that cannot fit, up front
     return run, setup
 
 

@@ -5,6 +5,10 @@ maps frozen leaves to `set_to_zero` (so the optimizer keeps no moments for
 them and never moves them), and `stop_gradient_frozen` wraps them in
 `jax.lax.stop_gradient` inside the loss (so no gradient is computed for them).
 
+Freezing also decides storage: `cast_frozen` keeps the frozen leaves in `frozen_param_dtype` (bfloat16 at
+paper size: half the bytes, and the bf16 compute rounds them so anyway) while the trainable ones stay
+float32 master weights with float32 moments.
+
 Parameter paths are the '/'-joined keys of the param tree, e.g.
 `blocks_3/attn/qkv/kernel`; patterns are `fnmatch` globs over them (`*`
 crosses '/').
@@ -17,6 +21,7 @@ import logging
 from collections.abc import Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
@@ -29,6 +34,8 @@ POINTVLA_TRAINABLE = ("injector/*", "final_layer/*")
 # `config.freeze` may name one of these (or give a section of frozen / trainable globs).
 FREEZE_PRESETS = ("pointvla", "none")
 LR_DECAYS = ("cosine", "linear", "constant")
+# What frozen leaves may be stored in (`cast_frozen`); trainable leaves are always float32.
+FROZEN_PARAM_DTYPES = ("float32", "bfloat16")
 
 
 def param_paths(params) -> dict:
@@ -75,6 +82,34 @@ def stop_gradient_frozen(params, labels):
     """`params` with every frozen leaf behind `jax.lax.stop_gradient`; call it inside the loss."""
     return jax.tree_util.tree_map(lambda p, label: jax.lax.stop_gradient(p) if label == FROZEN else p,
                                   params, labels)
+
+
+def cast_frozen(params, labels, dtype: str = "float32"):
+    """`params` with every frozen floating-point leaf stored in `dtype` (FROZEN_PARAM_DTYPES); trainable leaves
+    as they are. Works on arrays and on `jax.ShapeDtypeStruct`s (an abstract state) alike."""
+    if dtype not in FROZEN_PARAM_DTYPES:
+        raise ValueError(f"frozen_param_dtype={dtype!r}: expected one of {FROZEN_PARAM_DTYPES}")
+    target = jnp.dtype(dtype)
+
+    def cast(leaf, label):
+        if label != FROZEN or not jnp.issubdtype(leaf.dtype, jnp.floating) or leaf.dtype == target:
+            return leaf
+        if isinstance(leaf, jax.ShapeDtypeStruct):
+            return jax.ShapeDtypeStruct(leaf.shape, target, sharding=leaf.sharding)
+        return leaf.astype(target)
+
+    return jax.tree_util.tree_map(cast, params, labels)
+
+
+def dtypes_by_part(params, labels=None) -> dict[str, dict[str, str]]:
+    """{top-level part: {"trainable" | "frozen": dtype names, '+'-joined when mixed}}: what an export records."""
+    labels = labels if labels is not None else jax.tree_util.tree_map(lambda _: TRAINABLE, params)
+    found: dict[str, dict[str, set]] = {}
+    for (path, leaf), label in zip(jax.tree_util.tree_leaves_with_path(params), jax.tree_util.tree_leaves(labels)):
+        part = str(getattr(path[0], "key", path[0])) if path else ""
+        found.setdefault(part, {}).setdefault(label, set()).add(jnp.dtype(leaf.dtype).name)
+    return {part: {label: "+".join(sorted(names)) for label, names in sorted(roles.items())}
+            for part, roles in sorted(found.items())}
 
 
 def count_parameters(params, labels=None) -> dict[str, int]:

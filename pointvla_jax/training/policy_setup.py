@@ -8,6 +8,7 @@ Config sections read here (see `configs/tiny.py` for every key):
                              its VLM and expert sizes win, `model.expert.inject_blocks` / `point_dim`
                              add (or keep) the point branch
   freeze                     "pointvla" (the paper's), "none", or a ConfigDict of frozen / trainable globs
+  model.lora_*               LoRA on the LM (models/lora.py): an init_checkpoint gets fresh adapters
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import ml_collections
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.models.config_builder import OPTION_FIELDS, build_pointvla_config
 from pointvla_jax.models.config_section import model_dataclass_fields
+from pointvla_jax.models.lora import reconcile_lora
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig, init_pointvla
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig, Qwen2VLTextConfig, Qwen2VLVisionConfig
@@ -96,6 +98,9 @@ def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, r
                          f"config.model.expert.inject_blocks is {expert.inject_blocks}")
     params = dict(params, expert=reconcile_injector(expert, params["expert"], rng, source=config.init_checkpoint))
     policy_cfg = dataclasses.replace(loaded.config, expert=expert, **policy_options(config))
+    # Fresh adapters (B = 0: the loaded policy's numbers) for a LoRA config, or a LoRA checkpoint's merged in.
+    params["vlm"] = reconcile_lora(params["vlm"], policy_cfg.lora, jax.random.fold_in(rng, 1),
+                                   merge_scale=loaded.config.lora)
     logger.info("initialised from %s (injector %s)", config.init_checkpoint,
                 "kept" if has_injector else ("fresh" if expert.inject_blocks else "none"))
     return PointVLA(policy_cfg), params
