@@ -177,18 +177,45 @@ def tokens_per_sample(path: str, config: ml_collections.ConfigDict, seq_len: int
     return config.model.expert.horizon
 
 
+# Expert modules that run before its first block: nothing of the expert is upstream of them.
+EXPERT_INPUT_PATHS = ("expert/x_embedder/", "expert/t_embedder/", "expert/combine/", "expert/cond_obs_emb/",
+                      "expert/pos_embed")
+
+
+def _before_injection(path: str, first_injected: int) -> bool:
+    """Whether an expert parameter acts before the first block that anything trained can follow."""
+    if path.startswith(EXPERT_INPUT_PATHS):
+        return True
+    if path.startswith("expert/blocks_"):
+        return int(path.split("/")[1].removeprefix("blocks_")) < first_injected
+    return False
+
+
 def analytic_flops(config: ml_collections.ConfigDict, params, labels, batch_size: int, seq_len: int) -> float:
-    """6 N tokens for trained parameters (forward + both backward matmuls), 4 N tokens for frozen ones (forward +
-    the backward through activations, which the trained VLM upstream needs); attention scores not included."""
-    from pointvla_jax.training.optimizer import FROZEN, param_paths
+    """6 N tokens for trained parameters (forward + both backward matmuls), 4 N tokens for frozen ones that a
+    backward pass crosses (forward + the backward through activations, towards a trained parameter upstream),
+    2 N tokens for frozen ones with nothing trained upstream (forward only: the frozen VLM and fusion of
+    `inject_only`, and the expert's blocks before its first injected one); attention scores not included."""
+    from pointvla_jax.training.optimizer import param_paths
 
     paths = jax.tree_util.tree_leaves(param_paths(params))
     leaves = jax.tree_util.tree_leaves(params)
-    flat_labels = jax.tree_util.tree_leaves(labels)
+    frozen = [label == FROZEN for label in jax.tree_util.tree_leaves(labels)]
+    injected = config.model.expert.get("inject_blocks", ()) or ()
+    first_injected = min(injected) if injected else config.model.expert.get("depth", 0)
+    vlm_side_trains = any(not f and p.startswith(("vlm/", "fusion/")) for p, f in zip(paths, frozen))
+    expert_inputs_train = any(not f and _before_injection(p, first_injected) for p, f in zip(paths, frozen))
+
+    def forward_only(path: str) -> bool:
+        if vlm_side_trains:
+            return False
+        return path.startswith(("vlm/", "fusion/")) or (not expert_inputs_train
+                                                         and _before_injection(path, first_injected))
+
     total = 0.0
-    for path, leaf, label in zip(paths, leaves, flat_labels):
-        size = float(np.prod(leaf.shape))
-        total += (4 if label == FROZEN else 6) * size * tokens_per_sample(path, config, seq_len)
+    for path, leaf, is_frozen in zip(paths, leaves, frozen):
+        passes = (2 if forward_only(path) else 4) if is_frozen else 6
+        total += passes * float(np.prod(leaf.shape)) * tokens_per_sample(path, config, seq_len)
     return total * batch_size
 
 
