@@ -111,3 +111,37 @@ def test_cpu_dry_run_flags_are_added_only_where_the_user_set_none():
 
     accelerator = {"JAX_PLATFORMS": "cuda,cpu"}
     assert set_cpu_dry_run_flags(accelerator) == [] and "XLA_FLAGS" not in accelerator
+
+
+def test_a_recipe_dry_run_with_an_absent_checkpoint_breaks_memory_down_and_says_what_to_change(tmp_path):
+    """`configs/pointvla.py:CKPT,lora --config.dry_run=true` needs neither the checkpoint nor data on disk; the
+    per-part breakdown adds up to XLA's total, and a device too small gets advice instead of a bare no."""
+    from configs import pointvla
+    from pointvla_jax.cli.config import validate_config
+
+    config = pointvla.apply_recipe(tiny.get_config(), "lora")
+    config.model.lora_rank = 2
+    config.init_checkpoint = str(tmp_path / "no_such_checkpoint")
+    config.data.datasets.main.path = str(tmp_path / "no_such_dataset")
+    config.workdir = str(tmp_path / "run")
+    config.frozen_param_dtype = "bfloat16"
+    config.dry_run = True
+    config.device_memory_gib = 1e-4
+    validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
+    result = dry_run(config)
+    parts, total = result["per_device_parts"], result["per_device_bytes"]["total"]
+    assert set(parts) == {"frozen_params", "trainable_params", "optimizer_state", "batch", "activations_and_temp"}
+    assert min(parts.values()) > 0
+    # The frozen leaves are bf16 (2 bytes) and the trained ones float32 (4 bytes), each device holding all of
+    # them (fsdp=1); the moments are two float32 copies of the trained ones, plus Adam's step counts.
+    assert parts["frozen_params"] == 2 * (result["params"] - result["trainable_params"])
+    assert parts["trainable_params"] == 4 * result["trainable_params"]
+    assert 0 <= parts["optimizer_state"] - 2 * parts["trainable_params"] < 64
+    assert sum(parts.values()) - parts["batch"] <= total
+    fits = result["fits"]
+    assert fits["device_memory_gib"] == 1e-4 and not fits["fits"]
+    assert any("--config.batch_size" in line or "remat" in line for line in fits["advice"]), fits
+    # The same config without the absent checkpoint is refused outside a dry run.
+    config.dry_run = False
+    with pytest.raises(ValueError, match="init_checkpoint"):
+        validate_config(config, "train", check_data=False)

@@ -158,8 +158,9 @@ def test_lora_at_initialisation_is_the_base_model_bitwise(base):
     # The condition itself (the LM's hidden states through the fusion), not only the losses.
     args = [jnp.asarray(batch[k]) for k in ("input_ids", "attention_mask")]
     flat = flatten_images(batch)
-    cond = lambda m, p: jax.jit(lambda p: m.apply({"params": p}, *args, flat["pixel_values"], flat["image_grid_thw"],
-                                                  jnp.asarray(batch["labels"]), method=PointVLA.condition))(p)
+    images = [jnp.asarray(flat[k]) for k in ("pixel_values", "image_grid_thw")]
+    cond = lambda m, p: jax.jit(lambda p: m.apply({"params": p}, *args, *images, jnp.asarray(batch["labels"]),
+                                                  method=PointVLA.condition))(p)
     for a, b in zip(cond(model, params), cond(base["model"], base["params"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -250,3 +251,7 @@ def test_a_plan_that_cannot_fit_is_refused_with_advice(lora_run):
         check_memory_plan(config, step, placement, setup)
     config.device_memory_gib = 64.0
     assert check_memory_plan(config, step, placement, setup)["fits"]
+    config.device_memory_gib = 0.0  # on CPU no device limit is known: nothing to check against
+    assert check_memory_plan(config, step, placement, setup) is None
+    with pytest.raises(MemoryPlanError, match="the device's 0.0 GiB"):
+        check_memory_plan(config, step, placement, setup, limit_gib=1e-5)

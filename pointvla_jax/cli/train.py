@@ -103,12 +103,14 @@ def main(argv):
         logger.info("no dataset named: training on the synthetic task in %s", synthetic)
 
     from pointvla_jax.training.checkpoints import CheckpointMismatchError
+    from pointvla_jax.training.dry_run import MemoryPlanError
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, NonFiniteLossError, train
     from pointvla_jax.training.workdir import WorkdirMismatchError
 
     try:
         result = train(config)
-    except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, PermissionError) as error:
+    except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, MemoryPlanError,
+            PermissionError) as error:
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)

@@ -71,7 +71,8 @@ def validate_training_config(config: ml_collections.ConfigDict) -> None:
                   meaning="0: never")
     if config.eval_every:
         check_integer(config, "val_batches", "config", "batches per validation pass (or --config.eval_every=0)")
-    if config.init_checkpoint and not os.path.isdir(config.init_checkpoint):
+    # A dry run reads no checkpoint (its sizes come from config.model), so one not on this host is fine.
+    if config.init_checkpoint and not config.dry_run and not os.path.isdir(config.init_checkpoint):
         raise ValueError(f"config.init_checkpoint: {config.init_checkpoint!r} is not a directory; pass a "
                          f"`python -m pointvla_jax.convert dexvla` output or an export (WORKDIR/export), or \"\"")
 

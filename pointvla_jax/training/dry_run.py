@@ -290,9 +290,10 @@ def fit_advice(config: ml_collections.ConfigDict, parts: dict[str, int], total: 
     return advice or [f"no single change is enough: the step needs {total / gib:.1f} GiB per device"]
 
 
-def fit_report(config: ml_collections.ConfigDict, parts: dict[str, int], total: int, devices: int) -> dict | None:
-    """{device_memory_gib, fits, advice} for `config.device_memory_gib` > 0, else None."""
-    limit = float(config.get("device_memory_gib", 0) or 0)
+def fit_report(config: ml_collections.ConfigDict, parts: dict[str, int], total: int, devices: int,
+               limit: float | None = None) -> dict | None:
+    """{device_memory_gib, fits, advice} for a limit > 0 (`limit`, else `config.device_memory_gib`), else None."""
+    limit = float(config.get("device_memory_gib", 0) or 0) if limit is None else float(limit)
     if limit <= 0:
         return None
     advice = fit_advice(config, parts, total, limit, devices)
@@ -312,10 +313,30 @@ class MemoryPlanError(ValueError):
     """The train step needs more memory per device than `config.device_memory_gib`."""
 
 
-def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPlacement, setup) -> dict:
+def device_memory_gib(config: ml_collections.ConfigDict, device=None) -> float:
+    """The memory one device has for the step, in GiB: `config.device_memory_gib` when set, else what the
+    accelerator's allocator reports it may use (`memory_stats()["bytes_limit"]`: on a GPU, after
+    XLA_PYTHON_CLIENT_MEM_FRACTION); 0 (unknown) on CPU or where the backend reports nothing."""
+    if config.get("device_memory_gib", 0):
+        return float(config.device_memory_gib)
+    device = device or jax.local_devices()[0]
+    if device.platform == "cpu":
+        return 0.0
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # noqa: BLE001 - backends without allocator statistics raise various errors
+        return 0.0
+    return float(stats.get("bytes_limit", 0)) / (1 << 30)
+
+
+def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPlacement, setup,
+                      limit_gib: float | None = None) -> dict | None:
     """Before a real run: compiles `step` (the loop's jitted train step) for the abstract state and the longest
     batch (`processor.max_length`), and raises MemoryPlanError with the dry run's advice when it cannot fit
-    `config.device_memory_gib`; returns the fit report otherwise."""
+    `limit_gib` (default `device_memory_gib(config)`); returns the fit report otherwise (None: no limit known)."""
+    limit = device_memory_gib(config) if limit_gib is None else float(limit_gib)
+    if limit <= 0:
+        return None
     mesh = placement.mesh
     batch = abstract_batch(config, config.batch_size, config.processor.max_length)
     batch = _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch))
@@ -324,12 +345,12 @@ def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPla
     total = int(memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
                 - memory.alias_size_in_bytes)
     parts = memory_parts(state, setup.labels, batch, int(memory.temp_size_in_bytes))
-    report = fit_report(config, parts, total, mesh.size)
-    if report is not None and not report["fits"]:
-        raise MemoryPlanError(f"config.device_memory_gib={config.device_memory_gib:g}: the train step "
-                              + fit_message(report, total))
-    if report is not None:
-        logger.info("memory plan: %s", fit_message(report, total))
+    report = fit_report(config, parts, total, mesh.size, limit)
+    source = (f"config.device_memory_gib={limit:g}" if config.get("device_memory_gib", 0)
+              else f"the device's {limit:.1f} GiB (set --config.device_memory_gib to override)")
+    if not report["fits"]:
+        raise MemoryPlanError(f"{source}: the train step " + fit_message(report, total))
+    logger.info("memory plan: %s", fit_message(report, total))
     return report
 
 

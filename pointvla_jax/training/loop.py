@@ -191,10 +191,11 @@ def _prepare_run(config: ml_collections.ConfigDict, workdir: str, is_main: bool)
                checkpointer=Checkpointer(workdir, save_every=config.checkpoint_every,
                                          max_to_keep=config.keep_checkpoints),
                parameter_counts=counts)
-    if config.device_memory_gib and parallel.mode == "jit" and jax.devices()[0].platform != "cpu":
+    if parallel.mode == "jit" and jax.devices()[0].platform != "cpu":
         from pointvla_jax.training.dry_run import check_memory_plan
 
-        check_memory_plan(config, run.step_fn, placement, setup)  # refuses a plan that cannot fit, up front
+        # Refuses up front a plan that cannot fit config.device_memory_gib, else the device's own limit.
+        check_memory_plan(config, run.step_fn, placement, setup)
     return run, setup
 
 
