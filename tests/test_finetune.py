@@ -33,6 +33,8 @@ BATCH, STEPS = 4, 4
 def recipe_config(recipe: str | None, lora_rank: int = 4) -> ml_collections.ConfigDict:
     """configs/tiny.py with the freeze, LoRA and storage keys of a configs/pointvla.py recipe."""
     config = pointvla_config.apply_recipe(get_config(), recipe)
+    if recipe is None:
+        config.freeze = pointvla_config.get_config().freeze  # the paper config's default, not tiny's "none"
     config.frozen_param_dtype = "bfloat16"
     config.optimizer.learning_rate, config.optimizer.warmup_steps, config.optimizer.decay = 3e-3, 0, "constant"
     if config.model.lora_rank:
