@@ -206,7 +206,7 @@ def main(argv):
                                  per_device_parts=dry.get("per_device_parts"), platform=dry.get("platform"),
                                  flops_per_device=dry.get("flops_per_device"))
 
-    print(f"card: {kind} ({device.platform}); {counts['total'] / 1e9:.2f} B params, "
+    print(f"card: {kind} ({device.platform}); {counts['total'] / 1e6:.1f} M params, "
           f"{counts['trainable'] / 1e6:.1f} M trained; batch {config.batch_size}, sequence "
           f"{config.processor.max_length}, remat {policy_cfg.remat}, lora rank {policy_cfg.lora_rank}")
     print(f"compile {compile_s:.1f} s; XLA's plan on this card: {sizes['total'] / GIB:.2f} GiB ("

@@ -33,8 +33,6 @@ BATCH, STEPS = 4, 4
 def recipe_config(recipe: str | None, lora_rank: int = 4) -> ml_collections.ConfigDict:
     """configs/tiny.py with the freeze, LoRA and storage keys of a configs/pointvla.py recipe."""
     config = pointvla_config.apply_recipe(get_config(), recipe)
-    if recipe is None:
-        config.freeze = pointvla_config.get_config().freeze  # the paper config's default, not tiny's "none"
     config.frozen_param_dtype = "bfloat16"
     config.optimizer.learning_rate, config.optimizer.warmup_steps, config.optimizer.decay = 3e-3, 0, "constant"
     if config.model.lora_rank:
@@ -209,7 +207,7 @@ def test_lora_run_resumes_exactly(lora_run, tmp_path):
                            jax.device_get(lora_run["state"].params))
 
 
-@pytest.mark.parametrize("recipe", [None, "inject_only", "full"])
+@pytest.mark.parametrize("recipe", ["inject_only", "full"])  # lora: lora_run above
 def test_each_recipe_trains_and_its_loss_falls(base, recipe):
     config = recipe_config(recipe)
     trainer = make_trainer(config, base["model"], base["params"])
@@ -244,16 +242,19 @@ def test_export_dtypes_are_json(lora_run, base, tmp_path):
 
 
 def test_a_plan_that_cannot_fit_is_refused_with_advice(lora_run):
-    from pointvla_jax.training.dry_run import MemoryPlanError, check_memory_plan
+    from pointvla_jax.training.dry_run import MemoryPlanError, check_memory_plan, memory_plan
 
     setup, placement, step = lora_run["trainer"]
     config = lora_run["config"].copy_and_resolve_references()
+    config.device_memory_gib = 0.0  # on CPU no device limit is known: nothing to check against, nothing compiled
+    assert check_memory_plan(config, step, placement, setup) is None
+    plan = memory_plan(config, step, placement, setup)  # one compile, checked against several limits
+    assert plan["total"] > 0 and plan["devices"] == 1
     config.device_memory_gib = 1e-3
     with pytest.raises(MemoryPlanError, match="does not fit.*batch_size"):
-        check_memory_plan(config, step, placement, setup)
+        check_memory_plan(config, step, placement, setup, plan=plan)
     config.device_memory_gib = 64.0
-    assert check_memory_plan(config, step, placement, setup)["fits"]
-    config.device_memory_gib = 0.0  # on CPU no device limit is known: nothing to check against
-    assert check_memory_plan(config, step, placement, setup) is None
+    assert check_memory_plan(config, step, placement, setup, plan=plan)["fits"]
+    config.device_memory_gib = 0.0
     with pytest.raises(MemoryPlanError, match="the device's 0.0 GiB"):
-        check_memory_plan(config, step, placement, setup, limit_gib=1e-5)
+        check_memory_plan(config, step, placement, setup, limit_gib=1e-5, plan=plan)

@@ -329,14 +329,9 @@ def device_memory_gib(config: ml_collections.ConfigDict, device=None) -> float:
     return float(stats.get("bytes_limit", 0)) / (1 << 30)
 
 
-def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPlacement, setup,
-                      limit_gib: float | None = None) -> dict | None:
-    """Before a real run: compiles `step` (the loop's jitted train step) for the abstract state and the longest
-    batch (`processor.max_length`), and raises MemoryPlanError with the dry run's advice when it cannot fit
-    `limit_gib` (default `device_memory_gib(config)`); returns the fit report otherwise (None: no limit known)."""
-    limit = device_memory_gib(config) if limit_gib is None else float(limit_gib)
-    if limit <= 0:
-        return None
+def memory_plan(config: ml_collections.ConfigDict, step, placement: JitPlacement, setup) -> dict:
+    """{total, parts, devices}: XLA's per-device bytes of `step` (the loop's jitted train step) compiled for the
+    abstract state and the longest batch (`processor.max_length`), and their split by role (`memory_parts`)."""
     mesh = placement.mesh
     batch = abstract_batch(config, config.batch_size, config.processor.max_length)
     batch = _with_sharding(batch, jax.tree_util.tree_map(lambda _: sharding.batch_sharding(mesh), batch))
@@ -344,13 +339,25 @@ def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPla
     memory = step.lower(state, batch).compile().memory_analysis()
     total = int(memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
                 - memory.alias_size_in_bytes)
-    parts = memory_parts(state, setup.labels, batch, int(memory.temp_size_in_bytes))
-    report = fit_report(config, parts, total, mesh.size, limit)
+    return dict(total=total, parts=memory_parts(state, setup.labels, batch, int(memory.temp_size_in_bytes)),
+                devices=mesh.size)
+
+
+def check_memory_plan(config: ml_collections.ConfigDict, step, placement: JitPlacement, setup,
+                      limit_gib: float | None = None, plan: dict | None = None) -> dict | None:
+    """Before a real run: raises MemoryPlanError with the dry run's advice when the step's `memory_plan` (`plan`,
+    else compiled here) cannot fit `limit_gib` (default `device_memory_gib(config)`); returns the fit report
+    otherwise (None: no limit known, and nothing compiled)."""
+    limit = device_memory_gib(config) if limit_gib is None else float(limit_gib)
+    if limit <= 0:
+        return None
+    plan = plan or memory_plan(config, step, placement, setup)
+    report = fit_report(config, plan["parts"], plan["total"], plan["devices"], limit)
     source = (f"config.device_memory_gib={limit:g}" if config.get("device_memory_gib", 0)
               else f"the device's {limit:.1f} GiB (set --config.device_memory_gib to override)")
     if not report["fits"]:
-        raise MemoryPlanError(f"{source}: the train step " + fit_message(report, total))
-    logger.info("memory plan: %s", fit_message(report, total))
+        raise MemoryPlanError(f"{source}: the train step " + fit_message(report, plan["total"]))
+    logger.info("memory plan: %s", fit_message(report, plan["total"]))
     return report
 
 
