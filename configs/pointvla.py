@@ -18,8 +18,13 @@ configs/dexvla_2d.py) and/or one recipe, comma-separated (`configs/pointvla.py:/
   full         DexVLA stage 2: everything trained (float32 master weights and moments for all 3.2 B)
 
 Frozen leaves are stored in bfloat16 (`frozen_param_dtype`; the bf16 compute rounds them so anyway) and
-carry no optimizer state; trained ones keep float32 weights and moments. Memory and FLOPs of each
-recipe on one device (dry run, sequence bucket 384) are in docs/scaling.md ("One-GPU fine-tuning").
+carry no optimizer state; trained ones keep float32 weights and moments. One device, remat "dots"
+(the default), sequence bucket 384, CPU dry runs (docs/scaling.md, "One-GPU fine-tuning"):
+
+  inject_only  batch 8: 19.64 GiB (frozen 5.92, trained 0.10, Adam 0.20, temp 13.39), 26.2 TFLOPs per step
+  lora         batch 8: 25.27 GiB (frozen 5.92, trained 0.17, Adam 0.33, temp 18.81), 36.9 TFLOPs per step
+  full         batch 4: not measured yet
+Add --config.device_memory_gib=24 to a dry run to be told whether a plan fits and what to change.
 
 Overrides that matter: --config.model.expert.inject_blocks (the blocks
 `python -m pointvla_jax.eval.skip_blocks` recommends), --config.data.point_cloud.crop_low/crop_high
