@@ -23,7 +23,7 @@ carry no optimizer state; trained ones keep float32 weights and moments. One dev
 
   inject_only  batch 8: 19.64 GiB (frozen 5.92, trained 0.10, Adam 0.20, temp 13.39), 26.2 TFLOPs per step
   lora         batch 8: 25.27 GiB (frozen 5.92, trained 0.17, Adam 0.33, temp 18.81), 36.9 TFLOPs per step
-  full         batch 4: not measured yet
+  full         batch 4: 54.17 GiB (frozen 0, trained 11.93, Adam 23.86, temp 18.36), 40.1 TFLOPs per step
 Add --config.device_memory_gib=24 to a dry run to be told whether a plan fits and what to change.
 
 Overrides that matter: --config.model.expert.inject_blocks (the blocks
