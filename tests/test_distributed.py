@@ -8,6 +8,8 @@ import sys
 
 import numpy as np
 import pytest
+from command_helpers import xla_flags
+from train_runs import SMALL_MODEL
 
 from pointvla_jax.training.distributed import ProcessGroup, explicit_process_group, platform_launcher
 
@@ -54,7 +56,7 @@ def _free_port() -> int:
 
 def _clean_env(root, devices: int) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(devices),
                JAX_COMPILATION_CACHE_DIR=str(root / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                PYTHONPATH=os.pathsep.join(filter(None, [REPO, os.environ.get("PYTHONPATH")])))
     return env
@@ -80,6 +82,7 @@ def _two_processes(command, root) -> list[str]:
     return outputs
 
 
+@pytest.mark.e2e
 def test_step_over_two_processes_equals_one_device(tmp_path):
     """The real FSDP step over 2 processes x 4 devices, each feeding its own rows (of different reasoning
     lengths), gives the losses and gradient norms of one device running the whole batch."""
@@ -110,10 +113,11 @@ def train_run(tmp_path_factory):
                f"--config.workdir={root / 'multi'}", f"--config.data.datasets.main.path={dataset}",
                f"--config.num_steps={STEPS}", "--config.batch_size=8", "--config.log_every=1",
                f"--config.checkpoint_every={STEPS}", "--config.eval_every=0", "--config.export.enabled=false",
-               "--config.model.expert.inject_blocks=()"]
+               "--config.model.expert.inject_blocks=()", *SMALL_MODEL]
     return root / "multi", _two_processes(command, root)
 
 
+@pytest.mark.e2e
 def test_train_py_runs_as_two_processes(train_run):
     from pointvla_jax.training.metrics_log import read_metrics
 
@@ -125,6 +129,7 @@ def test_train_py_runs_as_two_processes(train_run):
     assert os.listdir(workdir / "checkpoints") == [str(STEPS)]
 
 
+@pytest.mark.e2e
 def test_train_py_stops_on_bad_variables_before_any_work(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env.update(JAX_PLATFORMS="cpu", **launch(num_processes="2", process_id="1"))
