@@ -107,13 +107,14 @@ def main(argv):
 
     from pointvla_jax.core.errors import DiskFullError
     from pointvla_jax.training.checkpoints import CheckpointDamagedError, CheckpointMismatchError
+    from pointvla_jax.training.dry_run import MemoryPlanError
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, NonFiniteLossError, train
     from pointvla_jax.training.workdir import WorkdirMismatchError
 
     try:
         result = train(config, lock=lock)
     except (WorkdirMismatchError, CheckpointMismatchError, CheckpointDamagedError, NonFiniteLossError,
-            PermissionError, DiskFullError) as error:
+            MemoryPlanError, PermissionError, DiskFullError) as error:
         if _VERBOSE.value and isinstance(error, CheckpointDamagedError | DiskFullError):
             raise
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
