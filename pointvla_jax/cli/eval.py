@@ -18,12 +18,15 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
-from pointvla_jax.cli.config import validate_config
+from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config
 from pointvla_jax.cli.config_path import add_config_package_to_path
+from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.core.tensorflow_env import quiet_tensorflow
 from pointvla_jax.eval import evaluate
+from pointvla_jax.eval.offline import adopt_export_preprocessing
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
+_VERBOSE = flags.DEFINE_bool("verbose", False, "Show the traceback of an error instead of its one line.")
 
 
 def main(argv):
@@ -32,11 +35,23 @@ def main(argv):
     logging.set_verbosity(logging.INFO)
     quiet_tensorflow()  # offline evaluation reads its dataset through TensorFlow
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
+    config_from_flag(_CONFIG, "eval.py", _VERBOSE.value)  # a typo or a missing file: one line
     try:
         validate_config(_CONFIG.value, "eval")
+        if _CONFIG.value.eval.mode == "offline":  # the export's preprocessing; a disagreeing flag is refused
+            adopt_export_preprocessing(_CONFIG.value, config_flags.get_override_values(flags.FLAGS["config"]))
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
+        if _VERBOSE.value:
+            raise
         sys.exit(f"eval.py: bad config: {error}")
-    result = evaluate(_CONFIG.value)
+    # One evaluation per output directory: a second one is refused before the checkpoint is loaded.
+    lock_or_exit(DirectoryLock.for_workdir(_CONFIG.value.output_dir, "eval.py"), "eval.py")
+    try:
+        result = evaluate(_CONFIG.value)
+    except (ValueError, FileNotFoundError, ConnectionError) as error:  # a path, an export, a server: one line
+        if _VERBOSE.value:
+            raise
+        sys.exit(f"eval.py: {error} (--verbose shows where)")
     if result["mode"] == "sim":
         summary = {name: {k: v for k, v in scene.items() if k != "episodes"}
                    for name, scene in result["scenes"].items()}
@@ -50,7 +65,7 @@ def run() -> None:
     """The console entry point: parses the flags, then `main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
-    app.run(main)
+    app.run(main, flags_parser=flags_parser("eval.py"))
 
 
 if __name__ == "__main__":

@@ -10,8 +10,9 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
-from pointvla_jax.cli.config import validate_config
+from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config
 from pointvla_jax.cli.config_path import add_config_package_to_path
+from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval.learning_curve import CURVE_FILE, CURVE_PLOT, run_learning_curve, step_exports
 
 
@@ -21,7 +22,7 @@ def _main(argv) -> None:
     absl_logging.set_verbosity(absl_logging.INFO)
     enable_compilation_cache()
     values = flags.FLAGS
-    config = values.config
+    config = config_from_flag(flags.FLAGS["config"], "learning_curve")  # a typo or a missing file: one line
     first_export = next(iter(step_exports(values.exports).values()))
     with config.unlocked():
         config.eval.mode = "sim"
@@ -31,6 +32,8 @@ def _main(argv) -> None:
         validate_config(config, "eval")
     except ValueError as error:
         raise SystemExit(f"learning_curve: bad config: {error}") from None
+    # One curve per output directory: a second one is refused before it rolls out an episode.
+    lock_or_exit(DirectoryLock.for_workdir(config.output_dir, "learning_curve"), "learning_curve")
     result = run_learning_curve(config, values.exports, config.output_dir)
     for scene, rows in result["scenes"].items():
         points = ", ".join(f"{step}: {row['successes']}/{row['num_episodes']} ({row['average_stages_completed']:.2f} "
@@ -52,4 +55,4 @@ def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     _define_flags()
-    app.run(_main)
+    app.run(_main, flags_parser=flags_parser("learning_curve"))

@@ -10,7 +10,9 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.cli.config import config_from_flag, flags_parser
 from pointvla_jax.cli.config_path import add_config_package_to_path
+from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
 from pointvla_jax.eval.skip_blocks import METRICS, SKIP_FILE, SKIP_PLOT, run_analysis
 
 
@@ -20,12 +22,14 @@ def _main(argv) -> None:
     absl_logging.set_verbosity(absl_logging.INFO)
     enable_compilation_cache()  # as train.py and eval.py: a rerun loads its executables from disk
     values = flags.FLAGS
-    config = values.config
+    config = config_from_flag(flags.FLAGS["config"], "skip_blocks")  # a typo or a missing file: one line
     with config.unlocked():
         if values.checkpoint:
             config.checkpoint = values.checkpoint
         if values.output_dir:
             config.output_dir = values.output_dir
+    # One analysis per output directory: a second one is refused before it scores a block.
+    lock_or_exit(DirectoryLock.for_workdir(config.output_dir, "skip_blocks"), "skip_blocks")
     result = run_analysis(config, values.metric, values.max_consecutive, values.tolerance, values.slack,
                           values.start_block)
     if not result["start_found"]:
@@ -55,4 +59,4 @@ def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     _define_flags()
-    app.run(_main)
+    app.run(_main, flags_parser=flags_parser("skip_blocks"))

@@ -27,7 +27,7 @@ from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache  # noqa: E402
-from pointvla_jax.cli.config import validate_config  # noqa: E402
+from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config  # noqa: E402
 from pointvla_jax.cli.config_path import add_config_package_to_path  # noqa: E402
 from pointvla_jax.training import distributed  # noqa: E402
 
@@ -60,7 +60,7 @@ def main(argv):
 
     configure_logging(_VERBOSE.value)
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
-    config = _CONFIG.value
+    config = config_from_flag(_CONFIG, "train.py", _VERBOSE.value)  # a typo or missing file: one line
     if config.dry_run:
         from pointvla_jax.training.dry_run_flags import set_cpu_dry_run_flags
 
@@ -94,6 +94,9 @@ def main(argv):
         validate_config(config, "train", check_paths=not synthetic or os.path.isdir(synthetic))
     except ValueError as error:  # a config error is the user's to fix: the message, not a traceback
         sys.exit(f"train.py: bad config: {error}")
+    # After the config's checks (a refused config creates no workdir), before the quick start's dataset is
+    # written into the workdir and before anything in it is read.
+    lock = _lock_workdir(config.workdir)
     if synthetic and not os.path.isdir(synthetic):
         from pointvla_jax.data.synthetic import write_synthetic_dataset
 
@@ -102,25 +105,58 @@ def main(argv):
     elif synthetic:
         logger.info("no dataset named: training on the synthetic task in %s", synthetic)
 
-    from pointvla_jax.training.checkpoints import CheckpointMismatchError
+    from pointvla_jax.core.errors import DiskFullError
+    from pointvla_jax.training.checkpoints import CheckpointDamagedError, CheckpointMismatchError
     from pointvla_jax.training.dry_run import MemoryPlanError
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE, NonFiniteLossError, train
     from pointvla_jax.training.workdir import WorkdirMismatchError
 
     try:
-        result = train(config)
-    except (WorkdirMismatchError, CheckpointMismatchError, NonFiniteLossError, MemoryPlanError,
-            PermissionError) as error:
+        result = train(config, lock=lock)
+    except (WorkdirMismatchError, CheckpointMismatchError, CheckpointDamagedError, NonFiniteLossError,
+            MemoryPlanError, PermissionError, DiskFullError) as error:
+        if _VERBOSE.value and isinstance(error, CheckpointDamagedError | DiskFullError):
+            raise
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
+    except ValueError as error:  # the user's to fix (the device split, a dataset's shapes): one line
+        if _VERBOSE.value:
+            raise
+        sys.exit(f"error: {error} (--verbose shows where)")
+    except Exception as error:  # a full disk anywhere else (the metrics log, TensorBoard's events): one line
+        from pointvla_jax.core.errors import disk_full_cause
+        from pointvla_jax.training.checkpoints import committed_steps
+
+        cause = disk_full_cause(error)
+        if cause is None or _VERBOSE.value:
+            raise
+        steps = committed_steps(os.path.join(os.path.abspath(config.workdir), "checkpoints"))
+        last = f"the last good checkpoint is step {steps[-1]}" if steps else "no checkpoint was committed"
+        sys.exit(f"error: no space left on device while writing into {os.path.abspath(config.workdir)} ({cause}); "
+                 f"{last}: free space, then rerun the same command to resume")
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)
+
+
+def _lock_workdir(workdir: str):
+    """Process 0 takes the workdir's lock (held until exit) or exits naming the run that holds it; None on the
+    other processes, which write nothing into the workdir."""
+    from pointvla_jax.core.run_lock import DirectoryBusyError, DirectoryLock
+    from pointvla_jax.training.workdir import check_writable
+
+    if jax.process_index() != 0:
+        return None
+    try:
+        check_writable(os.path.abspath(workdir))
+        return DirectoryLock.for_workdir(workdir, "train.py").acquire()
+    except (DirectoryBusyError, PermissionError) as error:
+        sys.exit(f"error: {error}")
 
 
 def run() -> None:
     """The console entry point: parses the flags, then `main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
-    app.run(main)
+    app.run(main, flags_parser=flags_parser("train.py"))
 
 
 if __name__ == "__main__":

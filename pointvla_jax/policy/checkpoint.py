@@ -24,7 +24,14 @@ from pathlib import Path
 
 import orbax.checkpoint as ocp
 
-from pointvla_jax.core.errors import CheckpointError
+from pointvla_jax.core.errors import (
+    CheckpointError,
+    DiskFullError,
+    disk_full_cause,
+    space_report,
+    training_workdir_hint,
+)
+from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.core.staging import make_staging_dir, replace_directory
 from pointvla_jax.models.config_builder import build_pointvla_config, scaledp_config_from_fields
 from pointvla_jax.models.pointvla import PointVLA, PointVLAConfig
@@ -68,21 +75,46 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
       metadata: more config.json entries.
     Raises:
       CheckpointError: `directory` exists (without overwrite), or is something else.
+      DirectoryBusyError: another process is writing `directory` now (`core.run_lock`).
+      DiskFullError: the disk filled up (one line; an existing checkpoint at `directory` is unchanged).
     """
-    directory = check_output_dir(directory, overwrite)
-    parent, name = os.path.split(directory)
-    staging = make_staging_dir(parent, name, "convert")
-    try:
-        checkpointer = ocp.StandardCheckpointer()
-        checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
-        checkpointer.wait_until_finished()
-        description = {"scaledp": dataclasses.asdict(scaledp_config), **metadata}
-        with open(os.path.join(staging, CONFIG_FILE), "w") as handle:
-            json.dump(description, handle, indent=2, default=list)
-        replace_directory(staging, directory)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+    with DirectoryLock.for_output(directory, "a checkpoint save"):  # one writer: a second one is refused at once
+        directory = check_output_dir(directory, overwrite)
+        parent, name = os.path.split(directory)
+        staging = make_staging_dir(parent, name, "convert")
+        try:
+            checkpointer = ocp.StandardCheckpointer(multiprocessing_options=_this_process_only())
+            checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
+            checkpointer.wait_until_finished()
+            description = {"scaledp": dataclasses.asdict(scaledp_config), **metadata}
+            with open(os.path.join(staging, CONFIG_FILE), "w") as handle:
+                json.dump(description, handle, indent=2, default=list)
+            replace_directory(staging, directory)
+        except Exception as error:
+            cause = disk_full_cause(error)
+            if cause is None:
+                raise
+            import jax
+
+            needed = sum(int(getattr(leaf, "nbytes", 0)) for leaf in jax.tree_util.tree_leaves(params))
+            before = "the previous checkpoint there is unchanged" if os.path.isdir(directory) else "nothing was written"
+            raise DiskFullError(f"no space left on device while writing {directory} ({space_report(parent, needed)}; "
+                                f"{cause}); {before}: free space and run it again") from None
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     return directory
+
+
+def _this_process_only() -> ocp.options.MultiprocessingOptions:
+    """Orbax options for a save that this process makes alone (of host arrays), even in a multi-process job:
+    by default orbax makes every process meet at its barriers, and the others never join a policy's save."""
+    import jax
+
+    if jax.process_count() == 1:
+        return ocp.options.MultiprocessingOptions()
+    index = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=index, active_processes={index},
+                                              barrier_sync_key_prefix=f"save_params_{index}")
 
 
 def read_description(directory: str) -> dict:
@@ -90,12 +122,13 @@ def read_description(directory: str) -> dict:
     directory = os.path.abspath(directory)
     config_path = os.path.join(directory, CONFIG_FILE)
     if not os.path.isfile(config_path):
-        hint = ""
-        if os.path.isdir(os.path.join(directory, "export")):
-            hint = f"; it looks like a training workdir: its export is {os.path.join(directory, 'export')}"
-        raise FileNotFoundError(f"{directory} is not a converted checkpoint: no {CONFIG_FILE}{hint}")
+        raise FileNotFoundError(f"{directory} is not a converted checkpoint: no {CONFIG_FILE}"
+                                f"{training_workdir_hint(directory)}")
     with open(config_path) as handle:
         description = json.load(handle)
+    hint = training_workdir_hint(directory)
+    if hint and "scaledp" not in description:  # a training workdir's config.json is the training config
+        raise CheckpointError(f"{directory} is not a checkpoint{hint}")
     if "scaledp" not in description or not os.path.isdir(os.path.join(directory, PARAMS_DIR)):
         raise CheckpointError(
             f"{directory} is not a converted checkpoint (its {CONFIG_FILE} has no 'scaledp' entry or there is no "

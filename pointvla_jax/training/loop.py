@@ -9,6 +9,7 @@ and resumed run therefore computes the same losses as an uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import itertools
@@ -22,6 +23,8 @@ import jax
 import ml_collections
 import numpy as np
 
+from pointvla_jax.core.errors import DiskFullError, disk_full_cause
+from pointvla_jax.core.run_lock import DirectoryLock
 from pointvla_jax.data import pipeline
 from pointvla_jax.data.key_map import entry_keys
 from pointvla_jax.data.processor import VLAProcessor
@@ -30,7 +33,7 @@ from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
 from pointvla_jax.models.sampling import expert_scheduler
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.training import distributed, sharding
-from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard
+from pointvla_jax.training.checkpoints import Checkpointer, PreemptionGuard, set_aside_later_checkpoints
 from pointvla_jax.training.config import check_device_split
 from pointvla_jax.training.export import export_policy
 from pointvla_jax.training.initial_state import TrainingSetup, random_params, training_setup
@@ -40,7 +43,12 @@ from pointvla_jax.training.optimizer import learning_rate_schedule, log_paramete
 from pointvla_jax.training.parallel import Placement, make_placement
 from pointvla_jax.training.policy_setup import ensure_processor_dir, initial_policy, make_processor, policy_config
 from pointvla_jax.training.train_step import pooled_metrics
-from pointvla_jax.training.workdir import check_stored_statistics, prepare_workdir
+from pointvla_jax.training.workdir import (
+    check_dataset_fingerprints,
+    check_stored_statistics,
+    check_writable,
+    prepare_workdir,
+)
 
 logger = logging.getLogger(__name__)
 # A run stopped by SIGTERM (checkpoint saved, not finished) exits with 128 + 15, as a shell reports a
@@ -66,6 +74,7 @@ def configure_logging(verbose: bool = False) -> None:
         logging.getLogger(name).setLevel(logging.INFO if verbose else logging.WARNING)
     if not verbose and not any(isinstance(f, _QuietSaveWaits) for f in logging.getLogger("absl").filters):
         logging.getLogger("absl").addFilter(_QuietSaveWaits())
+        logging.getLogger("absl").addFilter(_QuietDiskFull())
     logging.getLogger("pointvla_jax").setLevel(logging.INFO)
 
 
@@ -79,6 +88,17 @@ class _QuietSaveWaits(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return not str(record.msg).startswith("Waiting for previous save to complete")
+
+
+class _QuietDiskFull(logging.Filter):
+    """Drops orbax's error records (each a traceback of ~100 lines, from every thread of the failed save)
+    about a full disk: the save's error is then raised as one `DiskFullError` line saying the same."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.ERROR:
+            return True
+        error = record.exc_info[1] if record.exc_info else None
+        return disk_full_cause(error) is None and disk_full_cause(RuntimeError(record.getMessage())) is None
 
 
 def dataset_texts(data_config: ml_collections.ConfigDict) -> list[str]:
@@ -103,29 +123,48 @@ def _progress(total: int, initial: int, enabled: bool):
     return tqdm(total=total, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True)
 
 
-def train(config: ml_collections.ConfigDict) -> dict:
+def train(config: ml_collections.ConfigDict, lock: DirectoryLock | None = None) -> dict:
     """Runs (or resumes, or extends) the training the config describes.
 
     The config is one `pointvla_jax.cli.config.validate_config` passed (train.py checks it before any work);
     only the split of the batch over the devices and hosts, which jax.distributed must know first, is
-    checked here.
+    checked here. Process 0 holds the workdir's lock (`core.run_lock`) for the whole run: `lock`, when the
+    caller took it already (train.py does, before writing the quick start's dataset), else its own.
 
     Returns:
       {"step": last step, "workdir": ..., "export": path or None, "status": "finished" (num_steps
       reached), "preempted" (SIGTERM: checkpoint saved, exit with PREEMPTED_EXIT_CODE) or
       "stopped" (stop_after_steps reached, checkpoint saved)}.
     Raises:
+      DirectoryBusyError: another run holds the workdir (nothing was read or written).
       WorkdirMismatchError: the workdir's run has another model, data or optimizer config.
       NonFiniteLossError: a step's loss or gradient norm is NaN or infinite (nothing after the
         last finite step is saved).
+      DiskFullError: a checkpoint or the export ran out of space (one line; earlier checkpoints and the
+        previous export are intact).
+      CheckpointDamagedError: the checkpoint resumed from cannot be read (the earlier ones are named;
+        `resume_from_step` picks one).
     """
     distributed.initialize_from_environment()  # a no-op when train.py started it or the job is one process
     check_device_split(config, jax.device_count(), jax.process_count())
     workdir = os.path.abspath(config.workdir)
     is_main = jax.process_index() == 0
+    with contextlib.ExitStack() as held:
+        if is_main and not (lock and lock.held):  # one run per workdir, before anything in it is read
+            check_writable(workdir)
+            held.enter_context(DirectoryLock.for_workdir(workdir, "train.py"))
+        return _train_in_workdir(config, workdir, is_main)
+
+
+def _train_in_workdir(config: ml_collections.ConfigDict, workdir: str, is_main: bool) -> dict:
+    """`train`'s run, with the workdir's lock held."""
     with PreemptionGuard() as guard:
+        if config.get("resume_from_step", 0) and is_main:  # before orbax lists the steps: N is the latest
+            set_aside_later_checkpoints(workdir, config.resume_from_step)
+        distributed.wait_for_all_processes("resume_step_chosen")
         resumes = prepare_workdir(workdir, config, write=is_main)
         check_stored_statistics(workdir, config, resumes, write=is_main)
+        check_dataset_fingerprints(workdir, config, resumes, write=is_main)
         run, setup = _prepare_run(config, workdir, is_main)
         state, start_step, consumed = _initial_state(run, setup)
         del setup  # an init_checkpoint's host copy is on the devices now
@@ -263,15 +302,35 @@ def _save(run: _Run, state, step: int, consumed: int) -> None:
     run.checkpointer.save(step, run.placement.first_replica(state),
                           {"step": step, "batches_consumed": consumed, "num_steps": config.num_steps,
                            "warmup_steps": config.optimizer.warmup_steps}, force=True)
-    if config.export.every and step % config.export.every == 0 and run.is_main:
+    if config.export.every and step % config.export.every == 0:
         # Kept beside the checkpoints (which rotate) so a learning curve can be evaluated later.
         _export(run, state, os.path.join(run.workdir, "exports", f"step_{step}"), step)
 
 
-def _export(run: _Run, state, directory: str, step: int) -> str:
-    return export_policy(directory, run.model, run.placement.first_replica(state).params, run.statistics,
-                         run.processor_dir, dtype=run.config.export.dtype, config=run.config, overwrite=True,
-                         step=step)
+def _export(run: _Run, state, directory: str, step: int) -> str | None:
+    """Every process calls it; process 0 writes the export (the directory; None elsewhere).
+
+    With several processes the params are gathered to every host first (a collective: each process holds
+    only its shards), process 0 writes them alone (an orbax save of host arrays, `policy.checkpoint`), and
+    the others wait at a barrier so that none exits, or trains on, before the export is complete.
+    """
+    params = run.placement.first_replica(state).params
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        params = multihost_utils.process_allgather(params, tiled=True)
+    written = None
+    if run.is_main:
+        try:
+            written = export_policy(directory, run.model, params, run.statistics, run.processor_dir,
+                                    dtype=run.config.export.dtype, config=run.config, overwrite=True, step=step)
+        except DiskFullError as error:
+            committed = run.checkpointer.committed_steps()
+            last = (f"the last good checkpoint is step {committed[-1]}: free space, then rerun the same command "
+                    "(it resumes there and exports)" if committed else "no checkpoint was committed")
+            raise DiskFullError(f"{error}; {last}") from None
+    distributed.wait_for_all_processes(f"export_{step}_{os.path.basename(directory)}")
+    return written
 
 
 def _run_steps(run: _Run, state, start_step: int, consumed: int, guard: PreemptionGuard,
@@ -293,7 +352,7 @@ def _run_steps(run: _Run, state, start_step: int, consumed: int, guard: Preempti
     unchecked = None  # (step, metrics) of the step whose loss is checked once the next step is queued
     with _progress(config.num_steps, start_step, run.is_main) as progress:
         try:
-            preempted = guard.requested  # a SIGTERM during setup: nothing new to save
+            preempted = guard.should_stop(start_step)  # a SIGTERM during setup (to any process): nothing new to save
             while step < config.num_steps and not preempted:
                 state, metrics = run.step_fn(state, next(feed))
                 step, consumed = step + 1, consumed + 1
@@ -346,13 +405,20 @@ def _finish(run: _Run, state, start_step: int, step: int, status: str, log: Metr
     """The export of a finished run (process 0), the loss plot and the closing log line."""
     config = run.config
     export_dir = None
-    if status == "finished" and config.export.enabled and run.is_main:
+    if status == "finished" and config.export.enabled:  # every process joins; process 0 writes
         # A re-run or extended run replaces its own export (atomically, in pointvla_jax.policy.export).
         export_dir = _export(run, state, os.path.join(run.workdir, "export"), step)
     if run.is_main and os.path.exists(log.path):
-        plot_metrics(run.workdir)
+        try:
+            plot_metrics(run.workdir)
+        except OSError as error:  # the run itself is complete: a full disk costs only the picture
+            if disk_full_cause(error) is None:
+                raise
+            logger.warning("could not write the loss plot into %s (%s); the checkpoints%s are complete",
+                           run.workdir, disk_full_cause(error), " and the export" if export_dir else "")
     if status == "finished":
-        logger.info("done at step %d; workdir %s; export %s", step, run.workdir, export_dir or "(disabled)")
+        written = export_dir or ("(written by process 0)" if config.export.enabled else "(disabled)")
+        logger.info("done at step %d; workdir %s; export %s", step, run.workdir, written)
     else:
         saved = "its checkpoint is saved" if step > start_step else "nothing new to save"
         logger.warning("stopped at step %d of %d (%s); %s: rerun the same command to resume", step,
