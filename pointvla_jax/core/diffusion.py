@@ -102,6 +102,10 @@ class _Schedule:
     def _prev_timestep(self, t: Int[Array, "*b"]) -> Int[Array, "*b"]:
         return t - self.num_train_timesteps // self.num_inference_steps
 
+    def alpha_prod(self, t: Int[Array, "*b"]) -> Float[Array, "*b"]:
+        """ᾱ_t, float32 of t's shape (1 for t < 0)."""
+        return self._alpha_prod(t, final=1.0)
+
     def _alpha_prod(self, t: Int[Array, "*b"], final: float) -> Float[Array, "*b"]:
         table = jnp.asarray(self.alphas_cumprod)
         return jnp.where(t >= 0, table[jnp.clip(t, 0, self.num_train_timesteps - 1)], jnp.float32(final))
@@ -155,11 +159,23 @@ class DDIMScheduler(_Schedule):
         With eta > 0 the step is stochastic and `noise` (a standard normal of
         sample's shape) must be given.
         """
+        pred_original, pred_epsilon = self.estimates(model_output, t, sample)
+        return self.step_from_estimates(pred_original, pred_epsilon, t, sample, eta, noise)
+
+    def estimates(self, model_output: Float[Array, "B ..."], t: Int[Array, "*b"],
+                  sample: Float[Array, "B ..."]) -> tuple[Float[Array, "B ..."], Float[Array, "B ..."]]:
+        """(x̂_0, ε̂) that the network's output implies at x_t (x̂_0 clipped when `clip_sample`): the first
+        half of `step`, which a guided sampler corrects before the second (`step_from_estimates`)."""
+        return self._predict_original(model_output, sample, self.alpha_prod(t))
+
+    def step_from_estimates(self, pred_original: Float[Array, "B ..."], pred_epsilon: Float[Array, "B ..."],
+                            t: Int[Array, "*b"], sample: Float[Array, "B ..."], eta: float = 0.0,
+                            noise: Float[Array, "B ..."] | None = None) -> Float[Array, "B ..."]:
+        """x_{t-1} = √ᾱ_prev·x̂_0 + √(1-ᾱ_prev-σ²)·ε̂ (+ σ·noise): the second half of `step`."""
         alpha_prod_t = self._alpha_prod(t, final=1.0)
         prev_t = self._prev_timestep(t)
         final = 1.0 if self.set_alpha_to_one else float(self.alphas_cumprod[0])
         alpha_prod_prev = self._alpha_prod(prev_t, final=final)
-        pred_original, pred_epsilon = self._predict_original(model_output, sample, alpha_prod_t)
         std_dev = 0.0
         if eta:
             if noise is None:
@@ -237,6 +253,34 @@ def training_target(scheduler: Scheduler, original: Float[Array, "B ..."], noise
             - _expand_like((1 - alpha_prod) ** 0.5, original) * original).astype(original.dtype)
 
 
+def scan_schedule(
+    scheduler: Scheduler,
+    step: Callable[[Float[Array, "B ..."], Int[Array, ""], Int[Array, ""], Float[Array, "B ..."] | None],
+                   Float[Array, "B ..."]],
+    initial_noise: Float[Array, "B ..."],
+    rng: jax.Array | None = None,
+    eta: float = 0.0,
+) -> Float[Array, "B ..."]:
+    """Runs `step(x, t, i, noise) -> x_prev` over the whole schedule in one `lax.scan` from `initial_noise`.
+
+    t is the i-th timestep of the schedule; `noise` is the step's standard normal of x's shape where the
+    sampler is stochastic (DDPM, or DDIM with eta > 0), drawn from `rng`, else None.
+    """
+    timesteps = jnp.asarray(scheduler.timesteps())
+    stochastic = isinstance(scheduler, DDPMScheduler) or eta > 0
+    if stochastic and rng is None:
+        raise ValueError(f"{type(scheduler).__name__} sampling with eta={eta} needs an rng")
+    step_keys = jax.random.split(rng, len(timesteps)) if stochastic else jnp.zeros((len(timesteps),))
+
+    def body(x, inputs):
+        index, t, key = inputs
+        noise = jax.random.normal(key, x.shape, x.dtype) if stochastic else None
+        return step(x, t, index, noise), None
+
+    x, _ = jax.lax.scan(body, initial_noise, (jnp.arange(len(timesteps)), timesteps, step_keys))
+    return x
+
+
 def sample_loop(
     scheduler: Scheduler,
     denoise: Callable[[Float[Array, "B ..."], Int[Array, ""], Int[Array, ""]], Float[Array, "B ..."]],
@@ -250,26 +294,98 @@ def sample_loop(
     i-th of the schedule (so callers can index per-step constants precomputed
     outside the loop). `rng` feeds the per-step noise of DDPM or DDIM with eta > 0.
     """
-    timesteps = jnp.asarray(scheduler.timesteps())
-    stochastic = isinstance(scheduler, DDPMScheduler) or eta > 0
-    if stochastic and rng is None:
-        raise ValueError(f"{type(scheduler).__name__} sampling with eta={eta} needs an rng")
-    step_keys = jax.random.split(rng, len(timesteps)) if stochastic else jnp.zeros((len(timesteps),))
-
-    def body(x, inputs):
-        index, t, key = inputs
+    def step(x, t, index, noise):
         model_output = denoise(x, t, index)
         if isinstance(scheduler, DDPMScheduler):
-            x = scheduler.step(model_output, t, x, noise=jax.random.normal(key, x.shape, x.dtype))
-        elif eta > 0:
-            x = scheduler.step(model_output, t, x, eta=eta, noise=jax.random.normal(key, x.shape, x.dtype))
-        else:
-            x = scheduler.step(model_output, t, x)
-        return x, None
+            return scheduler.step(model_output, t, x, noise=noise)
+        if eta > 0:
+            return scheduler.step(model_output, t, x, eta=eta, noise=noise)
+        return scheduler.step(model_output, t, x)
 
-    steps = (jnp.arange(len(timesteps)), timesteps, step_keys)
-    x, _ = jax.lax.scan(body, initial_noise, steps)
-    return x
+    return scan_schedule(scheduler, step, initial_noise, rng, eta)
+
+
+PREFIX_SCHEDULES = ("exp", "linear")
+
+
+def prefix_weights(horizon: int, delay: Int[Array, ""], execute_horizon: Int[Array, ""],
+                   schedule: str = "exp") -> Float[Array, " T"]:
+    """Real-time chunking's (horizon,) float32 weights over a new chunk (Black et al. 2025, eq. 5).
+
+    1 for the first `delay` actions (executed from the previous chunk before the new one arrives), a ramp
+    down over the rest of the overlap, 0 for the last `execute_horizon` (nothing to agree with): wᵢ =
+    clip((d−1−i)/(H−s−d+1) + 1, 0, 1), zeroed from i = H−s on; "exp" maps w to w·(eʷ−1)/(e−1). `delay`
+    and `execute_horizon` may be traced int scalars: one compilation serves every delay.
+    """
+    if schedule not in PREFIX_SCHEDULES:
+        raise ValueError(f"unknown prefix-weight schedule {schedule!r}; expected one of {PREFIX_SCHEDULES}")
+    index = jnp.arange(horizon, dtype=jnp.float32)
+    delay = jnp.asarray(delay, jnp.float32)
+    end = horizon - jnp.asarray(execute_horizon, jnp.float32)  # the overlap's exclusive end
+    weights = jnp.clip((delay - 1 - index) / jnp.maximum(end - delay + 1, 1.0) + 1, 0.0, 1.0)
+    if schedule == "exp":
+        # exactly 1 where w is (XLA may divide by multiplying with a rounded reciprocal)
+        weights = jnp.where(weights >= 1, 1.0, weights * jnp.expm1(weights) / jnp.float32(math.e - 1))
+    return jnp.where(index >= end, 0.0, weights).astype(jnp.float32)
+
+
+def guidance_weight(alpha_prod: Float[Array, "*b"], max_guidance: Float[Array, ""]) -> Float[Array, "*b"]:
+    """λ_t = min(β, 1/√(ᾱ_t(1−ᾱ_t))), float32: real-time chunking's weight min(β, ((1−τ)/τ)·(τ²+(1−τ)²)/(1−τ)²)
+    at the flow time τ = √ᾱ/(√ᾱ+√(1−ᾱ)) of a variance-preserving step (`realtime_chunking_loop`)."""
+    return jnp.minimum(jnp.asarray(max_guidance, jnp.float32), 1.0 / jnp.sqrt(alpha_prod * (1.0 - alpha_prod)))
+
+
+def realtime_chunking_loop(
+    scheduler: DDIMScheduler,
+    denoise: Callable[[Float[Array, "B T A"], Int[Array, ""], Int[Array, ""]], Float[Array, "B T A"]],
+    initial_noise: Float[Array, "B T A"],
+    previous: Float[Array, "B T A"],
+    weights: Float[Array, "T"] | Float[Array, "B T"],
+    max_guidance: Float[Array, ""],
+    rng: jax.Array | None = None,
+    eta: float = 0.0,
+) -> Float[Array, "B T A"]:
+    """DDIM from `initial_noise` with real-time chunking's guidance toward `previous`, in one `lax.scan`.
+
+    Deterministic DDIM is the Euler step of a flow in the coordinates A = x_t/(√ᾱ+√(1−ᾱ)) = τ·x̂₀ + (1−τ)·ε̂,
+    τ = √ᾱ/(√ᾱ+√(1−ᾱ)), velocity x̂₀ − ε̂. So the paper's guidance carries over as it is: at every step the
+    clean-chunk estimate x̂₀(x_t) and ε̂ of the network's output (`estimates`, unclipped), the correction
+    g = (∂x̂₀/∂x_t)ᵀ [W ⊙ (previous − x̂₀)] from one `jax.vjp` through the network, the weight λ_t =
+    `guidance_weight` (β clips it), and the velocity v + λ_t·g_A, g_A = (√ᾱ+√(1−ᾱ))·g. In DDIM's terms:
+    x̂₀ ← x̂₀ + √(1−ᾱ)·λ_t·g (then clipped under `clip_sample`) and ε̂ ← ε̂ − √ᾱ·λ_t·g, which keep x_t =
+    √ᾱ·x̂₀ + √(1−ᾱ)·ε̂, then DDIM's update from the guided pair. The gradient runs through the unclipped
+    estimate (the clip would zero it wherever x̂₀ leaves the range). With all weights 0 the correction is
+    exactly 0 and the result equals `sample_loop`'s bit for bit.
+
+    `previous` holds the previous chunk's not-yet-executed actions aligned to the new chunk's rows (rows
+    where `weights` is 0 are ignored); `weights` (T,) or (B, T), e.g. `prefix_weights`; `max_guidance`
+    β may be traced.
+    """
+    if not isinstance(scheduler, DDIMScheduler):
+        raise ValueError("real-time chunking guides DDIM only (the expert's schedule); got "
+                         f"{type(scheduler).__name__}")
+    if previous.shape != initial_noise.shape:
+        raise ValueError(f"previous actions {previous.shape} must have the chunk's shape {initial_noise.shape}")
+    weights = jnp.asarray(weights, jnp.float32)
+    weights = jnp.broadcast_to(weights, initial_noise.shape[:2])[..., None]
+    unclipped = dataclasses.replace(scheduler, clip_sample=False)
+
+    def step(x, t, index, noise):
+        def clean_estimate(sample):
+            return unclipped.estimates(denoise(sample, t, index), t, sample)
+
+        (original, epsilon), pullback = jax.vjp(clean_estimate, x)
+        error = (previous - original) * weights
+        (correction,) = pullback((error, jnp.zeros_like(epsilon)))
+        alpha_prod = _expand_like(scheduler.alpha_prod(t), x)
+        scale = guidance_weight(alpha_prod, max_guidance) * correction
+        original = original + (1 - alpha_prod) ** 0.5 * scale
+        epsilon = epsilon - alpha_prod**0.5 * scale
+        if scheduler.clip_sample:
+            original = jnp.clip(original, -scheduler.clip_sample_range, scheduler.clip_sample_range)
+        return scheduler.step_from_estimates(original, epsilon, t, x, eta, noise)
+
+    return scan_schedule(scheduler, step, initial_noise, rng, eta)
 
 
 def masked_epsilon_sse(pred: Float[Array, "B T A"], target: Float[Array, "B T A"],

@@ -18,9 +18,11 @@ import sys
 
 import numpy as np
 
-from pointvla_jax.eval.config import Scene, camera_map, execution_config, sim_scenes
+from pointvla_jax.eval.config import Scene, camera_map, execution_config, inference_delays, sim_scenes
 
 SIM_FILE = "sim.json"
+SWEEP_FILE = "sim_sweep.json"
+SMOOTHNESS_KEYS = ("max_seam_jump", "mean_seam_jump", "median_chunk_step", "waiting_steps")
 
 
 def summarize_episodes(episodes: list[dict]) -> dict:
@@ -29,6 +31,9 @@ def summarize_episodes(episodes: list[dict]) -> dict:
                "success_rate": float(np.mean([e["success"] for e in episodes])),
                "average_stages_completed": float(np.mean([e["stages_completed"] for e in episodes])),
                "average_length": float(np.mean([e["length"] for e in episodes]))}
+    for key in SMOOTHNESS_KEYS:  # the per-episode values' mean (docs/realtime_chunking.md)
+        if all(key in e for e in episodes):
+            summary[f"average_{key}"] = float(np.mean([e[key] for e in episodes]))
     photo = [e["photo"] for e in episodes if e.get("photo")]
     if photo:
         summary["photo"] = {"criterion_met_rate": float(np.mean([e["success"] for e in episodes])),
@@ -38,10 +43,11 @@ def summarize_episodes(episodes: list[dict]) -> dict:
 
 
 def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video_dir: str | None = None,
-               progress: bool = True, on_scene_done=None) -> dict:
+               progress: bool = True, on_scene_done=None, delay: int | None = None) -> dict:
     """Runs every scene's episodes with `policy` (a `rollout.EpisodePolicy`); returns {scene name: summary + episodes}.
 
-    `sim_config` is `config.eval.sim` (seeds, episode length, execution, video settings).
+    `sim_config` is `config.eval.sim` (seeds, episode length, execution, video settings); `delay` the
+    inference delay in control steps (None: `sim_config.inference_delay`, one int).
     `on_scene_done(results)`, if given, is called with the scenes finished so far after each scene.
     """
     if "tensorflow" in sys.modules:  # a clear error instead of a segfault in the first render
@@ -52,7 +58,7 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
     from pointvla_jax.sim.env import AlohaSimEnv
     from pointvla_jax.sim.rollout import run_episode, save_video
 
-    execution = execution_config(sim_config)
+    execution = execution_config(sim_config, delay)
     results = {}
     bar = tqdm(total=len(scenes) * num_episodes, disable=not progress, unit="episode", dynamic_ncols=True)
     with bar:
@@ -81,22 +87,46 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
 
 
 def evaluate_sim(config) -> dict:
-    """Closed-loop evaluation of `config.checkpoint`; writes OUTPUT_DIR/sim.json (and videos)."""
+    """Closed-loop evaluation of `config.checkpoint`; writes OUTPUT_DIR/sim.json (and videos).
+
+    With a sweep of delays (`eval.sim.inference_delay` a tuple) each delay d writes OUTPUT_DIR/delay_d/sim.json,
+    and OUTPUT_DIR/sim_sweep.json holds {"execution", "delays", "scenes": {"SCENE@d=D": summary}} (returned
+    with "mode" and "json", as a single delay's result is).
+    """
     from pointvla_jax.eval.policy import VLAPolicy, policy_for_eval
 
     loaded = policy_for_eval(config)  # in process, or a client of config.eval.policy_server
     # Checks tasks, variants, cameras and the state width before any rendering.
     scenes = sim_scenes(config, loaded.use_points, loaded.metadata["state_dim"])
-    ev = config.eval
     policy = VLAPolicy(loaded, camera_map(config))
-    os.makedirs(config.output_dir, exist_ok=True)
-    video_dir = os.path.join(config.output_dir, "videos") if ev.sim.video else None
+    value = config.eval.sim.inference_delay
+    if not isinstance(value, (tuple, list)):
+        return _evaluate_delay(config, loaded, policy, scenes, int(value), config.output_dir)
+    delays = inference_delays(config.eval.sim)
+    sweep = {"mode": "sim", "execution": config.eval.sim.execution, "delays": list(delays), "scenes": {}}
+    for delay in delays:
+        result = _evaluate_delay(config, loaded, policy, scenes, delay,
+                                 os.path.join(config.output_dir, f"delay_{delay}"))
+        sweep["scenes"].update({f"{name}@d={delay}": {k: v for k, v in scene.items() if k != "episodes"}
+                                for name, scene in result["scenes"].items()})
+    path = os.path.join(config.output_dir, SWEEP_FILE)
+    with open(path, "w") as handle:
+        json.dump(sweep, handle, indent=1)
+    return {**sweep, "json": path}
+
+
+def _evaluate_delay(config, loaded, policy, scenes, delay: int, output_dir: str) -> dict:
+    ev = config.eval
+    os.makedirs(output_dir, exist_ok=True)
+    video_dir = os.path.join(output_dir, "videos") if ev.sim.video else None
     checkpoint = os.path.abspath(config.checkpoint) if config.checkpoint else ""
     header = {"mode": "sim", "checkpoint": checkpoint, "policy_server": ev.policy_server,
               "reasoning": bool(ev.reasoning),
               "num_episodes": int(config.num_episodes), "uses_point_cloud": loaded.use_points,
-              "execution": ev.sim.execution, "seeds": [int(ev.sim.first_seed) + i for i in range(config.num_episodes)]}
-    path = os.path.join(config.output_dir, SIM_FILE)
+              "execution": ev.sim.execution, "execute_steps": int(ev.sim.execute_steps), "inference_delay": delay,
+              "rtc": dict(ev.sim.rtc) if ev.sim.execution == "rtc" else None,
+              "seeds": [int(ev.sim.first_seed) + i for i in range(config.num_episodes)]}
+    path = os.path.join(output_dir, SIM_FILE)
 
     def write(scenes_done: dict, complete: bool) -> dict:
         # Rewritten after every scene, so an interrupted evaluation keeps the scenes it finished.
@@ -107,7 +137,7 @@ def evaluate_sim(config) -> dict:
         return result
 
     scenes_out = run_scenes(policy, scenes, config.num_episodes, ev.sim, video_dir,
-                            on_scene_done=lambda done: write(done, complete=len(done) == len(scenes)))
+                            on_scene_done=lambda done: write(done, complete=len(done) == len(scenes)), delay=delay)
     result = write(scenes_out, complete=True)
     result["json"] = path
     return result

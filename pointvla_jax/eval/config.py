@@ -16,6 +16,8 @@ its `processor` and `data` sections say how observations reach the model.
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
   eval.sim.*        tasks, variants, platform_heights, cameras, image_size, point_cloud_cameras,
                     object_state, max_steps, execution, execute_steps, query_every, decay, first_seed, video, ...
+  eval.sim.inference_delay, eval.sim.rtc.*   simulated inference latency (control steps; a tuple sweeps)
+                    and real-time chunking's beta / schedule (docs/realtime_chunking.md)
 
 Nothing here imports MuJoCo or TensorFlow; the simulation's (MuJoCo-free) config modules are
 imported only by the functions that build scenes, so training configs load without the sim extra.
@@ -60,8 +62,11 @@ def get_eval_config() -> ml_collections.ConfigDict:
             point_cloud_cameras=("top",),  # depth cameras of the point cloud (a 2D policy renders none)
             object_state=False,  # the state continues with the objects' poses (SimConfig.object_state)
             max_steps=0,  # 0: the task's episode length (400)
-            execution="chunk",  # or "temporal_ensemble"
-            execute_steps=0,  # chunk mode: actions executed per chunk (0: all of it)
+            execution="chunk",  # or "temporal_ensemble"; with inference_delay > 0 also "sync", "async", "rtc"
+            execute_steps=0,  # actions executed per chunk, s (0: all of it)
+            # control steps a chunk takes to compute (the simulator runs on); a tuple runs a sweep
+            inference_delay=0,
+            rtc=dict(beta=10.0, schedule="exp"),  # real-time chunking's guidance clip β and prefix weights
             query_every=1, decay=0.01,  # temporal ensembling
             first_seed=FIRST_EVAL_SEED,
             video=False, video_camera="top", video_format="mp4", video_size=(240, 320), video_every=2,
@@ -108,6 +113,12 @@ def validate_eval_config(config: ml_collections.ConfigDict) -> None:
                          f"{ev.offline.max_batches} and {ev.offline.frame_stride}")
     if ev.sim.video_format not in VIDEO_FORMATS:
         raise ValueError(f"config.eval.sim.video_format: expected one of {VIDEO_FORMATS}, got {ev.sim.video_format!r}")
+    for delay in inference_delays(ev.sim):  # the execution keys at every delay of a sweep
+        try:
+            execution_config(ev.sim, delay)
+        except ValueError as error:
+            raise ValueError(f"config.eval.sim (execution={ev.sim.execution!r}, inference_delay={delay}): "
+                             f"{error}") from None
 
 
 
@@ -222,9 +233,27 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: i
     return scenes
 
 
-def execution_config(sim: ml_collections.ConfigDict):
-    """The `sim.execution.ExecutionConfig` of an `eval.sim` section."""
+def execution_config(sim: ml_collections.ConfigDict, delay: int | None = None):
+    """The `sim.execution.ExecutionConfig` of an `eval.sim` section, at `delay` control steps (None: the
+    section's inference_delay, which must then be one int)."""
     from pointvla_jax.sim.execution import ExecutionConfig
 
+    if delay is None:
+        delays = inference_delays(sim)
+        if len(delays) != 1:
+            raise ValueError(f"config.eval.sim.inference_delay is a sweep {delays}: give one delay")
+        delay = delays[0]
     return ExecutionConfig(sim.execution, execute_steps=sim.execute_steps or None, query_every=sim.query_every,
-                           decay=sim.decay)
+                           decay=sim.decay, inference_delay=int(delay), rtc_max_guidance=float(sim.rtc.beta),
+                           rtc_schedule=sim.rtc.schedule)
+
+
+def inference_delays(sim: ml_collections.ConfigDict) -> tuple[int, ...]:
+    """The delays of `eval.sim.inference_delay` (an int or a tuple of ints, control steps), checked."""
+    value = sim.inference_delay
+    delays = tuple(value) if isinstance(value, (tuple, list)) else (value,)
+    if not delays or any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in delays):
+        raise ValueError(f"config.eval.sim.inference_delay: expected an int >= 0 or a tuple of them, got {value!r}")
+    if len(set(delays)) != len(delays):
+        raise ValueError(f"config.eval.sim.inference_delay: repeated delays in {delays}")
+    return delays

@@ -11,6 +11,7 @@ No MuJoCo and no TensorFlow here: a simulator observation is read by its attribu
 
 from __future__ import annotations
 
+import inspect
 import os
 
 import jax
@@ -99,8 +100,14 @@ class VLAPolicy:
                 out["point_mask"] = np.asarray(observation.point_mask, bool)
         return out
 
-    def act(self, observation) -> np.ndarray:
-        """(T, 14) float32 raw joint-space chunk for `observation` (row 0 is for its step)."""
+    def act(self, observation, realtime=None) -> np.ndarray:
+        """(T, 14) float32 raw joint-space chunk for `observation` (row 0 is for its step); `realtime` (a
+        `RealtimeChunking` in robot units) guides it toward the previous chunk's remainder."""
         key = jax.random.fold_in(self._key, self._queries)
         self._queries += 1
-        return self.policy.sample(self.observation(observation), rng=key)
+        if realtime is None:
+            return self.policy.sample(self.observation(observation), rng=key)
+        if "realtime" not in inspect.signature(self.policy.sample).parameters:
+            raise ValueError(f"execution 'rtc' needs a policy that samples with real-time chunking; "
+                             f"{type(self.policy).__name__} does not (run it in process: no eval.policy_server)")
+        return self.policy.sample(self.observation(observation), rng=key, realtime=realtime)

@@ -44,7 +44,7 @@ from pointvla_jax.models.inference_layout import flax_params
 from pointvla_jax.models.qwen2_vl import Qwen2VL, greedy_generate
 from pointvla_jax.models.qwen2_vl_config import Qwen2VLConfig
 from pointvla_jax.models.remat import check_remat_policy
-from pointvla_jax.models.sampling import sample_action_chunk
+from pointvla_jax.models.sampling import RealtimeChunking, sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig
 from pointvla_jax.models.tokens import IGNORE_INDEX, QWEN2_VL_EOS_TOKEN_ID, QWEN2_VL_PAD_TOKEN_ID
 
@@ -250,13 +250,16 @@ def fused_condition(model: PointVLA, params, batch: dict, *, reasoning: bool = T
 
 
 def sample_actions(model: PointVLA, params, rng: jax.Array, batch: dict, *, reasoning: bool = True,
-                   scheduler: Scheduler | None = None, max_new_tokens: int | None = None) -> PolicyOutput:
+                   scheduler: Scheduler | None = None, max_new_tokens: int | None = None,
+                   realtime: RealtimeChunking | None = None) -> PolicyOutput:
     """An action chunk per row: (optionally) generate the reasoning, fuse, then denoise with DDIM.
 
-    `reasoning` as in `fused_condition`.
+    `reasoning` as in `fused_condition`; `realtime` (network units) guides the chunk toward the previous
+    one's remainder (`models.sampling.RealtimeChunking`), None samples as before.
     """
     cond, tokens, num_tokens = fused_condition(model, params, batch, reasoning=reasoning,
                                                max_new_tokens=max_new_tokens)
     actions = sample_action_chunk(model.config.expert, params["expert"], rng, cond, batch["state"],
-                                  batch.get("points"), batch.get("points_mask"), scheduler=scheduler)
+                                  batch.get("points"), batch.get("points_mask"), scheduler=scheduler,
+                                  realtime=realtime)
     return PolicyOutput(actions, tokens, num_tokens)

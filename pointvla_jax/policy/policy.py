@@ -33,6 +33,7 @@ from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.models.inference_layout import prepare_inference_params
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
+from pointvla_jax.models.sampling import RealtimeChunking
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import PolicySpec, read_export, write_export
 from pointvla_jax.policy.observation import example_observation, observation_row
@@ -188,19 +189,35 @@ class Policy:
         self._calls += 1
         return key
 
-    def sample_batch(self, observations: Sequence[Mapping], rng: jax.Array | None = None) -> np.ndarray:
-        """float32 (B, horizon, action_dim) action chunks in robot units, row b for observations[b]."""
+    def sample_batch(self, observations: Sequence[Mapping], rng: jax.Array | None = None,
+                     realtime: RealtimeChunking | None = None) -> np.ndarray:
+        """float32 (B, horizon, action_dim) action chunks in robot units, row b for observations[b].
+
+        `realtime`: real-time chunking toward the previous chunks' unexecuted actions, (B, T', A) in robot
+        units (`models.sampling.RealtimeChunking`); None samples as before."""
         key = self._next_key(rng)
         batch = self.model_inputs(list(observations), key)
+        if realtime is not None:
+            expert = self.model.config.expert
+            previous = np.asarray(realtime.previous_actions, np.float32)
+            previous = previous[None] if previous.ndim == 2 else previous
+            if previous.ndim != 3 or previous.shape[-1] != expert.action_dim:
+                raise ValueError(f"realtime.previous_actions: expected (B, T', {expert.action_dim}) robot-unit "
+                                 f"actions, got {previous.shape}")
+            network = normalize(previous, self._action_stats, self._methods["action"]).astype(np.float32)
+            realtime = dataclasses.replace(realtime, previous_actions=network).checked(
+                expert.horizon, expert.action_dim, len(observations))
         out = sample_actions(self.model, self.inference_params, key, batch, reasoning=self.reasoning,
-                             max_new_tokens=self.max_new_tokens)
+                             max_new_tokens=self.max_new_tokens, realtime=realtime)
         if out.reasoning is not None:
             self.last_reasoning = np.asarray(out.reasoning[0, :int(out.num_reasoning_tokens[0])])
         return self.unnormalize_actions(out.actions)
 
-    def sample(self, observation: Mapping, rng: jax.Array | None = None) -> np.ndarray:
-        """float32 (horizon, action_dim) action chunk in robot units for one observation."""
-        return self.sample_batch([observation], rng)[0]
+    def sample(self, observation: Mapping, rng: jax.Array | None = None,
+               realtime: RealtimeChunking | None = None) -> np.ndarray:
+        """float32 (horizon, action_dim) action chunk in robot units for one observation (`realtime`: its
+        previous_actions (T', action_dim) in robot units, see `sample_batch`)."""
+        return self.sample_batch([observation], rng, realtime)[0]
 
     def example_observation(self, seed: int = 0, prompt: str = "pick up the object") -> dict:
         """A valid observation of this policy's shapes (`policy.observation.example_observation`)."""

@@ -24,7 +24,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from pointvla_jax.sim.env import AlohaSimEnv, Observation
-from pointvla_jax.sim.execution import ActionExecutor, ExecutionConfig
+from pointvla_jax.sim.execution import ExecutionConfig, LatencyExecutor, seam_metrics
 from pointvla_jax.sim.photo import PhotoCriterion, PhotoMonitor
 from pointvla_jax.sim.tasks import ACTION_DIM
 
@@ -35,7 +35,8 @@ class EpisodePolicy(Protocol):
         """Called before every episode with the episode's seed."""
 
     def act(self, observation: Observation) -> np.ndarray:
-        """A (T, 14) float joint-space action chunk; row 0 is for `observation.step`."""
+        """A (T, 14) float joint-space action chunk; row 0 is for `observation.step`. Under the "rtc"
+        execution it is called as `act(observation, realtime=RealtimeChunking(...))` (robot units)."""
 
 
 @dataclasses.dataclass
@@ -51,6 +52,8 @@ class EpisodeResult:
       seed: the episode's seed.
       photo: the photo monitor's report (photo variant only), else None.
       frames: (F, H, W, 3) uint8 video frames when a video camera was given, else None.
+      smoothness: `execution.seam_metrics` of the executed actions (max_seam_jump, mean_seam_jump,
+        median_chunk_step, num_seams) and waiting_steps, the steps the arm held waiting for a chunk.
     """
 
     success: bool
@@ -61,12 +64,13 @@ class EpisodeResult:
     seed: int
     photo: dict | None = None
     frames: np.ndarray | None = None
+    smoothness: dict | None = None
 
     def summary(self) -> dict:
         """JSON-ready fields (no frames, no per-step rewards)."""
         return {"success": bool(self.success), "stages_completed": int(self.stages_completed),
                 "length": int(self.length), "num_queries": int(self.num_queries), "seed": int(self.seed),
-                "return": float(self.rewards.sum()), "photo": self.photo}
+                "return": float(self.rewards.sum()), "photo": self.photo, **(self.smoothness or {})}
 
 
 def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: ExecutionConfig | None = None,
@@ -77,7 +81,8 @@ def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: E
 
     Args:
       seed: the episode's seed (object poses, point sampling; passed to `policy.reset`).
-      execution: chunk execution or temporal ensembling (`execution.ExecutionConfig`).
+      execution: chunk execution, temporal ensembling, or with an inference delay sync, async or rtc
+        (`execution.ExecutionConfig`; the simulator runs on while a chunk is being computed).
       max_steps: None: the config's episode length.
       stop_on_success: end at the first step with the maximal reward (not in the photo
         variant, which has no reward and is judged over the whole episode).
@@ -87,18 +92,24 @@ def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: E
         raise ValueError(f"video_every must be positive, got {video_every}")
     max_steps = max_steps or env.config.max_steps
     photo = env.config.variant.kind == "photo"
-    executor = ActionExecutor(execution or ExecutionConfig())
+    executor = LatencyExecutor(execution or ExecutionConfig())
     policy.reset(seed)
     env.reset(seed, observe=False)
     monitor = PhotoMonitor(env.physics, env.task, photo_criterion or PhotoCriterion()) if photo else None
-    rewards, frames, queries = [], [], 0
+    rewards, frames, queries, actions, sources = [], [], 0, [], []
     for step in range(max_steps):
         if video_camera is not None and step % video_every == 0:
             frames.append(env.render(video_camera, video_size))
         if executor.needs_query(step):
-            executor.add_chunk(step, policy.act(env.observe()))
+            realtime = executor.realtime(step)
+            observation = env.observe()
+            chunk = policy.act(observation) if realtime is None else policy.act(observation, realtime=realtime)
+            executor.add_chunk(step, chunk)
             queries += 1
-        rewards.append(env.step(executor.action(step)))
+        action, source = executor.action(step)
+        actions.append(action)
+        sources.append(source)
+        rewards.append(env.step(action))
         if monitor is not None:
             monitor.update(env.physics, env.robot_state())
         if stop_on_success and not photo and rewards[-1] >= env.task.max_reward:
@@ -108,7 +119,9 @@ def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: E
     success = monitor.success if photo else stages >= env.task.max_reward
     return EpisodeResult(success=bool(success), stages_completed=stages, rewards=rewards, length=len(rewards),
                          num_queries=queries, seed=seed, photo=monitor.report() if photo else None,
-                         frames=np.stack(frames) if frames else None)
+                         frames=np.stack(frames) if frames else None,
+                         smoothness={**seam_metrics(np.stack(actions), np.asarray(sources)),
+                                     "waiting_steps": int(executor.waiting_steps)})
 
 
 def save_video(frames: np.ndarray, path: str, fps: int = 50) -> str:
@@ -142,7 +155,8 @@ class ReplayPolicy:
     def reset(self, seed: int) -> None:
         del seed
 
-    def act(self, observation: Observation) -> np.ndarray:
+    def act(self, observation: Observation, realtime=None) -> np.ndarray:
+        del realtime  # a recorded trajectory has nothing to guide
         start = min(observation.step, len(self.actions) - 1)
         chunk = self.actions[start:start + self.chunk_size]
         # Past the end, hold the last action.
@@ -159,6 +173,7 @@ class HoldPolicy:
     def reset(self, seed: int) -> None:
         del seed
 
-    def act(self, observation: Observation) -> np.ndarray:
+    def act(self, observation: Observation, realtime=None) -> np.ndarray:
+        del realtime
         # The robot part only: a state with object poses (SimConfig.object_state) is longer than an action.
         return np.repeat(observation.state[None, :ACTION_DIM], self.chunk_size, axis=0)
