@@ -5,4 +5,5 @@
   points                  point-cloud checks, depth → points, crop and sampling (+ farthest_point_kernel)
   staging                 directories written all or nothing (staged beside, swapped in)
   errors                  errors raised by more than one layer
+  tensorflow_env          TensorFlow's environment, set before its import (quiet, oneDNN off)
 """
