@@ -4,12 +4,19 @@ prefix it enforces, one compilation for every delay."""
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import as_pretrained
 
 from pointvla_jax.action_sampling import RealtimeChunking, realtime_chunk_sampler, sample_action_chunk
-from pointvla_jax.core.diffusion import dexvla_scheduler, guidance_weight, prefix_weights
+from pointvla_jax.core.diffusion import (
+    dexvla_scheduler,
+    guidance_weight,
+    prefix_weights,
+    realtime_chunking_loop,
+    sample_loop,
+)
 from pointvla_jax.models.scaledp import init_scaledp
 
 
@@ -69,24 +76,47 @@ def test_zero_weights_equal_the_plain_sampler_bitwise(expert):
     np.testing.assert_array_equal(guided, plain)
 
 
-def test_full_weight_prefix_follows_the_previous_actions(expert):
-    """Weights 1 over the first d rows (0 after: d = H − s) and a large β: the sampled prefix equals the given
-    actions (within 0.02 for ε prediction, whose x̂₀ moves with x_t as I/√ᾱ; closer to them than unguided
-    for clean-sample prediction, whose x̂₀ is the network's output alone and moves with x_t only through a
-    random expert's Jacobian)."""
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_full_weight_prefix_matches_the_previous_actions_under_a_gaussian_denoiser(prediction_type):
+    """Weights 1 over the first d rows (d = H − s: no ramp), β above every step's λ: the sampled prefix equals
+    the given actions within 1e-4. The denoiser is the exact one of N(0, I) data (x̂₀ = √ᾱ·x_t), the prior the
+    ΠGDM weight λ = 1/√(ᾱ(1−ᾱ)) is derived for, so each guided step puts x̂₀'s prefix on the target; the rows
+    of weight 0 come out as the unguided sampler's (the denoiser is elementwise)."""
+    scheduler = dexvla_scheduler(prediction_type)
+
+    def denoise(x, t, index):
+        alpha = scheduler.alpha_prod(t)
+        original, epsilon = alpha**0.5 * x, (1 - alpha) ** 0.5 * x
+        return {"epsilon": epsilon, "sample": original,
+                "v_prediction": alpha**0.5 * epsilon - (1 - alpha) ** 0.5 * original}[prediction_type]
+
+    rng = np.random.default_rng(5)
+    noise = jnp.asarray(rng.normal(size=(2, 10, 3)), jnp.float32)
+    previous = jnp.asarray(rng.uniform(-0.8, 0.8, size=(2, 10, 3)), jnp.float32)
+    delay, execute_horizon = 4, 6
+    weights = prefix_weights(10, delay, execute_horizon, "exp")
+    guided = np.asarray(realtime_chunking_loop(scheduler, denoise, noise, previous, weights, 1e3))
+    plain = np.asarray(sample_loop(scheduler, denoise, noise))
+    np.testing.assert_allclose(guided[:, :delay], np.asarray(previous)[:, :delay], atol=1e-4)
+    assert np.abs(plain[:, :delay] - np.asarray(previous)[:, :delay]).max() > 0.1  # not so without guidance
+    np.testing.assert_allclose(guided[:, delay:], plain[:, delay:], atol=1e-5)
+
+
+def test_guidance_pulls_the_experts_prefix_toward_the_previous_actions(expert):
+    """The same through the expert (clean-sample prediction): the guided prefix is closer to the given
+    actions than the unguided one, and the free tail is not forced onto them. (A random ε-expert is no
+    test of this: its ε̂ ≈ 0 makes x̂₀ = x_t/√ᾱ, clipped to ±1 at every step whatever the guidance.)"""
     config, params, cond, state, noise, previous = expert
+    if config.prediction_type != "sample":
+        pytest.skip("a random epsilon expert saturates the clip (see the docstring)")
     key = jax.random.PRNGKey(7)
     delay = 4
     plain = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise))
     guided = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise,
-                                            realtime=RealtimeChunking(previous, delay, 6, 1e6)))
+                                            realtime=RealtimeChunking(previous, delay, 6, 10.0)))
     error, unguided = (np.abs(chunk[:, :delay] - previous[:, :delay]).max() for chunk in (guided, plain))
-    if config.prediction_type == "epsilon":
-        assert error < 0.02, error
-    else:
-        assert error < 0.7 * unguided, (error, unguided)
+    assert error < 0.7 * unguided, (error, unguided)
     assert np.all(np.isfinite(guided))
-    # The free tail (last s rows) is not forced onto the previous chunk's.
     assert np.abs(guided[:, delay:] - previous[:, delay:]).max() > 0.1
 
 

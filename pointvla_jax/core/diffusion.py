@@ -355,7 +355,7 @@ def realtime_chunking_loop(
     x̂₀ ← x̂₀ + √(1−ᾱ)·λ_t·g (then clipped under `clip_sample`) and ε̂ ← ε̂ − √ᾱ·λ_t·g, which keep x_t =
     √ᾱ·x̂₀ + √(1−ᾱ)·ε̂, then DDIM's update from the guided pair. The gradient runs through the unclipped
     estimate (the clip would zero it wherever x̂₀ leaves the range). With all weights 0 the correction is
-    exactly 0 and the result equals `sample_loop`'s bit for bit.
+    skipped (a `lax.cond`) and the result equals `sample_loop`'s bit for bit.
 
     `previous` holds the previous chunk's not-yet-executed actions aligned to the new chunk's rows (rows
     where `weights` is 0 are ignored); `weights` (T,) or (B, T), e.g. `prefix_weights`; `max_guidance`
@@ -370,7 +370,7 @@ def realtime_chunking_loop(
     weights = jnp.broadcast_to(weights, initial_noise.shape[:2])[..., None]
     unclipped = dataclasses.replace(scheduler, clip_sample=False)
 
-    def step(x, t, index, noise):
+    def guided(x, t, index, noise):
         def clean_estimate(sample):
             return unclipped.estimates(denoise(sample, t, index), t, sample)
 
@@ -384,6 +384,20 @@ def realtime_chunking_loop(
         if scheduler.clip_sample:
             original = jnp.clip(original, -scheduler.clip_sample_range, scheduler.clip_sample_range)
         return scheduler.step_from_estimates(original, epsilon, t, x, eta, noise)
+
+    def plain(x, t, index, noise):
+        return scheduler.step(denoise(x, t, index), t, x, eta, noise)
+
+    # All weights 0 (d = 0 and s = H, or no previous chunk): today's step, with no backward pass. A branch
+    # rather than a zero correction: the vjp's program fuses the forward differently, which moves the
+    # result by an ulp; the branch keeps the plain sampler's bits.
+    guide = jnp.any(weights > 0) & (jnp.asarray(max_guidance, jnp.float32) > 0)
+
+    def step(x, t, index, noise):
+        if noise is None:
+            return jax.lax.cond(guide, lambda x_: guided(x_, t, index, None), lambda x_: plain(x_, t, index, None), x)
+        return jax.lax.cond(guide, guided, plain, x, t, index, noise)
+
 
     return scan_schedule(scheduler, step, initial_noise, rng, eta)
 
