@@ -89,7 +89,7 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
 def evaluate_sim(config) -> dict:
     """Closed-loop evaluation of `config.checkpoint`; writes OUTPUT_DIR/sim.json (and videos).
 
-    With a sweep of delays (`eval.sim.inference_delay` a tuple) each delay d writes OUTPUT_DIR/delay_d/sim.json,
+    With a sweep of delays (`eval.sim.inference_delay` a tuple of several) each delay d writes OUTPUT_DIR/delay_d/sim.json,
     and OUTPUT_DIR/sim_sweep.json holds {"execution", "delays", "scenes": {"SCENE@d=D": summary}} (returned
     with "mode" and "json", as a single delay's result is).
     """
@@ -99,10 +99,9 @@ def evaluate_sim(config) -> dict:
     # Checks tasks, variants, cameras and the state width before any rendering.
     scenes = sim_scenes(config, loaded.use_points, loaded.metadata["state_dim"])
     policy = VLAPolicy(loaded, camera_map(config))
-    value = config.eval.sim.inference_delay
-    if not isinstance(value, (tuple, list)):
-        return _evaluate_delay(config, loaded, policy, scenes, int(value), config.output_dir)
     delays = inference_delays(config.eval.sim)
+    if len(delays) == 1:  # `--config.eval.sim.inference_delay=10` arrives as (10,)
+        return _evaluate_delay(config, loaded, policy, scenes, delays[0], config.output_dir)
     sweep = {"mode": "sim", "execution": config.eval.sim.execution, "delays": list(delays), "scenes": {}}
     for delay in delays:
         result = _evaluate_delay(config, loaded, policy, scenes, delay,

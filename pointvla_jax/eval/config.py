@@ -64,8 +64,9 @@ def get_eval_config() -> ml_collections.ConfigDict:
             max_steps=0,  # 0: the task's episode length (400)
             execution="chunk",  # or "temporal_ensemble"; with inference_delay > 0 also "sync", "async", "rtc"
             execute_steps=0,  # actions executed per chunk, s (0: all of it)
-            # control steps a chunk takes to compute (the simulator runs on); a tuple runs a sweep
-            inference_delay=0,
+            # control steps a chunk takes to compute (the simulator runs on); several run a sweep (a bare int
+            # on the command line arrives as a 1-tuple)
+            inference_delay=(0,),
             rtc=dict(beta=10.0, schedule="exp"),  # real-time chunking's guidance clip β and prefix weights
             query_every=1, decay=0.01,  # temporal ensembling
             first_seed=FIRST_EVAL_SEED,

@@ -16,6 +16,7 @@ steps ago (the first chunk of an episode is waited for: the robot starts at rest
           of the new chunk from its row 0 (it planned from a state the arm kept).
   "async": the next observation is taken s − d steps after a chunk starts; the chunk runs on until the
           new one arrives, then the new one takes over at its row d (no pause, a jump at the seam).
+          s + d ≤ H; s unset is H − d.
   "rtc": as "async", and the new chunk is sampled with real-time chunking's guidance toward the
           previous chunk's remainder (`models.sampling.RealtimeChunking`: its first d rows are the
           ones that will have been executed; `rtc_max_guidance` β, `rtc_schedule`).
@@ -150,7 +151,10 @@ class LatencyExecutor:
         return self.config.inference_delay
 
     def _executed(self, horizon: int) -> int:
-        return min(self.config.execute_steps or horizon, horizon)
+        """s: the actions executed per chunk. Unset, all of a chunk, or for async / rtc the H − d rows that
+        follow the d executed from the previous chunk while it was computed."""
+        default = horizon - self.delay if self.config.mode in ("async", "rtc") else horizon
+        return min(self.config.execute_steps or default, horizon)
 
     def needs_query(self, step: int) -> bool:
         return step >= self._next_query
