@@ -72,6 +72,39 @@ def test_eval_runs_short_closed_loop_episodes(export):
     assert set(photo["photo"]) == {"criterion_met_rate", "average_reaches", "average_grasp_attempts"}
 
 
+def test_eval_sweeps_inference_delays_and_reports_latency(export):
+    """rtc and sync over d in (0, 2) on the same seeds: per-delay sim.json with the seam metrics, the sweep file,
+    then the latency report (table and plot); sync waits d steps at each later chunk, rtc never."""
+    runs = {}
+    for method in ("rtc", "sync"):
+        out = export["root"] / f"sweep_{method}"
+        export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}", "--config.num_episodes=1",
+                      f"--config.output_dir={out}", "--config.eval.sim.tasks=('transfer_cube',)",
+                      "--config.eval.sim.variants=('standard',)", "--config.eval.sim.max_steps=8",
+                      "--config.eval.sim.execute_steps=3", "--config.eval.max_new_tokens=4",
+                      f"--config.eval.sim.execution={method}", "--config.eval.sim.inference_delay=(0, 2)")
+        sweep = json.loads((out / "sim_sweep.json").read_text())
+        assert sweep["delays"] == [0, 2] and sorted(sweep["scenes"]) == ["transfer_cube/standard@d=0",
+                                                                          "transfer_cube/standard@d=2"]
+        runs[method] = out
+    sync = json.loads((runs["sync"] / "delay_2" / "sim.json").read_text())
+    episode = sync["scenes"]["transfer_cube/standard"]["episodes"][0]
+    assert sync["inference_delay"] == 2 and sync["execution"] == "sync"
+    assert episode["waiting_steps"] == 2  # queries at 0 and 3 (arrives at 5), 8 steps: one wait of d
+    rtc = json.loads((runs["rtc"] / "delay_2" / "sim.json").read_text())
+    episode = rtc["scenes"]["transfer_cube/standard"]["episodes"][0]
+    assert episode["waiting_steps"] == 0 and episode["num_seams"] >= 1 and episode["max_seam_jump"] > 0
+    report = export["root"] / "latency"
+    export["run"]("-m", "pointvla_jax.eval.latency", "--output_dir", str(report), str(runs["rtc"]), str(runs["sync"]))
+    table = json.loads((report / "latency.json").read_text())["cells"]["transfer_cube/standard"]
+    assert sorted(table) == ["rtc", "sync"] and sorted(table["rtc"]) == ["0", "2"]
+    assert (report / "latency.png").stat().st_size > 0 and "| rtc | 2 |" in (report / "latency.md").read_text()
+    # A delay under the zero-delay "chunk" execution is refused before anything runs.
+    result = export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}",
+                           "--config.eval.sim.inference_delay=2", check=False)
+    assert result.returncode != 0 and "assumes inference takes no time" in result.stderr
+
+
 def test_eval_offline_writes_per_step_and_per_dim_errors(export):
     out = export["root"] / "offline"
     export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}", f"--config.output_dir={out}",

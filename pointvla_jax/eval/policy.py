@@ -109,5 +109,5 @@ class VLAPolicy:
             return self.policy.sample(self.observation(observation), rng=key)
         if "realtime" not in inspect.signature(self.policy.sample).parameters:
             raise ValueError(f"execution 'rtc' needs a policy that samples with real-time chunking; "
-                             f"{type(self.policy).__name__} does not (run it in process: no eval.policy_server)")
+                             f"{type(self.policy).__name__} does not")
         return self.policy.sample(self.observation(observation), rng=key, realtime=realtime)

@@ -20,7 +20,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from pointvla_jax.serve.msgpack_numpy import packb, unpackb
-from pointvla_jax.serve.observation import RNG_KEY
+from pointvla_jax.serve.observation import REALTIME_KEY, RNG_KEY
 
 
 def key_data(rng) -> np.ndarray:
@@ -33,6 +33,13 @@ def key_data(rng) -> np.ndarray:
     if data.shape != (2,) or data.dtype != np.uint32:
         raise ValueError(f"rng: expected a jax.random.PRNGKey (uint32 (2,)), got {data.dtype} {data.shape}")
     return data
+
+
+def realtime_field(realtime) -> dict:
+    """A `RealtimeChunking` (robot units) → the request's `realtime` map (`serve.observation`)."""
+    return {"previous_actions": np.asarray(realtime.previous_actions, np.float32), "delay": int(realtime.delay),
+            "execute_horizon": int(realtime.execute_horizon), "max_guidance": float(realtime.max_guidance),
+            "schedule": str(realtime.schedule)}
 
 
 class PolicyClient:
@@ -80,11 +87,22 @@ class PolicyClient:
     def warmup(self, batch_size: int = 1) -> None:
         """Nothing to do: the server compiles before it listens."""
 
-    def sample(self, observation: dict, rng=None) -> np.ndarray:
-        """np.float32 (horizon, action_dim) in robot units for one observation."""
+    @property
+    def supports_realtime(self) -> bool:
+        """Whether the server takes the `realtime` request field (its metadata says so)."""
+        return bool(self.metadata.get("realtime_chunking"))
+
+    def sample(self, observation: dict, rng=None, realtime=None) -> np.ndarray:
+        """np.float32 (horizon, action_dim) in robot units for one observation; `realtime` (a
+        `models.sampling.RealtimeChunking`, robot units) travels as the request's `realtime` field."""
         request = dict(observation)
         if rng is not None:
             request[RNG_KEY] = key_data(rng)
+        if realtime is not None:
+            request[REALTIME_KEY] = realtime_field(realtime)
+            if not self.supports_realtime:
+                raise ValueError(f"policy server {self.url} does not advertise real-time chunking "
+                                 f"(metadata 'realtime_chunking'); sample without realtime")
         return np.asarray(self.infer(request)["actions"], np.float32)
 
     def sample_batch(self, observations: list[dict], rng=None) -> np.ndarray:

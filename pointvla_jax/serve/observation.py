@@ -15,6 +15,12 @@ preprocessing stay the policy's, exactly as in-process evaluation:
 * `rng` (optional, an extension of openpi's protocol): uint32 (2,) raw key data of a
   `jax.random.PRNGKey`; the policy samples with exactly this key, so a remote rollout repeats an
   in-process one. Without it (openpi's clients) the server draws from its own sequence.
+* `realtime` (optional, an extension: real-time chunking, docs/realtime_chunking.md): a map with
+  `previous_actions` float (T', action_dim), the previous chunk's actions not yet executed when this
+  observation was taken (robot units, row 0 at this observation's step), `delay` int d (control steps until
+  this reply will be used: its first d rows are executed from the previous chunk meanwhile), and optionally
+  `execute_horizon` s (default H − T'), `max_guidance` β (default 10) and `schedule` ("exp" or "linear").
+  The reply's chunk is then guided to continue the previous one. Absent: today's sampling.
 Any other key is refused: a misspelt key must not be silently ignored.
 """
 
@@ -27,8 +33,10 @@ import numpy as np
 from pointvla_jax.policy.observation import check_image
 
 RNG_KEY = "rng"
+REALTIME_KEY = "realtime"
+REALTIME_FIELDS = frozenset(("previous_actions", "delay", "execute_horizon", "max_guidance", "schedule"))
 PASSED_ARRAYS = ("state", "point_cloud", "point_mask")
-KNOWN_KEYS = frozenset(("images", "prompt", RNG_KEY, *PASSED_ARRAYS))
+KNOWN_KEYS = frozenset(("images", "prompt", RNG_KEY, REALTIME_KEY, *PASSED_ARRAYS))
 
 
 def parse_camera_map(text: str) -> dict[str, str]:
@@ -112,6 +120,44 @@ class RequestAdapter:
         if not isinstance(prompt, str):
             raise ValueError(f"'prompt' must be a string, got {type(prompt).__name__}")
         return prompt
+
+    @staticmethod
+    def realtime(request: Mapping, horizon: int, max_guidance: float = 10.0):
+        """The request's `realtime` field as a `models.sampling.RealtimeChunking` (robot units), or None when
+        absent; raises ValueError naming the bad field. The policy checks shapes against its horizon again."""
+        field = request.get(REALTIME_KEY) if isinstance(request, Mapping) else None
+        if field is None:
+            return None
+        if not isinstance(field, Mapping):
+            raise ValueError(f"'realtime' must be a map with previous_actions and delay, got {type(field).__name__}")
+        unknown = sorted(map(str, set(field) - REALTIME_FIELDS))
+        missing = [k for k in ("previous_actions", "delay") if k not in field]
+        if unknown or missing:
+            raise ValueError(f"'realtime': unknown field(s) {unknown}, missing {missing}; expected previous_actions, "
+                             f"delay and optionally execute_horizon, max_guidance, schedule")
+        previous = np.asarray(field["previous_actions"])
+        if previous.ndim != 2 or previous.dtype.kind != "f":
+            raise ValueError(f"'realtime.previous_actions' must be float (T', action_dim), got {previous.dtype} "
+                             f"{previous.shape}")
+
+        def integer(name, default):
+            value = field.get(name, default)
+            if isinstance(value, np.integer):
+                value = int(value)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"'realtime.{name}' must be an int, got {value!r}")
+            return value
+
+        guidance = field.get("max_guidance", max_guidance)
+        if isinstance(guidance, bool) or not isinstance(guidance, (int, float, np.floating, np.integer)):
+            raise ValueError(f"'realtime.max_guidance' must be a number, got {guidance!r}")
+        schedule = field.get("schedule", "exp")
+        if not isinstance(schedule, str):
+            raise ValueError(f"'realtime.schedule' must be a string, got {schedule!r}")
+        from pointvla_jax.models.sampling import RealtimeChunking  # jax: only where the field is used
+
+        return RealtimeChunking(previous.astype(np.float32), integer("delay", None),
+                                integer("execute_horizon", horizon - len(previous)), float(guidance), schedule)
 
     @staticmethod
     def _rng(rng) -> np.ndarray | None:

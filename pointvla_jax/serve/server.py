@@ -5,7 +5,8 @@
     with server.running(port=0) as url: ...          # in a background thread (tests, benchmarks)
 
 Per connection: one binary frame with the metadata (msgpack), then for each binary msgpack
-observation one binary msgpack reply {"actions": float32 (horizon, action_dim) in robot units,
+observation (optionally with a `realtime` field: real-time chunking, `serve.observation`; the metadata's
+"realtime_chunking" says whether this server takes it) one binary msgpack reply {"actions": float32 (horizon, action_dim) in robot units,
 "server_timing": {"infer_ms", "queue_ms", "prev_total_ms" (from the second reply on)}}.
 `GET /healthz` on the same port answers 200 "OK". A bad request (not msgpack, a missing or
 unknown key, a wrong shape or dtype, NaN, an unknown camera: any `ValueError` of the request
@@ -26,6 +27,7 @@ import concurrent.futures
 import contextlib
 import gc
 import http
+import inspect
 import logging
 import statistics
 import threading
@@ -40,7 +42,7 @@ from websockets.frames import CloseCode
 
 from pointvla_jax.policy.observation import example_observation
 from pointvla_jax.serve.msgpack_numpy import packb, unpackb
-from pointvla_jax.serve.observation import RNG_KEY, RequestAdapter
+from pointvla_jax.serve.observation import REALTIME_KEY, RNG_KEY, RequestAdapter
 
 log = logging.getLogger("pointvla_jax.serve")
 HEALTH_PATH = "/healthz"
@@ -60,8 +62,16 @@ class PolicyServer:
         self._base_key = jax.random.PRNGKey(seed)
         self._unkeyed_requests = 0
         self.adapter = RequestAdapter(policy.metadata, camera_map, default_prompt)
+        # Real-time chunking needs a policy whose sample takes `realtime` (Policy does; a PolicyClient of
+        # another server only where that one does).
+        self.supports_realtime = "realtime" in inspect.signature(policy.sample).parameters and \
+            bool(getattr(policy, "metadata", {}).get("realtime_chunking", True))
         self.metadata = {**policy.metadata, "server": "pointvla_jax.serve", "rng_key": RNG_KEY,
-                         "client_cameras": self.adapter.client_cameras(), "default_prompt": self.adapter.default_prompt}
+                         "client_cameras": self.adapter.client_cameras(), "default_prompt": self.adapter.default_prompt,
+                         "realtime_chunking": {"key": REALTIME_KEY, "fields": ["previous_actions", "delay",
+                                                                               "execute_horizon", "max_guidance",
+                                                                               "schedule"]}
+                         if self.supports_realtime else None}
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-worker")
         self._warm = False
         self.requests_served = 0
@@ -80,6 +90,12 @@ class PolicyServer:
             example = example_observation(self.policy.metadata, prompt=self.adapter.default_prompt or "warm up")
             observation, rng = self.adapter(example)
             self._worker.submit(self._infer, observation, rng, time.monotonic()).result()
+            if self.supports_realtime:  # the guided sampler is a second program: compile it now too
+                horizon, action_dim = self._chunk_shape()
+                realtime = RequestAdapter.realtime({REALTIME_KEY: {
+                    "previous_actions": np.zeros((horizon // 2, action_dim), np.float32),
+                    "delay": min(1, horizon - horizon // 2)}}, horizon)
+                self._worker.submit(self._infer, observation, rng, time.monotonic(), realtime).result()
             self._unkeyed_requests = 0  # the warm-up's key is not taken from the clients' sequence
             # Collect the loading and compilation garbage now, and keep what is left out of later
             # collections, so that no early request pays for a full collection of it.
@@ -90,14 +106,22 @@ class PolicyServer:
 
     # --- inference (worker thread) -----------------------------------------------------------------
 
-    def _infer(self, observation: dict, rng: np.ndarray | None, enqueued: float) -> tuple[np.ndarray, float, float]:
+    def _chunk_shape(self) -> tuple[int, int]:
+        """(horizon, action_dim) of the policy's chunks, from its metadata."""
+        return int(self.policy.metadata["action_horizon"]), int(self.policy.metadata["action_dim"])
+
+    def _infer(self, observation: dict, rng: np.ndarray | None, enqueued: float,
+               realtime=None) -> tuple[np.ndarray, float, float]:
         started = time.monotonic()
         if rng is None:  # only this worker thread counts, so no lock
             rng = np.asarray(jax.random.fold_in(self._base_key, self._unkeyed_requests))
             self._unkeyed_requests += 1
         # Both kinds of key reach the policy made alike (a jax array from numpy key data): a key made
         # otherwise (e.g. a jit output) gets jit cache entries of its own, compiled on its first use.
-        actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng))
+        if realtime is None:
+            actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng))
+        else:
+            actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng), realtime=realtime)
         actions = np.asarray(actions, np.float32)
         return actions, (time.monotonic() - started) * 1e3, (started - enqueued) * 1e3
 
@@ -129,9 +153,16 @@ class PolicyServer:
                 try:
                     if isinstance(message, str):
                         raise ValueError("expected a binary msgpack frame, got a text frame")
-                    observation, rng = self.adapter(unpackb(message))
+                    request = unpackb(message)
+                    observation, rng = self.adapter(request)
+                    realtime = None
+                    if isinstance(request, dict) and request.get(REALTIME_KEY) is not None:
+                        if not self.supports_realtime:
+                            raise ValueError(f"this server's policy ({type(self.policy).__name__}) does not "
+                                             f"sample with real-time chunking: send no {REALTIME_KEY!r} field")
+                        realtime = RequestAdapter.realtime(request, self._chunk_shape()[0])
                     actions, infer_ms, queue_ms = await loop.run_in_executor(
-                        self._worker, self._infer, observation, rng, time.monotonic())
+                        self._worker, self._infer, observation, rng, time.monotonic(), realtime)
                 except ValueError as error:
                     log.warning("bad request from %s: %s", peer, error)
                     await self._refuse(connection, f"bad request: {error}", "bad request")
