@@ -152,8 +152,10 @@ def test_runtime_keeps_50_hz_with_one_request_in_flight(method):
     assert np.all(report.requested_delays[1:] >= 4)  # d from the measured latency
     sent = [r for r in policy.realtime if r is not None]
     if method == "rtc":
-        assert len(sent) == len(report.requested_delays)
-        assert [r.delay for r in sent] == list(report.requested_delays)
+        # Every request after the first carries the field; the last one may still be in flight at the end.
+        answered = len(report.requested_delays)
+        assert len(sent) - answered in (0, 1), (len(sent), answered)
+        assert [r.delay for r in sent[:answered]] == list(report.requested_delays)
         assert all(r.execute_horizon == 8 and len(r.previous_actions) >= HORIZON - 8 for r in sent)
     else:
         assert not sent
