@@ -418,6 +418,12 @@ def test_real_policy_through_the_server_equals_in_process(real):
             adapter.reset(900_000)
         for _ in range(2):
             np.testing.assert_array_equal(remote.act(sim_obs), local.act(sim_obs))
+        # The "rtc" execution's query: the guidance travels in the request's `realtime` field.
+        from pointvla_jax.models.sampling import RealtimeChunking
+
+        horizon = policy.metadata["action_horizon"]
+        realtime = RealtimeChunking(expected[3:], 3, horizon - 3, 5.0)
+        np.testing.assert_array_equal(remote.act(sim_obs, realtime=realtime), local.act(sim_obs, realtime=realtime))
         with pytest.raises(RuntimeError, match="point_cloud"):
             client.sample({k: v for k, v in obs.items() if k != "point_cloud"})
 
