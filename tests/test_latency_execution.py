@@ -24,6 +24,8 @@ def drive(config: ExecutionConfig, steps: int = 20):
             executor.add_chunk(step, chunk)
             queries.append((step, realtime))
         action, source = executor.action(step)
+        if source >= 0 and config.mode != "temporal_ensemble":  # the source names the executed chunk, at any
+            assert source == int(action[0]), (step, source, action)  # count (the seam metrics count on it)
         executed.append(None if source < 0 else (int(action[0]), int(action[1])))
     return queries, executed, executor
 

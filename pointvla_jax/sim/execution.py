@@ -142,6 +142,7 @@ class LatencyExecutor:
 
     def reset(self) -> None:
         self._chunks: list[_Chunk] = []
+        self._num_chunks = 0  # chunks added this episode (`_chunks` keeps only the live ones)
         self._next_query = 0
         self._last_action: np.ndarray | None = None
         self.waiting_steps = 0
@@ -194,7 +195,8 @@ class LatencyExecutor:
         else:  # temporal_ensemble: one inference in flight
             origin, end = step, step + horizon
             self._next_query = min(max(step + self.config.query_every, ready), end)
-        self._chunks.append(_Chunk(len(self._chunks), step, ready, origin, end, chunk))
+        self._chunks.append(_Chunk(self._num_chunks, step, ready, origin, end, chunk))
+        self._num_chunks += 1
         if mode != "temporal_ensemble":
             self._chunks = self._chunks[-2:]  # the executing one and the new one
 
