@@ -36,9 +36,17 @@ HORIZON, ACTION_DIM, DELAY, EXECUTE = 50, 14, 10, 25
 
 def expert_config(size: str) -> ScaleDPConfig:
     if size == "sim":
-        return ScaleDPConfig(depth=8, width=128, num_heads=4, action_dim=ACTION_DIM, state_dim=ACTION_DIM,
-                             cond_dim=128, horizon=HORIZON, combine_hidden_dim=128,
-                             prediction_type="sample")
+        return ScaleDPConfig(
+            depth=8,
+            width=128,
+            num_heads=4,
+            action_dim=ACTION_DIM,
+            state_dim=ACTION_DIM,
+            cond_dim=128,
+            horizon=HORIZON,
+            combine_hidden_dim=128,
+            prediction_type="sample",
+        )
     return ScaleDPConfig.named(size, action_dim=ACTION_DIM, state_dim=ACTION_DIM, cond_dim=1536, horizon=HORIZON)
 
 
@@ -68,13 +76,23 @@ def bench_size(size: str, runs: int, log) -> dict:
             jax.block_until_ready(run())
             times[name].append(time.perf_counter() - start)
     medians = {name: statistics.median(values) for name, values in times.items()}
-    row = {"size": size, "batch": 1, "runs": runs, "delay": DELAY, "execute_horizon": EXECUTE,
-           "plain_ms": medians["plain"] * 1e3, "rtc_ms": medians["rtc"] * 1e3,
-           "ratio_rtc_over_plain": medians["rtc"] / medians["plain"],
-           "first_call_s": compile_s, "times_s": times}
-    log(f"{size} B=1: plain {row['plain_ms']:.1f} ms, rtc {row['rtc_ms']:.1f} ms (medians of {runs}), "
+    row = {
+        "size": size,
+        "batch": 1,
+        "runs": runs,
+        "delay": DELAY,
+        "execute_horizon": EXECUTE,
+        "plain_ms": medians["plain"] * 1e3,
+        "rtc_ms": medians["rtc"] * 1e3,
+        "ratio_rtc_over_plain": medians["rtc"] / medians["plain"],
+        "first_call_s": compile_s,
+        "times_s": times,
+    }
+    log(
+        f"{size} B=1: plain {row['plain_ms']:.1f} ms, rtc {row['rtc_ms']:.1f} ms (medians of {runs}), "
         f"rtc / plain {row['ratio_rtc_over_plain']:.2f}; first calls {compile_s['plain']:.1f} s / "
-        f"{compile_s['rtc']:.1f} s")
+        f"{compile_s['rtc']:.1f} s"
+    )
     return row
 
 
@@ -82,8 +100,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", nargs="+", default=["sim", "ScaleDP_L"])
     parser.add_argument("--runs", type=int, default=5)
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                                      "realtime_chunking.json"))
+    parser.add_argument(
+        "--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "realtime_chunking.json")
+    )
     args = parser.parse_args()
     machine = describe_machine()
     print(machine_line(machine), flush=True)

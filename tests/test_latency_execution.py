@@ -42,8 +42,7 @@ def test_sync_holds_the_arm_d_steps_per_chunk():
     queries, executed, executor = drive(ExecutionConfig("sync", execute_steps=4, inference_delay=2))
     # The first chunk is waited for at rest; every later one leaves the arm holding for d = 2 steps.
     assert [q for q, _ in queries] == [0, 4, 10, 16]
-    assert executed[:12] == [(0, 0), (0, 1), (0, 2), (0, 3), None, None, (1, 0), (1, 1), (1, 2), (1, 3),
-                             None, None]
+    assert executed[:12] == [(0, 0), (0, 1), (0, 2), (0, 3), None, None, (1, 0), (1, 1), (1, 2), (1, 3), None, None]
     assert executor.waiting_steps == 6  # steps 4, 5, 10, 11, 16, 17
 
 
@@ -53,8 +52,20 @@ def test_async_switches_at_row_d_and_never_waits():
     assert [q for q, _ in queries] == [0, 2, 6, 10, 14, 18] and executor.waiting_steps == 0
     assert all(e is not None for e in executed)
     # Chunk 1 (observed at step 2) arrives at step 4 and is executed from its row d = 2: chunk 0 ran meanwhile.
-    assert executed[:12] == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (1, 4), (1, 5), (2, 2), (2, 3),
-                             (2, 4), (2, 5)]
+    assert executed[:12] == [
+        (0, 0),
+        (0, 1),
+        (0, 2),
+        (0, 3),
+        (1, 2),
+        (1, 3),
+        (1, 4),
+        (1, 5),
+        (2, 2),
+        (2, 3),
+        (2, 4),
+        (2, 5),
+    ]
     assert [q[1] for q in queries] == [None] * 6  # no guidance outside rtc
 
 
@@ -66,13 +77,18 @@ def test_async_default_execution_horizon_is_h_minus_d():
 
 
 def test_rtc_has_asyncs_timing_and_guides_toward_the_rows_still_to_come():
-    queries, executed, executor = drive(ExecutionConfig("rtc", execute_steps=4, inference_delay=2,
-                                                        rtc_max_guidance=5.0, rtc_schedule="linear"))
+    queries, executed, executor = drive(
+        ExecutionConfig("rtc", execute_steps=4, inference_delay=2, rtc_max_guidance=5.0, rtc_schedule="linear")
+    )
     assert executed == drive(ExecutionConfig("async", execute_steps=4, inference_delay=2))[1]
     assert executor.waiting_steps == 0 and queries[0][1] is None  # nothing to agree with at the start
     step, realtime = queries[1]
-    assert step == 2 and (realtime.delay, realtime.execute_horizon, realtime.max_guidance, realtime.schedule) == \
-        (2, 4, 5.0, "linear")
+    assert step == 2 and (realtime.delay, realtime.execute_horizon, realtime.max_guidance, realtime.schedule) == (
+        2,
+        4,
+        5.0,
+        "linear",
+    )
     # Chunk 0's rows from the new observation's step on (rows 2..9), aligned to the new chunk's rows; its first
     # d are the ones executed at steps 2 and 3 while chunk 1 is computed.
     np.testing.assert_array_equal(realtime.previous_actions[:, 1], np.arange(2, 10))

@@ -40,7 +40,7 @@ def paper_weights(horizon, delay, execute_horizon, schedule):
 def test_prefix_weights_follow_the_paper(schedule, delay, execute_horizon):
     ours = np.asarray(prefix_weights(10, delay, execute_horizon, schedule))
     np.testing.assert_allclose(ours, paper_weights(10, delay, execute_horizon, schedule), rtol=1e-6, atol=1e-7)
-    assert np.all(ours[:delay] == 1) and np.all(ours[10 - execute_horizon:] == 0)
+    assert np.all(ours[:delay] == 1) and np.all(ours[10 - execute_horizon :] == 0)
     with pytest.raises(ValueError, match="unknown prefix-weight schedule"):
         prefix_weights(10, 1, 2, "cosine")
 
@@ -50,8 +50,9 @@ def test_guidance_weight_is_the_papers_at_the_flow_time_of_each_step():
     tau = np.sqrt(alpha) / (np.sqrt(alpha) + np.sqrt(1 - alpha))
     paper = (1 - tau) / tau * (tau**2 + (1 - tau) ** 2) / (1 - tau) ** 2
     np.testing.assert_allclose(np.asarray(guidance_weight(alpha.astype(np.float32), 1e9)), paper, rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(guidance_weight(alpha.astype(np.float32), 5.0)), np.minimum(paper, 5.0),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(guidance_weight(alpha.astype(np.float32), 5.0)), np.minimum(paper, 5.0), rtol=1e-5
+    )
 
 
 @pytest.fixture(scope="module", params=["epsilon", "sample"])
@@ -71,8 +72,17 @@ def test_zero_weights_equal_the_plain_sampler_bitwise(expert):
     config, params, cond, state, noise, previous = expert
     key = jax.random.PRNGKey(7)
     plain = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise))
-    guided = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise,
-                                            realtime=RealtimeChunking(previous, 0, config.horizon, 1e6)))
+    guided = np.asarray(
+        sample_action_chunk(
+            config,
+            params,
+            key,
+            cond,
+            state,
+            initial_noise=noise,
+            realtime=RealtimeChunking(previous, 0, config.horizon, 1e6),
+        )
+    )
     np.testing.assert_array_equal(guided, plain)
 
 
@@ -87,8 +97,11 @@ def test_full_weight_prefix_matches_the_previous_actions_under_a_gaussian_denois
     def denoise(x, t, index):
         alpha = scheduler.alpha_prod(t)
         original, epsilon = alpha**0.5 * x, (1 - alpha) ** 0.5 * x
-        return {"epsilon": epsilon, "sample": original,
-                "v_prediction": alpha**0.5 * epsilon - (1 - alpha) ** 0.5 * original}[prediction_type]
+        return {
+            "epsilon": epsilon,
+            "sample": original,
+            "v_prediction": alpha**0.5 * epsilon - (1 - alpha) ** 0.5 * original,
+        }[prediction_type]
 
     rng = np.random.default_rng(5)
     noise = jnp.asarray(rng.normal(size=(2, 10, 3)), jnp.float32)
@@ -112,8 +125,11 @@ def test_guidance_pulls_the_experts_prefix_toward_the_previous_actions(expert):
     key = jax.random.PRNGKey(7)
     delay = 4
     plain = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise))
-    guided = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise,
-                                            realtime=RealtimeChunking(previous, delay, 6, 10.0)))
+    guided = np.asarray(
+        sample_action_chunk(
+            config, params, key, cond, state, initial_noise=noise, realtime=RealtimeChunking(previous, delay, 6, 10.0)
+        )
+    )
     error, unguided = (np.abs(chunk[:, :delay] - previous[:, :delay]).max() for chunk in (guided, plain))
     assert error < 0.7 * unguided, (error, unguided)
     assert np.all(np.isfinite(guided))
@@ -125,18 +141,28 @@ def test_one_compilation_serves_every_delay(expert):
     sampler = realtime_chunk_sampler(config, dexvla_scheduler(config.prediction_type), 0.0, "exp")
     before = sampler._cache_size()
     for delay in (0, 2, 5):
-        sample_action_chunk(config, params, jax.random.PRNGKey(delay), cond, state, initial_noise=noise,
-                            realtime=RealtimeChunking(previous[:, :5], delay, 5, 5.0))
+        sample_action_chunk(
+            config,
+            params,
+            jax.random.PRNGKey(delay),
+            cond,
+            state,
+            initial_noise=noise,
+            realtime=RealtimeChunking(previous[:, :5], delay, 5, 5.0),
+        )
     assert sampler._cache_size() - before <= 1
 
 
 def test_bad_guidance_is_refused(expert):
     config, params, cond, state, noise, previous = expert
-    cases = [(RealtimeChunking(previous, 3, 2), "delay"), (RealtimeChunking(previous, 0, 11), "execute_horizon"),
-             (RealtimeChunking(previous[:, :3], 1, 5), "previous_actions"),
-             (RealtimeChunking(previous[:1], 1, 5), "previous_actions"),
-             (RealtimeChunking(previous, 1, 5, schedule="cos"), "schedule"),
-             (RealtimeChunking(previous * np.nan, 1, 5), "NaN")]
+    cases = [
+        (RealtimeChunking(previous, 3, 2), "delay"),
+        (RealtimeChunking(previous, 0, 11), "execute_horizon"),
+        (RealtimeChunking(previous[:, :3], 1, 5), "previous_actions"),
+        (RealtimeChunking(previous[:1], 1, 5), "previous_actions"),
+        (RealtimeChunking(previous, 1, 5, schedule="cos"), "schedule"),
+        (RealtimeChunking(previous * np.nan, 1, 5), "NaN"),
+    ]
     for guidance, field in cases:
         with pytest.raises(ValueError, match=field):
             sample_action_chunk(config, params, jax.random.PRNGKey(0), cond, state, realtime=guidance)

@@ -25,8 +25,13 @@ class TickPolicy:
     of the chunk observed at that tick applies the tick's own number at every tick. Records each call's
     `realtime` and how many calls overlapped."""
 
-    metadata = {"cameras": {}, "state_dim": STATE_DIM, "action_dim": ACTION_DIM, "action_horizon": HORIZON,
-                "point_cloud": None}
+    metadata = {
+        "cameras": {},
+        "state_dim": STATE_DIM,
+        "action_dim": ACTION_DIM,
+        "action_horizon": HORIZON,
+        "point_cloud": None,
+    }
 
     def __init__(self, latency: float = 0.0):
         self.latency, self.realtime, self.active, self.max_active = latency, [], 0, 0
@@ -70,9 +75,11 @@ def test_the_field_is_optional_and_advertised():
         client.infer({"state": state, "realtime": {"previous_actions": previous, "delay": 2}})
         got = policy.realtime[-1]
         assert (got.delay, got.execute_horizon, got.max_guidance, got.schedule) == (2, HORIZON - 12, 10.0, "exp")
-        for bad, words in (({"delay": 2}, "missing ['previous_actions']"),
-                           ({"previous_actions": previous, "delay": 2.5}, "'realtime.delay' must be an int"),
-                           ({"previous_actions": previous, "delay": 2, "beta": 3}, "unknown field(s) ['beta']")):
+        for bad, words in (
+            ({"delay": 2}, "missing ['previous_actions']"),
+            ({"previous_actions": previous, "delay": 2.5}, "'realtime.delay' must be an int"),
+            ({"previous_actions": previous, "delay": 2, "beta": 3}, "unknown field(s) ['beta']"),
+        ):
             with pytest.raises(RuntimeError, match=re.escape(words)) as error:
                 client.infer({"state": state, "realtime": bad})
             assert "bad request" in str(error.value)
@@ -84,8 +91,7 @@ def test_a_policy_without_it_is_served_as_before_and_refuses_the_field():
         state = np.zeros(STATE_DIM, np.float32)
         assert client.sample({"state": state}).shape == (HORIZON, ACTION_DIM)
         with pytest.raises(RuntimeError, match="does not sample with real-time chunking"):
-            client.infer({"state": state, "realtime": {"previous_actions": np.zeros((5, 3), np.float32),
-                                                       "delay": 1}})
+            client.infer({"state": state, "realtime": {"previous_actions": np.zeros((5, 3), np.float32), "delay": 1}})
         with pytest.raises(ValueError, match="does not advertise real-time chunking"):
             client.sample({"state": state}, realtime=RealtimeChunking(np.zeros((5, 3)), 1, 15))
         with pytest.raises(ValueError, match="use method='async'"):
@@ -93,12 +99,12 @@ def test_a_policy_without_it_is_served_as_before_and_refuses_the_field():
 
 
 def test_real_policy_guided_through_the_server_equals_in_process():
+    import tempfile
+
     from policy_helpers import write_random_export
 
     from configs import tiny
     from pointvla_jax.policy import Policy
-
-    import tempfile
 
     with tempfile.TemporaryDirectory() as root:
         policy = Policy.load(write_random_export(tiny.get_config(), f"{root}/export"), reasoning=False)
@@ -112,8 +118,10 @@ def test_real_policy_guided_through_the_server_equals_in_process():
         np.testing.assert_array_equal(client.sample(obs, rng=key, realtime=realtime), expected)
         np.testing.assert_array_equal(client.sample(obs, rng=key), policy.sample(obs, rng=key))
     local = LocalPolicy(policy, rng=key)
-    np.testing.assert_array_equal(local.infer({**obs, "realtime": {"previous_actions": previous, "delay": 2,
-                                                                   "max_guidance": 5.0}})["actions"], expected)
+    np.testing.assert_array_equal(
+        local.infer({**obs, "realtime": {"previous_actions": previous, "delay": 2, "max_guidance": 5.0}})["actions"],
+        expected,
+    )
 
 
 class FakeRobot:

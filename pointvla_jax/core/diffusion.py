@@ -340,7 +340,7 @@ def realtime_chunking_loop(
     denoise: Callable[[Float[Array, "B T A"], Int[Array, ""], Int[Array, ""]], Float[Array, "B T A"]],
     initial_noise: Float[Array, "B T A"],
     previous: Float[Array, "B T A"],
-    weights: Float[Array, "T"] | Float[Array, "B T"],
+    weights: Float[Array, " T"] | Float[Array, "B T"],
     max_guidance: Float[Array, ""],
     rng: jax.Array | None = None,
     eta: float = 0.0,

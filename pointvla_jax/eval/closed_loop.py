@@ -89,7 +89,8 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
 def evaluate_sim(config) -> dict:
     """Closed-loop evaluation of `config.checkpoint`; writes OUTPUT_DIR/sim.json (and videos).
 
-    With a sweep of delays (`eval.sim.inference_delay` a tuple of several) each delay d writes OUTPUT_DIR/delay_d/sim.json,
+    With a sweep of delays (`eval.sim.inference_delay` a tuple of several) each delay d writes
+    OUTPUT_DIR/delay_d/sim.json,
     and OUTPUT_DIR/sim_sweep.json holds {"execution", "delays", "scenes": {"SCENE@d=D": summary}} (returned
     with "mode" and "json", as a single delay's result is).
     """

@@ -46,13 +46,23 @@ def cell(scene: dict) -> dict:
         return float(np.mean([e.get(key, np.nan) for e in episodes]))
 
     max_jump, median_step = mean("max_seam_jump"), mean("median_chunk_step")
-    return {"episodes": len(episodes), "successes": successes, "success_rate": successes / len(episodes),
-            "success_interval": [low, high], "max_seam_jump": max_jump, "mean_seam_jump": mean("mean_seam_jump"),
-            "median_chunk_step": median_step,
-            "seam_to_step": float(np.mean([e["max_seam_jump"] / e["median_chunk_step"] for e in episodes
-                                           if e.get("median_chunk_step")] or [np.nan])),
-            "waiting_steps": mean("waiting_steps"), "success_by_seed": {int(e["seed"]): bool(e["success"])
-                                                                         for e in episodes}}
+    return {
+        "episodes": len(episodes),
+        "successes": successes,
+        "success_rate": successes / len(episodes),
+        "success_interval": [low, high],
+        "max_seam_jump": max_jump,
+        "mean_seam_jump": mean("mean_seam_jump"),
+        "median_chunk_step": median_step,
+        "seam_to_step": float(
+            np.mean(
+                [e["max_seam_jump"] / e["median_chunk_step"] for e in episodes if e.get("median_chunk_step")]
+                or [np.nan]
+            )
+        ),
+        "waiting_steps": mean("waiting_steps"),
+        "success_by_seed": {int(e["seed"]): bool(e["success"]) for e in episodes},
+    }
 
 
 def collect(paths: list[str]) -> dict:
@@ -65,8 +75,11 @@ def collect(paths: list[str]) -> dict:
             if seeds is None:
                 seeds = list(result["seeds"])
             elif list(result["seeds"]) != seeds:
-                raise ValueError(f"{file}: seeds differ from the other runs' ({len(result['seeds'])} vs "
-                                 f"{len(seeds)} episodes from {result['seeds'][:1]} / {seeds[:1]}): cells must be paired")
+                raise ValueError(
+                    f"{file}: seeds differ from the other runs' ({len(result['seeds'])} vs "
+                    f"{len(seeds)} episodes from {result['seeds'][:1]} / {seeds[:1]}): cells must be "
+                    f"paired"
+                )
             for name, scene in result["scenes"].items():
                 by_delay = cells.setdefault(name, {}).setdefault(method, {})
                 if delay in by_delay:
@@ -78,17 +91,23 @@ def collect(paths: list[str]) -> dict:
 def markdown_table(report: dict) -> str:
     lines = []
     for scene, methods in report["cells"].items():
-        lines += [f"**{scene}**, {len(report['seeds'])} episodes per cell (the same seeds)", "",
-                  "| method | d | success | 95% interval | largest seam jump | mean seam jump | median step "
-                  "in chunk | largest seam / median step | waiting steps |", "|" + " --- |" * 9]
+        lines += [
+            f"**{scene}**, {len(report['seeds'])} episodes per cell (the same seeds)",
+            "",
+            "| method | d | success | 95% interval | largest seam jump | mean seam jump | median step "
+            "in chunk | largest seam / median step | waiting steps |",
+            "|" + " --- |" * 9,
+        ]
         for method, by_delay in methods.items():
             for delay in sorted(by_delay):
                 row = by_delay[delay]
                 low, high = row["success_interval"]
-                lines.append(f"| {method} | {delay} | {row['successes']}/{row['episodes']} "
-                             f"({row['success_rate']:.0%}) | {low:.2f}-{high:.2f} | {row['max_seam_jump']:.4f} | "
-                             f"{row['mean_seam_jump']:.4f} | {row['median_chunk_step']:.4f} | "
-                             f"{row['seam_to_step']:.1f} | {row['waiting_steps']:.1f} |")
+                lines.append(
+                    f"| {method} | {delay} | {row['successes']}/{row['episodes']} "
+                    f"({row['success_rate']:.0%}) | {low:.2f}-{high:.2f} | {row['max_seam_jump']:.4f} | "
+                    f"{row['mean_seam_jump']:.4f} | {row['median_chunk_step']:.4f} | "
+                    f"{row['seam_to_step']:.1f} | {row['waiting_steps']:.1f} |"
+                )
         lines.append("")
     return "\n".join(lines)
 
@@ -106,13 +125,22 @@ def plot(report: dict, path: str) -> None:
             delays = sorted(by_delay)
             rows = [by_delay[d] for d in delays]
             rates = np.array([r["success_rate"] for r in rows])
-            errors = [rates - [r["success_interval"][0] for r in rows], [r["success_interval"][1] for r in rows] - rates]
+            low = np.array([r["success_interval"][0] for r in rows])
+            high = np.array([r["success_interval"][1] for r in rows])
+            errors = [rates - low, high - rates]
             success_ax.errorbar(delays, rates, yerr=errors, marker="o", capsize=3, label=method)
             jump_ax.plot(delays, [r["max_seam_jump"] for r in rows], marker="o", label=method)
-        success_ax.set(xlabel="inference delay d (control steps, 50 Hz)", ylabel="success (95% Wilson)",
-                       ylim=(0, 1.05), title=scene)
-        jump_ax.set(xlabel="inference delay d (control steps, 50 Hz)",
-                    ylabel="largest seam jump per episode (mean, rad)", title=scene)
+        success_ax.set(
+            xlabel="inference delay d (control steps, 50 Hz)",
+            ylabel="success (95% Wilson)",
+            ylim=(0, 1.05),
+            title=scene,
+        )
+        jump_ax.set(
+            xlabel="inference delay d (control steps, 50 Hz)",
+            ylabel="largest seam jump per episode (mean, rad)",
+            title=scene,
+        )
         success_ax.legend()
         jump_ax.legend()
     fig.tight_layout()

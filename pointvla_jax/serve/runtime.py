@@ -62,13 +62,18 @@ class RuntimeReport:
     def summary(self, rate_hz: float) -> dict:
         """JSON-ready medians and counts."""
         periods = np.diff(self.tick_times)
-        return {"steps": self.steps, "rate_hz": rate_hz,
-                "median_period_ms": float(np.median(periods) * 1e3) if len(periods) else 0.0,
-                "max_period_ms": float(periods.max() * 1e3) if len(periods) else 0.0,
-                "median_latency_ms": float(np.median(self.latencies) * 1e3), "requests": len(self.latencies),
-                "median_actual_delay": float(np.median(self.actual_delays)) if len(self.actual_delays) else 0.0,
-                "starved_steps": self.starved_steps, "late_ticks": self.late_ticks,
-                "max_in_flight": self.max_in_flight}
+        return {
+            "steps": self.steps,
+            "rate_hz": rate_hz,
+            "median_period_ms": float(np.median(periods) * 1e3) if len(periods) else 0.0,
+            "max_period_ms": float(periods.max() * 1e3) if len(periods) else 0.0,
+            "median_latency_ms": float(np.median(self.latencies) * 1e3),
+            "requests": len(self.latencies),
+            "median_actual_delay": float(np.median(self.actual_delays)) if len(self.actual_delays) else 0.0,
+            "starved_steps": self.starved_steps,
+            "late_ticks": self.late_ticks,
+            "max_in_flight": self.max_in_flight,
+        }
 
 
 class LocalPolicy:
@@ -103,19 +108,34 @@ class RealtimeRuntime:
       latency_window, margin_steps: d = ceil(max of the last `latency_window` latencies × rate) + margin.
     """
 
-    def __init__(self, policy, environment, *, rate_hz: float = 50.0, execute_horizon: int, method: str = "rtc",
-                 max_guidance: float = 10.0, schedule: str = "exp", latency_window: int = 10, margin_steps: int = 0):
+    def __init__(
+        self,
+        policy,
+        environment,
+        *,
+        rate_hz: float = 50.0,
+        execute_horizon: int,
+        method: str = "rtc",
+        max_guidance: float = 10.0,
+        schedule: str = "exp",
+        latency_window: int = 10,
+        margin_steps: int = 0,
+    ):
         if method not in RUNTIME_METHODS:
             raise ValueError(f"RealtimeRuntime.method: expected one of {RUNTIME_METHODS}, got {method!r}")
         if not rate_hz > 0:
             raise ValueError(f"RealtimeRuntime.rate_hz: expected > 0, got {rate_hz}")
         if execute_horizon < 1 or latency_window < 1 or margin_steps < 0:
-            raise ValueError(f"RealtimeRuntime: execute_horizon ({execute_horizon}) and latency_window "
-                             f"({latency_window}) must be >= 1, margin_steps ({margin_steps}) >= 0")
+            raise ValueError(
+                f"RealtimeRuntime: execute_horizon ({execute_horizon}) and latency_window "
+                f"({latency_window}) must be >= 1, margin_steps ({margin_steps}) >= 0"
+            )
         metadata = getattr(policy, "metadata", None)
         if method == "rtc" and isinstance(metadata, dict) and not metadata.get("realtime_chunking"):
-            raise ValueError("RealtimeRuntime(method='rtc'): the policy's metadata does not advertise "
-                             "'realtime_chunking' (an older server, or openpi's): use method='async'")
+            raise ValueError(
+                "RealtimeRuntime(method='rtc'): the policy's metadata does not advertise "
+                "'realtime_chunking' (an older server, or openpi's): use method='async'"
+            )
         self.policy, self.environment = policy, environment
         self.rate_hz, self.period = float(rate_hz), 1.0 / float(rate_hz)
         self.execute_horizon, self.method = int(execute_horizon), method
@@ -145,11 +165,16 @@ class RealtimeRuntime:
             horizon = len(chunk)
             # The guidance needs H − s rows to compare with: pad a short remainder with its last row.
             if len(remaining) < horizon - self.execute_horizon:
-                remaining = np.concatenate([remaining, np.repeat(chunk[-1:], horizon - self.execute_horizon
-                                                                 - len(remaining), axis=0)])
-            request[REALTIME_KEY] = {"previous_actions": remaining.astype(np.float32), "delay": delay,
-                                     "execute_horizon": self.execute_horizon, "max_guidance": self.max_guidance,
-                                     "schedule": self.schedule}
+                remaining = np.concatenate(
+                    [remaining, np.repeat(chunk[-1:], horizon - self.execute_horizon - len(remaining), axis=0)]
+                )
+            request[REALTIME_KEY] = {
+                "previous_actions": remaining.astype(np.float32),
+                "delay": delay,
+                "execute_horizon": self.execute_horizon,
+                "max_guidance": self.max_guidance,
+                "schedule": self.schedule,
+            }
         return request, delay
 
     def run(self, num_steps: int) -> RuntimeReport:
@@ -201,6 +226,13 @@ class RealtimeRuntime:
                 pending[0].result()  # surface an error of the last request; its chunk is not used
         finally:
             worker.shutdown(wait=True)
-        return RuntimeReport(steps=num_steps, tick_times=times, latencies=np.asarray(latencies),
-                             requested_delays=np.asarray(requested, int), actual_delays=np.asarray(actual, int),
-                             starved_steps=starved, late_ticks=int(late), max_in_flight=max_in_flight)
+        return RuntimeReport(
+            steps=num_steps,
+            tick_times=times,
+            latencies=np.asarray(latencies),
+            requested_delays=np.asarray(requested, int),
+            actual_delays=np.asarray(actual, int),
+            starved_steps=starved,
+            late_ticks=int(late),
+            max_in_flight=max_in_flight,
+        )

@@ -6,7 +6,8 @@
 
 Per connection: one binary frame with the metadata (msgpack), then for each binary msgpack
 observation (optionally with a `realtime` field: real-time chunking, `serve.observation`; the metadata's
-"realtime_chunking" says whether this server takes it) one binary msgpack reply {"actions": float32 (horizon, action_dim) in robot units,
+"realtime_chunking" says whether this server takes it) one binary msgpack reply {"actions": float32
+(horizon, action_dim) in robot units,
 "server_timing": {"infer_ms", "queue_ms", "prev_total_ms" (from the second reply on)}}.
 `GET /healthz` on the same port answers 200 "OK". A bad request (not msgpack, a missing or
 unknown key, a wrong shape or dtype, NaN, an unknown camera: any `ValueError` of the request
