@@ -121,3 +121,33 @@ def test_seam_metrics_separate_seams_from_steps_within_chunks():
     np.testing.assert_allclose(out["max_seam_jump"], 0.7)  # from the held action to chunk 1's first
     np.testing.assert_allclose(out["median_chunk_step"], 0.1)
     assert seam_metrics(actions[:1], sources[:1])["num_seams"] == 0
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        ExecutionConfig("chunk", execute_steps=3),
+        ExecutionConfig("chunk"),
+        ExecutionConfig("temporal_ensemble", query_every=2, decay=0.3),
+        ExecutionConfig("sync", execute_steps=4),
+        ExecutionConfig("async", execute_steps=4),
+        ExecutionConfig("rtc", execute_steps=4),
+    ],
+    ids=["chunk3", "chunk", "ensemble", "sync0", "async0", "rtc0"],
+)
+def test_zero_delay_is_todays_executor(config):
+    """At d = 0 the rollout's LatencyExecutor queries and executes what ActionExecutor did (chunk, ensemble),
+    and sync / async / rtc are chunk execution."""
+    from pointvla_jax.sim.execution import ActionExecutor
+
+    reference_config = config if config.mode in ("chunk", "temporal_ensemble") else ExecutionConfig("chunk", 4)
+    ours, reference = LatencyExecutor(config), ActionExecutor(reference_config)
+    rng = np.random.default_rng(0)
+    for step in range(25):
+        assert ours.needs_query(step) == reference.needs_query(step), step
+        if ours.needs_query(step):
+            chunk = rng.normal(size=(HORIZON, 2))
+            ours.add_chunk(step, chunk)
+            reference.add_chunk(step, chunk)
+        np.testing.assert_allclose(ours.action(step)[0], reference.action(step), rtol=1e-12, atol=0)
+    assert ours.waiting_steps == 0
