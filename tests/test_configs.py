@@ -12,6 +12,7 @@ import sys
 import ml_collections
 import pytest
 from absl import flags
+from command_helpers import xla_flags
 from ml_collections import config_flags
 
 from pointvla_jax.cli.config import validate_config
@@ -330,11 +331,12 @@ def test_tiny_eval_defaults_fit_and_long_prompts_are_refused(fake_tiny_export):
 
 def run_train(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)  # one CPU device, as a user's laptop
+    env["XLA_FLAGS"] = xla_flags()  # one CPU device, as a user's laptop
     return subprocess.run([sys.executable, "train.py", "--config", "configs/tiny.py", *args], capture_output=True,
                           text=True, env=env, cwd=REPO, timeout=timeout)
 
 
+@pytest.mark.e2e
 def test_train_refuses_a_bad_config_before_any_work(tmp_path):
     workdir = tmp_path / "run"
     result = run_train(f"--config.workdir={workdir}", "--config.num_steps=0", timeout=120)
@@ -343,6 +345,7 @@ def test_train_refuses_a_bad_config_before_any_work(tmp_path):
     assert "Traceback" not in result.stderr and not workdir.exists()  # no synthetic data, no statistics
 
 
+@pytest.mark.e2e
 def test_quick_start_is_one_command(tmp_path):
     """`python train.py --config configs/tiny.py` on a fresh machine: makes the synthetic data, trains, exports."""
     workdir = tmp_path / "run"
