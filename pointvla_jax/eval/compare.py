@@ -170,16 +170,22 @@ def plot_comparison(comparison: dict, path: str) -> None:
     plt.close(fig)
 
 
+def write_json_table_and_plot(report: dict, output_dir: str, file_names: Sequence[str], table, plot) -> dict[str, str]:
+    """Writes `report` as JSON, `table(report)` as markdown and `plot(report, path)` as PNG under `output_dir`,
+    named by `file_names` (json, md, png); returns their paths by kind."""
+    os.makedirs(output_dir, exist_ok=True)
+    paths = dict(zip(("json", "md", "png"), (os.path.join(output_dir, f) for f in file_names)))
+    with open(paths["json"], "w") as handle:
+        json.dump(report, handle, indent=1)
+    with open(paths["md"], "w") as handle:
+        handle.write(table(report))
+    plot(report, paths["png"])
+    return paths
+
+
 def write_comparison(comparison: dict, output_dir: str) -> dict[str, str]:
     """Writes compare.json, compare.md and compare.png; returns their paths."""
-    os.makedirs(output_dir, exist_ok=True)
-    paths = dict(zip(("json", "md", "png"), (os.path.join(output_dir, f) for f in COMPARE_FILES)))
-    with open(paths["json"], "w") as handle:
-        json.dump(comparison, handle, indent=1)
-    with open(paths["md"], "w") as handle:
-        handle.write(markdown_table(comparison))
-    plot_comparison(comparison, paths["png"])
-    return paths
+    return write_json_table_and_plot(comparison, output_dir, COMPARE_FILES, markdown_table, plot_comparison)
 
 
 def parse_named_paths(arguments: Sequence[str]) -> dict[str, str]:

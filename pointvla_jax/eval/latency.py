@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import os
 
 import numpy as np
 
 from pointvla_jax.eval.closed_loop import SIM_FILE
-from pointvla_jax.eval.compare import load_sim_results, wilson_interval
+from pointvla_jax.eval.compare import load_sim_results, wilson_interval, write_json_table_and_plot
 
 LATENCY_FILES = ("latency.json", "latency.md", "latency.png")
 
@@ -149,14 +148,8 @@ def plot(report: dict, path: str) -> None:
 
 
 def write_report(report: dict, output_dir: str) -> dict[str, str]:
-    os.makedirs(output_dir, exist_ok=True)
-    paths = dict(zip(("json", "md", "png"), (os.path.join(output_dir, f) for f in LATENCY_FILES)))
-    with open(paths["json"], "w") as handle:
-        json.dump(report, handle, indent=1)
-    with open(paths["md"], "w") as handle:
-        handle.write(markdown_table(report))
-    plot(report, paths["png"])
-    return paths
+    """Writes latency.json, latency.md and latency.png; returns their paths."""
+    return write_json_table_and_plot(report, output_dir, LATENCY_FILES, markdown_table, plot)
 
 
 def main(argv=None) -> None:

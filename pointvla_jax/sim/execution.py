@@ -33,6 +33,16 @@ EXECUTION_MODES = ("chunk", "temporal_ensemble", "sync", "async", "rtc")
 RTC_SCHEDULES = ("exp", "linear")
 
 
+def checked_chunk(step: int, chunk) -> np.ndarray:
+    """The (T, A) chunk a policy predicted at `step` as float64; a wrong shape or a NaN/inf value is refused."""
+    chunk = np.asarray(chunk, np.float64)
+    if chunk.ndim != 2 or chunk.shape[0] < 1:
+        raise ValueError(f"a policy must return an action chunk of shape (T, action_dim), got {chunk.shape}")
+    if not np.all(np.isfinite(chunk)):
+        raise ValueError(f"the action chunk predicted at step {step} has NaN or inf values")
+    return chunk
+
+
 @dataclasses.dataclass(frozen=True)
 class ExecutionConfig:
     mode: str = "chunk"
@@ -93,11 +103,7 @@ class ActionExecutor:
 
     def add_chunk(self, step: int, chunk: np.ndarray) -> None:
         """Records a (T, A) float chunk predicted at `step` (its row 0 is for `step`)."""
-        chunk = np.asarray(chunk, np.float64)
-        if chunk.ndim != 2 or chunk.shape[0] < 1:
-            raise ValueError(f"a policy must return an action chunk of shape (T, action_dim), got {chunk.shape}")
-        if not np.all(np.isfinite(chunk)):
-            raise ValueError(f"the action chunk predicted at step {step} has NaN or inf values")
+        chunk = checked_chunk(step, chunk)
         if self.config.mode == "chunk":
             self._chunks = [(step, chunk)]
         else:
@@ -174,11 +180,7 @@ class LatencyExecutor:
 
     def add_chunk(self, step: int, chunk: np.ndarray) -> None:
         """Records a (T, A) float chunk whose observation was taken at `step` (its row 0 is for `step`)."""
-        chunk = np.asarray(chunk, np.float64)
-        if chunk.ndim != 2 or chunk.shape[0] < 1:
-            raise ValueError(f"a policy must return an action chunk of shape (T, action_dim), got {chunk.shape}")
-        if not np.all(np.isfinite(chunk)):
-            raise ValueError(f"the action chunk predicted at step {step} has NaN or inf values")
+        chunk = checked_chunk(step, chunk)
         mode, horizon = self.config.mode, len(chunk)
         executed = self._executed(horizon)
         delay = self.delay if self._chunks else 0  # the first chunk is waited for, at rest
