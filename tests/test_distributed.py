@@ -161,6 +161,7 @@ def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_p
     assert os.listdir(stopped / "checkpoints") == ["1"]
 
 
+@pytest.mark.e2e  # train.py in a subprocess
 def test_train_py_stops_on_bad_variables_before_any_work(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env.update(JAX_PLATFORMS="cpu", **launch(num_processes="2", process_id="1"))
