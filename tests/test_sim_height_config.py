@@ -56,7 +56,7 @@ def height_demos(tmp_path_factory):
 
 
 @pytest.mark.e2e  # make_demos, train.py and eval.py in subprocesses
-@pytest.mark.parametrize("option", ["smoke", "control,smoke"])
+@pytest.mark.parametrize("option", ["smoke"])  # the control differs by its config alone, checked above
 def test_height_demos_train_and_one_closed_loop_episode(tmp_path, height_demos, option):
     dataset, shared = height_demos
     run = command_runner(shared)  # one compilation cache for both arms' runs
