@@ -37,3 +37,15 @@ def write_random_export(config, directory: str, seed: int = 0) -> str:
     policy = Policy(model, jax.tree_util.tree_map(np.asarray, params), statistics, processor_dir,
                     spec_from_config(config, bool(expert.inject_blocks)), reasoning=False)
     return policy.save(directory)
+
+
+def synthetic_raw_batch(batch: int, horizon: int, reasoning, is_pad: np.ndarray, num_points: int = 64) -> dict:
+    """A raw training batch (the pipeline's keys, before the processor) from `batch` synthetic episodes' first
+    frames: `reasoning` (B,) strings, `is_pad` (B, horizon) bool, clouds of `num_points` all valid."""
+    episodes = list(synthetic.synthetic_episodes(batch, steps=horizon, num_points=num_points, seed=1))
+    return dict(images={cam: np.stack([e["images"][cam][0] for e in episodes]) for cam in synthetic.CAMERAS},
+                language_instruction=np.array([synthetic.INSTRUCTION] * batch, object),
+                reasoning=np.array(reasoning, object),
+                state=np.stack([e["state"][0] for e in episodes]), actions=np.stack([e["action"] for e in episodes]),
+                is_pad=is_pad, point_cloud=np.stack([e["point_cloud"][0] for e in episodes]),
+                point_mask=np.ones((batch, num_points), bool))

@@ -10,7 +10,7 @@ import ml_collections
 import numpy as np
 import optax
 import pytest
-from policy_helpers import random_policy
+from policy_helpers import random_policy, synthetic_raw_batch
 
 from configs import pointvla as pointvla_config
 from configs.tiny import get_config
@@ -48,13 +48,7 @@ def base(tmp_path_factory):
     config.processor.path = processor_dir
     processor, model, params = random_policy(config, processor_dir)
     horizon = model.config.expert.horizon
-    episodes = list(synthetic.synthetic_episodes(BATCH, steps=horizon, num_points=64, seed=1))
-    raw = dict(images={cam: np.stack([e["images"][cam][0] for e in episodes]) for cam in synthetic.CAMERAS},
-               language_instruction=np.array([synthetic.INSTRUCTION] * BATCH, object),
-               reasoning=np.array([synthetic.REASONING] * BATCH, object),
-               state=np.stack([e["state"][0] for e in episodes]), actions=np.stack([e["action"] for e in episodes]),
-               is_pad=np.zeros((BATCH, horizon), bool),
-               point_cloud=np.stack([e["point_cloud"][0] for e in episodes]), point_mask=np.ones((BATCH, 64), bool))
+    raw = synthetic_raw_batch(BATCH, horizon, [synthetic.REASONING] * BATCH, np.zeros((BATCH, horizon), bool))
     batch = policy_batch(raw, processor, train=True, use_points=True)
     return dict(model=model, params=jax.tree_util.tree_map(np.asarray, params), batch=batch,
                 processor_dir=processor_dir)

@@ -8,11 +8,10 @@ means would not (`test_loss_is_the_global_mean`).
 import jax
 import numpy as np
 import pytest
-from policy_helpers import random_policy
+from policy_helpers import random_policy, synthetic_raw_batch
 
 from configs.tiny import get_config
 from pointvla_jax.core.diffusion import dexvla_scheduler, training_draws
-from pointvla_jax.data import synthetic
 from pointvla_jax.models.pointvla import pointvla_loss, pointvla_loss_terms
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.training import sharding
@@ -44,14 +43,8 @@ def setup(tmp_path_factory):
     config.processor.path = processor_dir
     processor, model, params = random_policy(config, processor_dir)
     horizon = model.config.expert.horizon
-    episodes = list(synthetic.synthetic_episodes(BATCH, steps=horizon, num_points=64, seed=1))
-    raw = dict(images={cam: np.stack([e["images"][cam][0] for e in episodes]) for cam in synthetic.CAMERAS},
-               language_instruction=np.array([synthetic.INSTRUCTION] * BATCH, object),
-               reasoning=np.array(REASONINGS, object),
-               state=np.stack([e["state"][0] for e in episodes]), actions=np.stack([e["action"] for e in episodes]),
-               is_pad=np.arange(horizon)[None] >= np.minimum(VALID_STEPS, horizon)[:, None],
-               point_cloud=np.stack([e["point_cloud"][0] for e in episodes]),
-               point_mask=np.ones((BATCH, 64), bool))
+    is_pad = np.arange(horizon)[None] >= np.minimum(VALID_STEPS, horizon)[:, None]
+    raw = synthetic_raw_batch(BATCH, horizon, REASONINGS, is_pad)
     batches = [policy_batch(raw, processor, train=True, use_points=True) for _ in range(2)]
     labels = freeze_labels(params)
     optimizer = make_optimizer(labels, learning_rate=1e-3, clip_grad_norm=1.0)
