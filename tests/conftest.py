@@ -15,9 +15,12 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # as the CLIs set it (core.tensorflow_env)
 # The CLIs run here (often as subprocesses) enable JAX's persistent compilation cache: point it at a
 # folder of this test session, never the user's cache (it also lets repeated CLI runs share compilations).
-_JAX_CACHE = tempfile.mkdtemp(prefix="pointvla_test_jax_cache_")
-atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
-os.environ["POINTVLA_JAX_CACHE_DIR"] = _JAX_CACHE
+# Under pytest-xdist the workers inherit the controller's folder, so runs on different workers share it too
+# (the cache is safe for concurrent processes: pointvla_jax/cli/compilation_cache.py); its creator removes it.
+if not (os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get("POINTVLA_JAX_CACHE_DIR")):
+    _JAX_CACHE = tempfile.mkdtemp(prefix="pointvla_test_jax_cache_")
+    atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
+    os.environ["POINTVLA_JAX_CACHE_DIR"] = _JAX_CACHE
 
 import functools  # noqa: E402
 import re  # noqa: E402
@@ -134,3 +137,21 @@ def data_root(tmp_path_factory):
         directory = write_dataset(episodes, str(root), tiny_spec(name, point_dim))
         datasets[name] = {"dir": directory, "episodes": {e["file_path"]: e for e in episodes}}
     return datasets
+
+
+# Under pytest-xdist (`-n 2 --dist loadfile`, docs/development.md#test-tiers) a worker takes the next file when it is
+# free, in collection order: the longest files go first, so that no long file starts last and keeps one worker busy
+# while the other idles. Measured per-file times, longest first (AMD EPYC, 2 cores); a file missing from the list
+# or out of order costs only balance, never a result.
+LONGEST_FILES_FIRST = (
+    "test_distributed.py", "test_training.py", "test_eval.py", "test_faults.py", "test_parallel.py",
+    "test_sim_smoke.py", "test_finetune.py", "test_sim_state.py", "test_sim_height_config.py",
+    "test_remat_attention.py", "test_configs.py", "test_sim_height.py", "test_sim.py", "test_data_key_map.py",
+    "test_dry_run.py", "test_serve.py", "test_pointvla.py", "test_lean_imports.py", "test_freeze.py",
+    "test_convert.py", "test_cli_errors.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: index for index, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order

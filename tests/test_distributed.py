@@ -105,13 +105,19 @@ def test_step_over_two_processes_equals_one_device(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def train_run(tmp_path_factory):
-    """train.py on the tiny config as 2 processes x 4 devices (STEPS steps): the documented launch."""
+def dataset(tmp_path_factory) -> tuple[str, object]:
+    """(the module's synthetic dataset, its root folder): the two-process runs share it, and their compilations."""
     from pointvla_jax.data.synthetic import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("distributed")
-    dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
-    return root / "multi", _two_processes(_train_command(root / "multi", dataset, STEPS), root)
+    return write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128), root
+
+
+@pytest.fixture(scope="module")
+def train_run(dataset):
+    """train.py on the tiny config as 2 processes x 4 devices (STEPS steps): the documented launch."""
+    path, root = dataset
+    return root / "multi", _two_processes(_train_command(root / "multi", path, STEPS), root)
 
 
 def _train_command(workdir, dataset: str, steps: int, script: str = "train.py") -> list[str]:
@@ -148,16 +154,14 @@ def test_two_processes_export_once_and_the_export_loads(train_run):
 
 
 @pytest.mark.e2e
-def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path):
-    from pointvla_jax.data.synthetic import write_synthetic_dataset
+def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(dataset):
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
 
-    root = tmp_path
-    dataset = write_synthetic_dataset(str(root / "data"), num_episodes=8, steps=20, num_points=128)
-    stopped = root / "sigterm"
-    logs = _two_processes(_train_command(stopped, dataset, 6, script=os.path.join("tests", "fault_train.py")), root,
+    path, root = dataset
+    stopped = root / "sigterm"  # the programs of `train_run`'s steps: loaded from the compilation cache
+    logs = _two_processes(_train_command(stopped, path, STEPS, script=os.path.join("tests", "fault_train.py")), root,
                           extra_env=({}, {"POINTVLA_FAULT": "sigterm_after_step:1"}), returncode=PREEMPTED_EXIT_CODE)
-    assert "stopped at step 1 of 6 (SIGTERM)" in logs[0] and "stopped at step 1 of 6 (SIGTERM)" in logs[1]
+    assert all(f"stopped at step 1 of {STEPS} (SIGTERM)" in log for log in logs)
     assert os.listdir(stopped / "checkpoints") == ["1"]
 
 

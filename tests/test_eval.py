@@ -1,7 +1,7 @@
 """eval.py and the skip-block tool end to end on a 4-step tiny export, plus their rules and input checks.
 
-The closed-loop run renders with MuJoCo: like every evaluation it runs in its own process
-(here a subprocess), which must not import TensorFlow (the pytest process does).
+The closed-loop run renders with MuJoCo: like every evaluation it runs in its own process (here a subprocess),
+which must not import TensorFlow (the pytest process does; test_lean_imports.py checks eval.py's imports).
 """
 
 import json
@@ -41,16 +41,9 @@ def export(tmp_path_factory):
 
     data_flag = f"--config.data.datasets.main.path={dataset}"
     run("train.py", "--config", TINY, f"--config.workdir={root / 'train'}", data_flag, "--config.num_steps=4",
-        "--config.batch_size=2", "--config.log_every=1", "--config.checkpoint_every=4", "--config.eval_every=0")
+        "--config.batch_size=2", "--config.log_every=1", "--config.checkpoint_every=4", "--config.eval_every=0",
+        "--config.model.vlm.text.num_hidden_layers=1")  # the expert's depth is what the skip-block tests need
     return dict(root=root, dir=str(root / "train" / "export"), run=run, data_flag=data_flag)
-
-
-@pytest.mark.e2e
-def test_sim_process_does_not_import_tensorflow(export):
-    code = ("import sys; import pointvla_jax.eval, pointvla_jax.eval.closed_loop, pointvla_jax.eval.policy, "
-            "pointvla_jax.sim.env, pointvla_jax.sim.rollout, configs.tiny; "
-            "assert 'tensorflow' not in sys.modules, 'tensorflow imported'")
-    export["run"]("-c", code)
 
 
 @pytest.mark.e2e

@@ -13,7 +13,7 @@ import sys
 import time
 
 import pytest
-from command_helpers import REPO
+from command_helpers import REPO, xla_flags
 
 pytestmark = pytest.mark.e2e  # both start a CLI as users do, under python -X importtime
 
@@ -28,11 +28,11 @@ def imported_packages(importtime_log: str) -> set[str]:
             if line.startswith("import time:") and line.count("|") == 2}
 
 
-def cli_env(tmp_path) -> dict:
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "POINTVLA_JAX_CACHE_DIR": str(tmp_path / "jax_cache")}
-    env.pop("XLA_FLAGS", None)
-    return env
+def cli_env() -> dict:
+    """One CPU device, the tests' fast compiles and the session's compilation cache: what a process imports does not
+    depend on them."""
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "XLA_FLAGS": xla_flags()}
 
 
 def test_closed_loop_eval_imports_neither_tensorflow_torch_nor_transformers(tmp_path):
@@ -41,7 +41,7 @@ def test_closed_loop_eval_imports_neither_tensorflow_torch_nor_transformers(tmp_
          f"--config.checkpoint={EXPORT}", f"--config.output_dir={tmp_path / 'eval'}", "--config.num_episodes=1",
          "--config.eval.sim.tasks=('transfer_cube',)", "--config.eval.sim.variants=('standard',)",
          "--config.eval.sim.max_steps=5"],
-        capture_output=True, text=True, env=cli_env(tmp_path), cwd=REPO, timeout=600)
+        capture_output=True, text=True, env=cli_env(), cwd=REPO, timeout=600)
     assert run.returncode == 0, run.stderr[-4000:]
     assert (tmp_path / "eval" / "sim.json").is_file()
     imported = imported_packages(run.stderr)
@@ -54,7 +54,7 @@ def test_policy_server_imports_neither_tensorflow_torch_nor_transformers(tmp_pat
     with open(log_path, "w") as log:
         server = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "pointvla_jax.serve", "--checkpoint",
                                    EXPORT, "--port", "0", "--host", "127.0.0.1"],
-                                  stdout=log, stderr=subprocess.STDOUT, env=cli_env(tmp_path), cwd=REPO)
+                                  stdout=log, stderr=subprocess.STDOUT, env=cli_env(), cwd=REPO)
     try:
         deadline = time.monotonic() + 300
         while READY not in log_path.read_text():  # it has loaded the export and sampled one action chunk

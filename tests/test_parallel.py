@@ -1,4 +1,4 @@
-"""The same train step on 1 device, 8-device data parallel, FSDP, pmap and with gradient accumulation.
+"""The same train step on 1 device, 8-device data parallel, FSDP, pmap with gradient accumulation and jit with it.
 
 The rows differ in reasoning length (so in labelled tokens) and in `is_pad`: every layout must give
 the loss and gradient norm of the global-batch means, which a mean of per-device or per-micro-batch
@@ -127,12 +127,9 @@ def test_fsdp_matches_single_device(setup, single_device):
     assert_same_run(run, single_device)
 
 
-def test_pmap_matches_single_device(setup, single_device):
-    assert_same_run(run(setup, PmapPlacement(jax.local_devices())), single_device)
-
-
 def test_pmap_with_accumulation_matches_single_device(setup, single_device):
-    """4 devices x 2 micro-batches of one row each: the counts of eight parts added before dividing."""
+    """4 devices x 2 micro-batches of one row each: the counts of eight parts added before dividing. (pmap without
+    accumulation: test_training's two-device run of train.py.)"""
     assert_same_run(run(setup, PmapPlacement(jax.local_devices()[:4]), grad_accum_steps=2), single_device)
 
 

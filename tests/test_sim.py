@@ -1,15 +1,13 @@
-"""Simulation: point clouds, scripted demonstrations, scene variants, the episode loop, RLDS demos.
+"""Simulation: point clouds, scripted demonstrations, scene variants, the episode loop.
 
 MuJoCo work runs in one spawned worker process (see tests/sim_workers.py); this process
-only checks the returned data (and loads the written dataset with TFDS).
+only checks the returned data. The RLDS dataset make_demos writes is checked in test_sim_smoke.py,
+from the demo its smoke run trains on.
 """
 
 import concurrent.futures
-import json
 import multiprocessing
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -78,33 +76,6 @@ def test_run_episode_with_a_trivial_policy(sim, mode, tmp_path):
     assert steps == ([0, 5, 10, 15] if mode == "chunk" else [0, 4, 8, 12, 16])
     assert summary["num_queries"] == len(steps)
     assert all(cloud == (256, 3) and image == (48, 64, 3) for _, cloud, image in out["seen"])
-
-
-@pytest.mark.e2e
-def test_make_demos_writes_a_loadable_rlds_dataset(tmp_path):
-    command = [sys.executable, "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube",
-               "--episodes-per-task", "1", "--output", str(tmp_path), "--name", "demo", "--cameras", "top",
-               "--image-size", "48", "64", "--num-points", "128"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "PYTHONPATH": os.getcwd()})
-    assert done.returncode == 0, done.stderr[-3000:]
-    path = tmp_path / "demo" / "1.0.0"
-    summary = json.loads((path / "demos_summary.json").read_text())
-    assert summary["tasks"]["transfer_cube"]["success_rate"] == 1.0
-
-    import tensorflow_datasets as tfds
-
-    builder = tfds.builder_from_directory(str(path))
-    episodes = list(builder.as_dataset(split="train"))
-    assert len(episodes) == 1
-    steps = list(episodes[0]["steps"].as_numpy_iterator())
-    assert len(steps) == 400 and steps[0]["is_first"] and steps[-1]["is_last"]
-    first = steps[0]
-    assert first["observation"]["image_top"].shape == (48, 64, 3)
-    assert first["observation"]["point_cloud"].shape == (128, 3)
-    assert first["observation"]["state"].shape == (14,) and first["action"].shape == (14,)
-    assert first["language_instruction"].decode().startswith("Pick up the red cube")
-    assert episodes[0]["episode_metadata"]["file_path"].numpy().decode() == "sim://transfer_cube/standard/seed=0"
 
 
 def test_demo_action_t_follows_observation_t_through_closed_loop_execution(sim):

@@ -7,11 +7,8 @@ functions are this module's, and return plain numpy data.
 """
 
 import concurrent.futures
-import json
 import multiprocessing
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -325,32 +322,6 @@ def test_robot_points_are_removed_by_segmentation(sim):
     # One code path for demonstrations and closed loop: the same state gives the same cloud.
     np.testing.assert_array_equal(first, again)
     np.testing.assert_array_equal(mask, mask_again)
-
-
-@pytest.mark.e2e  # make_demos in a subprocess
-def test_make_demos_records_the_platform_height_per_episode(tmp_path):
-    command = [sys.executable, "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube",
-               "--episodes-per-task", "1", "--output", str(tmp_path), "--name", "demo", "--cameras", "top",
-               "--image-size", "48", "64", "--num-points", "128", "--variant", "height_range",
-               "--platform-height-range", "0", "0.1", "--remove-robot-points", "--depth-size", "96", "128"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONPATH": os.getcwd()})
-    assert done.returncode == 0, done.stderr[-3000:]
-    path = tmp_path / "demo" / "1.0.0"
-    summary = json.loads((path / "demos_summary.json").read_text())
-    drawn = Variant("height_range", platform_height_range=(0, 0.1)).platform_height_for(0)
-    assert summary["variant"] == "height_0-100mm" and summary["platform_height_range"] == [0.0, 0.1]
-    assert summary["tasks"]["transfer_cube"]["attempt_log"][0]["platform_height"] == drawn
-
-    import tensorflow_datasets as tfds
-
-    episodes = list(tfds.builder_from_directory(str(path)).as_dataset(split="train"))
-    recorded = episodes[0]["episode_metadata"]["file_path"].numpy().decode()
-    assert parse_demo_file_path(recorded) == {"task": "transfer_cube", "variant": "height_0-100mm", "seed": 0,
-                                              "platform_height": drawn}
-    # Without the arms the workspace box holds only the cube at reset: fewer points than asked, all stored.
-    first = next(episodes[0]["steps"].as_numpy_iterator())
-    assert 0 < len(first["observation"]["point_cloud"]) < 128
 
 
 def test_make_demos_refuses_inconsistent_height_flags():

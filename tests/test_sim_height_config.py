@@ -1,5 +1,6 @@
 """CI smoke test of configs/sim_height.py's commands (issue 24): height_range demos with the arms' points removed
-→ train.py from the shipped 2D export (the paper's recipe, and its control) → one closed-loop episode on a platform.
+(their per-episode platform height recorded) → train.py from the shipped 2D export (the paper's recipe, and its
+control) → one closed-loop episode on a platform.
 
 Checks the commands run end to end at CI size (configs/sim_height.py:smoke) and that the recipe trains what it says,
 not that the policy succeeds. Every step runs in its own process, as the commands do.
@@ -12,6 +13,7 @@ import pytest
 from command_helpers import REPO, command_runner
 
 from configs import sim_height
+from pointvla_jax.sim.config import Variant, parse_demo_file_path
 
 CONFIG = os.path.join(REPO, "configs", "sim_height.py")
 
@@ -53,6 +55,25 @@ def height_demos(tmp_path_factory):
         "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
         "--platform-height-range", "0", "0.1", "--remove-robot-points", "--depth-size", "96", "128")
     return shared / "demos" / "1.0.0", shared
+
+
+@pytest.mark.e2e  # make_demos in a subprocess (the fixture)
+def test_make_demos_records_the_platform_height_per_episode(height_demos):
+    dataset, _ = height_demos
+    summary = json.loads((dataset / "demos_summary.json").read_text())
+    drawn = Variant("height_range", platform_height_range=(0, 0.1)).platform_height_for(0)
+    assert summary["variant"] == "height_0-100mm" and summary["platform_height_range"] == [0.0, 0.1]
+    assert summary["tasks"]["transfer_cube"]["attempt_log"][0]["platform_height"] == drawn
+
+    import tensorflow_datasets as tfds
+
+    episodes = list(tfds.builder_from_directory(str(dataset)).as_dataset(split="train"))
+    recorded = episodes[0]["episode_metadata"]["file_path"].numpy().decode()
+    assert parse_demo_file_path(recorded) == {"task": "transfer_cube", "variant": "height_0-100mm", "seed": 0,
+                                              "platform_height": drawn}
+    # Without the arms the workspace box holds only the cube at reset: fewer points than asked, all stored.
+    first = next(episodes[0]["steps"].as_numpy_iterator())
+    assert 0 < len(first["observation"]["point_cloud"]) < 64
 
 
 @pytest.mark.e2e  # make_demos, train.py and eval.py in subprocesses

@@ -1,4 +1,5 @@
-"""CI smoke test of the sim experiment's commands: scripted demos → train.py → one closed-loop episode.
+"""CI smoke test of the sim experiment's commands: scripted demos → train.py → one closed-loop episode, and the
+demos' RLDS dataset as make_demos writes it.
 
 configs/sim_2d.py:smoke is the fast sim config shrunk to CI size; this checks the commands of
 experiments/sim/README.md run end to end on it (~50 s on 2 lightly loaded cores), not that the policy
@@ -17,13 +18,39 @@ pytestmark = pytest.mark.e2e  # make_demos, train.py and eval.py as a user runs 
 SMOKE = os.path.join(REPO, "configs", "sim_2d.py") + ":smoke"
 
 
-def test_demos_train_and_one_closed_loop_episode(tmp_path):
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """One scripted TransferCube demo written by make_demos, the top camera at 48x64 and 256 points: its folder."""
+    root = tmp_path_factory.mktemp("sim_smoke")
+    command_runner(root)("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
+                         "--output", str(root), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
+                         "--num-points", "256")
+    return root / "demos" / "1.0.0"
+
+
+def test_make_demos_writes_a_loadable_rlds_dataset(demos):
+    summary = json.loads((demos / "demos_summary.json").read_text())
+    assert summary["tasks"]["transfer_cube"]["success_rate"] == 1.0
+
+    import tensorflow_datasets as tfds
+
+    episodes = list(tfds.builder_from_directory(str(demos)).as_dataset(split="train"))
+    assert len(episodes) == 1
+    steps = list(episodes[0]["steps"].as_numpy_iterator())
+    assert len(steps) == 400 and steps[0]["is_first"] and steps[-1]["is_last"]
+    first = steps[0]
+    assert first["observation"]["image_top"].shape == (48, 64, 3)
+    cloud = first["observation"]["point_cloud"]
+    assert cloud.shape[1] == 3 and 0 < len(cloud) <= 256  # as many as the crop holds, up to the 256 asked for
+    assert first["observation"]["state"].shape == (14,) and first["action"].shape == (14,)
+    assert first["language_instruction"].decode().startswith("Pick up the red cube")
+    assert episodes[0]["episode_metadata"]["file_path"].numpy().decode() == "sim://transfer_cube/standard/seed=0"
+
+
+def test_demos_train_and_one_closed_loop_episode(tmp_path, demos):
     run = command_runner(tmp_path)
-    run("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
-        "--output", str(tmp_path), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
-        "--num-points", "256")
     run("train.py", "--config", SMOKE, f"--config.workdir={tmp_path / 'train'}",
-        f"--config.data.datasets.main.path={tmp_path / 'demos' / '1.0.0'}")
+        f"--config.data.datasets.main.path={demos}")
     export = tmp_path / "train" / "export"
     run("eval.py", "--config", SMOKE, f"--config.checkpoint={export}", f"--config.output_dir={tmp_path / 'eval'}")
 
