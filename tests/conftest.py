@@ -141,14 +141,14 @@ def data_root(tmp_path_factory):
 
 # Under pytest-xdist (`-n 2 --dist loadfile`, docs/development.md#test-tiers) a worker takes the next file when it is
 # free, in collection order: the longest files go first, so that no long file starts last and keeps one worker busy
-# while the other idles. Measured per-file times, longest first (AMD EPYC, 2 cores); a file missing from the list
-# or out of order costs only balance, never a result.
+# while the other idles. Per-file times of a `-n 2` run, longest first (265 s to 22 s; AMD EPYC, 2 cores); a file
+# missing from the list or out of order costs only balance, never a result.
 LONGEST_FILES_FIRST = (
-    "test_distributed.py", "test_training.py", "test_eval.py", "test_faults.py", "test_parallel.py",
-    "test_sim_smoke.py", "test_finetune.py", "test_sim_state.py", "test_sim_height_config.py",
-    "test_remat_attention.py", "test_configs.py", "test_sim_height.py", "test_sim.py", "test_data_key_map.py",
-    "test_dry_run.py", "test_serve.py", "test_pointvla.py", "test_lean_imports.py", "test_freeze.py",
-    "test_convert.py", "test_cli_errors.py",
+    "test_training.py", "test_faults.py", "test_distributed.py", "test_eval.py", "test_parallel.py",
+    "test_finetune.py", "test_sim_smoke.py", "test_sim_height_config.py", "test_sim_state.py",
+    "test_remat_attention.py", "test_injector.py", "test_configs.py", "test_serve.py", "test_data_key_map.py",
+    "test_qwen2_vl.py", "test_dry_run.py", "test_policy.py", "test_convert.py", "test_pointvla.py",
+    "test_freeze.py", "test_lean_imports.py", "test_scaledp_init.py", "test_cli_errors.py",
 )
 
 

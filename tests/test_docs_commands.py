@@ -315,7 +315,7 @@ class Checker:
 
     def pytest(self, args: list[str], where: str) -> None:
         for before, arg in zip(["", *args], args):
-            if not arg.startswith("-") and before not in ("-m", "-k"):  # a path (-m / -k take an expression)
+            if not arg.startswith("-") and before not in ("-m", "-k", "-n"):  # a path (-m / -k / -n take a value)
                 if not (REPO / arg.split("::")[0]).exists():
                     self.fail(where, f"pytest: no path {arg}")
                 self.checked.append(f"pytest {arg}")
