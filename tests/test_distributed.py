@@ -158,7 +158,7 @@ def test_a_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(datas
     from pointvla_jax.training.loop import PREEMPTED_EXIT_CODE
 
     path, root = dataset
-    stopped = root / "sigterm"  # the programs of `train_run`'s steps: loaded from the compilation cache
+    stopped = root / "sigterm"  # train_run's steps and dataset: its compilations are in the session's cache
     logs = _two_processes(_train_command(stopped, path, STEPS, script=os.path.join("tests", "fault_train.py")), root,
                           extra_env=({}, {"POINTVLA_FAULT": "sigterm_after_step:1"}), returncode=PREEMPTED_EXIT_CODE)
     assert all(f"stopped at step 1 of {STEPS} (SIGTERM)" in log for log in logs)
