@@ -33,7 +33,16 @@ class Variant:
       platform_height_range: the "height_range" variant's (low, high), 0 <= low < high <=
         MAX_PLATFORM_HEIGHT: each episode's height is uniform in [low, high) (`platform_height_for`);
         a height of 0 puts the objects on the table (the platform is switched off).
-      platform_margin: added to each side of the object's footprint to make the platform's.
+      platform_margin: added to each side of the object's footprint to make the platform's; negative
+        makes a post narrower than the object (`scenes` checks that the post keeps a positive width).
+      platform_height_modes: "height_range" only: 1 draws the height uniformly over the range; k > 1
+        draws one of k equally spaced heights from low to high (both included), uniformly, then adds a
+        uniform jitter in [-platform_height_jitter, +platform_height_jitter], clipped to the range (a
+        multimodal family whose modes are farther apart than a height-blind grasp tolerates).
+      platform_height_jitter: the modes' half width, metres, >= 0 (only with platform_height_modes > 1).
+      pick_slide: TransferCube's scripted pick slides the closed gripper this far (metres, along +x, away
+        from the left arm) before it lifts, so that a grasp planned too low, which closes on the post or on
+        nothing, leaves the cube behind instead of scooping it up on the way (0: ACT's straight lift).
       photo_thickness: the photo variant's plate thickness, in (0, 0.01).
     """
 
@@ -41,6 +50,9 @@ class Variant:
     platform_height: float = 0.0
     platform_height_range: tuple[float, float] | None = None
     platform_margin: float = 0.0
+    platform_height_modes: int = 1
+    platform_height_jitter: float = 0.0
+    pick_slide: float = 0.0
     photo_thickness: float = 0.001
 
     def __post_init__(self):
@@ -65,18 +77,39 @@ class Variant:
         elif self.platform_height_range is not None:
             raise ValueError(f"platform_height_range={self.platform_height_range} is only used by the "
                              f"height_range variant, not {self.kind!r}")
-        if self.platform_margin < 0 or not 0 < self.photo_thickness < 0.01:
-            raise ValueError(f"bad variant sizes: platform_margin {self.platform_margin} (>= 0), "
-                             f"photo_thickness {self.photo_thickness} (in (0, 0.01) m)")
+        if abs(self.platform_margin) >= MAX_PLATFORM_HEIGHT or not 0 < self.photo_thickness < 0.01:
+            raise ValueError(f"bad variant sizes: platform_margin {self.platform_margin} (|margin| < "
+                             f"{MAX_PLATFORM_HEIGHT} m), photo_thickness {self.photo_thickness} (in (0, 0.01) m)")
+        if self.platform_margin and not self.has_platforms:
+            raise ValueError(f"platform_margin={self.platform_margin} needs a platform variant, not {self.kind!r}")
+        modes, jitter = int(self.platform_height_modes), float(self.platform_height_jitter)
+        if modes < 1 or jitter < 0 or (modes == 1 and jitter) or (modes > 1 and self.kind != "height_range"):
+            raise ValueError(f"platform_height_modes={self.platform_height_modes} (an int >= 1; > 1 only in the "
+                             f"height_range variant) and platform_height_jitter={self.platform_height_jitter} "
+                             f"(>= 0 metres, only with modes > 1)")
+        object.__setattr__(self, "platform_height_modes", modes)
+        object.__setattr__(self, "platform_height_jitter", jitter)
+        if not 0 <= self.pick_slide <= 0.2 or (self.pick_slide and not self.has_platforms):
+            raise ValueError(f"pick_slide={self.pick_slide}: expected 0 <= pick_slide <= 0.2 metres, and a "
+                             f"platform variant when it is not 0")
 
     @property
     def name(self) -> str:
-        if self.kind == "height":
-            return f"height_{self.platform_height * 1000:g}mm"
         if self.kind == "height_range":
             low, high = self.platform_height_range
-            return f"height_{low * 1000:g}-{high * 1000:g}mm"
-        return self.kind
+            name = f"height_{low * 1000:g}-{high * 1000:g}mm"
+            if self.platform_height_modes > 1:
+                name += f"_{self.platform_height_modes}modes_jitter{self.platform_height_jitter * 1000:g}mm"
+        elif self.kind == "height":
+            name = f"height_{self.platform_height * 1000:g}mm"
+        else:
+            return self.kind
+        # The scene's other options, so that a demonstration's file_path names its whole scene.
+        if self.platform_margin:
+            name += f"_margin{self.platform_margin * 1000:g}mm"
+        if self.pick_slide:
+            name += f"_slide{self.pick_slide * 1000:g}mm"
+        return name
 
     @property
     def has_platforms(self) -> bool:
@@ -84,14 +117,21 @@ class Variant:
 
     def platform_height_for(self, seed: int) -> float:
         """The platform height (metres) of the episode with `seed`: 0 without platforms, the height
-        variant's own, or for "height_range" a uniform draw in [low, high) from the seed alone (the same
-        seed gives the same height in demonstrations, scripted checks and closed loop)."""
+        variant's own, or for "height_range" a draw from the seed alone (uniform in [low, high), or a mode
+        and its jitter with `platform_height_modes` > 1; the same seed gives the same height in
+        demonstrations, scripted checks and closed loop)."""
         if self.kind == "height":
             return self.platform_height
         if self.kind != "height_range":
             return 0.0
         low, high = self.platform_height_range
-        return float(np.random.default_rng([PLATFORM_HEIGHT_STREAM, int(seed)]).uniform(low, high))
+        rng = np.random.default_rng([PLATFORM_HEIGHT_STREAM, int(seed)])
+        if self.platform_height_modes == 1:
+            return float(rng.uniform(low, high))
+        modes = np.linspace(low, high, self.platform_height_modes)
+        centre = modes[rng.integers(self.platform_height_modes)]
+        jitter = self.platform_height_jitter
+        return float(np.clip(centre + rng.uniform(-jitter, jitter), low, high))
 
 
 SCENE_CAMERAS = ("top", "angle", "left_pillar", "right_pillar", "front_close", "left_wrist", "right_wrist")

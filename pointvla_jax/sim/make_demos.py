@@ -79,7 +79,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="metres (height_range variant): each episode's platform height is uniform in "
                              "[LOW, HIGH), drawn from its seed; 0 is the table")
     parser.add_argument("--platform-margin", type=float, default=0.0,
-                        help="metres added to each side of the object's footprint to make a platform's")
+                        help="metres added to each side of the object's footprint to make a platform's "
+                             "(negative: a post narrower than the object)")
+    parser.add_argument("--platform-height-modes", type=int, default=1, metavar="K",
+                        help="height_range variant: K > 1 draws one of K equally spaced heights from LOW to "
+                             "HIGH per episode, plus --platform-height-jitter (Variant.platform_height_modes)")
+    parser.add_argument("--platform-height-jitter", type=float, default=0.0, metavar="M",
+                        help="metres: the half width of each mode of --platform-height-modes")
+    parser.add_argument("--pick-slide", type=float, default=0.0, metavar="M",
+                        help="metres: TransferCube's scripted pick slides the closed gripper this far along +x "
+                             "before it lifts (Variant.pick_slide)")
     parser.add_argument("--depth-size", nargs=2, type=int, default=None, metavar=("H", "W"),
                         help="size of the depth renders the point cloud is made from (default: --image-size)")
     parser.add_argument("--assume-platform-height", type=float, default=None, metavar="H",
@@ -155,7 +164,8 @@ def main(argv=None) -> int:
     try:
         height_range = tuple(args.platform_height_range) if args.platform_height_range is not None else None
         variant = Variant(args.variant, platform_height=args.platform_height, platform_height_range=height_range,
-                          platform_margin=args.platform_margin)
+                          platform_margin=args.platform_margin, platform_height_modes=args.platform_height_modes,
+                          platform_height_jitter=args.platform_height_jitter, pick_slide=args.pick_slide)
         depth_size = tuple(args.depth_size) if args.depth_size is not None else None
         configs = [SimConfig(task=task, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
                              depth_size=depth_size,

@@ -9,7 +9,8 @@ Variants (`Variant.kind`):
   "height":   every task object stands on a box platform `platform_height` metres high
               (paper §4: 3 mm foam in training, 52 mm at test). The platform's footprint
               is the object's (plus `platform_margin`, default 0, on each side: the fingers
-              then reach down beside it); it is moved under the object at every reset (a
+              then reach down beside it; a negative margin makes a post narrower than the
+              object, which then overhangs it on every side); it is moved under the object at every reset (a
               mocap body) and counts as the table in the rewards.
   "height_range": the same platforms, their height drawn per episode from its seed
               (`Variant.platform_height_for`). The scene is compiled once; at every reset
@@ -83,9 +84,16 @@ def compiled_platform_height(variant: Variant) -> float:
     return variant.platform_height if variant.kind == "height" else variant.platform_height_range[1]
 
 
+# A post (negative platform_margin) narrower than this (half width, metres) could not hold its object.
+MIN_POST_HALF_WIDTH = 0.002
+
+
 def _add_platforms(spec: mujoco.MjSpec, task: TaskSpec, variant: Variant) -> None:
     for obj in task.objects:
         half, _ = _footprint(_box_geoms(spec, obj))
+        if np.any(half + variant.platform_margin < MIN_POST_HALF_WIDTH):
+            raise ValueError(f"platform_margin {variant.platform_margin} leaves {obj!r}'s post (half footprint "
+                             f"{half.round(4).tolist()} m) less than {2 * MIN_POST_HALF_WIDTH} m wide")
         size = [*(half + variant.platform_margin), compiled_platform_height(variant) / 2]
         # A mocap body, so that `arrange` can move it under the object at every reset: MuJoCo's
         # collision structures of the world body are built once, at compile time, and would

@@ -66,13 +66,15 @@ class Waypoints:
 
 
 def transfer_cube_waypoints(left0: np.ndarray, right0: np.ndarray, poses: np.ndarray,
-                            held: dict[str, np.ndarray]) -> tuple[Waypoints, Waypoints]:
+                            held: dict[str, np.ndarray], slide: float = 0.0) -> tuple[Waypoints, Waypoints]:
     """The right arm picks the cube and brings it to a meeting point; the left arm takes it over.
 
     Args:
       left0, right0: (7,) initial grasp point and mocap quaternion per arm.
       poses: (1, 7) the cube's pose when planned: at rest (step 0), or held at the meeting point (replan).
       held: at the replan, {"right": (3,) cube centre minus the right grasp point}; {} at step 0.
+      slide: `Variant.pick_slide` (metres): once closed, the gripper first slides this far along +x at the
+        grasp height and only then lifts (0: it lifts straight away, as ACT's policy).
     """
     cube = poses[0, :3]
     pick = quat_multiply(right0[3:], axis_angle_quat([0, 1, 0], -60))  # fingers pitched 60 degrees down
@@ -88,7 +90,9 @@ def transfer_cube_waypoints(left0: np.ndarray, right0: np.ndarray, poses: np.nda
         (90, cube + [0, 0, 0.08], pick, 1),                # above the cube, open
         (130, cube + [0, 0, 0.005], pick, 1),              # around it
         (170, cube + [0, 0, 0.005], pick, 0),              # close
-        (200, carry + [0.05, 0, 0], pick, 0),              # lift towards the meeting point
+        # Slid off the post first: a gripper closed below the cube would otherwise lift it on its way up.
+        *([(185, cube + [slide, 0, 0.005], pick, 0)] if slide else []),
+        (200 + (5 if slide else 0), carry + [0.05, 0, 0], pick, 0),  # lift towards the meeting point
         (220, carry, pick, 0),
         (310, carry, pick, 1),                             # release while the left gripper closes
         (360, carry + [0.1, 0, 0], pick, 1),               # move out of the way
@@ -203,6 +207,8 @@ class ScriptedDemonstrator:
         if assumed_platform_height is not None and not 0 <= assumed_platform_height <= MAX_PLATFORM_HEIGHT:
             raise ValueError(f"assumed_platform_height {assumed_platform_height} outside [0, "
                              f"{MAX_PLATFORM_HEIGHT}] (metres)")
+        if config.variant.pick_slide and config.task != "transfer_cube":
+            raise ValueError(f"Variant.pick_slide is a TransferCube pick; task {config.task!r} has none")
         self.config = config
         self.assumed_platform_height = assumed_platform_height
         self.task: TaskSpec = get_task(config.task)
@@ -225,7 +231,8 @@ class ScriptedDemonstrator:
         start = {arm: np.concatenate([grasp_point(physics, arm), first[f"mocap_pose_{arm}"][3:]]) for arm in ARMS}
 
         def mocap_plan(poses, held):
-            left, right = WAYPOINTS[self.task.name](start["left"], start["right"], poses, held)
+            options = {"slide": variant.pick_slide} if variant.pick_slide else {}
+            left, right = WAYPOINTS[self.task.name](start["left"], start["right"], poses, held, **options)
             return np.concatenate([mocap_path(w, length, weld_rotation(physics, arm))
                                    for arm, w in zip(ARMS, (left, right))], axis=1)  # (T, 16)
 
