@@ -2,15 +2,20 @@
 (`:train_vlm`) the same pair with the VLM trained too, all from the shipped 2D policy, on TransferCube demos whose
 platform height varies per episode.
 
-NOT YET RUN: no training time or result is claimed for these recipes. What was measured before training them (the
-2D export and scripted policies per height, what the point branch sees) is in experiments/sim/README.md, "The
-height scene". Measured there: the demos' make_demos command below took 263 s per episode (3 episodes, 3/3
-attempts kept, 801 s in all, on 2 shared AMD EPYC cores at load average 10-13); at that rate the 100 demos take ~7 h.
+NOT YET RUN: no training time or result is claimed for these recipes, and the demos below have not been made.
 
-    # demos: platform heights uniform in [0, 100) mm drawn from each seed, the arms' points removed
+The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 10 mm post (platform_margin
+-0.015: the cube overhangs it), the post's height one of 0, 100 or 200 mm +- 5 mm per episode, drawn from the seed
+(`Variant.platform_height_modes`), and a scripted pick that slides the cube 60 mm off the post before lifting
+(`Variant.pick_slide`). Measured there before training (scripted planners, 90 seeds from 4300000, heights drawn
+per seed): the sighted planner succeeds 85/90; the best height-blind planner (one constant height for every
+episode) BEST_BLIND. In the old 0-100 mm scene a blind planner at 50 mm succeeded 18/20 at 20, 50 and 80 mm.
+
+    # demos: the family above, the arms' points removed (DEMO_SECONDS)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
-        --variant height_range --platform-height-range 0 0.1 --remove-robot-points --depth-size 240 320 \
-        --output /tmp/sim_demos_height --name aloha_sim_height
+        --variant height_range --platform-height-range 0 0.2 --platform-height-modes 3 \
+        --platform-height-jitter 0.005 --platform-margin -0.015 --pick-slide 0.06 \
+        --remove-robot-points --depth-size 240 320 --output /tmp/sim_demos_height --name aloha_sim_height
     python train.py --config configs/sim_height.py               # PointVLA: /tmp/pointvla_sim_height/export
     python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
     python eval.py --config configs/sim_height.py --config.checkpoint=/tmp/pointvla_sim_height/export
@@ -30,16 +35,18 @@ The recipe (the paper's skip-block section: the pre-trained model is not retrain
   5 is the paper's, not measured here.
 - control: the same steps, batch, optimizer and init, the expert's final layer alone trained, no point branch.
 - points: the top camera's depth at 240x320 with the arms' own points removed (their pose is in the state),
-  farthest-point sampled to 256 (at reset such a cloud has 106 distinct points on average over 20 seeds, 97 of
-  them within 3 cm of the cube; at 120x160, 27: experiments/sim/README.md).
+  farthest-point sampled to 256 (measured in the old 0-100 mm scene, a cube on a platform of its footprint: at
+  reset such a cloud had 106 distinct points on average over 20 seeds, 97 of them within 3 cm of the cube; not
+  remeasured with the post).
 - the base's optimizer settings (AdamW 3e-4, 100 warm-up steps, cosine decay to the last step, batch 32).
 - dataset statistics are computed from the height demos, not taken from the init export.
 
 Overrides that matter: --config.num_steps, --config.data.datasets.main.path, --config.model.expert.inject_blocks,
---config.eval.sim.first_seed=N, --config.eval.sim.variants="('height',)" (or "('height_range',)" for heights drawn
-per seed from --config.eval.sim.platform_height_range) and --config.eval.sim.platform_heights="(0.06, 0.08)"
-(metres). The default evaluation: 50 episodes on 20, 50 and 80 mm platforms (inside the demos' range) and 140 mm
-(beyond it), seeds 4300000-4300049, which no demo has (make_demos' seeds are 0-199 at --seed 0).
+--config.eval.sim.first_seed=N, --config.eval.sim.variants="('height',)" with
+--config.eval.sim.platform_heights="(0.05, 0.15)" (metres; fixed heights on the same post, e.g. between the modes,
+where no demo is) instead of the default "('height_range',)". The default evaluation: 50 episodes of the demos'
+family, each at the height its seed draws (about a third per mode), seeds 4300000-4300049, which no demo has
+(make_demos' seeds are 0-199 at --seed 0).
 """
 
 import os
@@ -53,8 +60,10 @@ OPTIONS = ("control", "train_vlm", "smoke")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
 DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
-HEIGHT_RANGE = (0.0, 0.1)  # metres: the demos' platform heights (make_demos --platform-height-range)
-TEST_HEIGHTS = (0.02, 0.05, 0.08, 0.14)  # metres: three inside HEIGHT_RANGE, one beyond it
+# The demos' scene (make_demos' flags of the same names): metres.
+SCENE = dict(platform_height_range=(0.0, 0.2), platform_height_modes=3, platform_height_jitter=0.005,
+             platform_margin=-0.015, pick_slide=0.06)
+TEST_HEIGHTS = (0.05, 0.15)  # metres: fixed heights between the modes, evaluated with variants=("height",)
 FIRST_TEST_SEED = 4_300_000
 INJECT_BLOCKS = (1, 2, 3, 4, 5)
 
@@ -66,7 +75,7 @@ def get_config(arg=None):
       train_vlm  the VLM trained too (configs/sim_pointvla.py's split: the expert frozen but its final layer and
                  the injector); with control, its control (the VLM and the final layer). Own workdir, output_dir
       smoke      the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
-                 episode at 50 mm; for make_demos data made with `--cameras top --image-size 48 64`
+                 episode at 100 mm; for make_demos data made with `--cameras top --image-size 48 64`
     """
     options, init_checkpoint = parse_config_arg(arg, "configs/sim_height.py", OPTIONS, path="init_checkpoint")
     config = sim_2d.get_config("top")
@@ -85,9 +94,10 @@ def get_config(arg=None):
                                                "trainable": ("expert/injector/*", "expert/final_layer/*")})
 
     sim = config.eval.sim
-    sim.variants = ("height",)
+    sim.variants = ("height_range",)
     sim.platform_heights = TEST_HEIGHTS
-    sim.platform_height_range = HEIGHT_RANGE
+    for key, value in SCENE.items():
+        sim[key] = value
     sim.first_seed = FIRST_TEST_SEED
     sim.depth_size = (240, 320)
     sim.remove_robot_points = True
@@ -113,7 +123,7 @@ def get_config(arg=None):
         config.data.shuffle_buffer_size = 64
         config.data.point_cloud.num_points = 64
         config.optimizer.warmup_steps = 1
-        sim.platform_heights = (0.05,)
+        sim.variants, sim.platform_heights = ("height",), (0.1,)
         sim.image_size = (48, 64)
         sim.depth_size = (96, 128)
         sim.max_steps, sim.execute_steps = 20, 10

@@ -152,6 +152,36 @@ def blind_plans(seed: int) -> dict:
             "sighted_140": dataclasses.asdict(DemoRecorder(at_140).check(seed)[1]), "record_error": record_error}
 
 
+# The multimodal post scene of configs/sim_height.py (issue 24).
+MODES = Variant("height_range", platform_height_range=(0.0, 0.2), platform_height_modes=3,
+                platform_height_jitter=0.005, platform_margin=-0.015, pick_slide=0.06)
+
+
+def post_scene_checks(seed: int) -> dict:
+    """Worker: the post's size, the sighted scripted demo of `seed` in the multimodal post scene (checked without
+    rendering), a height-blind plan for another mode, and the error of a post too narrow to build."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    from pointvla_jax.sim import scenes
+    from pointvla_jax.sim.demos import DemoRecorder
+
+    config = SimConfig(task="transfer_cube", variant=MODES, **TINY)
+    recorder = DemoRecorder(config)
+    _, attempt = recorder.check(seed)
+    post = recorder.env.physics.model.ptr.geom(scenes.platform_geom("box"))
+    far = 0.0 if attempt.platform_height > 0.05 else 0.2
+    try:
+        scenes.build_physics(recorder.env.task, dataclasses.replace(MODES, platform_margin=-0.019))
+        narrow_error = None
+    except ValueError as error:
+        narrow_error = str(error)
+    return {"sighted": dataclasses.asdict(attempt), "post_half_size": np.array(post.size),
+            "file_path": demo_file_path(config, seed, attempt.platform_height),
+            "blind_far": dataclasses.asdict(DemoRecorder(config, assumed_platform_height=far).check(seed)[1]),
+            "narrow_error": narrow_error}
+
+
 def robot_free_cloud(seed: int) -> dict:
     """Worker: the top camera's raw cloud with and without the arms' geoms, the segmentation's pixel counts,
     and two observations of the same state with robot points removed."""
@@ -213,6 +243,54 @@ def test_platform_height_is_drawn_from_the_seed_alone():
     assert Variant("height", platform_height=0.052).platform_height_for(3) == 0.052
     assert Variant().platform_height_for(3) == 0.0 == Variant("photo").platform_height_for(3)
     assert MAX_PLATFORM_HEIGHT >= 0.25
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(kind="height", platform_height=0.05, platform_height_modes=3), "only in the height_range"),
+    (dict(kind="height_range", platform_height_range=(0, 0.2), platform_height_jitter=0.005), "only with modes"),
+    (dict(kind="height_range", platform_height_range=(0, 0.2), platform_height_modes=0), "int >= 1"),
+    (dict(kind="height_range", platform_height_range=(0, 0.2), platform_height_modes=3,
+          platform_height_jitter=-0.01), ">= 0 metres"),
+    (dict(kind="standard", platform_margin=-0.01), "needs a platform variant"),
+    (dict(kind="standard", pick_slide=0.06), "a platform variant"),
+    (dict(kind="height", platform_height=0.05, pick_slide=60.0), "0.2 metres"),
+])
+def test_bad_multimodal_and_post_variants_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Variant(**kwargs)
+
+
+def test_multimodal_heights_come_from_the_seed_and_are_recorded():
+    seeds = range(900_000, 900_300)
+    heights = [MODES.platform_height_for(seed) for seed in seeds]
+    again = [dataclasses_replace_same(MODES).platform_height_for(seed) for seed in seeds]
+    assert heights == again and all(isinstance(h, float) for h in heights)
+    # Each height lies within 5 mm of one of the three modes (clipped to the range), every mode drawn about a third
+    # of the time, and the jitter spreads the heights within a mode.
+    modes = np.array([0.0, 0.1, 0.2])
+    nearest = np.abs(np.array(heights)[:, None] - modes).argmin(axis=1)
+    assert np.all(np.abs(np.array(heights) - modes[nearest]) <= 0.005)
+    assert min(heights) >= 0.0 and max(heights) <= 0.2
+    assert all(70 < c < 130 for c in np.bincount(nearest, minlength=3))
+    # Clipped to the range: about half of the lowest and of the highest mode's draws are exactly its end.
+    inside = [h for h in heights if 0.0 < h < 0.2]
+    assert len(set(inside)) == len(inside) and 160 < len(inside) < 240
+    # The uniform family's draws are unchanged by the new fields (the old demos' heights stay theirs).
+    assert Variant("height_range", platform_height_range=(0.0, 0.1)).platform_height_for(4242003) == \
+        np.random.default_rng([0x50_1A7F, 4242003]).uniform(0.0, 0.1)
+    # The whole scene is in the variant's name, hence in every demonstration's file_path, with the height.
+    assert MODES.name == "height_0-200mm_3modes_jitter5mm_margin-15mm_slide60mm"
+    config = SimConfig(task="transfer_cube", variant=MODES)
+    path = demo_file_path(config, 900_001, heights[1])
+    assert parse_demo_file_path(path) == {"task": "transfer_cube", "variant": MODES.name, "seed": 900_001,
+                                          "platform_height": heights[1]}
+
+
+def dataclasses_replace_same(variant: Variant) -> Variant:
+    """A new Variant built from `variant`'s fields (no state shared with it)."""
+    import dataclasses
+
+    return Variant(**{f.name: getattr(variant, f.name) for f in dataclasses.fields(variant)})
 
 
 def test_demo_file_path_records_the_height_exactly():
@@ -309,6 +387,19 @@ def test_height_blind_scripted_policy(sim):
     assert "checks only" in out["record_error"]
 
 
+def test_post_scene_sighted_demo_succeeds_and_blind_fails(sim):
+    seed = 4300001
+    out = sim(post_scene_checks, seed)
+    height = MODES.platform_height_for(seed)
+    # The cube (4 cm) stands on a 1 cm post; the sighted scripted demo succeeds at the height its seed drew.
+    np.testing.assert_allclose(out["post_half_size"][:2], 0.005, atol=1e-9)
+    assert out["sighted"]["success"] and out["sighted"]["platform_height"] == height
+    assert out["file_path"].endswith(f"/{MODES.name}/seed={seed}/platform_height={height!r}")
+    # Planned for another mode's height, the same pick fails.
+    assert not out["blind_far"]["success"] and out["blind_far"]["platform_height"] == height
+    assert "post" in out["narrow_error"] and "wide" in out["narrow_error"]
+
+
 def test_robot_points_are_removed_by_segmentation(sim):
     out = sim(robot_free_cloud, 4242000)
     assert len(out["robot_names"]) == 22 and all(n.startswith("vx300s_") for n in out["robot_names"])
@@ -325,6 +416,18 @@ def test_robot_points_are_removed_by_segmentation(sim):
     # One code path for demonstrations and closed loop: the same state gives the same cloud.
     np.testing.assert_array_equal(first, again)
     np.testing.assert_array_equal(mask, mask_again)
+
+
+def test_eval_keys_select_the_multimodal_post_scene():
+    from configs import sim_height
+    from pointvla_jax.eval.config import sim_scenes
+
+    config = sim_height.get_config()
+    assert [s.sim.variant for s in sim_scenes(config, use_points=True)] == [MODES]
+    config.eval.sim.variants = ("height",)
+    fixed = [s.sim.variant for s in sim_scenes(config, use_points=True)]
+    assert fixed == [Variant("height", platform_height=h, platform_margin=-0.015, pick_slide=0.06)
+                     for h in sim_height.TEST_HEIGHTS]
 
 
 @pytest.mark.e2e  # make_demos in a subprocess
@@ -364,3 +467,8 @@ def test_make_demos_refuses_inconsistent_height_flags():
     args = parse_args(base + ["--variant", "height_range", "--platform-height-range", "0", "0.1", "--check-only",
                               "--assume-platform-height", "0.05"])
     assert args.platform_height_range == [0.0, 0.1] and args.assume_platform_height == 0.05
+    args = parse_args(base + ["--variant", "height_range", "--platform-height-range", "0", "0.2",
+                              "--platform-height-modes", "3", "--platform-height-jitter", "0.005",
+                              "--platform-margin", "-0.015", "--pick-slide", "0.06"])
+    assert (args.platform_height_modes, args.platform_height_jitter, args.platform_margin, args.pick_slide) == \
+        (3, 0.005, -0.015, 0.06)

@@ -1,5 +1,6 @@
-"""CI smoke test of configs/sim_height.py's commands (issue 24): height_range demos with the arms' points removed
-→ train.py from the shipped 2D export (the paper's recipe, and its control) → one closed-loop episode on a platform.
+"""CI smoke test of configs/sim_height.py's commands (issue 24): height_range demos (the multimodal post scene) with
+the arms' points removed → train.py from the shipped 2D export (the paper's recipe, and its control) → one
+closed-loop episode on a platform.
 
 Checks the commands run end to end at CI size (configs/sim_height.py:smoke) and that the recipe trains what it says,
 not that the policy succeeds. Every step runs in its own process, as the commands do.
@@ -26,7 +27,9 @@ def test_recipe_and_control_train_the_parts_they_name():
         assert pointvla[key] == control[key], key
     assert pointvla.optimizer.to_dict() == control.optimizer.to_dict()
     assert pointvla.eval.sim.to_dict() == control.eval.sim.to_dict()
-    assert pointvla.eval.sim.variants == ("height",) and pointvla.eval.sim.platform_heights == sim_height.TEST_HEIGHTS
+    assert pointvla.eval.sim.variants == ("height_range",) and pointvla.eval.sim.platform_heights == sim_height.TEST_HEIGHTS
+    # The evaluation's scene is the demos' family: its heights drawn per seed, on the same post.
+    assert {key: pointvla.eval.sim[key] for key in sim_height.SCENE} == sim_height.SCENE
     assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir
 
 
@@ -51,7 +54,8 @@ def height_demos(tmp_path_factory):
         "-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
         "--output", str(shared), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
         "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
-        "--platform-height-range", "0", "0.1", "--remove-robot-points", "--depth-size", "96", "128")
+        "--platform-height-range", "0", "0.2", "--platform-height-modes", "3", "--platform-height-jitter", "0.005",
+        "--platform-margin", "-0.015", "--pick-slide", "0.06", "--remove-robot-points", "--depth-size", "96", "128")
     return shared / "demos" / "1.0.0", shared
 
 
@@ -68,6 +72,7 @@ def test_height_demos_train_and_one_closed_loop_episode(tmp_path, height_demos, 
 
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())
     assert result["complete"] and result["uses_point_cloud"] == (option == "smoke")
-    assert list(result["scenes"]) == ["transfer_cube/height_50mm"]
-    episode, = result["scenes"]["transfer_cube/height_50mm"]["episodes"]
-    assert episode["length"] == 20 and episode["num_queries"] == 2 and episode["platform_height"] == 0.05
+    scene = "transfer_cube/height_100mm_margin-15mm_slide60mm"
+    assert list(result["scenes"]) == [scene]
+    episode, = result["scenes"][scene]["episodes"]
+    assert episode["length"] == 20 and episode["num_queries"] == 2 and episode["platform_height"] == 0.1

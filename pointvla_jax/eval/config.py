@@ -14,7 +14,8 @@ its `processor` and `data` sections say how observations reach the model.
   eval.policy_server  ws://HOST:PORT of a policy server (pointvla_jax.serve) to run the closed loop
                     through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
-  eval.sim.*        tasks, variants, platform_heights, platform_height_range, cameras, image_size,
+  eval.sim.*        tasks, variants, platform_heights, platform_height_range (platform_height_modes,
+                    platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
                     depth_size, point_cloud_cameras, remove_robot_points, object_state, max_steps, execution,
                     execute_steps, query_every, decay, first_seed, video, ...
   eval.sim.inference_delay, eval.sim.rtc.*   simulated inference latency (control steps; a tuple sweeps)
@@ -63,6 +64,15 @@ def get_eval_config() -> ml_collections.ConfigDict:
             # metres (low, high): "height_range" draws each episode's height uniformly from it, from the
             # episode's seed (the same scenes for every model; 0 is the table)
             platform_height_range=(0.0, 0.1),
+            # the platform scenes' other options (`sim.config.Variant`, make_demos' flags of the same names):
+            # modes > 1 draws one of that many equally spaced heights over platform_height_range per episode,
+            # +- jitter metres ("height_range" only); margin < 0 makes a post narrower than the object
+            # ("height" and "height_range"); pick_slide only names the scene (the scripted pick's, which closed
+            # loop does not run) so that it matches its demos' variant
+            platform_height_modes=1,
+            platform_height_jitter=0.0,
+            platform_margin=0.0,
+            pick_slide=0.0,
             cameras={},  # policy camera → scene camera; {}: the same names
             image_size=(120, 160),  # (H, W) rendered; the processor resizes to its camera sizes
             depth_size=(),  # (H, W) of the point cloud's depth renders; (): image_size (make_demos --depth-size)
@@ -186,6 +196,8 @@ def scene_variants(config: ml_collections.ConfigDict) -> list[Variant]:
     from pointvla_jax.sim.config import VARIANT_KINDS, Variant
 
     sim = config.eval.sim
+    platform = {"platform_margin": float(sim.get("platform_margin", 0.0)),
+                "pick_slide": float(sim.get("pick_slide", 0.0))}
     variants = []
     for kind in sim.variants:
         if kind not in VARIANT_KINDS:
@@ -193,10 +205,13 @@ def scene_variants(config: ml_collections.ConfigDict) -> list[Variant]:
         if kind == "height":
             if not sim.platform_heights:
                 raise ValueError("config.eval.sim.variants has 'height' but platform_heights is empty")
-            variants += [Variant("height", platform_height=float(h)) for h in sim.platform_heights]
+            variants += [Variant("height", platform_height=float(h), **platform) for h in sim.platform_heights]
         elif kind == "height_range":
             variants.append(Variant("height_range", platform_height_range=tuple(float(h) for h in
-                                                                                 sim.platform_height_range)))
+                                                                                 sim.platform_height_range),
+                                    platform_height_modes=int(sim.get("platform_height_modes", 1)),
+                                    platform_height_jitter=float(sim.get("platform_height_jitter", 0.0)),
+                                    **platform))
         else:
             variants.append(Variant(kind))
     if not variants:
