@@ -266,12 +266,12 @@ def test_multimodal_heights_come_from_the_seed_and_are_recorded():
     again = [dataclasses_replace_same(MODES).platform_height_for(seed) for seed in seeds]
     assert heights == again and all(isinstance(h, float) for h in heights)
     # Each height lies within 5 mm of one of the three modes (clipped to the range), every mode drawn about a third
-    # of the time, and the jitter spreads the heights within a mode.
+    # of the time (the seed's residue), and the jitter spreads the heights within a mode.
     modes = np.array([0.0, 0.1, 0.2])
     nearest = np.abs(np.array(heights)[:, None] - modes).argmin(axis=1)
     assert np.all(np.abs(np.array(heights) - modes[nearest]) <= 0.005)
     assert min(heights) >= 0.0 and max(heights) <= 0.2
-    assert all(70 < c < 130 for c in np.bincount(nearest, minlength=3))
+    np.testing.assert_array_equal(nearest, [seed % 3 for seed in seeds])  # consecutive seeds take turns
     # Clipped to the range: about half of the lowest and of the highest mode's draws are exactly its end.
     inside = [h for h in heights if 0.0 < h < 0.2]
     assert len(set(inside)) == len(inside) and 160 < len(inside) < 240

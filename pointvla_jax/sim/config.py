@@ -36,9 +36,10 @@ class Variant:
       platform_margin: added to each side of the object's footprint to make the platform's; negative
         makes a post narrower than the object (`scenes` checks that the post keeps a positive width).
       platform_height_modes: "height_range" only: 1 draws the height uniformly over the range; k > 1
-        draws one of k equally spaced heights from low to high (both included), uniformly, then adds a
-        uniform jitter in [-platform_height_jitter, +platform_height_jitter], clipped to the range (a
-        multimodal family whose modes are farther apart than a height-blind grasp tolerates).
+        takes mode `seed % k` of k equally spaced heights from low to high (both included; consecutive
+        seeds visit them in turn), then adds a uniform jitter in [-platform_height_jitter,
+        +platform_height_jitter] drawn from the seed, clipped to the range (a multimodal family whose modes
+        are farther apart than a height-blind grasp tolerates).
       platform_height_jitter: the modes' half width, metres, >= 0 (only with platform_height_modes > 1).
       pick_slide: TransferCube's scripted pick slides the closed gripper this far (metres, along +x, away
         from the left arm) before it lifts, so that a grasp planned too low, which closes on the post or on
@@ -128,8 +129,9 @@ class Variant:
         rng = np.random.default_rng([PLATFORM_HEIGHT_STREAM, int(seed)])
         if self.platform_height_modes == 1:
             return float(rng.uniform(low, high))
-        modes = np.linspace(low, high, self.platform_height_modes)
-        centre = modes[rng.integers(self.platform_height_modes)]
+        # The mode is the seed's residue, so that consecutive seeds (make_demos' attempts, an evaluation's
+        # episodes) visit the modes in turn and any k consecutive seeds hold each mode once.
+        centre = np.linspace(low, high, self.platform_height_modes)[int(seed) % self.platform_height_modes]
         jitter = self.platform_height_jitter
         return float(np.clip(centre + rng.uniform(-jitter, jitter), low, high))
 
