@@ -27,7 +27,8 @@ def test_recipe_and_control_train_the_parts_they_name():
         assert pointvla[key] == control[key], key
     assert pointvla.optimizer.to_dict() == control.optimizer.to_dict()
     assert pointvla.eval.sim.to_dict() == control.eval.sim.to_dict()
-    assert pointvla.eval.sim.variants == ("height_range",) and pointvla.eval.sim.platform_heights == sim_height.TEST_HEIGHTS
+    assert pointvla.eval.sim.variants == ("height_range",)
+    assert pointvla.eval.sim.platform_heights == sim_height.TEST_HEIGHTS
     # The evaluation's scene is the demos' family: its heights drawn per seed, on the same post.
     assert {key: pointvla.eval.sim[key] for key in sim_height.SCENE} == sim_height.SCENE
     assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir

@@ -40,10 +40,15 @@ import time
 from pointvla_jax.eval.compare import wilson_interval
 
 
-def variant_for(height: float):
+def variant_for(height: float, margin: float = 0.0, slide: float = 0.0):
+    """The fixed-height scene: the standard one at 0 (no platform, so `margin` and `slide` need a height > 0)."""
     from pointvla_jax.sim.config import Variant
 
-    return Variant("standard") if height == 0 else Variant("height", platform_height=float(height))
+    if height == 0:
+        if margin or slide:
+            raise SystemExit("--margin and --slide need platform heights > 0 (or --family)")
+        return Variant("standard")
+    return Variant("height", platform_height=float(height), platform_margin=margin, pick_slide=slide)
 
 
 def use_cube_height(height: float) -> None:
@@ -182,11 +187,12 @@ def main(argv=None) -> None:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     policies = {"sighted": None, **{f"blind@{a * 1000:g}mm": a for a in args.assume}}
     result = {"seeds": [seeds[0], seeds[-1]], "heights_mm": [h * 1000 for h in args.heights],
-              "cube_height": args.cube_height or 0.04, "policies": {}}
+              "cube_height": args.cube_height or 0.04, "platform_margin": args.margin, "pick_slide": args.slide,
+              "policies": {}}
     started = time.perf_counter()
     for height in args.heights:
         config = SimConfig(task="transfer_cube", cameras=("top",), image_size=(48, 64), point_cloud_cameras=(),
-                           variant=variant_for(height))
+                           variant=variant_for(height, args.margin, args.slide))
         for name, assumed in policies.items():
             recorder = DemoRecorder(config, assumed_platform_height=assumed)
             outcomes = [bool(recorder.check(seed)[1].success) for seed in seeds]
