@@ -182,6 +182,38 @@ def post_scene_checks(seed: int) -> dict:
             "narrow_error": narrow_error}
 
 
+def cached_against_fresh_renders(seed: int) -> dict:
+    """Worker: the kept render cameras (`camera.render_*`) against dm_control's `physics.render` (a new camera per
+    call) at steps 0, 150 and 300 of a scripted episode in the post scene, at two sizes; and the first image after
+    later renders (the kept camera's buffer must not leak into images already returned)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    from pointvla_jax.sim import camera
+    from pointvla_jax.sim.env import AlohaSimEnv
+    from pointvla_jax.sim.scripted import ScriptedDemonstrator
+
+    config = SimConfig(task="transfer_cube", variant=MODES, **TINY)
+    actions = ScriptedDemonstrator(config).plan(seed).joint_actions
+    env = AlohaSimEnv(config)
+    env.reset(seed, observe=False)
+    physics, out, first = env.physics, [], None
+    for step, action in enumerate(actions[:301]):
+        if step in (0, 150, 300):
+            for size in ((48, 64), (96, 128)):
+                cam = camera.camera_id(physics, "top")
+                fresh = [physics.render(*size, camera_id=cam), physics.render(*size, camera_id=cam, depth=True),
+                         physics.render(*size, camera_id=cam, segmentation=True)]
+                fresh[2] = np.where(fresh[2][..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), fresh[2][..., 0], -1)
+                kept = [camera.render_rgb(physics, "top", size), camera.render_depth(physics, "top", size),
+                        camera.render_segmentation(physics, "top", size)]
+                out.append((fresh, kept))
+                if first is None:
+                    first = (kept[0], kept[0].copy())
+        env.step(action)
+    return {"pairs": out, "first": first}
+
+
 def robot_free_cloud(seed: int) -> dict:
     """Worker: the top camera's raw cloud with and without the arms' geoms, the segmentation's pixel counts,
     and two observations of the same state with robot points removed."""
@@ -388,7 +420,7 @@ def test_height_blind_scripted_policy(sim):
 
 
 def test_post_scene_sighted_demo_succeeds_and_blind_fails(sim):
-    seed = 4300001
+    seed = 4300003  # the 100 mm mode (104 mm); experiments/sim/results/height/height_scripted_modes.json
     out = sim(post_scene_checks, seed)
     height = MODES.platform_height_for(seed)
     # The cube (4 cm) stands on a 1 cm post; the sighted scripted demo succeeds at the height its seed drew.
@@ -398,6 +430,18 @@ def test_post_scene_sighted_demo_succeeds_and_blind_fails(sim):
     # Planned for another mode's height, the same pick fails.
     assert not out["blind_far"]["success"] and out["blind_far"]["platform_height"] == height
     assert "post" in out["narrow_error"] and "wide" in out["narrow_error"]
+
+
+def test_kept_render_cameras_render_what_physics_render_does(sim):
+    out = sim(cached_against_fresh_renders, 4300003)
+    assert len(out["pairs"]) == 6
+    for fresh, kept in out["pairs"]:
+        for a, b in zip(fresh, kept):
+            np.testing.assert_array_equal(a, b)
+        assert kept[0].dtype == np.uint8 and kept[1].dtype == np.float32 and kept[2].dtype == np.int32
+        assert (kept[2] >= 0).any() and (kept[1] > 0).all()
+    returned, copy = out["first"]
+    np.testing.assert_array_equal(returned, copy)  # untouched by the renders after it
 
 
 def test_robot_points_are_removed_by_segmentation(sim):

@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import mujoco
 import numpy as np
+from dm_control.mujoco import engine as dm_engine
 
 from pointvla_jax.core.points import depth_to_points
 
@@ -47,25 +48,41 @@ def extrinsics(physics, camera: str) -> np.ndarray:
     return pose
 
 
+# Where a physics keeps its render cameras (`_camera`).
+_CAMERAS_ATTRIBUTE = "_pointvla_render_cameras"
+# MuJoCo's object type of geoms as a plain int: numpy compares an array with the pybind11 enum itself one
+# element at a time in Python (~40 ms for a 240x320 segmentation, against 0.5 ms for the int).
+_GEOM_OBJECT_TYPE = int(mujoco.mjtObj.mjOBJ_GEOM)
+
+
+def _camera(physics, camera: str, size: Sequence[int]) -> dm_engine.Camera:
+    """The dm_control render camera of (`camera`, size), made once per physics and kept on it.
+
+    `physics.render` builds a new `Camera` (and its `MjvScene`, room for 1000 geoms) on every call and frees it
+    again; a camera kept and reused updates the same scene from the current state at every render, so it renders
+    the same pixels (tests/test_sim.py) without the allocation (~7 ms a render here: 3 renders a step)."""
+    cameras = physics.__dict__.setdefault(_CAMERAS_ATTRIBUTE, {})
+    key = (camera_id(physics, camera), int(size[0]), int(size[1]))
+    if key not in cameras:
+        cameras[key] = dm_engine.Camera(physics=physics, height=key[1], width=key[2], camera_id=key[0])
+    return cameras[key]
+
+
 def render_rgb(physics, camera: str, size: Sequence[int]) -> np.ndarray:
     """(H, W, 3) uint8 image of `camera` at size (H, W)."""
-    height, width = size
-    return np.asarray(physics.render(height=height, width=width, camera_id=camera_id(physics, camera)), np.uint8)
+    # A copy: the camera returns a view of its own pixel buffer, which its next render overwrites.
+    return np.array(_camera(physics, camera, size).render(), np.uint8)
 
 
 def render_depth(physics, camera: str, size: Sequence[int]) -> np.ndarray:
     """(H, W) float32 metric depth along the camera axis (dm_control linearises MuJoCo's z-buffer)."""
-    height, width = size
-    return np.asarray(physics.render(height=height, width=width, camera_id=camera_id(physics, camera),
-                                     depth=True), np.float32)
+    return np.array(_camera(physics, camera, size).render(depth=True), np.float32)
 
 
 def render_segmentation(physics, camera: str, size: Sequence[int]) -> np.ndarray:
     """(H, W) int32 id of the geom seen at each pixel of `camera` at size (H, W), -1 where none is."""
-    height, width = size
-    labels = np.asarray(physics.render(height=height, width=width, camera_id=camera_id(physics, camera),
-                                       segmentation=True))
-    return np.where(labels[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, labels[..., 0], -1).astype(np.int32)
+    labels = np.asarray(_camera(physics, camera, size).render(segmentation=True))
+    return np.where(labels[..., 1] == _GEOM_OBJECT_TYPE, labels[..., 0], -1).astype(np.int32)
 
 
 def world_points(physics, cameras: Sequence[str], size: Sequence[int],
