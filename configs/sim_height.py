@@ -14,7 +14,7 @@ episode) BEST_BLIND. In the old 0-100 mm scene a blind planner at 50 mm succeede
     # demos: the family above, the arms' points removed (DEMO_SECONDS)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
         --variant height_range --platform-height-range 0 0.2 --platform-height-modes 3 \
-        --platform-height-jitter 0.005 --platform-margin -0.015 --pick-slide 0.06 \
+        --platform-height-jitter 0.005 --platform-margin -0.01 --pick-slide 0.06 \
         --remove-robot-points --depth-size 240 320 --output /tmp/sim_demos_height --name aloha_sim_height
     python train.py --config configs/sim_height.py               # PointVLA: /tmp/pointvla_sim_height/export
     python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
@@ -62,7 +62,7 @@ DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
 DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
 # The demos' scene (make_demos' flags of the same names): metres.
 SCENE = dict(platform_height_range=(0.0, 0.2), platform_height_modes=3, platform_height_jitter=0.005,
-             platform_margin=-0.015, pick_slide=0.06)
+             platform_margin=-0.01, pick_slide=0.06)
 TEST_HEIGHTS = (0.05, 0.15)  # metres: fixed heights between the modes, evaluated with variants=("height",)
 FIRST_TEST_SEED = 4_300_000
 INJECT_BLOCKS = (1, 2, 3, 4, 5)

@@ -154,7 +154,7 @@ def blind_plans(seed: int) -> dict:
 
 # The multimodal post scene of configs/sim_height.py (issue 24).
 MODES = Variant("height_range", platform_height_range=(0.0, 0.2), platform_height_modes=3,
-                platform_height_jitter=0.005, platform_margin=-0.015, pick_slide=0.06)
+                platform_height_jitter=0.005, platform_margin=-0.01, pick_slide=0.06)
 
 
 def post_scene_checks(seed: int) -> dict:
@@ -176,7 +176,12 @@ def post_scene_checks(seed: int) -> dict:
         narrow_error = None
     except ValueError as error:
         narrow_error = str(error)
+    # A crop box above everything: the first recorded step has no point, so the demo is not written.
+    empty = dataclasses.replace(config, point_cloud_cameras=("top",), num_points=64, crop_low=(-0.45, 0.15, 0.58),
+                                crop_high=(0.45, 1.05, 0.6), remove_robot_points=True)
+    episode, unrecordable = DemoRecorder(empty).record(seed)
     return {"sighted": dataclasses.asdict(attempt), "post_half_size": np.array(post.size),
+            "unrecordable": (episode, dataclasses.asdict(unrecordable)),
             "file_path": demo_file_path(config, seed, attempt.platform_height),
             "blind_far": dataclasses.asdict(DemoRecorder(config, assumed_platform_height=far).check(seed)[1]),
             "narrow_error": narrow_error}
@@ -311,7 +316,7 @@ def test_multimodal_heights_come_from_the_seed_and_are_recorded():
     assert Variant("height_range", platform_height_range=(0.0, 0.1)).platform_height_for(4242003) == \
         np.random.default_rng([0x50_1A7F, 4242003]).uniform(0.0, 0.1)
     # The whole scene is in the variant's name, hence in every demonstration's file_path, with the height.
-    assert MODES.name == "height_0-200mm_3modes_jitter5mm_margin-15mm_slide60mm"
+    assert MODES.name == "height_0-200mm_3modes_jitter5mm_margin-10mm_slide60mm"
     config = SimConfig(task="transfer_cube", variant=MODES)
     path = demo_file_path(config, 900_001, heights[1])
     assert parse_demo_file_path(path) == {"task": "transfer_cube", "variant": MODES.name, "seed": 900_001,
@@ -423,13 +428,16 @@ def test_post_scene_sighted_demo_succeeds_and_blind_fails(sim):
     seed = 4300003  # the 100 mm mode (104 mm); experiments/sim/results/height/height_scripted_modes.json
     out = sim(post_scene_checks, seed)
     height = MODES.platform_height_for(seed)
-    # The cube (4 cm) stands on a 1 cm post; the sighted scripted demo succeeds at the height its seed drew.
-    np.testing.assert_allclose(out["post_half_size"][:2], 0.005, atol=1e-9)
+    # The cube (4 cm) stands on a 2 cm post; the sighted scripted demo succeeds at the height its seed drew.
+    np.testing.assert_allclose(out["post_half_size"][:2], 0.01, atol=1e-9)
     assert out["sighted"]["success"] and out["sighted"]["platform_height"] == height
     assert out["file_path"].endswith(f"/{MODES.name}/seed={seed}/platform_height={height!r}")
     # Planned for another mode's height, the same pick fails.
     assert not out["blind_far"]["success"] and out["blind_far"]["platform_height"] == height
     assert "post" in out["narrow_error"] and "wide" in out["narrow_error"]
+    episode, attempt = out["unrecordable"]
+    assert episode is None and not attempt["success"] and "empty after the crop" in attempt["unrecordable"]
+    assert out["sighted"]["unrecordable"] == ""
 
 
 def test_kept_render_cameras_render_what_physics_render_does(sim):
@@ -470,7 +478,7 @@ def test_eval_keys_select_the_multimodal_post_scene():
     assert [s.sim.variant for s in sim_scenes(config, use_points=True)] == [MODES]
     config.eval.sim.variants = ("height",)
     fixed = [s.sim.variant for s in sim_scenes(config, use_points=True)]
-    assert fixed == [Variant("height", platform_height=h, platform_margin=-0.015, pick_slide=0.06)
+    assert fixed == [Variant("height", platform_height=h, platform_margin=-0.01, pick_slide=0.06)
                      for h in sim_height.TEST_HEIGHTS]
 
 
@@ -513,6 +521,6 @@ def test_make_demos_refuses_inconsistent_height_flags():
     assert args.platform_height_range == [0.0, 0.1] and args.assume_platform_height == 0.05
     args = parse_args(base + ["--variant", "height_range", "--platform-height-range", "0", "0.2",
                               "--platform-height-modes", "3", "--platform-height-jitter", "0.005",
-                              "--platform-margin", "-0.015", "--pick-slide", "0.06"])
+                              "--platform-margin", "-0.01", "--pick-slide", "0.06"])
     assert (args.platform_height_modes, args.platform_height_jitter, args.platform_margin, args.pick_slide) == \
-        (3, 0.005, -0.015, 0.06)
+        (3, 0.005, -0.01, 0.06)

@@ -56,7 +56,7 @@ def height_demos(tmp_path_factory):
         "--output", str(shared), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
         "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
         "--platform-height-range", "0", "0.2", "--platform-height-modes", "3", "--platform-height-jitter", "0.005",
-        "--platform-margin", "-0.015", "--pick-slide", "0.06", "--remove-robot-points", "--depth-size", "96", "128")
+        "--platform-margin", "-0.01", "--pick-slide", "0.06", "--remove-robot-points", "--depth-size", "96", "128")
     return shared / "demos" / "1.0.0", shared
 
 
@@ -73,7 +73,7 @@ def test_height_demos_train_and_one_closed_loop_episode(tmp_path, height_demos, 
 
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())
     assert result["complete"] and result["uses_point_cloud"] == (option == "smoke")
-    scene = "transfer_cube/height_100mm_margin-15mm_slide60mm"
+    scene = "transfer_cube/height_100mm_margin-10mm_slide60mm"
     assert list(result["scenes"]) == [scene]
     episode, = result["scenes"][scene]["episodes"]
     assert episode["length"] == 20 and episode["num_queries"] == 2 and episode["platform_height"] == 0.1

@@ -3,7 +3,8 @@
 Per seed: plan in the mocap scene (`scripted`), replay the joint trajectory in the joint-space
 scene without rendering to check it succeeds, and only then replay it again rendering an
 observation at every step (physics is deterministic, so the two replays agree; the recorded
-one is checked too). Failed demonstrations are counted and skipped, never written.
+one is checked too). Failed demonstrations are counted and skipped, never written; so is one whose recorded
+replay meets a step with an empty point cloud (`DemoAttempt.unrecordable` says so).
 
 An episode's `file_path` (its RLDS `episode_metadata`) names its task, variant, seed and, in the
 height_range variant, its platform height (`config.demo_file_path`, read back by
@@ -17,6 +18,7 @@ import time
 
 import numpy as np
 
+from pointvla_jax.core.points import PointCloudError
 from pointvla_jax.sim.config import SimConfig, demo_file_path
 from pointvla_jax.sim.env import AlohaSimEnv
 from pointvla_jax.sim.photo import PhotoMonitor
@@ -26,7 +28,8 @@ from pointvla_jax.sim.scripted import ScriptedDemonstrator
 @dataclasses.dataclass(frozen=True)
 class DemoAttempt:
     """How one scripted attempt went: the seed, its platform height (metres, 0 without platforms),
-    whether it succeeded, its stage, and the seconds spent."""
+    whether it succeeded, its stage, the seconds spent, and why a successful plan was not recorded
+    (`unrecordable`, "" otherwise)."""
 
     seed: int
     platform_height: float
@@ -34,6 +37,7 @@ class DemoAttempt:
     stages_completed: int
     plan_seconds: float
     record_seconds: float
+    unrecordable: str = ""
 
 
 class DemoRecorder:
@@ -100,7 +104,13 @@ class DemoRecorder:
         if not attempt.success:
             return None, attempt
         start = time.perf_counter()
-        observations, stages, _ = self._replay(actions, seed, record=True)
+        try:
+            observations, stages, _ = self._replay(actions, seed, record=True)
+        except PointCloudError as error:
+            # A step whose cloud holds no point (with the arms' points removed, the arms can hide the object and
+            # its support from the camera) cannot be a training sample: the pipeline and the model need one.
+            return None, dataclasses.replace(attempt, success=False, unrecordable=str(error),
+                                             record_seconds=time.perf_counter() - start)
         success = stages >= self.env.task.max_reward
         episode = self._episode(observations, actions, seed, attempt.platform_height) if success else None
         return episode, dataclasses.replace(attempt, success=success, stages_completed=stages,

@@ -239,6 +239,8 @@ def main(argv=None) -> int:
         summary["tasks"][task] = {"episodes": kept, "attempts": len(log), "success_rate": kept / max(len(log), 1),
                                   "recording_seconds": seconds, "seconds_per_attempt": seconds / max(len(log), 1),
                                   "seconds_per_kept_episode": seconds / max(kept, 1),
+                                  # scripted successes not written: a step of their replay had an empty cloud
+                                  "unrecordable": sum(bool(a.get("unrecordable")) for a in log),
                                   "attempt_log": log}
         if kept < args.episodes_per_task and not args.check_only:
             print(f"warning: {task}: only {kept} successful demonstrations in {len(log)} attempts", file=sys.stderr)
