@@ -4,12 +4,13 @@ platform height varies per episode.
 
 NOT YET RUN: no training time or result is claimed for these recipes, and the demos below have not been made.
 
-The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 10 mm post (platform_margin
--0.015: the cube overhangs it), the post's height one of 0, 100 or 200 mm +- 5 mm per episode, drawn from the seed
-(`Variant.platform_height_modes`), and a scripted pick that slides the cube 60 mm off the post before lifting
-(`Variant.pick_slide`). Measured there before training (scripted planners, 90 seeds from 4300000, heights drawn
-per seed): the sighted planner succeeds 85/90; the best height-blind planner (one constant height for every
-episode) BEST_BLIND. In the old 0-100 mm scene a blind planner at 50 mm succeeded 18/20 at 20, 50 and 80 mm.
+The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
+-0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
+drawn from the seed (`Variant.platform_height_modes`), and a scripted pick that slides the cube 60 mm off the post
+before lifting (`Variant.pick_slide`). Measured there before training (scripted planners, 60 seeds from 4300000,
+20 per mode, each at its drawn height): the sighted planner succeeds 57/60; the best height-blind planner (one
+constant height for every episode: 0, 100 or 125 mm) 20/60. In the old 0-100 mm scene a blind planner at 50 mm
+succeeded 18/20 at 20, 50 and 80 mm.
 
     # demos: the family above, the arms' points removed (DEMO_SECONDS)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
