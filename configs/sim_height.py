@@ -12,7 +12,8 @@ before lifting (`Variant.pick_slide`). Measured there before training (scripted 
 constant height for every episode: 0, 100 or 125 mm) 20/60. In the old 0-100 mm scene a blind planner at 50 mm
 succeeded 18/20 at 20, 50 and 80 mm.
 
-    # demos: the family above, the arms' points removed (DEMO_SECONDS)
+    # demos: the family above, the arms' points removed (2 episodes took 304 s at load 5-6 but 39 s of CPU:
+    # experiments/sim/README.md, "Demos and the commands of the arms"; 100 not yet made)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
         --variant height_range --platform-height-range 0 0.2 --platform-height-modes 3 \
         --platform-height-jitter 0.005 --platform-margin -0.01 --pick-slide 0.06 \
