@@ -16,7 +16,13 @@ from configs import pointvla as pointvla_config
 from configs.tiny import get_config
 from pointvla_jax.data import synthetic
 from pointvla_jax.models.lora import LORA_A, LORA_B, add_lora, has_lora
-from pointvla_jax.models.pointvla import PointVLA, pointvla_loss_terms
+from pointvla_jax.core.diffusion import masked_epsilon_sse, training_draws, training_target
+from pointvla_jax.models.pointvla import (
+    PointVLA,
+    labelled_cross_entropy_sum,
+    lm_cross_entropy_sum,
+    pointvla_loss_terms,
+)
 from pointvla_jax.models.sampling import expert_scheduler
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.checkpoint import load_pointvla, read_description
@@ -134,6 +140,62 @@ def test_lora_trains_the_adapters_and_the_point_branch_only_and_its_loss_falls(l
     assert any(path.endswith(LORA_B) for path in moved) and any("injector" in path for path in moved)
     assert all(path.endswith((LORA_A, LORA_B)) or path.startswith(("expert/injector/", "expert/final_layer/"))
                for path in moved), sorted(moved)
+
+
+def test_labelled_positions_cross_entropy_equals_the_full_logits_one():
+    """The chunked, labelled-positions-only LM loss: several chunks, one without a label, a row without any;
+    its value and its gradients (hidden states, head weight) as from the full-vocabulary logits of every position."""
+    rng = np.random.default_rng(0)
+    hidden = jnp.asarray(rng.standard_normal((3, 11, 8)), jnp.float32)
+    weight = jnp.asarray(rng.standard_normal((8, 37)), jnp.float32)
+    labels = np.full((3, 11), -100, np.int32)
+    labels[0, 3:7], labels[1, 9:] = rng.integers(0, 37, 4), rng.integers(0, 37, 2)  # row 2: no label
+    labels = jnp.asarray(labels)
+
+    def full(h, w):
+        return lm_cross_entropy_sum(h @ w, labels)[0]
+
+    def chunked(h, w):
+        return labelled_cross_entropy_sum(lambda x: x @ w, h, labels, chunk=2)[0]
+
+    (ref, ref_grads), (ours, grads) = (jax.value_and_grad(f, argnums=(0, 1))(hidden, weight) for f in (full, chunked))
+    np.testing.assert_allclose(ours, ref, rtol=1e-6)
+    assert float(labelled_cross_entropy_sum(lambda x: x @ weight, hidden, labels)[1]) == 6.0
+    for a, b in zip(grads, ref_grads):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_training_loss_and_gradients_equal_the_full_logits_objective(base):
+    """`pointvla_loss_terms` (LM head at the labelled positions only) against the objective from
+    `PointVLA.__call__`'s logits of every position: both terms and every leaf's gradient, so a frozen-VLM
+    recipe's trained leaves get what they got before."""
+    model, params = base["model"], base["params"]
+    batch = flatten_images({k: jnp.asarray(v) for k, v in base["batch"].items()})
+    keys = jax.random.split(jax.random.PRNGKey(11), BATCH)
+    scheduler = expert_scheduler(model.config.expert)
+
+    def reference(p):
+        noise, t = training_draws(keys, *batch["actions"].shape[1:], scheduler.num_train_timesteps)
+        noisy = scheduler.add_noise(batch["actions"], noise, t)
+        eps, logits = model.apply({"params": p}, batch["input_ids"], batch["attention_mask"], batch["pixel_values"],
+                                  batch["image_grid_thw"], batch["labels"], noisy, t, batch["state"],
+                                  batch.get("points"), batch.get("points_mask"))
+        target = training_target(scheduler, batch["actions"], noise, t)
+        return masked_epsilon_sse(eps, target, batch["is_pad"])[0], lm_cross_entropy_sum(logits, batch["labels"])[0]
+
+    def ours(p):
+        terms = pointvla_loss_terms(model, p, batch, keys, scheduler)
+        return terms["action_loss"].total, terms["llm_loss"].total
+
+    def value_and_grads(f):
+        return jax.jit(lambda p: (f(p), jax.grad(lambda q: sum(f(q)))(p)))(params)
+
+    (ref_terms, ref_grads), (terms, grads) = value_and_grads(reference), value_and_grads(ours)
+    assert float(ref_terms[1]) > 0  # the batch has labelled answer tokens
+    np.testing.assert_allclose(np.asarray(terms), np.asarray(ref_terms), rtol=1e-6)
+    paths = jax.tree_util.tree_leaves(param_paths(params))
+    for path, a, b in zip(paths, jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref_grads)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6, err_msg=path)
 
 
 def test_lora_at_initialisation_is_the_base_model_bitwise(base):

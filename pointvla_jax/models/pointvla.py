@@ -6,8 +6,9 @@ expert while the VLM, the fusion and the injector train.
 
 Training (`pointvla_loss`): the VLM reads the prompt and the teacher-forced answer, the
 fusion splits them by the label mask, and the loss is DexVLA's ε-MSE masked by `is_pad`
-plus `llm_loss_weight` x the LM cross-entropy on the answer; `pointvla_loss_terms` returns both as
-(sum, count) so the train step averages over the global batch. Inference (`sample_actions`):
+plus `llm_loss_weight` x the LM cross-entropy on the answer, its LM head applied at the labelled
+positions only (`labelled_cross_entropy_sum`); `pointvla_loss_terms` returns both as (sum, count) so the
+train step averages over the global batch. Inference (`sample_actions`):
 optionally greedy-decode the reasoning first (KV cache, one while_loop), fuse the prompt
 and the fed-back reasoning tokens as DexVLA's `evaluate` does, then one compiled DDIM loop.
 
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -111,19 +113,40 @@ class PointVLA(nn.Module):
         `labels` mark the answer (reasoning) tokens; None: the whole sequence is the prompt (no reasoning,
         whose projector then sees a zero mean).
         """
+        cond, hidden = self.condition_hidden(input_ids, attention_mask, pixel_values, image_grid_thw, labels)
+        return cond, self.vlm.head(hidden)
+
+    def condition_hidden(self, input_ids: Int[Array, "B L"], attention_mask: Int[Array, "B L"],
+                         pixel_values: Float[Array, "P C"], image_grid_thw: Int[Array, "I 3"],
+                         labels: Int[Array, "B L"] | None) -> tuple[Float[Array, "B D"], Float[Array, "B L D"]]:
+        """`condition` with the VLM's last hidden state (B, L, D) (compute dtype) in place of the logits."""
         hidden = self.vlm(input_ids, attention_mask, pixel_values, image_grid_thw)
         if labels is None:
             prompt, reasoning = attention_mask.astype(bool), jnp.zeros(attention_mask.shape, bool)
         else:
             prompt, reasoning = prompt_reasoning_masks(labels, attention_mask)
-        return self.fuse(hidden, prompt, reasoning), self.vlm.head(hidden)
+        return self.fuse(hidden, prompt, reasoning), hidden
+
+    def lm_head(self, hidden: Float[Array, "... D"]) -> Float[Array, "... V"]:
+        """The VLM's LM head (tied to the embedding at Qwen2-VL-2B): hidden states → logits (compute dtype)."""
+        return self.vlm.head(hidden)
+
+    def training_forward(self, input_ids, attention_mask, pixel_values, image_grid_thw, labels,
+                         noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, " B"],
+                         state: Float[Array, "B S"], points: Float[Array, "B N C"] | None = None,
+                         points_mask: Bool[Array, "B N"] | None = None):
+        """ε̂ (B, T, A) float32 and the VLM's last hidden state (B, L, D): `__call__` before the LM head, which
+        the training loss applies at the labelled positions only (`labelled_cross_entropy_sum`)."""
+        cond, hidden = self.condition_hidden(input_ids, attention_mask, pixel_values, image_grid_thw, labels)
+        return self.expert(noisy_actions, timesteps, cond, state, points, points_mask), hidden
 
     def __call__(self, input_ids, attention_mask, pixel_values, image_grid_thw, labels,
                  noisy_actions: Float[Array, "B T A"], timesteps: Int[Array, " B"], state: Float[Array, "B S"],
                  points: Float[Array, "B N C"] | None = None, points_mask: Bool[Array, "B N"] | None = None):
-        """ε̂ (B, T, A) float32 and the LM logits (B, L, V)."""
-        cond, logits = self.condition(input_ids, attention_mask, pixel_values, image_grid_thw, labels)
-        return self.expert(noisy_actions, timesteps, cond, state, points, points_mask), logits
+        """ε̂ (B, T, A) float32 and the LM logits (B, L, V) of every position."""
+        prediction, hidden = self.training_forward(input_ids, attention_mask, pixel_values, image_grid_thw, labels,
+                                                   noisy_actions, timesteps, state, points, points_mask)
+        return prediction, self.vlm.head(hidden)
 
 
 def init_pointvla(config: PointVLAConfig, rng: jax.Array) -> dict:
@@ -150,6 +173,56 @@ def lm_cross_entropy_sum(logits: Float[Array, "B L V"], labels: Int[Array, "B L"
     return -jnp.sum(jnp.where(valid, picked, 0.0)), valid.sum().astype(jnp.float32)
 
 
+# Positions per row of one chunk of `labelled_cross_entropy_sum`: at Qwen2-VL's 151936 tokens a chunk's float32
+# logits take 8 x 64 x 151936 x 4 B = 0.29 GiB at batch 8, against 1.7 GiB for a whole 384-token sequence.
+LM_LOSS_CHUNK = 64
+
+
+def labelled_cross_entropy_sum(head: Callable[[Array], Array], hidden: Float[Array, "B L D"],
+                               labels: Int[Array, "B L"], chunk: int = LM_LOSS_CHUNK
+                               ) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """`lm_cross_entropy_sum(head(hidden), labels)`, with the LM head applied at the labelled targets only.
+
+    The full-vocabulary logits of every position (B x L x V float32, most of them prompt and image tokens
+    that no label reads) are the largest activation of the training step. Here each row's labelled
+    positions move to its front (a stable sort, so in order), and the head runs on `chunk` positions of
+    every row at a time in a scan that skips chunks without a label and recomputes a chunk's logits in the
+    backward pass (`jax.checkpoint`): one chunk's logits are live at a time, and the head's work follows
+    the labelled tokens, not the sequence length. Each target's log-probability is computed as before;
+    only the order of the sum differs (float32 rounding).
+
+    head: (B, c, D) → (B, c, V) logits in any float dtype; hidden: (B, L, D), the position before each target;
+    labels: (B, L) int, IGNORE_INDEX outside the answer. Returns float32 (sum, count) as `lm_cross_entropy_sum`.
+    """
+    hidden, targets = hidden[:, :-1], labels[:, 1:]
+    valid = targets != IGNORE_INDEX
+    rows, positions = targets.shape
+    order = jnp.argsort(~valid, axis=1, stable=True)  # each row's labelled positions first, in order
+    hidden = jnp.take_along_axis(hidden, order[..., None], axis=1)
+    targets, mask = jnp.take_along_axis(targets, order, axis=1), jnp.take_along_axis(valid, order, axis=1)
+    chunks = -(-positions // chunk)
+    pad = chunks * chunk - positions
+    hidden = jnp.pad(hidden, ((0, 0), (0, pad), (0, 0)))
+    targets, mask = jnp.pad(targets, ((0, 0), (0, pad))), jnp.pad(mask, ((0, 0), (0, pad)))
+    # (chunks, B, chunk, ...): the scan's leading axis; the batch axis stays where a mesh shards it.
+    per_chunk = lambda x: jnp.swapaxes(x.reshape(rows, chunks, chunk, *x.shape[2:]), 0, 1)  # noqa: E731
+
+    def chunk_total(h, t, m):
+        log_probs = jax.nn.log_softmax(head(h).astype(jnp.float32), axis=-1)
+        picked = jnp.take_along_axis(log_probs, jnp.where(m, t, 0)[..., None], axis=-1)[..., 0]
+        return -jnp.sum(jnp.where(m, picked, 0.0))
+
+    @jax.checkpoint
+    def labelled_chunk_total(h, t, m):
+        return jax.lax.cond(jnp.any(m), chunk_total, lambda *_: jnp.zeros((), jnp.float32), h, t, m)
+
+    def step(total, xs):
+        return total + labelled_chunk_total(*xs), None
+
+    total, _ = jax.lax.scan(step, jnp.zeros((), jnp.float32), (per_chunk(hidden), per_chunk(targets), per_chunk(mask)))
+    return total, valid.sum().astype(jnp.float32)
+
+
 def lm_cross_entropy(logits: Float[Array, "B L V"], labels: Int[Array, "B L"]) -> Float[Array, ""]:
     """Next-token cross-entropy averaged over the labelled targets (torch's CrossEntropyLoss, ignore -100)."""
     return term_mean(*lm_cross_entropy_sum(logits, labels))
@@ -159,12 +232,15 @@ def _loss_terms(model: PointVLA, params, batch: dict, noise: Float[Array, "B T A
                 scheduler: Scheduler) -> dict[str, LossTerm]:
     check_prediction_type(scheduler, model.config.expert.prediction_type)
     noisy = scheduler.add_noise(batch["actions"], noise, timesteps)
-    prediction, logits = model.apply({"params": params}, batch["input_ids"], batch["attention_mask"],
+    prediction, hidden = model.apply({"params": params}, batch["input_ids"], batch["attention_mask"],
                                      batch["pixel_values"], batch["image_grid_thw"], batch["labels"], noisy, timesteps,
-                                     batch["state"], batch.get("points"), batch.get("points_mask"))
+                                     batch["state"], batch.get("points"), batch.get("points_mask"),
+                                     method=PointVLA.training_forward)
+    head = lambda h: model.apply({"params": params}, h, method=PointVLA.lm_head)  # noqa: E731
     target = training_target(scheduler, batch["actions"], noise, timesteps)
     return {"action_loss": LossTerm(*masked_epsilon_sse(prediction, target, batch["is_pad"])),
-            "llm_loss": LossTerm(*lm_cross_entropy_sum(logits, batch["labels"]), model.config.llm_loss_weight)}
+            "llm_loss": LossTerm(*labelled_cross_entropy_sum(head, hidden, batch["labels"]),
+                                 model.config.llm_loss_weight)}
 
 
 def pointvla_loss_terms(model: PointVLA, params, batch: dict, row_keys: Array,

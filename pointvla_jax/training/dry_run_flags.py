@@ -5,7 +5,7 @@
 A dry run compiles the train step to read XLA's memory analysis and FLOP count, and never runs it.
 On XLA:CPU most of a compile is LLVM optimising the generated kernels, which neither number depends on
 (buffer assignment and the cost analysis are made on the HLO before code generation): the flags below
-skip that work. docs/scaling.md ("Compile time of a CPU dry run") shows the compile times and the identical reports.
+skip that work, and pick the memory-minimising scheduler an accelerator's plan is closer to. docs/scaling.md ("Compile time of a CPU dry run") shows the compile times and the identical reports.
 """
 
 from __future__ import annotations
@@ -16,8 +16,15 @@ from collections.abc import MutableMapping
 # XLA:CPU expands the optimization barriers of jax.checkpoint before CSE, which then merges the recomputation
 # with the forward pass: without this flag a CPU dry run shows the memory and FLOPs of no rematerialisation.
 KEEP_REMAT_FLAG = "--xla_disable_hlo_passes=cse_barrier_expander"
+# XLA:CPU computes bfloat16 dots in float32, converting each bf16 weight to a float32 copy first, and its default
+# concurrency-optimised scheduler runs those converts early, side by side: the plan then holds a float32 copy of
+# every frozen bf16 weight at once (13.4 GiB of temp for configs/pointvla.py:inject_only at batch 8, 3.5 GiB with
+# this flag; docs/scaling.md "One-GPU fine-tuning"). An accelerator neither upcasts nor schedules so; the
+# memory-minimising scheduler this flag selects is the closer plan.
+MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 # Added where the user's XLA_FLAGS do not name the flag.
-CPU_DRY_RUN_FLAGS = (KEEP_REMAT_FLAG, "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+CPU_DRY_RUN_FLAGS = (KEEP_REMAT_FLAG, "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+                     MEMORY_SCHEDULER_FLAG)
 # Installed modules that give jax an accelerator backend (PJRT plugins, libtpu).
 ACCELERATOR_MODULES = ("jax_plugins", "libtpu")
 
