@@ -14,9 +14,9 @@ from policy_helpers import random_policy, synthetic_raw_batch
 
 from configs import pointvla as pointvla_config
 from configs.tiny import get_config
+from pointvla_jax.core.diffusion import masked_epsilon_sse, training_draws, training_target
 from pointvla_jax.data import synthetic
 from pointvla_jax.models.lora import LORA_A, LORA_B, add_lora, has_lora
-from pointvla_jax.core.diffusion import masked_epsilon_sse, training_draws, training_target
 from pointvla_jax.models.pointvla import (
     PointVLA,
     labelled_cross_entropy_sum,

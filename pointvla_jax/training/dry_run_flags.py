@@ -5,7 +5,8 @@
 A dry run compiles the train step to read XLA's memory analysis and FLOP count, and never runs it.
 On XLA:CPU most of a compile is LLVM optimising the generated kernels, which neither number depends on
 (buffer assignment and the cost analysis are made on the HLO before code generation): the flags below
-skip that work, and pick the memory-minimising scheduler an accelerator's plan is closer to. docs/scaling.md ("Compile time of a CPU dry run") shows the compile times and the identical reports.
+skip that work (docs/scaling.md, "Compile time of a CPU dry run", shows the compile times and the identical
+reports); one more picks the memory-minimising scheduler, whose plan is closer to an accelerator's.
 """
 
 from __future__ import annotations
