@@ -20,11 +20,11 @@ configs/dexvla_2d.py) and/or one recipe, comma-separated (`configs/pointvla.py:/
 Frozen leaves are stored in bfloat16 (`frozen_param_dtype`; the bf16 compute rounds them so anyway) and
 carry no optimizer state; trained ones keep float32 weights and moments. One device, remat "dots"
 (the default), sequence bucket 384, CPU dry runs of 2026-12-23 on a shared 2-core AMD EPYC (XLA's memory
-analysis, memory-minimising scheduler; docs/scaling.md, "One-GPU fine-tuning"):
+analysis; XLA:CPU's memory-minimising scheduler for the frozen-VLM two; docs/scaling.md, "One-GPU fine-tuning"):
 
   inject_only  batch 8:  8.89 GiB (frozen 5.92, trained 0.10, Adam 0.20, temp 2.63), 25.0 TFLOPs per step
   lora         batch 8: 16.07 GiB (frozen 5.92, trained 0.17, Adam 0.33, temp 9.61), 34.7 TFLOPs per step
-  full         batch 4: 61.90 GiB (frozen 0, trained 11.93, Adam 23.86, temp 26.09), 38.4 TFLOPs per step
+  full         batch 4: 54.17 GiB (frozen 0, trained 11.93, Adam 23.86, temp 18.36), 38.4 TFLOPs per step
 Add --config.device_memory_gib=24 to a dry run to be told whether a plan fits and what to change.
 
 Overrides that matter: --config.model.expert.inject_blocks (the blocks

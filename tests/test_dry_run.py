@@ -113,6 +113,24 @@ def test_cpu_dry_run_flags_are_added_only_where_the_user_set_none():
     assert set_cpu_dry_run_flags(accelerator) == [] and "XLA_FLAGS" not in accelerator
 
 
+def test_the_memory_minimising_scheduler_is_added_for_the_frozen_vlm_recipes_only():
+    from configs import pointvla
+    from pointvla_jax.training.dry_run_flags import (
+        MEMORY_SCHEDULER_FLAG,
+        prefers_memory_scheduler,
+        set_cpu_dry_run_flags,
+    )
+
+    recipes = (None, "inject_only", "lora", "full")
+    assert [prefers_memory_scheduler(pointvla.get_config(r)) for r in recipes] == [False, True, True, False]
+    assert not prefers_memory_scheduler(tiny.get_config())
+    environ = {"JAX_PLATFORMS": "cpu"}
+    assert MEMORY_SCHEDULER_FLAG in set_cpu_dry_run_flags(environ, memory_scheduler=True)
+    own = {"JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=true"}
+    assert MEMORY_SCHEDULER_FLAG not in set_cpu_dry_run_flags(own, memory_scheduler=True)
+    assert MEMORY_SCHEDULER_FLAG not in set_cpu_dry_run_flags({"JAX_PLATFORMS": "cpu"})
+
+
 def test_a_recipe_dry_run_with_an_absent_checkpoint_breaks_memory_down_and_says_what_to_change(tmp_path):
     """`configs/pointvla.py:CKPT,lora --config.dry_run=true` needs neither the checkpoint nor data on disk; the
     per-part breakdown adds up to XLA's total, and a device too small gets advice instead of a bare no."""

@@ -62,10 +62,10 @@ def main(argv):
     enable_compilation_cache()  # $POINTVLA_JAX_CACHE_DIR, default ~/.cache/pointvla_jax/jax_cache
     config = config_from_flag(_CONFIG, "train.py", _VERBOSE.value)  # a typo or missing file: one line
     if config.dry_run:
-        from pointvla_jax.training.dry_run_flags import set_cpu_dry_run_flags
+        from pointvla_jax.training.dry_run_flags import prefers_memory_scheduler, set_cpu_dry_run_flags
 
         # Before jax.distributed (or anything else) starts a backend: XLA reads XLA_FLAGS once.
-        added = set_cpu_dry_run_flags(os.environ)
+        added = set_cpu_dry_run_flags(os.environ, memory_scheduler=prefers_memory_scheduler(config))
         if added:
             logger.info("dry run on CPU: added to XLA_FLAGS %s (set them to other values to override)",
                         " ".join(added))
