@@ -24,8 +24,8 @@ CPU_DRY_RUN_FLAGS = (KEEP_REMAT_FLAG, "--xla_backend_optimization_level=0", "--x
 # plan holds a float32 copy of every frozen weight at once (10 of the 13.4 GiB of temp of
 # configs/pointvla.py:inject_only at batch 8), which an accelerator (native bf16 dots) never does. The
 # memory-minimising scheduler this flag selects converts each weight just before its dot. For a model that
-# trains most of its weights it is the worse plan (the plain config at 12 per device on 8 devices: 72 GiB against
-# 32 GiB, not broken down), so it is added only for the frozen recipes (`prefers_memory_scheduler`;
+# trains most of its weights it is the worse plan (the plain config at 12 per device on 8 devices: 72.3 GiB against
+# 27.8 GiB, not broken down), so it is added only for the frozen recipes (`prefers_memory_scheduler`;
 # docs/scaling.md "One-GPU fine-tuning").
 MEMORY_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 # Installed modules that give jax an accelerator backend (PJRT plugins, libtpu).
