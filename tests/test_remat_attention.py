@@ -86,7 +86,8 @@ def test_remat_wraps_every_block_and_keeps_the_parameter_tree(setup, policy):  #
     # Traced as under jit (the batch an argument, not a constant), like the train step.
     mean_loss = _mean_loss(loss_fn)
     grad_jaxpr = jax.make_jaxpr(jax.grad(lambda p, b: mean_loss(p, b)[0]))(setup["params"], setup["batches"][0])
-    checkpoints = [e for e in _equations(grad_jaxpr.jaxpr) if e.primitive.name in ("checkpoint", "remat2")]
+    checkpoints = [e for e in _equations(grad_jaxpr.jaxpr) if e.primitive.name in ("checkpoint", "remat2")
+                   and e.params["policy"] is not jax.checkpoint_policies.nothing_saveable]  # not the LM loss's chunks
     assert len(checkpoints) == _blocks(model.config)
     assert all(e.params["policy"] is REMAT[policy] for e in checkpoints)
 

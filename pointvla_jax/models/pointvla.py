@@ -212,7 +212,9 @@ def labelled_cross_entropy_sum(head: Callable[[Array], Array], hidden: Float[Arr
         picked = jnp.take_along_axis(log_probs, jnp.where(m, t, 0)[..., None], axis=-1)[..., 0]
         return -jnp.sum(jnp.where(m, picked, 0.0))
 
-    @jax.checkpoint
+    # Nothing of a chunk is saved for the backward pass (its logits are recomputed there), whatever config.remat
+    # says of the blocks; the explicit policy also tells this checkpoint from theirs in a traced program.
+    @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable)
     def labelled_chunk_total(h, t, m):
         return jax.lax.cond(jnp.any(m), chunk_total, lambda *_: jnp.zeros((), jnp.float32), h, t, m)
 
