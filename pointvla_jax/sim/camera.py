@@ -60,7 +60,7 @@ def _camera(physics, camera: str, size: Sequence[int]) -> dm_engine.Camera:
 
     `physics.render` builds a new `Camera` (and its `MjvScene`, room for 1000 geoms) on every call and frees it
     again; a camera kept and reused updates the same scene from the current state at every render, so it renders
-    the same pixels (tests/test_sim.py) without the allocation (~7 ms a render here: 3 renders a step)."""
+    the same pixels (tests/test_sim_height.py) without the allocation (~7 ms a render here: 3 renders a step)."""
     cameras = physics.__dict__.setdefault(_CAMERAS_ATTRIBUTE, {})
     key = (camera_id(physics, camera), int(size[0]), int(size[1]))
     if key not in cameras:
