@@ -196,8 +196,8 @@ def scene_variants(config: ml_collections.ConfigDict) -> list[Variant]:
     from pointvla_jax.sim.config import VARIANT_KINDS, Variant
 
     sim = config.eval.sim
-    platform = {"platform_margin": float(sim.get("platform_margin", 0.0)),
-                "pick_slide": float(sim.get("pick_slide", 0.0))}
+    platform = {"platform_margin": float(sim.platform_margin),
+                "pick_slide": float(sim.pick_slide)}
     variants = []
     for kind in sim.variants:
         if kind not in VARIANT_KINDS:
@@ -209,8 +209,8 @@ def scene_variants(config: ml_collections.ConfigDict) -> list[Variant]:
         elif kind == "height_range":
             variants.append(Variant("height_range", platform_height_range=tuple(float(h) for h in
                                                                                  sim.platform_height_range),
-                                    platform_height_modes=int(sim.get("platform_height_modes", 1)),
-                                    platform_height_jitter=float(sim.get("platform_height_jitter", 0.0)),
+                                    platform_height_modes=int(sim.platform_height_modes),
+                                    platform_height_jitter=float(sim.platform_height_jitter),
                                     **platform))
         else:
             variants.append(Variant(kind))

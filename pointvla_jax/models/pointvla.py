@@ -114,7 +114,7 @@ class PointVLA(nn.Module):
         whose projector then sees a zero mean).
         """
         cond, hidden = self.condition_hidden(input_ids, attention_mask, pixel_values, image_grid_thw, labels)
-        return cond, self.vlm.head(hidden)
+        return cond, self.lm_head(hidden)
 
     def condition_hidden(self, input_ids: Int[Array, "B L"], attention_mask: Int[Array, "B L"],
                          pixel_values: Float[Array, "P C"], image_grid_thw: Int[Array, "I 3"],
@@ -146,7 +146,7 @@ class PointVLA(nn.Module):
         """ε̂ (B, T, A) float32 and the LM logits (B, L, V) of every position."""
         prediction, hidden = self.training_forward(input_ids, attention_mask, pixel_values, image_grid_thw, labels,
                                                    noisy_actions, timesteps, state, points, points_mask)
-        return prediction, self.vlm.head(hidden)
+        return prediction, self.lm_head(hidden)
 
 
 def init_pointvla(config: PointVLAConfig, rng: jax.Array) -> dict:
