@@ -103,6 +103,7 @@ def get_config(arg=None):
     sim.first_seed = FIRST_TEST_SEED
     sim.depth_size = (240, 320)
     sim.remove_robot_points = True
+    sim.hold_last_point_cloud = True
     config.num_episodes = 50
 
     if "control" in options:

@@ -177,8 +177,10 @@ def post_scene_checks(seed: int) -> dict:
     empty = dataclasses.replace(config, point_cloud_cameras=("top",), num_points=64, crop_low=(-0.45, 0.15, 0.58),
                                 crop_high=(0.45, 1.05, 0.6), remove_robot_points=True)
     episode, unrecordable = DemoRecorder(empty).record(seed)
+    # Holding the last cloud cannot help a first step: there is nothing earlier to hold.
+    _, unheld = DemoRecorder(dataclasses.replace(empty, hold_last_point_cloud=True)).record(seed)
     return {"sighted": dataclasses.asdict(attempt), "post_half_size": np.array(post.size),
-            "unrecordable": (episode, dataclasses.asdict(unrecordable)),
+            "unrecordable": (episode, dataclasses.asdict(unrecordable)), "unheld": dataclasses.asdict(unheld),
             "file_path": demo_file_path(config, seed, attempt.platform_height),
             "blind_far": dataclasses.asdict(DemoRecorder(config, assumed_platform_height=far).check(seed)[1]),
             "narrow_error": narrow_error}
@@ -220,6 +222,9 @@ def robot_free_cloud(seed: int) -> dict:
     """Worker: the top camera's raw cloud with and without the arms' geoms, the segmentation's pixel counts,
     and two observations of the same state with robot points removed."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    from pointvla_jax.core.points import EmptyPointCloudError
     from pointvla_jax.sim import camera, scenes
     from pointvla_jax.sim.env import AlohaSimEnv
 
@@ -232,7 +237,19 @@ def robot_free_cloud(seed: int) -> dict:
     depth = camera.render_depth(env.physics, "top", (240, 320))
     measured = (depth > 0) & (depth <= 3.0)
     box = env.physics.model.name2id("red_box", "geom")
-    return {"robot_names": [env.physics.model.id2name(int(g), "geom") for g in robot],
+    outside = np.array([[5.0, 5.0, 5.0]], np.float32)  # nothing inside the workspace box: an empty crop
+    holding = AlohaSimEnv(dataclasses.replace(config, hold_last_point_cloud=True))
+    held = [holding.reset(seed), holding._point_cloud(outside), holding._point_cloud(outside)]
+    held_steps = holding.held_point_cloud_steps
+    holding.reset(seed + 1)
+    try:
+        env._point_cloud(outside)
+        unheld_error = ""
+    except EmptyPointCloudError as error:
+        unheld_error = str(error)
+    return {"held": [(o.point_cloud, o.point_mask) if hasattr(o, "point_cloud") else o for o in held],
+            "held_steps": held_steps, "held_steps_after_reset": holding.held_point_cloud_steps,
+            "unheld_error": unheld_error,"robot_names": [env.physics.model.id2name(int(g), "geom") for g in robot],
             "robot_pixels": int((np.isin(labels, robot) & measured).sum()), "box_pixels": int((labels == box).sum()),
             "all": camera.world_points(env.physics, ["top"], (240, 320)),
             "robot_free": camera.world_points(env.physics, ["top"], (240, 320), exclude_geoms=robot),
@@ -435,6 +452,7 @@ def test_post_scene_sighted_demo_succeeds_and_blind_fails(sim):
     episode, attempt = out["unrecordable"]
     assert episode is None and not attempt["success"] and "empty after the crop" in attempt["unrecordable"]
     assert out["sighted"]["unrecordable"] == ""
+    assert "no earlier cloud" in out["unheld"]["unrecordable"] and out["unheld"]["held_point_cloud_steps"] == 0
 
 
 def test_kept_render_cameras_render_what_physics_render_does(sim):
@@ -465,6 +483,15 @@ def test_robot_points_are_removed_by_segmentation(sim):
     # One code path for demonstrations and closed loop: the same state gives the same cloud.
     np.testing.assert_array_equal(first, again)
     np.testing.assert_array_equal(mask, mask_again)
+    # hold_last_point_cloud: an empty crop sees the last non-empty cloud, counted until the next reset;
+    # without it the same crop raises.
+    (reset_cloud, reset_mask), *held = out["held"]
+    np.testing.assert_array_equal(reset_cloud, first)
+    for cloud, cloud_mask in held:
+        np.testing.assert_array_equal(cloud, reset_cloud)
+        np.testing.assert_array_equal(cloud_mask, reset_mask)
+    assert out["held_steps"] == 2 and out["held_steps_after_reset"] == 0
+    assert "empty after the crop" in out["unheld_error"]
 
 
 def test_eval_keys_select_the_multimodal_post_scene():

@@ -28,6 +28,11 @@ class PointCloudError(ValueError):
     """A point cloud that cannot be used: wrong shape or dtype, non-finite values, empty."""
 
 
+class EmptyPointCloudError(PointCloudError):
+    """A well-formed cloud with no point in it (none captured, or none left inside the workspace box): the
+    one error a live pipeline may answer by holding an earlier cloud (`SimConfig.hold_last_point_cloud`)."""
+
+
 def check_point_cloud(points, mask=None, *, point_dim: int | None = None, name: str = "point cloud"):
     """Checks one cloud (N, C) or a batch (B, N, C) and returns it as float32.
 
@@ -57,7 +62,7 @@ def check_point_cloud(points, mask=None, *, point_dim: int | None = None, name: 
             raise PointCloudError(f"{name} has {shape[-1]} channels per point, expected {channels} (xyz or xyz+rgb)")
         raise PointCloudError(f"{name}: expected shape (N, {channels}) or (batch, N, {channels}), got {shape}")
     if shape[-2] == 0:
-        raise PointCloudError(f"{name} is empty: shape {shape} holds no points (an empty point cloud cannot "
+        raise EmptyPointCloudError(f"{name} is empty: shape {shape} holds no points (an empty point cloud cannot "
                               "be sampled or encoded)")
     if mask is not None and tuple(mask.shape) != shape[:-1]:
         raise PointCloudError(f"{name}: mask has shape {tuple(mask.shape)}, expected {shape[:-1]}")
@@ -262,7 +267,8 @@ def preprocess_point_cloud(
       points (P, point_dim) float32, and mask (P,) bool: False on the repeats
       that pad a cropped cloud of fewer than P points (the model's `points_mask`).
     Raises:
-      PointCloudError: bad input, rgb asked of an xyz cloud, or nothing inside the box.
+      PointCloudError: bad input, rgb asked of an xyz cloud; EmptyPointCloudError (a PointCloudError):
+        no point, or nothing inside the box.
     """
     points = check_point_cloud(np.asarray(points), name=name)
     if point_dim not in POINT_DIMS:
@@ -273,7 +279,7 @@ def preprocess_point_cloud(
         raise PointCloudError(f"sampling method: expected one of {SAMPLING_METHODS}, got {method!r}")
     cropped = crop_to_box(points[:, :point_dim], crop_low, crop_high)
     if cropped.shape[0] == 0:
-        raise PointCloudError(
+        raise EmptyPointCloudError(
             f"{name}: empty after the crop to the workspace box "
             f"low={_fmt(crop_low)} high={_fmt(crop_high)} "
             f"({points.shape[0]} points before)"

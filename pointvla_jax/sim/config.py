@@ -161,6 +161,11 @@ class SimConfig:
       remove_robot_points: the arms' own geoms give no point (a segmentation render of geom ids beside the
         depth: the stand-in for a real robot's self-filtering by forward kinematics), in demonstrations and
         closed loop alike.
+      hold_last_point_cloud: an observation whose cropped cloud holds no point (with the arms' points
+        removed, the arms can hide the object and its support from the camera) sees the episode's last
+        non-empty cloud instead, as a live pipeline holds the last good frame of a depth camera
+        (`AlohaSimEnv.held_point_cloud_steps` counts them); an episode's first observation still needs points.
+        False: such an observation raises `EmptyPointCloudError`.
       variant: the scene variant (`Variant`).
       episode_len: steps of an episode; None: the task's (400).
       shadow_size, offsamples: MuJoCo render quality (see `scenes.build_physics`).
@@ -180,6 +185,7 @@ class SimConfig:
     crop_low: tuple[float, float, float] = DEFAULT_CROP_LOW
     crop_high: tuple[float, float, float] = DEFAULT_CROP_HIGH
     remove_robot_points: bool = False
+    hold_last_point_cloud: bool = False
     variant: Variant = Variant()
     episode_len: int | None = None
     shadow_size: int = 0

@@ -28,8 +28,9 @@ from pointvla_jax.sim.scripted import ScriptedDemonstrator
 @dataclasses.dataclass(frozen=True)
 class DemoAttempt:
     """How one scripted attempt went: the seed, its platform height (metres, 0 without platforms),
-    whether it succeeded, its stage, the seconds spent, and why a successful plan was not recorded
-    (`unrecordable`, "" otherwise)."""
+    whether it succeeded, its stage, the seconds spent, why a successful plan was not recorded
+    (`unrecordable`, "" otherwise), and how many recorded steps hold an earlier cloud
+    (`held_point_cloud_steps`, `SimConfig.hold_last_point_cloud`)."""
 
     seed: int
     platform_height: float
@@ -38,6 +39,7 @@ class DemoAttempt:
     plan_seconds: float
     record_seconds: float
     unrecordable: str = ""
+    held_point_cloud_steps: int = 0
 
 
 class DemoRecorder:
@@ -114,7 +116,8 @@ class DemoRecorder:
         success = stages >= self.env.task.max_reward
         episode = self._episode(observations, actions, seed, attempt.platform_height) if success else None
         return episode, dataclasses.replace(attempt, success=success, stages_completed=stages,
-                                            record_seconds=time.perf_counter() - start)
+                                            record_seconds=time.perf_counter() - start,
+                                            held_point_cloud_steps=self.env.held_point_cloud_steps)
 
     def _episode(self, observations, actions: np.ndarray, seed: int, platform_height: float) -> dict:
         config = self.config

@@ -24,7 +24,7 @@ from gym_aloha.constants import DT, START_ARM_POSE
 from gym_aloha.tasks.sim import BimanualViperXTask
 from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
-from pointvla_jax.core.points import preprocess_point_cloud
+from pointvla_jax.core.points import EmptyPointCloudError, preprocess_point_cloud
 from pointvla_jax.sim import camera as cam
 from pointvla_jax.sim import scenes
 from pointvla_jax.sim.config import SimConfig
@@ -136,6 +136,8 @@ class AlohaSimEnv:
         self._seed = 0
         self.steps = 0
         self.last_state = None
+        self._last_point_cloud = None  # (points, mask) of the episode's last non-empty cloud
+        self.held_point_cloud_steps = 0  # this episode's observations that saw it (`hold_last_point_cloud`)
 
     @property
     def physics(self):
@@ -171,6 +173,7 @@ class AlohaSimEnv:
         self._poses = scenes.initial_poses(self.task, variant, sampled, self.platform_height)
         timestep = self._env.reset()
         self.steps = 0
+        self._last_point_cloud, self.held_point_cloud_steps = None, 0
         self.last_state = timestep.observation["qpos"].astype(np.float32)
         return self.observe() if observe else None
 
@@ -219,10 +222,25 @@ class AlohaSimEnv:
                            else cam.render_rgb(self.physics, c, depth_size) for c in config.point_cloud_cameras}
             raw = cam.world_points(self.physics, config.point_cloud_cameras, depth_size, images=colours,
                                    exclude_geoms=self._excluded_geoms)
-            # The sampling seed is (episode seed, step): rollouts are reproducible without hidden RNG state.
-            point_cloud, point_mask = preprocess_point_cloud(
-                raw, config.crop_low, config.crop_high, config.num_points,
-                config.point_dim, config.sampling, seed=(self._seed, self.steps),
-                name=f"{config.task} seed {self._seed} step {self.steps}")
+            point_cloud, point_mask = self._point_cloud(raw)
         return Observation(images=images, point_cloud=point_cloud, point_mask=point_mask, state=self.state(),
                            instruction=self.instruction, step=self.steps)
+
+    def _point_cloud(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cropped and sampled (num_points, point_dim) float32 cloud and its (num_points,) bool mask."""
+        config = self.config
+        try:
+            # The sampling seed is (episode seed, step): rollouts are reproducible without hidden RNG state.
+            cloud = preprocess_point_cloud(raw, config.crop_low, config.crop_high, config.num_points,
+                                           config.point_dim, config.sampling, seed=(self._seed, self.steps),
+                                           name=f"{config.task} seed {self._seed} step {self.steps}")
+        except EmptyPointCloudError as error:
+            if not config.hold_last_point_cloud:
+                raise
+            if self._last_point_cloud is None:
+                raise EmptyPointCloudError(f"{error} (hold_last_point_cloud: no earlier cloud in this episode "
+                                           "to hold)") from error
+            self.held_point_cloud_steps += 1
+            return tuple(array.copy() for array in self._last_point_cloud)
+        self._last_point_cloud = cloud
+        return cloud

@@ -71,6 +71,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--crop-high", nargs=3, type=float, default=list(DEFAULT_CROP_HIGH))
     parser.add_argument("--remove-robot-points", action="store_true",
                         help="the arms' own geoms give no point (segmentation of the depth render; SimConfig)")
+    parser.add_argument("--hold-last-point-cloud", action="store_true",
+                        help="a step whose cropped cloud is empty records the episode's last non-empty cloud "
+                             "(counted per episode) instead of leaving the demonstration unrecorded")
     parser.add_argument("--variant", default="standard", choices=VARIANT_KINDS,
                         help="photo only with --check-only, judged by the photo criterion (the scripted "
                              "policy grasps at the photo, so it fails)")
@@ -172,7 +175,7 @@ def main(argv=None) -> int:
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),
                              crop_high=tuple(args.crop_high), remove_robot_points=args.remove_robot_points,
-                             variant=variant, object_state=args.object_state)
+                             hold_last_point_cloud=args.hold_last_point_cloud, variant=variant, object_state=args.object_state)
                    for task in args.tasks]
         spec = DatasetSpec(name=args.name, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
                            state_dim=configs[0].state_dim,
@@ -241,6 +244,10 @@ def main(argv=None) -> int:
                                   "seconds_per_kept_episode": seconds / max(kept, 1),
                                   # scripted successes not written: a step of their replay had an empty cloud
                                   "unrecordable": sum(bool(a.get("unrecordable")) for a in log),
+                                  # steps of the kept episodes that hold an earlier cloud (--hold-last-point-cloud)
+                                  "held_point_cloud_steps": sum(a.get("held_point_cloud_steps", 0) for a in log),
+                                  "episodes_with_held_point_clouds": sum(a.get("held_point_cloud_steps", 0) > 0
+                                                                         for a in log),
                                   "attempt_log": log}
         if kept < args.episodes_per_task and not args.check_only:
             print(f"warning: {task}: only {kept} successful demonstrations in {len(log)} attempts", file=sys.stderr)

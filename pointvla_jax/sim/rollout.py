@@ -67,13 +67,15 @@ class EpisodeResult:
     photo: dict | None = None
     frames: np.ndarray | None = None
     smoothness: dict | None = None
+    held_point_cloud_steps: int = 0
 
     def summary(self) -> dict:
         """JSON-ready fields (no frames, no per-step rewards)."""
         return {"success": bool(self.success), "stages_completed": int(self.stages_completed),
                 "length": int(self.length), "num_queries": int(self.num_queries), "seed": int(self.seed),
                 "platform_height": float(self.platform_height), "return": float(self.rewards.sum()),
-                "photo": self.photo, **(self.smoothness or {})}
+                "photo": self.photo, "held_point_cloud_steps": int(self.held_point_cloud_steps),
+                **(self.smoothness or {})}
 
 
 def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: ExecutionConfig | None = None,
@@ -123,6 +125,7 @@ def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: E
     return EpisodeResult(success=bool(success), stages_completed=stages, rewards=rewards, length=len(rewards),
                          num_queries=queries, seed=seed, platform_height=env.platform_height,
                          photo=monitor.report() if photo else None,
+                         held_point_cloud_steps=env.held_point_cloud_steps,
                          frames=np.stack(frames) if frames else None,
                          smoothness={**seam_metrics(np.stack(actions), np.asarray(sources)),
                                      "waiting_steps": int(executor.waiting_steps)})
