@@ -28,7 +28,7 @@ def test_recipe_and_control_train_the_parts_they_name():
         assert pointvla[key] == control[key], key
     assert pointvla.optimizer.to_dict() == control.optimizer.to_dict()
     assert pointvla.eval.sim.to_dict() == control.eval.sim.to_dict()
-    assert pointvla.eval.sim.variants == ("height_range",)
+    assert pointvla.eval.sim.variants == ("height_range",) and pointvla.eval.sim.hold_last_point_cloud
     assert pointvla.eval.sim.platform_heights == sim_height.TEST_HEIGHTS
     # The evaluation's scene is the demos' family: its heights drawn per seed, on the same post.
     assert {key: pointvla.eval.sim[key] for key in sim_height.SCENE} == sim_height.SCENE
@@ -57,7 +57,8 @@ def height_demos(tmp_path_factory):
         "--output", str(shared), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
         "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
         "--platform-height-range", "0", "0.2", "--platform-height-modes", "3", "--platform-height-jitter", "0.005",
-        "--platform-margin", "-0.01", "--pick-slide", "0.06", "--remove-robot-points", "--depth-size", "96", "128")
+        "--platform-margin", "-0.01", "--pick-slide", "0.06", "--remove-robot-points", "--hold-last-point-cloud",
+        "--depth-size", "96", "128")
     return shared / "demos" / "1.0.0", shared
 
 
@@ -68,7 +69,11 @@ def test_make_demos_records_the_platform_height_per_episode(height_demos):
     scene = Variant("height_range", **sim_height.SCENE)  # the fixture's make_demos flags
     drawn = scene.platform_height_for(0)
     assert summary["variant"] == scene.name and summary["platform_height_range"] == [0.0, 0.2]
-    assert summary["tasks"]["transfer_cube"]["attempt_log"][0]["platform_height"] == drawn
+    log = summary["tasks"]["transfer_cube"]
+    assert log["attempt_log"][0]["platform_height"] == drawn
+    # --hold-last-point-cloud: the count of steps that held an earlier cloud is recorded, per attempt and in all.
+    held = log["attempt_log"][0]["held_point_cloud_steps"]
+    assert held >= 0 and log["held_point_cloud_steps"] == held and log["episodes_with_held_point_clouds"] == (held > 0)
 
     import tensorflow_datasets as tfds
 
@@ -98,3 +103,5 @@ def test_height_demos_train_and_one_closed_loop_episode(tmp_path, height_demos, 
     assert list(result["scenes"]) == [scene]
     episode, = result["scenes"][scene]["episodes"]
     assert episode["length"] == 20 and episode["num_queries"] == 2 and episode["platform_height"] == 0.1
+    assert episode["held_point_cloud_steps"] == 0  # hold_last_point_cloud is on; reset's cloud has the cube
+    assert result["scenes"][scene]["held_point_cloud_steps"] == 0

@@ -175,7 +175,8 @@ def main(argv=None) -> int:
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),
                              crop_high=tuple(args.crop_high), remove_robot_points=args.remove_robot_points,
-                             hold_last_point_cloud=args.hold_last_point_cloud, variant=variant, object_state=args.object_state)
+                             hold_last_point_cloud=args.hold_last_point_cloud, variant=variant,
+                             object_state=args.object_state)
                    for task in args.tasks]
         spec = DatasetSpec(name=args.name, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
                            state_dim=configs[0].state_dim,
