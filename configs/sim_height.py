@@ -2,7 +2,9 @@
 (`:train_vlm`) the same pair with the VLM trained too, all from the shipped 2D policy, on TransferCube demos whose
 platform height varies per episode.
 
-NOT YET RUN: no training time or result is claimed for these recipes, and the demos below have not been made.
+Result (experiments/sim/README.md, "The height scene (issue 24): PointVLA against its equal-budget control";
+AMD EPYC, 2 cores): the recipe 74/150 (49%) at drawn heights, its control 14/150 (9%), paired p = 2.2e-14; 4000
+steps each from export_2d, 56 and 40 min side by side. `:train_vlm` and its control: not yet run.
 
 The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
 -0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
@@ -12,12 +14,13 @@ before lifting (`Variant.pick_slide`). Measured there before training (scripted 
 constant height for every episode: 0, 100 or 125 mm) 20/60. In the old 0-100 mm scene a blind planner at 50 mm
 succeeded 18/20 at 20, 50 and 80 mm.
 
-    # demos: the family above, the arms' points removed (2 episodes took 304 s at load 5-6 but 39 s of CPU:
-    # experiments/sim/README.md, "Demos and the commands of the arms"; 100 not yet made)
+    # demos: the family above, the arms' points removed, an empty crop holding the episode's last cloud
+    # (100 demos of 104 attempts in 28 min)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
         --variant height_range --platform-height-range 0 0.2 --platform-height-modes 3 \
         --platform-height-jitter 0.005 --platform-margin -0.01 --pick-slide 0.06 \
-        --remove-robot-points --depth-size 240 320 --output /tmp/sim_demos_height --name aloha_sim_height
+        --remove-robot-points --hold-last-point-cloud --depth-size 240 320 --output /tmp/sim_demos_height \
+        --name aloha_sim_height
     python train.py --config configs/sim_height.py               # PointVLA: /tmp/pointvla_sim_height/export
     python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
     python eval.py --config configs/sim_height.py --config.checkpoint=/tmp/pointvla_sim_height/export
@@ -46,8 +49,8 @@ The recipe (the paper's skip-block section: the pre-trained model is not retrain
 Overrides that matter: --config.num_steps, --config.data.datasets.main.path, --config.model.expert.inject_blocks,
 --config.eval.sim.first_seed=N, --config.eval.sim.variants="('height',)" with
 --config.eval.sim.platform_heights="(0.05, 0.15)" (metres; fixed heights on the same post, e.g. between the modes,
-where no demo is) instead of the default "('height_range',)". The default evaluation: 50 episodes of the demos'
-family, each at the height its seed draws (about a third per mode), seeds 4300000-4300049, which no demo has
+where no demo is) instead of the default "('height_range',)". The default evaluation: 150 episodes of the demos'
+family, each at the height its seed draws (about a third per mode), seeds 4300000-4300149, which no demo has
 (make_demos' seeds are 0-199 at --seed 0).
 """
 
@@ -104,7 +107,7 @@ def get_config(arg=None):
     sim.depth_size = (240, 320)
     sim.remove_robot_points = True
     sim.hold_last_point_cloud = True
-    config.num_episodes = 50
+    config.num_episodes = 150  # >= 100 paired episodes (issue 24)
 
     if "control" in options:
         config.model.expert.inject_blocks = ()

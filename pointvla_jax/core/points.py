@@ -62,8 +62,8 @@ def check_point_cloud(points, mask=None, *, point_dim: int | None = None, name: 
             raise PointCloudError(f"{name} has {shape[-1]} channels per point, expected {channels} (xyz or xyz+rgb)")
         raise PointCloudError(f"{name}: expected shape (N, {channels}) or (batch, N, {channels}), got {shape}")
     if shape[-2] == 0:
-        raise EmptyPointCloudError(f"{name} is empty: shape {shape} holds no points (an empty point cloud cannot "
-                              "be sampled or encoded)")
+        raise EmptyPointCloudError(f"{name} is empty: shape {shape} holds no points (an empty point cloud "
+                                   "cannot be sampled or encoded)")
     if mask is not None and tuple(mask.shape) != shape[:-1]:
         raise PointCloudError(f"{name}: mask has shape {tuple(mask.shape)}, expected {shape[:-1]}")
     if _is_traced(points) or _is_traced(mask):

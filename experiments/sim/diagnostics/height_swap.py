@@ -154,8 +154,8 @@ def plot(summary: dict, path: str) -> None:
     axes.bar(x + 0.2, demo, 0.4, label="|demo h - demo h'|")
     axes.set_xticks(x, [f"frame {f}" for f in frames])
     axes.set_ylabel("mean |difference| (joint units)")
-    axes.set_title(f"{os.path.basename(os.path.normpath(summary['export']))}: {summary['swap']} from 100 mm away",
-                   fontsize=9)
+    export = os.path.normpath(summary["export"]).split(os.sep)
+    axes.set_title(f"{os.path.join(*export[-2:])}: {summary['swap']} from 100 mm away", fontsize=9)
     axes.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
