@@ -61,7 +61,7 @@ import ml_collections
 from configs import sim_2d
 from pointvla_jax.cli.config import parse_config_arg
 
-OPTIONS = ("control", "train_vlm", "smoke")
+OPTIONS = ("control", "constant_points", "train_vlm", "smoke")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
 DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
@@ -77,6 +77,9 @@ def get_config(arg=None):
     """`configs/sim_height.py[:EXPORT][,OPTION...]`, OPTIONS (comma-separated, any order):
 
       control    the equal-budget 2D control: the expert's final layer alone trained, no point branch
+      constant_points  the equal-capacity control: PointVLA's recipe, its trainable parts and budget, but the
+                 point encoder reads one constant point (`model.expert.point_input="constant"`), so the
+                 injectors add what the action tokens alone tell them. Own workdir, output_dir
       train_vlm  the VLM trained too (configs/sim_pointvla.py's split: the expert frozen but its final layer and
                  the injector); with control, its control (the VLM and the final layer). Own workdir, output_dir
       smoke      the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
@@ -114,6 +117,12 @@ def get_config(arg=None):
         config.freeze.trainable = ("expert/final_layer/*",)
         config.workdir = "/tmp/pointvla_sim_height_2d"
         config.output_dir = "/tmp/sim_eval_height_2d"
+    if "constant_points" in options:
+        if "control" in options:
+            raise ValueError("configs/sim_height.py: 'constant_points' is a control of its own; drop 'control'")
+        config.model.expert.point_input = "constant"
+        config.workdir += "_constant"
+        config.output_dir += "_constant"
     if "train_vlm" in options:
         # The variant that trains the VLM beside the paper's recipe: the image path adapts as well.
         del config["freeze"]

@@ -1,5 +1,6 @@
 """The point injector: exact 2D behaviour at init, per-sample masking, input validation."""
 
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -71,6 +72,28 @@ def test_trained_injector_changes_output_only_where_points_exist(tiny_point_para
     assert float(jnp.abs(out_moved[0] - out[0]).max()) > 1e-5
 
 
+def test_constant_point_input_keeps_the_injector_but_reads_no_scene(tiny_point_params, tiny_point_config,
+                                                                     tiny_config):
+    """point_input="constant", the equal-capacity control: the same parameters add to the same blocks, but
+    every cloud reads as one point at the origin (and a sample without valid points still gets nothing)."""
+    constant = dataclasses.replace(tiny_point_config, point_input="constant")
+    noisy, t, cond, state, points = batch_inputs()
+    params = perturbed(tiny_point_params)
+    mask = np.ones(points.shape[:2], bool)
+    mask[1] = False
+    out = jitted_expert(constant)(params, noisy, t, cond, state, points, mask)
+    moved = points.copy()
+    moved[:, :, 2] += 0.5
+    np.testing.assert_array_equal(np.asarray(jitted_expert(constant)(params, noisy, t, cond, state, moved, mask)),
+                                  np.asarray(out))
+    origin = np.zeros((3, 1, 3), np.float32)
+    at_origin = jitted_expert(tiny_point_config)(params, noisy, t, cond, state, origin, None)
+    np.testing.assert_allclose(np.asarray(out)[[0, 2]], np.asarray(at_origin)[[0, 2]], rtol=0, atol=1e-6)
+    vanilla = jitted_expert(tiny_config)(vanilla_part(params), noisy, t, cond, state)
+    np.testing.assert_array_equal(np.asarray(out[1]), np.asarray(vanilla[1]))
+    assert float(jnp.abs(out[0] - vanilla[0]).max()) > 1e-4
+
+
 def test_bad_inputs_raise_clear_errors(tiny_point_params, tiny_point_config, tiny_config):
     noisy, t, cond, state, points = batch_inputs()
     model = ScaleDP(tiny_point_config)
@@ -119,6 +142,8 @@ def test_config_errors():
         ScaleDPConfig(depth=4, width=60, num_heads=8)
     with pytest.raises(ValueError, match="point_dim"):
         ScaleDPConfig(depth=4, width=64, num_heads=4, point_dim=4)
+    with pytest.raises(ValueError, match=r"point_input must be one of \('cloud', 'constant'\), got 'zeros'"):
+        ScaleDPConfig(depth=4, width=64, num_heads=4, point_input="zeros")
 
 
 def test_injector_is_small_next_to_scaledp_h():

@@ -38,6 +38,7 @@ from pointvla_jax.models.remat import remat_block
 # What the models compute in (parameters stay float32): the expert's `dtype` and the VLM's `vlm_dtype`.
 COMPUTE_DTYPES = ("float32", "bfloat16")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+POINT_INPUTS = ("cloud", "constant")
 SCALEDP_SIZES = {
     "ScaleDP_H": dict(depth=32, width=1280, num_heads=16),
     "ScaleDP_L": dict(depth=24, width=1024, num_heads=16),
@@ -69,6 +70,10 @@ class ScaleDPConfig:
     point_stages: int = 4
     injector_bottleneck_dim: int = 32
     injector_hidden_dim: int | None = None  # adapter MLP width; None = width // 2
+    # What the point encoder reads: the observation's cloud, or ("constant", an ablation) the same cloud for
+    # every sample (one point at the origin), so the injector trains and adds as in PointVLA with every
+    # parameter it has, but carries nothing of the scene: a control of equal capacity.
+    point_input: str = "cloud"
     # Compute dtype of matmuls ("float32" or "bfloat16"); parameters stay float32.
     dtype: str = "float32"
     # What the network outputs: DexVLA's checkpoints predict the noise ("epsilon"). "sample" (the clean
@@ -102,6 +107,8 @@ class ScaleDPConfig:
         if isinstance(self.num_train_timesteps, bool) or not isinstance(self.num_train_timesteps, int) \
                 or self.num_train_timesteps < 1:
             raise ValueError(f"num_train_timesteps must be a positive integer, got {self.num_train_timesteps!r}")
+        if self.point_input not in POINT_INPUTS:
+            raise ValueError(f"point_input must be one of {POINT_INPUTS}, got {self.point_input!r}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
 
@@ -303,6 +310,10 @@ class ScaleDP(nn.Module):
     def encode_points(self, points: Float[Array, "B N C"], points_mask: Bool[Array, "B N"] | None = None
                       ) -> tuple[Float[Array, "B D"], Bool[Array, " B"]]:
         check_expert_points(self.config, points, points_mask)
+        if self.config.point_input == "constant":  # a sample without valid points still gets no addend
+            has_points = jnp.ones(points.shape[:1], bool) if points_mask is None else jnp.any(points_mask, axis=1)
+            embedding, _ = self.injector.encode(jnp.zeros((points.shape[0], 1, points.shape[2]), points.dtype), None)
+            return embedding, has_points
         return self.injector.encode(points, points_mask)
 
     def context(self, timesteps: Int[Array, " B"] | Int[Array, "steps 1"], cond: Float[Array, "B C"],

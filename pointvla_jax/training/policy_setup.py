@@ -6,7 +6,7 @@ Config sections read here (see `configs/tiny.py` for every key):
   processor.*                tokenizer directory, camera sizes, sequence length
   init_checkpoint            a `save_pointvla` directory (converted DexVLA or an export) to start from;
                              its VLM and expert sizes win, `model.expert.inject_blocks` / `point_dim`
-                             add (or keep) the point branch
+                             add (or keep) the point branch, `model.expert.point_input` what it reads
   freeze                     "pointvla" (the paper's), "none", or a ConfigDict of frozen / trainable globs
   model.lora_*               LoRA on the LM (models/lora.py): an init_checkpoint gets fresh adapters
 """
@@ -90,8 +90,11 @@ def initial_policy(config: ml_collections.ConfigDict, processor: VLAProcessor, r
         raise ValueError(f"{config.init_checkpoint}'s expert predicts {loaded.config.expert.prediction_type!r}, "
                          f"config.model.expert.prediction_type is {wanted_prediction!r}: set "
                          f"--config.model.expert.prediction_type={loaded.config.expert.prediction_type}")
+    # What the point encoder reads is the run's choice (the equal-capacity control's "constant"); a config
+    # without the key keeps the checkpoint's.
     expert = dataclasses.replace(loaded.config.expert, inject_blocks=tuple(want.inject_blocks),
-                                 point_dim=want.point_dim, dtype=want.get("dtype", "float32"))
+                                 point_dim=want.point_dim, dtype=want.get("dtype", "float32"),
+                                 point_input=want.get("point_input", loaded.config.expert.point_input))
     has_injector = "injector" in params["expert"]
     if has_injector and loaded.config.expert.inject_blocks != expert.inject_blocks:
         raise ValueError(f"{config.init_checkpoint} injects into blocks {loaded.config.expert.inject_blocks}, "
