@@ -35,6 +35,31 @@ def test_recipe_and_control_train_the_parts_they_name():
     assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir
 
 
+def test_constant_points_control_differs_from_the_recipe_by_what_the_encoder_reads_alone():
+    recipe, constant = sim_height.get_config(), sim_height.get_config("constant_points")
+    assert constant.model.expert.point_input == "constant" and "point_input" not in recipe.model.expert
+    assert constant.model.expert.inject_blocks == recipe.model.expert.inject_blocks
+    assert constant.freeze.to_dict() == recipe.freeze.to_dict()  # the same trainable parts: equal capacity
+    for key in ("num_steps", "batch_size", "init_checkpoint", "num_episodes"):
+        assert constant[key] == recipe[key], key
+    assert constant.eval.sim.to_dict() == recipe.eval.sim.to_dict()
+    assert constant.workdir != recipe.workdir and constant.output_dir != recipe.output_dir
+    with pytest.raises(ValueError, match="'constant_points' is a control of its own"):
+        sim_height.get_config("constant_points,control")
+
+
+def test_constant_points_reaches_the_policy_initialised_from_the_2d_export():
+    """The init checkpoint's sizes win, but what the encoder reads is the run's (`training.policy_setup`)."""
+    import jax
+
+    from pointvla_jax.training.policy_setup import initial_policy
+
+    for option, point_input in (("", "cloud"), ("constant_points", "constant")):
+        model, params = initial_policy(sim_height.get_config(option), None, jax.random.PRNGKey(0))
+        assert model.config.expert.point_input == point_input
+        assert model.config.expert.inject_blocks == sim_height.INJECT_BLOCKS and "injector" in params["expert"]
+
+
 def test_train_vlm_arm_and_its_control_differ_from_the_recipe_by_the_vlm_alone():
     vlm, vlm_control = sim_height.get_config("train_vlm"), sim_height.get_config("train_vlm,control")
     recipe = sim_height.get_config()
