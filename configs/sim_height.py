@@ -3,8 +3,9 @@
 platform height varies per episode.
 
 Result (experiments/sim/README.md, "The height scene (issue 24): PointVLA against its equal-budget control";
-AMD EPYC, 2 cores): the recipe 74/150 (49%) at drawn heights, its control 14/150 (9%), paired p = 2.2e-14; 4000
-steps each from export_2d, 56 and 40 min side by side. `:train_vlm` and its control: not yet run.
+AMD EPYC, 2 cores): the recipe 74/150 (49%) at drawn heights, its control 14/150 (9%, paired p = 2.2e-14),
+`:constant_points` 10/150 (7%, p = 1.8e-15); 4000 steps each from export_2d: 56 and 40 min side by side, 25 min
+alone. `:train_vlm` and its control: not yet run.
 
 The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
 -0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
