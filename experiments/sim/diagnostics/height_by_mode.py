@@ -5,8 +5,8 @@
 
 The first run is the reference. Each episode's mode is its platform height rounded to the scene's nearest
 mode (0, 100 or 200 mm). Per mode and model: successes / episodes with the 95% Wilson interval; per mode and
-model against the reference, paired by seed: both, only the reference, only the model, neither, and the
-exact two-sided McNemar p-value. Writes OUTPUT/by_mode.json and OUTPUT/by_mode.png.
+model against the reference, paired by seed (`eval.compare.paired_row`): both, only the reference, only the
+model, neither, and the exact two-sided McNemar p-value. Writes OUTPUT/by_mode.json and OUTPUT/by_mode.png.
 """
 
 import argparse
@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from pointvla_jax.eval.compare import mcnemar_exact_p_value, wilson_interval
+from pointvla_jax.eval.compare import paired_row, wilson_interval
 
 MODES_MM = (0, 100, 200)
 
@@ -51,19 +51,14 @@ def main(argv=None) -> int:
         picked = [s for s in seeds if mode == "all" or mode_of(episodes[reference][s]["platform_height"]) == mode]
         row = {"episodes": len(picked), "models": {}}
         for name in runs:
-            success = np.array([episodes[name][s]["success"] for s in picked], bool)
-            low, high = wilson_interval(int(success.sum()), len(picked))
-            row["models"][name] = {"successes": int(success.sum()), "interval": [low, high]}
+            successes = sum(bool(episodes[name][s]["success"]) for s in picked)
+            row["models"][name] = {"successes": successes, "interval": list(wilson_interval(successes, len(picked)))}
             if name != reference:
-                base = np.array([episodes[reference][s]["success"] for s in picked], bool)
-                only_reference, only_model = int((base & ~success).sum()), int((~base & success).sum())
-                row["models"][name]["paired"] = {
-                    "both": int((base & success).sum()), f"only_{reference}": only_reference,
-                    f"only_{name}": only_model, "neither": int((~base & ~success).sum()),
-                    "mcnemar_p": mcnemar_exact_p_value(only_reference, only_model)}
+                row["models"][name]["paired"] = paired_row({"episodes": [episodes[reference][s] for s in picked]},
+                                                           {"episodes": [episodes[name][s] for s in picked]})
         result["modes"][str(mode)] = row
         cells = "  ".join(f"{name} {m['successes']}/{len(picked)} ({m['interval'][0]:.2f}-{m['interval'][1]:.2f})"
-                          + (f" p={m['paired']['mcnemar_p']:.2g}" if "paired" in m else "")
+                          + (f" p={m['paired']['p_value']:.2g}" if "paired" in m else "")
                           for name, m in row["models"].items())
         print(f"{mode if mode == 'all' else f'{mode} mm'}: {cells}")
     os.makedirs(args.output, exist_ok=True)
