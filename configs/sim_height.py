@@ -3,9 +3,9 @@
 platform height varies per episode.
 
 Result (experiments/sim/README.md, "The height scene (issue 24): PointVLA against its equal-budget control";
-AMD EPYC, 2 cores): the recipe 74/150 (49%) at drawn heights, its control 14/150 (9%, paired p = 2.2e-14),
-`:constant_points` 10/150 (7%, p = 1.8e-15); 4000 steps each from export_2d: 56 and 40 min side by side, 25 min
-alone. `:train_vlm` and its control: not yet run.
+AMD EPYC, 2 cores): 8000 steps each from export_2d (92 and 73 min side by side), the recipe 117/150 (78%, 71-84%)
+at drawn heights, its control 7/150 (5%, paired p = 1.5e-33): the shipped experiments/sim/export_height_pointvla
+and export_height_2d. At 4000 steps 74/150 against 14/150, `:constant_points` 10/150. `:train_vlm`: not yet run.
 
 The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
 -0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
@@ -26,6 +26,11 @@ succeeded 18/20 at 20, 50 and 80 mm.
     python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
     python eval.py --config configs/sim_height.py --config.checkpoint=/tmp/pointvla_sim_height/export
     python eval.py --config configs/sim_height.py:control --config.checkpoint=/tmp/pointvla_sim_height_2d/export
+    # the shipped exports of that run, on other seeds or heights:
+    python eval.py --config configs/sim_height.py --config.checkpoint=experiments/sim/export_height_pointvla \
+        --config.eval.sim.first_seed=5000000
+    python eval.py --config configs/sim_height.py:control --config.checkpoint=experiments/sim/export_height_2d \
+        --config.eval.sim.variants="('height',)" --config.eval.sim.platform_heights="(0.06, 0.08)"
     python train.py --config configs/sim_height.py:train_vlm           # /tmp/pointvla_sim_height_vlm/export
     python train.py --config configs/sim_height.py:train_vlm,control   # /tmp/pointvla_sim_height_2d_vlm/export
     python -m pointvla_jax.eval.compare control=/tmp/sim_eval_height_2d PointVLA=/tmp/sim_eval_height \
@@ -91,7 +96,7 @@ def get_config(arg=None):
     config.init_checkpoint = init_checkpoint or DEFAULT_INIT_CHECKPOINT
     config.workdir = "/tmp/pointvla_sim_height"
     config.output_dir = "/tmp/sim_eval_height"
-    config.num_steps = 4000
+    config.num_steps = 8000  # 4000 gave 74/150 (experiments/sim/README.md)
     config.data.datasets.main.path = DEMOS
 
     config.data.point_cloud.num_points = 256

@@ -35,6 +35,24 @@ def test_recipe_and_control_train_the_parts_they_name():
     assert pointvla.workdir != control.workdir and pointvla.output_dir != control.output_dir
 
 
+@pytest.mark.parametrize("option, export", [("", "export_height_pointvla"), ("control", "export_height_2d")])
+def test_shipped_height_exports_read_what_their_config_feeds_them(option, export):
+    """The shipped exports of the range experiment (experiments/sim/README.md) match the config that evaluates
+    them: the same camera and, for PointVLA, the config's crop, point count and sampling; the control no cloud."""
+    config = sim_height.get_config(option or None)
+    with open(os.path.join(REPO, "experiments", "sim", export, "policy.json")) as f:
+        metadata = json.load(f)
+    assert metadata["cameras"] == {camera: list(size) for camera, size in config.data.cameras.items()}
+    points = metadata.get("point_cloud")
+    if option == "control":
+        assert points is None and config.model.expert.inject_blocks == ()
+    else:
+        wanted = config.data.point_cloud
+        for key in ("num_points", "point_dim", "sampling"):
+            assert points[key] == wanted[key], key
+        assert (tuple(points["crop_low"]), tuple(points["crop_high"])) == (wanted.crop_low, wanted.crop_high)
+
+
 def test_constant_points_control_differs_from_the_recipe_by_what_the_encoder_reads_alone():
     recipe, constant = sim_height.get_config(), sim_height.get_config("constant_points")
     assert constant.model.expert.point_input == "constant" and "point_input" not in recipe.model.expert

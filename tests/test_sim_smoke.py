@@ -62,15 +62,26 @@ def test_demos_train_and_one_closed_loop_episode(tmp_path, demos):
     assert 0 <= episode["stages_completed"] <= 4
 
 
-@pytest.mark.parametrize("config, export", [("sim_2d.py", "export_2d"), ("sim_pointvla.py", "export_pointvla")])
-def test_shipped_export_runs_in_closed_loop(tmp_path, config, export):
-    """experiments/sim/README.md's exports load and act through eval.py with their configs, as shipped."""
+@pytest.mark.parametrize("config, export, scene", [
+    ("sim_2d.py", "export_2d", "standard"), ("sim_pointvla.py", "export_pointvla", "standard"),
+    ("sim_height.py", "export_height_pointvla", None)])
+def test_shipped_export_runs_in_closed_loop(tmp_path, config, export, scene):
+    """experiments/sim/README.md's exports load and act through eval.py with their configs, as shipped (`scene`
+    None: the config's own scene; the height export in its height family, its cloud cropped of the arms)."""
     run = command_runner(tmp_path)
+    scene_override = [] if scene is None else [f"--config.eval.sim.variants=('{scene}',)"]
     run("eval.py", "--config", os.path.join(REPO, "configs", config),
         f"--config.checkpoint={os.path.join(REPO, 'experiments', 'sim', export)}",
         f"--config.output_dir={tmp_path / 'eval'}", "--config.num_episodes=1", "--config.eval.sim.max_steps=30",
-        "--config.eval.sim.variants=('standard',)")
+        *scene_override)
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())
-    assert result["complete"] and result["uses_point_cloud"] == (export == "export_pointvla")
-    episode, = result["scenes"]["transfer_cube/standard"]["episodes"]
+    assert result["complete"] and result["uses_point_cloud"] == (export != "export_2d")
+    (name, scene_result), = result["scenes"].items()
+    if scene:
+        assert name == f"transfer_cube/{scene}"
+    else:
+        assert name.startswith("transfer_cube/height_0-200mm")
+    episode, = scene_result["episodes"]
     assert episode["length"] == 30 and episode["num_queries"] == 2  # 25 actions executed per chunk
+    if scene is None:
+        assert episode["seed"] == 4_300_000 and abs(episode["platform_height"] - 0.1) <= 0.005  # mode seed % 3
