@@ -53,6 +53,9 @@ class PointInjector(nn.Module):
     bottleneck_dim: int = 32
     adapter_hidden_dim: int | None = None
     dtype: jnp.dtype = jnp.float32
+    # False: the equal-capacity ablation (`ScaleDPConfig.point_input="constant"`): the encoder reads one point
+    # at the origin for every sample, so the injector adds with every parameter but nothing of the scene.
+    read_scene: bool = True
 
     def setup(self):
         self.point_encoder = MultiStagePointEncoder(self.point_hidden_dim, self.point_out_dim, self.point_stages,
@@ -67,7 +70,10 @@ class PointInjector(nn.Module):
     def encode(self, points: Float[Array, "B N C"], mask: Bool[Array, "B N"] | None
                ) -> tuple[Float[Array, "B D"], Bool[Array, " B"]]:
         """The projected scene embedding (B, D) and whether each sample has any valid point (B,)."""
-        scene = self.point_encoder(points, mask)
+        if self.read_scene:
+            scene = self.point_encoder(points, mask)
+        else:
+            scene = self.point_encoder(jnp.zeros((points.shape[0], 1, points.shape[2]), points.dtype), None)
         has_points = jnp.ones(points.shape[:1], bool) if mask is None else jnp.any(mask, axis=1)
         return self.point_proj(scene), has_points
 

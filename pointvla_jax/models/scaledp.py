@@ -310,10 +310,6 @@ class ScaleDP(nn.Module):
     def encode_points(self, points: Float[Array, "B N C"], points_mask: Bool[Array, "B N"] | None = None
                       ) -> tuple[Float[Array, "B D"], Bool[Array, " B"]]:
         check_expert_points(self.config, points, points_mask)
-        if self.config.point_input == "constant":  # a sample without valid points still gets no addend
-            has_points = jnp.ones(points.shape[:1], bool) if points_mask is None else jnp.any(points_mask, axis=1)
-            embedding, _ = self.injector.encode(jnp.zeros((points.shape[0], 1, points.shape[2]), points.dtype), None)
-            return embedding, has_points
         return self.injector.encode(points, points_mask)
 
     def context(self, timesteps: Int[Array, " B"] | Int[Array, "steps 1"], cond: Float[Array, "B C"],
@@ -391,7 +387,7 @@ def point_injector(config: ScaleDPConfig) -> PointInjector:
     """The injector module a config describes (unbound)."""
     return PointInjector(config.inject_blocks, config.width, config.point_hidden_dim, config.point_out_dim,
                          config.point_stages, config.injector_bottleneck_dim, config.injector_hidden_dim,
-                         dtype=config.compute_dtype)
+                         dtype=config.compute_dtype, read_scene=config.point_input == "cloud")
 
 
 def init_injector(config: ScaleDPConfig, rng: jax.Array) -> dict:
