@@ -5,7 +5,9 @@ platform height varies per episode.
 Result (experiments/sim/README.md, "The height scene (issue 24): PointVLA against its equal-budget control";
 AMD EPYC, 2 cores): 8000 steps each from export_2d (92 and 73 min side by side), the recipe 117/150 (78%, 71-84%)
 at drawn heights, its control 7/150 (5%, paired p = 1.5e-33): the shipped experiments/sim/export_height_pointvla
-and export_height_2d. At 4000 steps 74/150 against 14/150, `:constant_points` 10/150. `:train_vlm`: not yet run.
+and export_height_2d. At 4000 steps 74/150 against 14/150, `:constant_points` 10/150. `:single_height` (trained on
+the table, 4000 steps): 71/100 against 59/100 on the 52 mm block, 87 against 78 on the table (the paper's claim not
+reproduced). `:train_vlm`: not yet run.
 
 The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
 -0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
@@ -67,10 +69,13 @@ import ml_collections
 from configs import sim_2d
 from pointvla_jax.cli.config import parse_config_arg
 
-OPTIONS = ("control", "constant_points", "train_vlm", "smoke")
+OPTIONS = ("control", "constant_points", "train_vlm", "single_height", "smoke")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
 DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
+SINGLE_HEIGHT_DEMOS = "/tmp/sim_demos_single/aloha_sim_single/1.0.0"
+SINGLE_HEIGHT_TEST = 0.052  # metres: the paper's test foam (3 mm in its demos; the table itself in ours)
+SINGLE_HEIGHT_STEPS = 4000
 # The demos' scene (make_demos' flags of the same names): metres.
 SCENE = dict(platform_height_range=(0.0, 0.2), platform_height_modes=3, platform_height_jitter=0.005,
              platform_margin=-0.01, pick_slide=0.06)
@@ -88,6 +93,10 @@ def get_config(arg=None):
                  injectors add what the action tokens alone tell them. Own workdir, output_dir
       train_vlm  the VLM trained too (configs/sim_pointvla.py's split: the expert frozen but its final layer and
                  the injector); with control, its control (the VLM and the final layer). Own workdir, output_dir
+      single_height  the paper's Height Adaptability experiment: trained on demos at one height (the cube on
+                 the table, `make_demos --variant standard`), evaluated there and on a platform of the cube's
+                 footprint 52 mm high (`variants=("standard", "height")`), 100 episodes each, no pick slide;
+                 4000 steps (the demos are the scene export_2d learnt). Own workdir, output_dir
       smoke      the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
                  episode at 100 mm; for make_demos data made with `--cameras top --image-size 48 64`
     """
@@ -135,6 +144,14 @@ def get_config(arg=None):
         config.freeze = "pointvla"
         config.workdir += "_vlm"
         config.output_dir += "_vlm"
+    if "single_height" in options:
+        config.data.datasets.main.path = SINGLE_HEIGHT_DEMOS
+        config.num_steps = SINGLE_HEIGHT_STEPS
+        sim.variants, sim.platform_heights = ("standard", "height"), (SINGLE_HEIGHT_TEST,)
+        sim.platform_margin, sim.pick_slide = 0.0, 0.0  # a block under the cube, as the paper's foam
+        config.num_episodes = 100
+        config.workdir += "_single"
+        config.output_dir += "_single"
     if "smoke" in options:
         config.workdir += "_smoke"
         config.output_dir += "_smoke"

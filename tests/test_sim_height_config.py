@@ -91,6 +91,27 @@ def test_train_vlm_arm_and_its_control_differ_from_the_recipe_by_the_vlm_alone()
     assert len({c.output_dir for c in (vlm, vlm_control, recipe)}) == 3
 
 
+def test_single_height_arms_train_at_one_height_and_test_on_the_papers_52_mm():
+    """The paper's Height Adaptability row: the recipe and its control, trained on one-height demos, evaluated at
+    the training height and on a 52 mm block of the cube's footprint, the same seeds for both."""
+    from pointvla_jax.eval.config import scene_variants
+
+    single, single_control = sim_height.get_config("single_height"), sim_height.get_config("single_height,control")
+    recipe = sim_height.get_config()
+    assert single.data.datasets.main.path == single_control.data.datasets.main.path == sim_height.SINGLE_HEIGHT_DEMOS
+    assert single.freeze.to_dict() == recipe.freeze.to_dict()
+    assert single.model.expert.inject_blocks == sim_height.INJECT_BLOCKS
+    assert not single_control.model.expert.inject_blocks
+    for key in ("num_steps", "batch_size", "init_checkpoint", "num_episodes"):
+        assert single[key] == single_control[key], key
+    assert single.eval.sim.to_dict() == single_control.eval.sim.to_dict()
+    variants = scene_variants(single)
+    assert [(v.kind, v.platform_height) for v in variants] == [("standard", 0.0), ("height", 0.052)]
+    assert all(v.platform_margin == 0.0 and v.pick_slide == 0.0 for v in variants)
+    assert len({c.workdir for c in (single, single_control, recipe)}) == 3
+    assert len({c.output_dir for c in (single, single_control, recipe)}) == 3
+
+
 @pytest.fixture(scope="module")
 def height_demos(tmp_path_factory):
     """One height_range demo, arms' points removed, shared by both arms' smoke runs: (dataset path, shared dir)."""
