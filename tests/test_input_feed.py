@@ -118,9 +118,11 @@ def test_wait_seconds_counts_the_time_blocked_on_input():
         list(inline)
     assert inline.wait_seconds >= 6 * 0.05  # serial: every transform is waited for
 
-    with InputFeed(range(6), lambda: slow, workers=3, ahead=3, name="overlapped") as feed:
+    # ahead covers the 5 items left, so after a step long enough for 3 workers to prepare them all (0.1 s of
+    # work; 1 s leaves room for a loaded machine) nothing is waited for but the hand-over.
+    with InputFeed(range(6), lambda: slow, workers=3, ahead=5, name="overlapped") as feed:
         next(feed)
-        time.sleep(0.5)  # a step long enough for the workers to get ahead
+        time.sleep(1.0)
         waited = feed.wait_seconds
         rest = list(feed)
     assert rest == [1, 2, 3, 4, 5]
