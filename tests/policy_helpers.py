@@ -14,6 +14,18 @@ from pointvla_jax.policy.export import spec_from_config
 from pointvla_jax.training.policy_setup import initial_policy, make_processor
 
 
+def shallow_tiny_config():
+    """configs/tiny.py with one LM layer and a 2-block expert (points into block 1), for tests that compile train
+    steps: what they compare (layouts, accumulation, remat and attention options, freezing, LoRA) does not depend
+    on depth, and a train step's compile time grows with the layers."""
+    from configs.tiny import get_config
+
+    config = get_config()
+    config.model.vlm.text.num_hidden_layers = 1
+    config.model.expert.depth, config.model.expert.inject_blocks = 2, (1,)
+    return config
+
+
 def random_policy(config, processor_dir: str, seed: int = 0):
     """(processor, model, float32 params) of `config` (a training ConfigDict) from scratch, with a tiny
     tokenizer trained on the synthetic task's texts into `processor_dir`."""

@@ -10,10 +10,9 @@ import ml_collections
 import numpy as np
 import optax
 import pytest
-from policy_helpers import random_policy, synthetic_raw_batch
+from policy_helpers import random_policy, shallow_tiny_config, synthetic_raw_batch
 
 from configs import pointvla as pointvla_config
-from configs.tiny import get_config
 from pointvla_jax.core.diffusion import masked_epsilon_sse, training_draws, training_target
 from pointvla_jax.data import synthetic
 from pointvla_jax.models.lora import LORA_A, LORA_B, add_lora, has_lora
@@ -37,8 +36,8 @@ BATCH, STEPS = 4, 4
 
 
 def recipe_config(recipe: str | None, lora_rank: int = 4) -> ml_collections.ConfigDict:
-    """configs/tiny.py with the freeze, LoRA and storage keys of a configs/pointvla.py recipe."""
-    config = pointvla_config.apply_recipe(get_config(), recipe)
+    """The shallow tiny config with the freeze, LoRA and storage keys of a configs/pointvla.py recipe."""
+    config = pointvla_config.apply_recipe(shallow_tiny_config(), recipe)
     config.frozen_param_dtype = "bfloat16"
     config.optimizer.learning_rate, config.optimizer.warmup_steps, config.optimizer.decay = 3e-3, 0, "constant"
     if config.model.lora_rank:
@@ -48,8 +47,8 @@ def recipe_config(recipe: str | None, lora_rank: int = 4) -> ml_collections.Conf
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    """A random tiny policy without LoRA, its processor and a few training batches."""
-    config = get_config()
+    """A random shallow tiny policy without LoRA, its processor and a few training batches."""
+    config = shallow_tiny_config()
     processor_dir = str(tmp_path_factory.mktemp("processor"))
     config.processor.path = processor_dir
     processor, model, params = random_policy(config, processor_dir)

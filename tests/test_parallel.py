@@ -8,9 +8,8 @@ means would not (`test_loss_is_the_global_mean`).
 import jax
 import numpy as np
 import pytest
-from policy_helpers import random_policy, synthetic_raw_batch
+from policy_helpers import random_policy, shallow_tiny_config, synthetic_raw_batch
 
-from configs.tiny import get_config
 from pointvla_jax.core.diffusion import dexvla_scheduler, training_draws
 from pointvla_jax.models.pointvla import pointvla_loss, pointvla_loss_terms
 from pointvla_jax.policy.batches import flatten_images, policy_batch
@@ -26,19 +25,9 @@ REASONINGS = ["", "The red box is on the table.", "The", "The red box", "", "The
 VALID_STEPS = [10, 7, 10, 3, 9, 10, 5, 8]  # the chunk's unpadded steps per row
 
 
-def parallel_config():
-    """configs/tiny.py with one LM layer and a 2-block expert (points into block 1): what these tests compare
-    (layouts, accumulation, remat and attention options) does not depend on depth, and each of them compiles a
-    train step, which takes time in proportion to the layers."""
-    config = get_config()
-    config.model.vlm.text.num_hidden_layers = 1
-    config.model.expert.depth, config.model.expert.inject_blocks = 2, (1,)
-    return config
-
-
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    config = parallel_config()
+    config = shallow_tiny_config()
     processor_dir = str(tmp_path_factory.mktemp("processor"))
     config.processor.path = processor_dir
     processor, model, params = random_policy(config, processor_dir)
@@ -153,7 +142,7 @@ def test_state_is_created_in_its_shardings(setup):
     from pointvla_jax.training.initial_state import random_params, training_setup
 
     model = setup["model"]
-    built = training_setup(parallel_config(), model, random_params(model.config, jax.random.PRNGKey(0)))
+    built = training_setup(shallow_tiny_config(), model, random_params(model.config, jax.random.PRNGKey(0)))
     placement = JitPlacement(sharding.make_mesh(fsdp=4), built.abstract_state, min_shard_bytes=1024)
     state = placement.create_state(built.init_state)
     leaves, shardings = jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(placement.state_shardings)
