@@ -7,7 +7,8 @@ AMD EPYC, 2 cores): 8000 steps each from export_2d (92 and 73 min side by side),
 at drawn heights, its control 7/150 (5%, paired p = 1.5e-33): the shipped experiments/sim/export_height_pointvla
 and export_height_2d. At 4000 steps 74/150 against 14/150, `:constant_points` 10/150. `:single_height` (trained on
 the table, 4000 steps): 71/100 against 59/100 on the 52 mm block, 87 against 78 on the table (the paper's claim not
-reproduced). `:train_vlm`: not yet run.
+reproduced). `:photo` (the shipped exports against the photo, 50 episodes): PointVLA leaves it alone 50/50 (its
+cloud is empty there), the control 49/50 (it acts on nothing in this scene). `:train_vlm`: not yet run.
 
 The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
 -0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
@@ -33,6 +34,9 @@ succeeded 18/20 at 20, 50 and 80 mm.
         --config.eval.sim.first_seed=5000000
     python eval.py --config configs/sim_height.py:control --config.checkpoint=experiments/sim/export_height_2d \
         --config.eval.sim.variants="('height',)" --config.eval.sim.platform_heights="(0.06, 0.08)"
+    # the photo (success = left alone); PointVLA's cloud there holds no point, read as a 2D-only row
+    python eval.py --config configs/sim_height.py:photo --config.checkpoint=experiments/sim/export_height_pointvla
+    python eval.py --config configs/sim_height.py:control,photo --config.checkpoint=experiments/sim/export_height_2d
     python train.py --config configs/sim_height.py:train_vlm           # /tmp/pointvla_sim_height_vlm/export
     python train.py --config configs/sim_height.py:train_vlm,control   # /tmp/pointvla_sim_height_2d_vlm/export
     python -m pointvla_jax.eval.compare control=/tmp/sim_eval_height_2d PointVLA=/tmp/sim_eval_height \
@@ -69,7 +73,7 @@ import ml_collections
 from configs import sim_2d
 from pointvla_jax.cli.config import parse_config_arg
 
-OPTIONS = ("control", "constant_points", "train_vlm", "single_height", "smoke")
+OPTIONS = ("control", "constant_points", "train_vlm", "single_height", "photo", "smoke")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_INIT_CHECKPOINT = os.path.join(REPO, "experiments", "sim", "export_2d")
 DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
@@ -97,8 +101,13 @@ def get_config(arg=None):
                  the table, `make_demos --variant standard`), evaluated there and on a platform of the cube's
                  footprint 52 mm high (`variants=("standard", "height")`), 100 episodes each, no pick slide;
                  4000 steps (the demos are the scene export_2d learnt). Own workdir, output_dir
+      photo      evaluation only, the paper's Real-vs-Photo: 50 episodes against the photo (the cube's texture on
+                 1 mm plates, `variants=("photo",)`; success = the photo left alone). The crop drops the table, so
+                 the cloud holds no point: `empty_point_cloud="no_points"`, PointVLA's injector adds nothing.
+                 Own output_dir
       smoke      the CI-sized variant (tests/test_sim_height_config.py): batch 2, 2 steps, 64 points, one 20-step
-                 episode at 100 mm; for make_demos data made with `--cameras top --image-size 48 64`
+                 episode at 100 mm (with photo, and one against the photo); for make_demos data made with
+                 `--cameras top --image-size 48 64`
     """
     options, init_checkpoint = parse_config_arg(arg, "configs/sim_height.py", OPTIONS, path="init_checkpoint")
     config = sim_2d.get_config("top")
@@ -152,6 +161,10 @@ def get_config(arg=None):
         config.num_episodes = 100
         config.workdir += "_single"
         config.output_dir += "_single"
+    if "photo" in options:
+        sim.variants, sim.empty_point_cloud = ("photo",), "no_points"
+        config.num_episodes = 50
+        config.output_dir += "_photo"
     if "smoke" in options:
         config.workdir += "_smoke"
         config.output_dir += "_smoke"
@@ -161,7 +174,8 @@ def get_config(arg=None):
         config.data.shuffle_buffer_size = 64
         config.data.point_cloud.num_points = 64
         config.optimizer.warmup_steps = 1
-        sim.variants, sim.platform_heights = ("height",), (0.1,)
+        # with photo also one episode against the photo, whose cloud is empty from the first step
+        sim.variants, sim.platform_heights = ("height", "photo") if "photo" in options else ("height",), (0.1,)
         sim.image_size = (48, 64)
         sim.depth_size = (96, 128)
         sim.max_steps, sim.execute_steps = 20, 10

@@ -137,6 +137,28 @@ def test_point_mask_drops_entries_before_the_crop(tiny):
     np.testing.assert_array_equal(policy.sample(masked, rng=key), policy.sample(observation, rng=key))
 
 
+def test_an_empty_cloud_is_an_error_or_with_no_points_the_2d_expert(tiny):
+    policy, key = tiny["policy"], jax.random.PRNGKey(6)
+    nothing_in_the_box = _observation(seed=2, point_cloud=np.full((5, 3), 9.0, np.float32))
+    with pytest.raises(ValueError, match="empty after the crop.*empty_point_cloud=.no_points. reads it as a 2D-only"):
+        policy.sample(nothing_in_the_box, rng=key)
+    with pytest.raises(ValueError, match=r"empty_point_cloud: expected one of \('error', 'no_points'\)"):
+        Policy(policy.model, policy.params, policy.statistics, policy.processor_dir, policy.spec,
+               processor=policy.processor, empty_point_cloud="skip")
+    blind = Policy(policy.model, policy.params, policy.statistics, policy.processor_dir, policy.spec,
+                   reasoning=policy.reasoning, processor=policy.processor, empty_point_cloud="no_points")
+    # An all-False mask: the injector adds nothing, so the chunk is the same expert's without its injector;
+    # masked-out entries (an all-False point_mask) are read the same way.
+    without_injector = policy.with_expert(inject_blocks=()).sample(_observation(seed=2), rng=key)
+    np.testing.assert_allclose(blind.sample(nothing_in_the_box, rng=key), without_injector, rtol=1e-6, atol=1e-6)
+    all_masked = _observation(seed=2, point_mask=np.zeros(NUM_REAL_POINTS, bool))
+    np.testing.assert_allclose(blind.sample(all_masked, rng=key), without_injector, rtol=1e-6, atol=1e-6)
+    assert blind.with_expert(skip_blocks=(1,)).empty_point_cloud == "no_points"
+    # A cloud with points in the box is read as before.
+    np.testing.assert_array_equal(blind.sample(_observation(seed=2), rng=key),
+                                  policy.sample(_observation(seed=2), rng=key))
+
+
 BAD_OBSERVATIONS = {
     "missing state": (lambda o: {k: v for k, v in o.items() if k != "state"}, r"missing key\(s\) \['state'\]"),
     "state shape": (lambda o: dict(o, state=np.zeros(7, np.float32)), r"observation\['state'\].*\(14,\)"),

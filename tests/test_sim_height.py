@@ -242,6 +242,15 @@ def robot_free_cloud(seed: int) -> dict:
     held = [holding.reset(seed), holding._point_cloud(outside), holding._point_cloud(outside)]
     held_steps = holding.held_point_cloud_steps
     holding.reset(seed + 1)
+    # empty_point_cloud="no_points": an empty crop with none to hold is an all-False mask; one to hold is held.
+    blank = AlohaSimEnv(dataclasses.replace(config, empty_point_cloud="no_points"))
+    blank.reset(seed)
+    no_points = [blank._point_cloud(outside), blank._point_cloud(outside)]
+    blank_steps = blank.empty_point_cloud_steps
+    blank.reset(seed)
+    holding_first = AlohaSimEnv(dataclasses.replace(config, empty_point_cloud="no_points", hold_last_point_cloud=True))
+    holding_first.reset(seed)
+    held_over_no_points = holding_first._point_cloud(outside)
     try:
         env._point_cloud(outside)
         unheld_error = ""
@@ -249,7 +258,11 @@ def robot_free_cloud(seed: int) -> dict:
         unheld_error = str(error)
     return {"held": [(o.point_cloud, o.point_mask) if hasattr(o, "point_cloud") else o for o in held],
             "held_steps": held_steps, "held_steps_after_reset": holding.held_point_cloud_steps,
-            "unheld_error": unheld_error,"robot_names": [env.physics.model.id2name(int(g), "geom") for g in robot],
+            "unheld_error": unheld_error, "no_points": no_points, "no_points_steps": blank_steps,
+            "no_points_steps_after_reset": blank.empty_point_cloud_steps,
+            "held_over_no_points": (held_over_no_points, holding_first.held_point_cloud_steps,
+                                    holding_first.empty_point_cloud_steps),
+            "robot_names": [env.physics.model.id2name(int(g), "geom") for g in robot],
             "robot_pixels": int((np.isin(labels, robot) & measured).sum()), "box_pixels": int((labels == box).sum()),
             "all": camera.world_points(env.physics, ["top"], (240, 320)),
             "robot_free": camera.world_points(env.physics, ["top"], (240, 320), exclude_geoms=robot),
@@ -492,6 +505,14 @@ def test_robot_points_are_removed_by_segmentation(sim):
         np.testing.assert_array_equal(cloud_mask, reset_mask)
     assert out["held_steps"] == 2 and out["held_steps_after_reset"] == 0
     assert "empty after the crop" in out["unheld_error"]
+    # empty_point_cloud="no_points": zeros and an all-False mask (the injector's 2D-only row), counted until
+    # the next reset; a cloud to hold is still held first.
+    for cloud, cloud_mask in out["no_points"]:
+        assert cloud.shape == (256, 3) and cloud.dtype == np.float32 and not cloud.any() and not cloud_mask.any()
+    assert out["no_points_steps"] == 2 and out["no_points_steps_after_reset"] == 0
+    (cloud, cloud_mask), held_steps, empty_steps = out["held_over_no_points"]
+    np.testing.assert_array_equal(cloud, reset_cloud)
+    assert held_steps == 1 and empty_steps == 0
 
 
 def test_eval_keys_select_the_multimodal_post_scene():

@@ -112,6 +112,14 @@ def test_single_height_arms_train_at_one_height_and_test_on_the_papers_52_mm():
     assert len({c.output_dir for c in (single, single_control, recipe)}) == 3
 
 
+def test_photo_option_evaluates_the_photo_with_no_points_for_an_empty_crop():
+    photo, recipe = sim_height.get_config("photo"), sim_height.get_config()
+    assert photo.eval.sim.variants == ("photo",) and photo.eval.sim.empty_point_cloud == "no_points"
+    assert recipe.eval.sim.empty_point_cloud == "error" and photo.num_episodes == 50
+    assert photo.output_dir != recipe.output_dir and photo.eval.sim.first_seed == recipe.eval.sim.first_seed
+    assert sim_height.get_config("control,photo").eval.sim.to_dict() == photo.eval.sim.to_dict()
+
+
 @pytest.fixture(scope="module")
 def height_demos(tmp_path_factory):
     """One height_range demo, arms' points removed, shared by both arms' smoke runs: (dataset path, shared dir)."""
@@ -159,13 +167,20 @@ def test_height_demos_train_and_one_closed_loop_episode(tmp_path, height_demos, 
     run("train.py", "--config", config, f"--config.workdir={tmp_path / 'train'}",
         f"--config.data.datasets.main.path={dataset}")
     export = tmp_path / "train" / "export"
-    run("eval.py", "--config", config, f"--config.checkpoint={export}", f"--config.output_dir={tmp_path / 'eval'}")
+    # With photo, a second scene: the photo, where the robot-free crop is empty from the first step.
+    run("eval.py", "--config", f"{config},photo", f"--config.checkpoint={export}",
+        f"--config.output_dir={tmp_path / 'eval'}")
 
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())
     assert result["complete"] and result["uses_point_cloud"] == (option == "smoke")
     scene = "transfer_cube/height_100mm_margin-10mm_slide60mm"
-    assert list(result["scenes"]) == [scene]
+    assert list(result["scenes"]) == [scene, "transfer_cube/photo"]
     episode, = result["scenes"][scene]["episodes"]
     assert episode["length"] == 20 and episode["num_queries"] == 2 and episode["platform_height"] == 0.1
     assert episode["held_point_cloud_steps"] == 0  # hold_last_point_cloud is on; reset's cloud has the cube
-    assert result["scenes"][scene]["held_point_cloud_steps"] == 0
+    assert episode["empty_point_cloud_steps"] == 0 and result["scenes"][scene]["held_point_cloud_steps"] == 0
+    # empty_point_cloud="no_points": every query read the photo scene's empty cloud as holding no points.
+    photo = result["scenes"]["transfer_cube/photo"]
+    assert photo["episodes_with_empty_point_clouds"] == 1 and photo["held_point_cloud_steps"] == 0
+    assert photo["empty_point_cloud_steps"] >= photo["episodes"][0]["num_queries"] == 2
+    assert set(photo["photo"]) >= {"criterion_met_rate", "average_reaches", "average_grasp_attempts"}

@@ -128,11 +128,15 @@ def test_pointvla_from_2d_export_keeps_the_frozen_expert(runs):
 
 
 def test_init_checkpoint_of_another_prediction_type_is_refused(runs):
-    source = runs["root"] / "full" / "export"
-    result = runs["train"]("x0_from_eps", f"--config.init_checkpoint={source}",
-                           "--config.model.expert.prediction_type=sample", check=False)
-    assert result.returncode != 0
-    assert "expert predicts 'epsilon', config.model.expert.prediction_type is 'sample'" in result.stderr
+    from configs.tiny import get_config
+    from pointvla_jax.training.policy_setup import initial_policy
+
+    config = get_config()  # in process: the refusal comes before the processor or any compilation is needed
+    config.init_checkpoint = str(runs["root"] / "full" / "export")
+    config.model.expert.prediction_type = "sample"
+    with pytest.raises(ValueError, match="expert predicts 'epsilon', config.model.expert.prediction_type is "
+                                         "'sample': set --config.model.expert.prediction_type=epsilon"):
+        initial_policy(config, processor=None, rng=jax.random.PRNGKey(0))
 
 
 def test_unknown_config_key_is_an_error(runs):

@@ -4,7 +4,8 @@
     python -m pointvla_jax.serve --checkpoint /tmp/pointvla_tiny/export --port 8000 \
         [--host 0.0.0.0] [--default_prompt "lift the box"] \
         [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] \
-        [--reasoning true|false] [--max_new_tokens N] [--seed 0] [--max_frame_mb 64] [--verbose]
+        [--reasoning true|false] [--max_new_tokens N] [--seed 0] [--empty_point_cloud error|no_points] \
+        [--max_frame_mb 64] [--verbose]
 
 `--camera_map` renames the cameras clients send (openpi's ALOHA names cam_high, cam_low,
 cam_left_wrist, cam_right_wrist) to the policy's; `NAME=` drops a camera the policy does not use.
@@ -18,6 +19,7 @@ import argparse
 import logging
 
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
+from pointvla_jax.core.points import EMPTY_POINT_CLOUD_MODES
 from pointvla_jax.serve.observation import parse_camera_map
 
 
@@ -34,6 +36,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="generate reasoning before the actions (default: as the export says)")
     parser.add_argument("--max_new_tokens", type=int, default=0, help="reasoning length limit (0: the model's)")
     parser.add_argument("--seed", type=int, default=0, help="the server's key sequence for requests without rng")
+    parser.add_argument("--empty_point_cloud", choices=EMPTY_POINT_CLOUD_MODES, default="error",
+                        help="a point cloud with nothing inside the crop: an error (the default) or no_points "
+                             "(a 2D-only query: the injector adds nothing)")
     parser.add_argument("--max_frame_mb", type=float, default=64.0,
                         help="largest request frame read, in MiB (0: no limit); a larger one closes its "
                              "connection with code 1009")
@@ -61,7 +66,7 @@ def main(argv=None) -> None:
     reasoning = None if args.reasoning is None else args.reasoning == "true"
     try:
         policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
-                             max_new_tokens=args.max_new_tokens or None)
+                             max_new_tokens=args.max_new_tokens or None, empty_point_cloud=args.empty_point_cloud)
         server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed,
                               max_frame_bytes=int(args.max_frame_mb * 2**20) or None)
     except (ValueError, OSError) as error:  # a wrong directory, export or flag: say so, no traceback

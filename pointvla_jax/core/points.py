@@ -22,6 +22,9 @@ import numpy as np
 SAMPLING_METHODS = ("uniform", "farthest")
 POINT_DIMS = (3, 6)
 CAMERA_CONVENTIONS = ("opencv", "opengl")
+# What a policy or a simulated camera does with a cloud that holds no point inside the workspace box:
+# "error" raises EmptyPointCloudError; "no_points" passes an all-False mask, the injector's 2D-only path.
+EMPTY_POINT_CLOUD_MODES = ("error", "no_points")
 
 
 class PointCloudError(ValueError):
@@ -30,7 +33,21 @@ class PointCloudError(ValueError):
 
 class EmptyPointCloudError(PointCloudError):
     """A well-formed cloud with no point in it (none captured, or none left inside the workspace box): the
-    one error a live pipeline may answer by holding an earlier cloud (`SimConfig.hold_last_point_cloud`)."""
+    one error a live pipeline may answer by holding an earlier cloud (`SimConfig.hold_last_point_cloud`) or,
+    asked to, by reading the scene as holding no points (`EMPTY_POINT_CLOUD_MODES`)."""
+
+
+def check_empty_point_cloud_mode(mode: str, name: str = "empty_point_cloud") -> str:
+    """`mode` if it is one of EMPTY_POINT_CLOUD_MODES, else a ValueError naming `name`."""
+    if mode not in EMPTY_POINT_CLOUD_MODES:
+        raise ValueError(f"{name}: expected one of {EMPTY_POINT_CLOUD_MODES}, got {mode!r}")
+    return mode
+
+
+def no_points(num_points: int, point_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud of a scene with nothing in the workspace box: (num_points, point_dim) float32 zeros and an
+    all-False (num_points,) mask, which the injector reads as a 2D-only sample (it adds nothing)."""
+    return np.zeros((num_points, point_dim), np.float32), np.zeros(num_points, bool)
 
 
 def check_point_cloud(points, mask=None, *, point_dim: int | None = None, name: str = "point cloud"):

@@ -33,7 +33,10 @@ def summarize_episodes(episodes: list[dict]) -> dict:
                "average_length": float(np.mean([e["length"] for e in episodes])),
                # queries answered with an earlier cloud (`hold_last_point_cloud`): how often the crop was empty
                "episodes_with_held_point_clouds": sum(e.get("held_point_cloud_steps", 0) > 0 for e in episodes),
-               "held_point_cloud_steps": sum(e.get("held_point_cloud_steps", 0) for e in episodes)}
+               "held_point_cloud_steps": sum(e.get("held_point_cloud_steps", 0) for e in episodes),
+               # queries read as holding no points (`empty_point_cloud="no_points"`): the injector added nothing
+               "episodes_with_empty_point_clouds": sum(e.get("empty_point_cloud_steps", 0) > 0 for e in episodes),
+               "empty_point_cloud_steps": sum(e.get("empty_point_cloud_steps", 0) for e in episodes)}
     for key in SMOOTHNESS_KEYS:  # the per-episode values' mean (docs/realtime_chunking.md)
         if all(key in e for e in episodes):
             summary[f"average_{key}"] = float(np.mean([e[key] for e in episodes]))

@@ -16,8 +16,9 @@ its `processor` and `data` sections say how observations reach the model.
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
   eval.sim.*        tasks, variants, platform_heights, platform_height_range (platform_height_modes,
                     platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
-                    depth_size, point_cloud_cameras, remove_robot_points, hold_last_point_cloud, object_state,
-                    max_steps, execution, execute_steps, query_every, decay, first_seed, video, ...
+                    depth_size, point_cloud_cameras, remove_robot_points, hold_last_point_cloud,
+                    empty_point_cloud, object_state, max_steps, execution, execute_steps, query_every, decay,
+                    first_seed, video, ...
   eval.sim.inference_delay, eval.sim.rtc.*   simulated inference latency (control steps; a tuple sweeps)
                     and real-time chunking's beta / schedule (docs/realtime_chunking.md)
 
@@ -79,6 +80,9 @@ def get_eval_config() -> ml_collections.ConfigDict:
             point_cloud_cameras=("top",),  # depth cameras of the point cloud (a 2D policy renders none)
             remove_robot_points=False,  # drop the arms' points from the cloud (make_demos --remove-robot-points)
             hold_last_point_cloud=False,  # an empty cropped cloud sees the episode's last one (SimConfig)
+            # an empty cropped cloud with none to hold: "error", or "no_points" (the policy reads a 2D-only row;
+            # a policy_server must then run with --empty_point_cloud no_points)
+            empty_point_cloud="error",
             object_state=False,  # the state continues with the objects' poses (SimConfig.object_state)
             max_steps=0,  # 0: the task's episode length (400)
             execution="chunk",  # or "temporal_ensemble"; with inference_delay > 0 also "sync", "async", "rtc"
@@ -250,7 +254,7 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: i
     common = dict(cameras=cameras, image_size=tuple(sim.image_size), depth_size=tuple(sim.depth_size) or None,
                   point_cloud_cameras=tuple(sim.point_cloud_cameras) if use_points else (),
                   remove_robot_points=bool(sim.remove_robot_points),
-                  hold_last_point_cloud=bool(sim.hold_last_point_cloud),
+                  hold_last_point_cloud=bool(sim.hold_last_point_cloud), empty_point_cloud=sim.empty_point_cloud,
                   num_points=points.num_points, point_dim=points.point_dim, sampling=points.sampling,
                   crop_low=tuple(points.crop_low), crop_high=tuple(points.crop_high),
                   episode_len=sim.max_steps or None, object_state=bool(sim.object_state))

@@ -22,14 +22,15 @@ from pointvla_jax.policy import BasePolicy, Policy
 
 
 def load_for_eval(config: ml_collections.ConfigDict) -> Policy:
-    """The policy of `config.checkpoint` with the eval keys' dataset, reasoning and seed. The config supplies
-    the preprocessing only for an export that does not describe its own (written before policy.json)."""
+    """The policy of `config.checkpoint` with the eval keys' dataset, reasoning, seed and
+    `sim.empty_point_cloud`. The config supplies the preprocessing only for an export that does not describe
+    its own (written before policy.json)."""
     directory = config.checkpoint
     if not os.path.isdir(directory):
         raise ValueError(f"checkpoint directory {directory!r} does not exist")
     ev = config.eval
     return Policy.load(directory, dataset=ev.dataset, reasoning=ev.reasoning, seed=ev.seed, config=config,
-                       max_new_tokens=ev.max_new_tokens or None)
+                       max_new_tokens=ev.max_new_tokens or None, empty_point_cloud=ev.sim.empty_point_cloud)
 
 
 def policy_for_eval(config: ml_collections.ConfigDict) -> BasePolicy:

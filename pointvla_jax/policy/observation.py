@@ -10,6 +10,8 @@ An observation is a dict:
   prompt       str, the instruction
   point_cloud  float (N, 3) or (N, 6), world frame (iff the policy reads point clouds)
   point_mask   bool (N,), optional: False on entries that are not points (dropped before the crop)
+A cloud with no point inside the workspace box raises `EmptyPointCloudError`, or with
+`empty_point_cloud="no_points"` becomes an all-False mask (the injector adds nothing: a 2D-only row).
 Other keys are ignored. Anything wrong raises a ValueError naming the key and what was expected.
 """
 
@@ -19,7 +21,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from pointvla_jax.core.points import preprocess_point_cloud
+from pointvla_jax.core.points import EmptyPointCloudError, no_points, preprocess_point_cloud
 from pointvla_jax.data.text import as_text
 from pointvla_jax.policy.export import PolicySpec
 
@@ -99,8 +101,10 @@ def check_prompt(value) -> str:
     return value
 
 
-def preprocess_points(observation: Mapping, spec: PolicySpec, seed) -> tuple[np.ndarray, np.ndarray]:
-    """The (P, point_dim) float32 cloud and (P,) bool mask the model reads (crop, then sample; `seed` seeds it)."""
+def preprocess_points(observation: Mapping, spec: PolicySpec, seed, empty_point_cloud: str = "error"
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The (P, point_dim) float32 cloud and (P,) bool mask the model reads (crop, then sample; `seed` seeds it).
+    A cloud with nothing inside the crop raises EmptyPointCloudError, or ("no_points") gives `no_points`."""
     points_spec = spec.point_cloud
     if "point_cloud" not in observation:
         raise ValueError(f"observation['point_cloud']: missing; this policy reads a float (N, 3) or (N, 6) cloud "
@@ -114,8 +118,15 @@ def preprocess_points(observation: Mapping, spec: PolicySpec, seed) -> tuple[np.
         if mask.dtype != bool or mask.shape != points.shape[:1]:
             raise _error("point_mask", f"a bool array of shape ({points.shape[0]},)", _describe(mask))
         points = points[mask]
-    return preprocess_point_cloud(points, points_spec.crop_low, points_spec.crop_high, points_spec.num_points,
-                                  points_spec.point_dim, points_spec.sampling, seed, name="observation['point_cloud']")
+    try:
+        return preprocess_point_cloud(points, points_spec.crop_low, points_spec.crop_high, points_spec.num_points,
+                                      points_spec.point_dim, points_spec.sampling, seed,
+                                      name="observation['point_cloud']")
+    except EmptyPointCloudError as error:
+        if empty_point_cloud != "no_points":
+            raise EmptyPointCloudError(f"{error}; where nothing in the box is a real scene, "
+                                       "empty_point_cloud='no_points' reads it as a 2D-only row") from None
+        return no_points(points_spec.num_points, points_spec.point_dim)
 
 
 def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up the object") -> dict:
@@ -139,9 +150,11 @@ def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up
     return observation
 
 
-def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, point_seed) -> dict:
+def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, point_seed,
+                    empty_point_cloud: str = "error") -> dict:
     """The checked observation as the raw row `policy_batch` reads: images {camera: (H, W, 3)},
-    language_instruction str, state (S,) float32 in robot units, point_cloud (P, C) and point_mask (P,)."""
+    language_instruction str, state (S,) float32 in robot units, point_cloud (P, C) and point_mask (P,)
+    (`empty_point_cloud`: see `preprocess_points`)."""
     if not isinstance(observation, Mapping):
         raise ValueError(f"an observation is a dict with state, images, prompt; got {_describe(observation)}")
     needed = ["state", "images", "prompt"] if spec.cameras else ["state", "prompt"]
@@ -151,5 +164,5 @@ def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, poin
     row = {"images": check_images(observation.get("images", {}), spec), "language_instruction": check_prompt(
         observation["prompt"]), "state": check_state(observation["state"], state_dim)}
     if spec.point_cloud is not None:
-        row["point_cloud"], row["point_mask"] = preprocess_points(observation, spec, point_seed)
+        row["point_cloud"], row["point_mask"] = preprocess_points(observation, spec, point_seed, empty_point_cloud)
     return row

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from pointvla_jax.core.points import check_empty_point_cloud_mode
 from pointvla_jax.data.normalization import normalization_methods, normalize, unnormalize
 from pointvla_jax.data.processor import VLAProcessor
 from pointvla_jax.models.inference_layout import prepare_inference_params
@@ -62,12 +63,13 @@ class Policy:
       statistics: the export's dataset statistics; processor: the VLAProcessor of its tokenizer files.
       spec: the `PolicySpec` (cameras, max_length, point preprocessing, datasets).
       dataset: whose statistics (un)normalise; reasoning / max_new_tokens: greedy reasoning first.
+      empty_point_cloud: "error" or "no_points", what a cloud with no point inside the crop means (`load`).
       last_reasoning: (N,) int32 token ids of the last call's first row, when reasoning was generated.
     """
 
     def __init__(self, model: PointVLA, params: dict, statistics: dict, processor_dir: str, spec: PolicySpec, *,
                  dataset: str = "", reasoning: bool | None = None, max_new_tokens: int | None = None,
-                 seed: int = 0, processor: VLAProcessor | None = None):
+                 seed: int = 0, processor: VLAProcessor | None = None, empty_point_cloud: str = "error"):
         expert = model.config.expert
         if bool(expert.inject_blocks) != (spec.point_cloud is not None):
             raise ValueError(f"the expert {'injects' if expert.inject_blocks else 'does not inject'} points "
@@ -85,6 +87,7 @@ class Policy:
         self.reasoning = spec.reasoning if reasoning is None else bool(reasoning)
         self.max_new_tokens = max_new_tokens or None
         self.seed = seed
+        self.empty_point_cloud = check_empty_point_cloud_mode(empty_point_cloud)
         self._base_key = jax.random.PRNGKey(seed)
         self._calls = 0
         self.last_reasoning = None
@@ -93,12 +96,15 @@ class Policy:
     # -- construction ------------------------------------------------------------------------------
     @classmethod
     def load(cls, export_dir: str, dataset: str = "", reasoning: bool | None = None, seed: int = 0, *,
-             config: ml_collections.ConfigDict | None = None, max_new_tokens: int | None = None) -> "Policy":
+             config: ml_collections.ConfigDict | None = None, max_new_tokens: int | None = None,
+             empty_point_cloud: str = "error") -> "Policy":
         """The policy of an export. `config` (its training config) is read only for an export without
-        policy.json; `reasoning=None` keeps what the model was trained for."""
+        policy.json; `reasoning=None` keeps what the model was trained for; `empty_point_cloud`: what an
+        observation whose cloud holds no point inside the crop means, "error" (EmptyPointCloudError) or
+        "no_points" (a 2D-only row: the injector adds nothing)."""
         model, params, statistics, processor_dir, spec = read_export(export_dir, config)
         return cls(model, params, statistics, processor_dir, spec, dataset=dataset, reasoning=reasoning,
-                   max_new_tokens=max_new_tokens, seed=seed)
+                   max_new_tokens=max_new_tokens, seed=seed, empty_point_cloud=empty_point_cloud)
 
     def save(self, directory: str, dtype: str = "float32", overwrite: bool = False, **metadata) -> str:
         """Writes this policy as an export (params cast to `dtype`; an existing export is replaced only with
@@ -115,7 +121,7 @@ class Policy:
         spec = self.spec if expert.inject_blocks else dataclasses.replace(self.spec, point_cloud=None)
         return Policy(PointVLA(dataclasses.replace(cfg, expert=expert)), params, self.statistics, self.processor_dir,
                       spec, dataset=self.dataset, reasoning=self.reasoning, max_new_tokens=self.max_new_tokens,
-                      seed=self.seed, processor=self.processor)
+                      seed=self.seed, processor=self.processor, empty_point_cloud=self.empty_point_cloud)
 
     @property
     def inference_params(self) -> dict:
@@ -161,7 +167,8 @@ class Policy:
         for index, observation in enumerate(observations):
             seed = np.asarray(jax.random.key_data(jax.random.fold_in(point_key, index))).tolist()
             try:
-                rows.append(observation_row(observation, self.spec, self.model.config.expert.state_dim, seed))
+                rows.append(observation_row(observation, self.spec, self.model.config.expert.state_dim, seed,
+                                            self.empty_point_cloud))
             except ValueError as error:
                 raise ValueError(f"observation {index}: {error}" if len(observations) > 1 else str(error)) from None
         raw = {"images": {c: np.stack([r["images"][c] for r in rows]) for c in self.spec.cameras},

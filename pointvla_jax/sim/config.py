@@ -10,7 +10,7 @@ import dataclasses
 
 import numpy as np
 
-from pointvla_jax.core.points import SAMPLING_METHODS
+from pointvla_jax.core.points import SAMPLING_METHODS, check_empty_point_cloud_mode
 from pointvla_jax.sim.tasks import get_task, state_names
 
 VARIANT_KINDS = ("standard", "height", "height_range", "photo")
@@ -166,6 +166,10 @@ class SimConfig:
         non-empty cloud instead, as a live pipeline holds the last good frame of a depth camera
         (`AlohaSimEnv.held_point_cloud_steps` counts them); an episode's first observation still needs points.
         False: such an observation raises `EmptyPointCloudError`.
+      empty_point_cloud: an empty cropped cloud with none to hold: "error" (`EmptyPointCloudError`) or
+        "no_points" (zeros and an all-False mask, `AlohaSimEnv.empty_point_cloud_steps` counts them): a scene
+        with nothing but the arms in the box, e.g. the photo variant's 1 mm plates under a crop that drops the
+        table; the policy must then take such clouds too (`Policy.load(..., empty_point_cloud="no_points")`).
       variant: the scene variant (`Variant`).
       episode_len: steps of an episode; None: the task's (400).
       shadow_size, offsamples: MuJoCo render quality (see `scenes.build_physics`).
@@ -186,6 +190,7 @@ class SimConfig:
     crop_high: tuple[float, float, float] = DEFAULT_CROP_HIGH
     remove_robot_points: bool = False
     hold_last_point_cloud: bool = False
+    empty_point_cloud: str = "error"
     variant: Variant = Variant()
     episode_len: int | None = None
     shadow_size: int = 0
@@ -221,6 +226,7 @@ class SimConfig:
             low, high = np.asarray(self.crop_low, float), np.asarray(self.crop_high, float)
             if low.shape != (3,) or high.shape != (3,) or np.any(low >= high):
                 raise ValueError(f"SimConfig: crop box needs 3 coordinates with low < high, got {low} and {high}")
+        check_empty_point_cloud_mode(self.empty_point_cloud, "SimConfig.empty_point_cloud")
         if not isinstance(self.variant, Variant):
             raise ValueError(f"SimConfig.variant must be a Variant, got {type(self.variant).__name__}")
         if self.episode_len is not None and self.episode_len < 1:

@@ -24,7 +24,7 @@ from gym_aloha.constants import DT, START_ARM_POSE
 from gym_aloha.tasks.sim import BimanualViperXTask
 from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
-from pointvla_jax.core.points import EmptyPointCloudError, preprocess_point_cloud
+from pointvla_jax.core.points import EmptyPointCloudError, no_points, preprocess_point_cloud
 from pointvla_jax.sim import camera as cam
 from pointvla_jax.sim import scenes
 from pointvla_jax.sim.config import SimConfig
@@ -138,6 +138,7 @@ class AlohaSimEnv:
         self.last_state = None
         self._last_point_cloud = None  # (points, mask) of the episode's last non-empty cloud
         self.held_point_cloud_steps = 0  # this episode's observations that saw it (`hold_last_point_cloud`)
+        self.empty_point_cloud_steps = 0  # this episode's observations read as holding no points
 
     @property
     def physics(self):
@@ -173,7 +174,7 @@ class AlohaSimEnv:
         self._poses = scenes.initial_poses(self.task, variant, sampled, self.platform_height)
         timestep = self._env.reset()
         self.steps = 0
-        self._last_point_cloud, self.held_point_cloud_steps = None, 0
+        self._last_point_cloud, self.held_point_cloud_steps, self.empty_point_cloud_steps = None, 0, 0
         self.last_state = timestep.observation["qpos"].astype(np.float32)
         return self.observe() if observe else None
 
@@ -235,12 +236,15 @@ class AlohaSimEnv:
                                            config.point_dim, config.sampling, seed=(self._seed, self.steps),
                                            name=f"{config.task} seed {self._seed} step {self.steps}")
         except EmptyPointCloudError as error:
-            if not config.hold_last_point_cloud:
-                raise
-            if self._last_point_cloud is None:
+            if config.hold_last_point_cloud and self._last_point_cloud is not None:
+                self.held_point_cloud_steps += 1
+                return tuple(array.copy() for array in self._last_point_cloud)
+            if config.empty_point_cloud == "no_points":
+                self.empty_point_cloud_steps += 1
+                return no_points(config.num_points, config.point_dim)
+            if config.hold_last_point_cloud:
                 raise EmptyPointCloudError(f"{error} (hold_last_point_cloud: no earlier cloud in this episode "
                                            "to hold)") from error
-            self.held_point_cloud_steps += 1
-            return tuple(array.copy() for array in self._last_point_cloud)
+            raise
         self._last_point_cloud = cloud
         return cloud

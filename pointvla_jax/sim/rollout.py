@@ -68,6 +68,7 @@ class EpisodeResult:
     frames: np.ndarray | None = None
     smoothness: dict | None = None
     held_point_cloud_steps: int = 0
+    empty_point_cloud_steps: int = 0
 
     def summary(self) -> dict:
         """JSON-ready fields (no frames, no per-step rewards)."""
@@ -75,7 +76,7 @@ class EpisodeResult:
                 "length": int(self.length), "num_queries": int(self.num_queries), "seed": int(self.seed),
                 "platform_height": float(self.platform_height), "return": float(self.rewards.sum()),
                 "photo": self.photo, "held_point_cloud_steps": int(self.held_point_cloud_steps),
-                **(self.smoothness or {})}
+                "empty_point_cloud_steps": int(self.empty_point_cloud_steps), **(self.smoothness or {})}
 
 
 def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: ExecutionConfig | None = None,
@@ -126,6 +127,7 @@ def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: E
                          num_queries=queries, seed=seed, platform_height=env.platform_height,
                          photo=monitor.report() if photo else None,
                          held_point_cloud_steps=env.held_point_cloud_steps,
+                         empty_point_cloud_steps=env.empty_point_cloud_steps,
                          frames=np.stack(frames) if frames else None,
                          smoothness={**seam_metrics(np.stack(actions), np.asarray(sources)),
                                      "waiting_steps": int(executor.waiting_steps)})
