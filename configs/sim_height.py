@@ -8,7 +8,8 @@ at drawn heights, its control 7/150 (5%, paired p = 1.5e-33): the shipped experi
 and export_height_2d. At 4000 steps 74/150 against 14/150, `:constant_points` 10/150. `:single_height` (trained on
 the table, 4000 steps): 71/100 against 59/100 on the 52 mm block, 87 against 78 on the table (the paper's claim not
 reproduced). `:photo` (the shipped exports against the photo, 50 episodes): PointVLA leaves it alone 50/50 (its
-cloud is empty there), the control 49/50 (it acts on nothing in this scene). `:train_vlm`: not yet run.
+cloud is empty there), the control 49/50 (it acts on nothing in this scene). `:train_vlm` (4000 steps, 113 and 107 min
+side by side): 119/150 against its control's 18/150 (p = 1e-25).
 
 The scene (`SCENE`, experiments/sim/README.md "The height scene"): the cube on a 20 mm-wide post (platform_margin
 -0.01: the cube overhangs it by 10 mm), the post's height one of 0, 100 or 200 mm (the mode `seed % 3`) +- 5 mm
@@ -80,6 +81,7 @@ DEMOS = "/tmp/sim_demos_height/aloha_sim_height/1.0.0"
 SINGLE_HEIGHT_DEMOS = "/tmp/sim_demos_single/aloha_sim_single/1.0.0"
 SINGLE_HEIGHT_TEST = 0.052  # metres: the paper's test foam (3 mm in its demos; the table itself in ours)
 SINGLE_HEIGHT_STEPS = 4000
+TRAIN_VLM_STEPS = 4000  # a step trains the VLM too, about twice the recipe's: 8000 would take some 3.7 h here
 # The demos' scene (make_demos' flags of the same names): metres.
 SCENE = dict(platform_height_range=(0.0, 0.2), platform_height_modes=3, platform_height_jitter=0.005,
              platform_margin=-0.01, pick_slide=0.06)
@@ -96,7 +98,8 @@ def get_config(arg=None):
                  point encoder reads one constant point (`model.expert.point_input="constant"`), so the
                  injectors add what the action tokens alone tell them. Own workdir, output_dir
       train_vlm  the VLM trained too (configs/sim_pointvla.py's split: the expert frozen but its final layer and
-                 the injector); with control, its control (the VLM and the final layer). Own workdir, output_dir
+                 the injector); with control, its control (the VLM and the final layer). 4000 steps (the
+                 recipe's first run's budget). Own workdir, output_dir
       single_height  the paper's Height Adaptability experiment: trained on demos at one height (the cube on
                  the table, `make_demos --variant standard`), evaluated there and on a platform of the cube's
                  footprint 52 mm high (`variants=("standard", "height")`), 100 episodes each, no pick slide;
@@ -151,6 +154,7 @@ def get_config(arg=None):
         # The variant that trains the VLM beside the paper's recipe: the image path adapts as well.
         del config["freeze"]
         config.freeze = "pointvla"
+        config.num_steps = TRAIN_VLM_STEPS
         config.workdir += "_vlm"
         config.output_dir += "_vlm"
     if "single_height" in options:

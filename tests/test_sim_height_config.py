@@ -84,8 +84,9 @@ def test_train_vlm_arm_and_its_control_differ_from_the_recipe_by_the_vlm_alone()
     assert vlm.freeze == vlm_control.freeze == "pointvla"  # the expert frozen but its final layer; the VLM trained
     assert vlm.model.expert.inject_blocks == recipe.model.expert.inject_blocks
     assert not vlm_control.model.expert.inject_blocks
-    for key in ("num_steps", "batch_size", "init_checkpoint", "num_episodes"):
+    for key in ("batch_size", "init_checkpoint", "num_episodes"):
         assert vlm[key] == vlm_control[key] == recipe[key], key
+    assert vlm.num_steps == vlm_control.num_steps == sim_height.TRAIN_VLM_STEPS  # the pair's equal budget
     assert vlm.eval.sim.to_dict() == vlm_control.eval.sim.to_dict() == recipe.eval.sim.to_dict()
     assert len({c.workdir for c in (vlm, vlm_control, recipe)}) == 3
     assert len({c.output_dir for c in (vlm, vlm_control, recipe)}) == 3
