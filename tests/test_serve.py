@@ -378,6 +378,29 @@ def test_camera_map_flag_and_errors():
         PolicyServer(FakePolicy(), camera_map={"cam_high": "front"})
 
 
+def test_cli_empty_point_cloud_flag_reaches_the_policy(monkeypatch):
+    from pointvla_jax.cli import serve as serve_cli
+    from pointvla_jax.policy import Policy
+
+    seen = {}
+
+    def load(directory, **options):
+        seen.update(options, directory=directory)
+        raise ValueError("stopped before loading")
+
+    import pointvla_jax.serve.server as server_module
+
+    monkeypatch.setattr(serve_cli, "enable_compilation_cache", lambda: None)  # not this test process's cache
+    monkeypatch.setattr(server_module, "bind_socket", lambda host, port: None)  # no port taken
+    monkeypatch.setattr(Policy, "load", load)
+    with pytest.raises(SystemExit, match="stopped before loading"):
+        serve_cli.main(["--checkpoint", "EXPORT", "--port", "0", "--empty_point_cloud", "no_points"])
+    assert seen["directory"] == "EXPORT" and seen["empty_point_cloud"] == "no_points"
+    assert serve_cli.parse_args(["--checkpoint", "EXPORT"]).empty_point_cloud == "error"
+    with pytest.raises(SystemExit):
+        serve_cli.parse_args(["--checkpoint", "EXPORT", "--empty_point_cloud", "skip"])
+
+
 # --- a real (random-init, train-free) tiny export -------------------------------------------------------------
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
