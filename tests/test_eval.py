@@ -248,6 +248,10 @@ def test_bad_evaluation_inputs(tmp_path):
         config.eval.offline.stride = 3
     with pytest.raises(ValueError, match="config.eval.offline: unknown keys \\['stride'\\]"):
         validate_eval_config(config)
+    config = _tiny()  # through a server: no checkpoint to check, but the sim keys are
+    config.eval.mode, config.eval.policy_server, config.eval.sim.empty_point_cloud = "sim", "ws://localhost:1", "skip"
+    with pytest.raises(ValueError, match=r"config.eval.sim.empty_point_cloud: expected one of \('error', 'no_"):
+        validate_eval_config(config)
     # An observation without one of the policy's cameras.
     policy = types.SimpleNamespace(metadata={"cameras": {"top": None, "wrist": None}}, seed=0, use_points=False)
     adapter = VLAPolicy(policy, camera_map(_tiny()))

@@ -36,6 +36,7 @@ import ml_collections
 
 from pointvla_jax.core.config_checks import check_config_keys
 from pointvla_jax.core.errors import training_workdir_hint
+from pointvla_jax.core.points import check_empty_point_cloud_mode
 
 if TYPE_CHECKING:  # imported by the functions that build scenes only
     from pointvla_jax.sim.config import SimConfig, Variant
@@ -140,6 +141,7 @@ def validate_eval_config(config: ml_collections.ConfigDict) -> None:
                          f"{ev.offline.max_batches} and {ev.offline.frame_stride}")
     if ev.sim.video_format not in VIDEO_FORMATS:
         raise ValueError(f"config.eval.sim.video_format: expected one of {VIDEO_FORMATS}, got {ev.sim.video_format!r}")
+    check_empty_point_cloud_mode(ev.sim.empty_point_cloud, "config.eval.sim.empty_point_cloud")
     for delay in inference_delays(ev.sim):  # the execution keys at every delay of a sweep
         try:
             execution_config(ev.sim, delay)
