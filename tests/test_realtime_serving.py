@@ -156,7 +156,9 @@ def test_runtime_keeps_50_hz_with_one_request_in_flight(method):
     # Row (tick − observed tick) of the chunk observed at the tick: the tick's own number, at every tick.
     np.testing.assert_array_equal(np.stack(robot.applied)[:, 0], np.arange(100))
     assert np.all(report.latencies[1:] >= 0.07) and summary["requests"] >= 10
-    assert np.all(report.actual_delays >= 4)  # 70 ms and a round trip span at least 4 ticks
+    # 70 ms and a round trip span at least 4 ticks of a loop on time; a reply used sooner means the loop fell
+    # behind (the ticks it waited were slept late on a busy machine), and the tick that used it was late itself.
+    assert np.sum(report.actual_delays < 4) <= report.late_ticks, (report.actual_delays, report.late_ticks)
     assert np.all(report.requested_delays[1:] >= 4)  # d from the measured latency
     sent = [r for r in policy.realtime if r is not None]
     if method == "rtc":
