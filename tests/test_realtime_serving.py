@@ -150,9 +150,11 @@ def test_runtime_keeps_50_hz_with_one_request_in_flight(method):
     summary = report.summary(50)
     assert report.steps == 100 and len(robot.applied) == 100
     assert report.starved_steps == 0 and report.max_in_flight == 1 and policy.max_active == 1
-    # The rate: the median tick is 20 ms (this machine is shared: loose bounds on the slowest one).
+    # The rate: the median tick is 20 ms. Late ticks: this machine is shared (a compile beside it stalls the loop
+    # for ~100 ms, 5 ticks, now and then), so the bound is loose; a loop that waited for each 70 ms reply would be
+    # late at ~4 ticks of each of its ~12 requests.
     assert 19.0 <= summary["median_period_ms"] <= 21.0, summary
-    assert report.late_ticks <= 10, summary
+    assert report.late_ticks <= 20, summary
     # Row (tick − observed tick) of the chunk observed at the tick: the tick's own number, at every tick.
     np.testing.assert_array_equal(np.stack(robot.applied)[:, 0], np.arange(100))
     assert np.all(report.latencies[1:] >= 0.07) and summary["requests"] >= 10
