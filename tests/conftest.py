@@ -28,6 +28,8 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from pointvla_jax.models.scaledp import ScaleDP, ScaleDPConfig, init_scaledp  # noqa: E402
@@ -96,16 +98,20 @@ def tiny_point_config() -> ScaleDPConfig:
                          injector_bottleneck_dim=8)
 
 
+@jax.jit
 def as_pretrained(params: dict, rng: jax.Array, scale: float = 0.02) -> dict:
     """Fresh expert params with every expert leaf (not the injector) moved by normal(scale) noise.
 
     A stand-in for a trained expert: the adaLN-Zero init makes a fresh expert's output identically
-    zero, which would hide what the injector, freezing and skip-block tests must see.
+    zero, which would hide what the injector, freezing and skip-block tests must see. One draw cut into the
+    leaves: a draw per leaf shape is a sampler per shape to compile (op by op ~9 s, one program of them ~4 s).
     """
     expert = {name: subtree for name, subtree in params.items() if name != "injector"}
     leaves, treedef = jax.tree_util.tree_flatten(expert)
-    keys = jax.random.split(rng, len(leaves))
-    moved = [leaf + scale * jax.random.normal(key, leaf.shape, leaf.dtype) for leaf, key in zip(leaves, keys)]
+    noise = jax.random.normal(rng, (sum(leaf.size for leaf in leaves),), jnp.float32)
+    offsets = np.cumsum([0] + [leaf.size for leaf in leaves])
+    moved = [leaf + scale * noise[start:end].reshape(leaf.shape).astype(leaf.dtype)
+             for leaf, start, end in zip(leaves, offsets[:-1], offsets[1:])]
     return {**params, **jax.tree_util.tree_unflatten(treedef, moved)}
 
 

@@ -21,6 +21,7 @@ H head dim, S diffusion steps of a sampling schedule.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.linen as nn
@@ -469,8 +470,12 @@ def check_expert_batch(cond, state, points) -> None:
         raise ValueError(f"the expert's inputs disagree on the batch size: {shapes}")
 
 
+@functools.partial(jax.jit, static_argnums=(0, 2, 3))
 def init_scaledp(config: ScaleDPConfig, rng: jax.Array, batch_size: int = 1, num_points: int = 16) -> dict:
-    """Fresh parameters of the expert (DiT / adaLN-Zero init, module docstring) and injector, float32."""
+    """Fresh parameters of the expert (DiT / adaLN-Zero init, module docstring) and injector, float32.
+
+    Compiled (once per config): op by op, every initializer and every layer of the dummy forward pass would be
+    compiled on its own, about 3x slower for the tiny test expert."""
     model = ScaleDP(config)
     noisy = jnp.zeros((batch_size, config.horizon, config.action_dim), jnp.float32)
     points = jnp.zeros((batch_size, num_points, config.point_dim), jnp.float32) if config.inject_blocks else None
