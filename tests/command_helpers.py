@@ -7,8 +7,12 @@ import sys
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The tests' XLA:CPU flags (tests/conftest.py): skip LLVM's optimisation of the generated kernels, which is most of
-# a tiny program's compile, as a CPU dry run does (pointvla_jax/training/dry_run_flags.py).
-FAST_COMPILE_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+# a tiny program's compile, as a CPU dry run does (pointvla_jax/training/dry_run_flags.py), and emit fusions with
+# XLA:CPU's older elemental emitters rather than its MLIR fusion emitters (a tiny train step compiles in 2.9 s
+# instead of 6.4 s on the 2-core AMD EPYC). The latter fuses a little less (1,238 fusions against 1,499 in that
+# step), so two programs may round differently: tests compare separate programs within float32 tolerances.
+FAST_COMPILE_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+                          "--xla_cpu_use_fusion_emitters=false")
 
 
 def xla_flags(devices: int = 1) -> str:

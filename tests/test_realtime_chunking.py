@@ -67,23 +67,21 @@ def expert(request, tiny_config):
     return config, params, cond, state, noise, previous
 
 
-def test_zero_weights_equal_the_plain_sampler_bitwise(expert):
-    """d = 0 with s = H makes every weight 0: the guided loop is then today's sampler, bit for bit."""
+def test_zero_weights_equal_the_plain_sampler(expert):
+    """d = 0 with s = H makes every weight 0: the guided loop is then today's sampler. The previous actions have
+    no effect, bit for bit; against the plain loop (another XLA program, whose fusions may round differently)
+    the chunk agrees to float32 rounding, where β = 1e6 would move it by far more had any weight leaked."""
     config, params, cond, state, noise, previous = expert
     key = jax.random.PRNGKey(7)
+
+    def guided(previous_actions):
+        realtime = RealtimeChunking(previous_actions, 0, config.horizon, 1e6)
+        return np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise,
+                                              realtime=realtime))
+
     plain = np.asarray(sample_action_chunk(config, params, key, cond, state, initial_noise=noise))
-    guided = np.asarray(
-        sample_action_chunk(
-            config,
-            params,
-            key,
-            cond,
-            state,
-            initial_noise=noise,
-            realtime=RealtimeChunking(previous, 0, config.horizon, 1e6),
-        )
-    )
-    np.testing.assert_array_equal(guided, plain)
+    np.testing.assert_array_equal(guided(previous), guided(-previous))
+    np.testing.assert_allclose(guided(previous), plain, rtol=0, atol=2e-6)
 
 
 @pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
