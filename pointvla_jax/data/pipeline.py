@@ -326,7 +326,11 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
             trajectory = transforms.subsample_frames(trajectory, config.frame_stride)
         return transforms.normalize_trajectory(trajectory, stats, normalization_methods(config.normalization))
 
-    frames = episodes.map(to_trajectory, num_parallel_calls=parallel).flat_map(transforms.trajectory_to_frames)
+    # Mapped functions skip AutoGraph's conversion (tf.data applies it by default): they branch on Python
+    # values only, and converting them was ~2 s of every run's start.
+    plain_graph = tf.autograph.experimental.do_not_convert
+    frames = episodes.map(plain_graph(to_trajectory), num_parallel_calls=parallel)
+    frames = frames.flat_map(plain_graph(transforms.trajectory_to_frames))
     if train:
         frames = frames.shuffle(config.shuffle_buffer_size, seed=config.seed + dataset_index)
     image_size = tuple(config.image_size) or None
@@ -345,7 +349,7 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
 
     # The running frame count seeds each sample's point sampling: distinct per
     # sample and epoch, and the same on every run with the same seed.
-    return frames.enumerate().map(to_model_frame, num_parallel_calls=parallel)
+    return frames.enumerate().map(plain_graph(to_model_frame), num_parallel_calls=parallel)
 
 
 def make_dataset(
