@@ -36,11 +36,17 @@ def random_policy(config, processor_dir: str, seed: int = 0):
     return processor, model, params
 
 
-def write_random_export(config, directory: str, seed: int = 0) -> str:
+def write_random_export(config, directory: str, seed: int = 0, expert_noise: float = 0.0) -> str:
     """Random params of `config` (a training ConfigDict), a tiny tokenizer and unit statistics
-    (state mean 0 / std 1, actions in [-1, 1]) saved with `Policy.save`; returns the export directory."""
+    (state mean 0 / std 1, actions in [-1, 1]) saved with `Policy.save`; returns the export directory.
+    `expert_noise` > 0 moves every expert leaf but the injector's by normal noise of that scale (conftest's
+    `as_pretrained`): a fresh expert's adaLN-Zero blocks are the identity, so skipping one would change nothing."""
     processor_dir = os.path.join(directory + "_processor")
     _, model, params = random_policy(config, processor_dir, seed)
+    if expert_noise:
+        from conftest import as_pretrained
+
+        params = dict(params, expert=as_pretrained(params["expert"], jax.random.PRNGKey(seed + 1), expert_noise))
     expert = model.config.expert
     unit = {"mean": np.zeros(expert.state_dim, np.float32), "std": np.ones(expert.state_dim, np.float32),
             "min": -np.ones(expert.state_dim, np.float32), "max": np.ones(expert.state_dim, np.float32)}

@@ -1,4 +1,4 @@
-"""eval.py and the skip-block tool end to end on a 4-step tiny export, plus their rules and input checks.
+"""eval.py and the skip-block tool end to end on a random tiny export, plus their rules and input checks.
 
 The closed-loop run renders with MuJoCo: like every evaluation it runs in its own process (here a subprocess),
 which must not import TensorFlow (the pytest process does; test_lean_imports.py checks eval.py's imports).
@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,10 +23,13 @@ TINY = os.path.join(REPO, "configs", "tiny.py")
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    """A tiny PointVLA (points injected into block 2) trained for 4 steps; its export and a runner.
+    """The export of a random tiny PointVLA (one LM layer, a 4-block expert with points injected into block 2,
+    its blocks moved off the adaLN-Zero identity so that skipping one changes the actions), written in process,
+    and a runner. Training's own export is test_training's (and the sim smoke tests evaluate theirs)."""
+    from policy_helpers import write_random_export
 
-    4, not 2: from the adaLN-Zero init only the expert's output layer learns at first, and skipping a
-    block changes the actions only once the blocks have moved (step 3 on)."""
+    from configs.tiny import get_config
+
     root = tmp_path_factory.mktemp("eval")
     dataset = write_synthetic_dataset(str(root / "data"), num_episodes=6, steps=20, num_points=128)
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(root / "jax_cache"),
@@ -39,11 +43,10 @@ def export(tmp_path_factory):
             assert result.returncode == 0, result.stderr[-4000:]
         return result
 
-    data_flag = f"--config.data.datasets.main.path={dataset}"
-    run("train.py", "--config", TINY, f"--config.workdir={root / 'train'}", data_flag, "--config.num_steps=4",
-        "--config.batch_size=2", "--config.log_every=1", "--config.checkpoint_every=4", "--config.eval_every=0",
-        "--config.model.vlm.text.num_hidden_layers=1")  # the expert's depth is what the skip-block tests need
-    return dict(root=root, dir=str(root / "train" / "export"), run=run, data_flag=data_flag)
+    config = get_config()
+    config.model.vlm.text.num_hidden_layers = 1  # the expert's depth is what the skip-block tests need
+    directory = write_random_export(config, str(root / "export"), expert_noise=0.05)
+    return dict(root=root, dir=directory, run=run, data_flag=f"--config.data.datasets.main.path={dataset}")
 
 
 @pytest.mark.e2e
@@ -123,7 +126,7 @@ def test_offline_eval_preprocesses_as_the_export_says(export):
     import configs.tiny
     from pointvla_jax.eval.offline import adopt_export_preprocessing
 
-    spec = json.loads((export["root"] / "train" / "export" / "policy.json").read_text())["point_cloud"]
+    spec = json.loads((Path(export["dir"]) / "policy.json").read_text())["point_cloud"]
     refused = export["run"]("eval.py", "--config", TINY, f"--config.checkpoint={export['dir']}",
                             f"--config.output_dir={export['root'] / 'offline_override'}", "--config.eval.mode=offline",
                             export["data_flag"], "--config.data.point_cloud.num_points=32", check=False)

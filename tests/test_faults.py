@@ -1,4 +1,4 @@
-"""Faults a training run meets, injected into real train.py processes (tiny config, 3 steps).
+"""Faults a training run meets, injected into real train.py processes (tiny config, 4 steps).
 
 Every case is a subprocess on one CPU device sharing one dataset and one JAX
 compilation cache; the reference run's workdir is reused by the re-run, extend
@@ -23,7 +23,7 @@ from pointvla_jax.training.workdir import FINGERPRINT_FILE, check_dataset_finger
 
 pytestmark = pytest.mark.e2e  # every case runs train.py in a subprocess
 
-STEPS = 3
+STEPS = 4  # test_training's: its runs and these compile the same train step (the schedule spans num_steps)
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_console_is_the_progress_bar_and_the_project_lines(harness):
     lines = harness["reference"].stderr.split("\n")
     assert len(lines) < 30, harness["reference"].stderr
     assert not [line for line in lines if "checkpoint_manager.py" in line or "dataset_info.py" in line]
-    assert "done at step 3" in harness["reference"].stderr
+    assert f"done at step {STEPS}" in harness["reference"].stderr
 
 
 def test_finished_run_reruns_and_extends_with_a_fresh_export(harness):
@@ -74,11 +74,11 @@ def test_finished_run_reruns_and_extends_with_a_fresh_export(harness):
 
     extended = harness["train"]("reference", f"--config.num_steps={STEPS + 1}")
     assert extended.returncode == 0, extended.stderr[-4000:]
-    assert "learning-rate schedule (cosine decay) now spans 4 steps" in extended.stderr
+    assert f"learning-rate schedule (cosine decay) now spans {STEPS + 1} steps" in extended.stderr
     assert committed_steps(workdir)[-1] == STEPS + 1 and export_step(workdir) == STEPS + 1
     losses = train_losses(workdir)
-    assert sorted(losses) == [1, 2, 3, 4]
-    assert [losses[s] for s in (1, 2, 3)] == [harness["losses"][s] for s in (1, 2, 3)]
+    assert sorted(losses) == list(range(1, STEPS + 2))
+    assert [losses[s] for s in range(1, STEPS + 1)] == [harness["losses"][s] for s in range(1, STEPS + 1)]
     assert not [n for n in os.listdir(workdir) if n.startswith(".export")]  # no staging left behind
 
 
@@ -124,7 +124,7 @@ def test_resume_refuses_another_dataset(harness):
     workdir.mkdir()
     for name in ("config.json", "dataset_statistics.json"):
         shutil.copy(harness["root"] / "reference" / name, workdir / name)
-    (workdir / "checkpoints" / "3").mkdir(parents=True)
+    (workdir / "checkpoints" / str(STEPS)).mkdir(parents=True)
     statistics = json.loads((workdir / "dataset_statistics.json").read_text())
     statistics["datasets"]["main"]["num_episodes"] = 5
     (workdir / "dataset_statistics.json").write_text(json.dumps(statistics))
@@ -143,7 +143,7 @@ def test_resume_refuses_a_dataset_rewritten_with_the_same_episode_count(harness)
     dataset = str(harness["root"] / "rewritten_same_count" / "synthetic_lift" / "1.0.0")
     shutil.copytree(harness["dataset"], dataset, copy_function=shutil.copy)
     workdir = harness["root"] / "rewritten_same_count_run"
-    (workdir / "checkpoints" / "3").mkdir(parents=True)
+    (workdir / "checkpoints" / str(STEPS)).mkdir(parents=True)
     for name in ("config.json", "dataset_statistics.json", FINGERPRINT_FILE):
         text = (reference / name).read_text().replace(os.path.abspath(harness["dataset"]), dataset)
         (workdir / name).write_text(text.replace(harness["dataset"], dataset))
