@@ -96,7 +96,9 @@ def test_sigterm_then_kill_during_a_save_resume_exactly(harness):
     assert committed_steps(workdir) == [1]  # step 2's save never committed
     assert [r["step"] for r in read_metrics(str(workdir))] == [1, 2]  # step 2 logged before the kill
 
-    resumed = harness["train"](name)
+    # Resumed with the processor on the training thread: the same numbers only if the input feed's batch i is
+    # the serial loop's batch i.
+    resumed = harness["train"](name, "--config.data.processor_workers=0")
     assert resumed.returncode == 0, resumed.stderr[-4000:]
     assert "resumed from step 1" in resumed.stderr
     assert train_losses(workdir) == harness["losses"]  # no repeated step, the same numbers

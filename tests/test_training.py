@@ -1,4 +1,5 @@
-"""train.py end to end in subprocesses: checkpoints, exact resume, export, PointVLA from a 2D export."""
+"""train.py end to end in subprocesses: checkpoints, a stop and its resume, export, pmap, PointVLA from a 2D
+export."""
 
 import json
 import os
@@ -29,15 +30,16 @@ def runs(tmp_path_factory):
             assert result.returncode == 0, result.stderr[-4000:]
         return result
 
+    # The main run stops after 2 steps (a time-sliced job) and a rerun of its command finishes it; that a resume
+    # repeats the uninterrupted run's numbers exactly is test_faults' (the pmap run below agrees to rounding).
+    stopped = train("full", "--config.export.every=2", "--config.stop_after_steps=2")
+    interrupted = read_metrics(str(root / "full"))
+    interrupted_checkpoints = sorted(os.listdir(root / "full" / "checkpoints"))
     train("full", "--config.export.every=2")
-    train("resumed", "--config.stop_after_steps=2")
-    interrupted = read_metrics(str(root / "resumed"))
-    # Resumed with the processor on the training thread: steps 3-4 equal the threaded run's only if the
-    # input feed's batch i is the serial loop's batch i.
-    train("resumed", "--config.data.processor_workers=0")
     train("pmap", "--config.parallel.mode=pmap", "--config.export.enabled=false", "--config.data.processor_workers=3",
           "--config.data.device_prefetch=1", devices=2)
-    return dict(root=root, train=train, interrupted=interrupted)
+    return dict(root=root, train=train, interrupted=interrupted, interrupted_checkpoints=interrupted_checkpoints,
+                stopped=stopped)
 
 
 def losses(records, split="train"):
@@ -70,12 +72,10 @@ def test_export_every_keeps_an_export_per_checkpoint_for_learning_curves(runs):
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(early), jax.tree.leaves(final)))
 
 
-def test_resumed_run_matches_uninterrupted_run(runs):
-    assert sorted(losses(runs["interrupted"])) == [1, 2]  # stopped after 2 steps, checkpointed
-    full = losses(read_metrics(str(runs["root"] / "full")))
-    resumed = losses(read_metrics(str(runs["root"] / "resumed")))
-    assert sorted(resumed) == [1, 2, 3, 4]
-    np.testing.assert_allclose([resumed[s] for s in (3, 4)], [full[s] for s in (3, 4)], rtol=1e-6)
+def test_stop_after_steps_checkpoints_and_a_rerun_finishes(runs):
+    assert sorted(losses(runs["interrupted"])) == [1, 2] and runs["interrupted_checkpoints"] == ["2"]
+    assert "stopped at step 2 of 4 (stop_after_steps)" in runs["stopped"].stderr
+    assert sorted(losses(read_metrics(str(runs["root"] / "full")))) == [1, 2, 3, 4]  # no step repeated
 
 
 def test_pmap_run_on_two_devices_matches_single_device_run(runs):
