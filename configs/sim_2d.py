@@ -45,8 +45,9 @@ def get_config(arg=None):
                      /tmp/sim_demos_insertion`), evaluated on Insertion at the training height; its own workdir
                      and output_dir
       bf16           bfloat16 compute in the VLM and the expert (float32 master weights)
-      smoke          the CI-sized variant (tests/test_sim_smoke.py): the top camera at 48x64, a 2-block
-                     64-wide expert, chunk 10, batch 2, 3 steps, one 20-step episode; for make_demos data
+      smoke          the CI-sized variant (tests/test_sim_smoke.py): the top camera at 48x64, a one-layer VLM
+                     (one vision block), a 2-block 64-wide expert, chunk 10, batch 2, 3 steps, one 20-step
+                     episode; for make_demos data
                      made with `--cameras top --image-size 48 64 --num-points 256`
     """
     options, _ = parse_config_arg(arg, "configs/sim_2d.py", OPTIONS, exclusive=[("top", "three_cameras")])
@@ -141,6 +142,7 @@ def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
     config.data.val_fraction = 0.0
     config.data.point_cloud.num_points = 256
     config.data.shuffle_buffer_size = 64
+    config.model.vlm.text.num_hidden_layers, config.model.vlm.vision.depth = 1, 1
     expert = config.model.expert
     expert.depth, expert.width, expert.num_heads, expert.horizon = 2, 64, 4, 10
     expert.combine_hidden_dim = 64

@@ -5,9 +5,9 @@
 
 Every process builds the same tiny policy, initial state and global batch (rows of different
 reasoning lengths) from fixed seeds, feeds only its own rows to `sharding.shard_batch`, and
-runs STEPS steps of the FSDP (fsdp=2) step over all global devices. It then runs the same
-steps on one of its local devices with the whole global batch. Process 0 writes both loss
-and grad-norm sequences to OUT.json.
+runs STEPS steps of the FSDP (fsdp=2) step over all global devices. Process 0 then runs the
+same steps on one of its local devices with the whole global batch and writes both loss and
+grad-norm sequences to OUT.json.
 """
 
 import json
@@ -82,9 +82,9 @@ def main(processor_dir: str, out_path: str) -> None:
     local_rows = BATCH // jax.process_count()
     own = slice(jax.process_index() * local_rows, (jax.process_index() + 1) * local_rows)
     multi = run(mesh, own, step_args, state, processor, config)
-    one = sharding.make_mesh(devices=jax.local_devices()[:1])
-    single = run(one, slice(None), step_args, state, processor, config)
-    if jax.process_index() == 0:
+    if jax.process_index() == 0:  # the reference involves no other process: process 1 would repeat its numbers
+        one = sharding.make_mesh(devices=jax.local_devices()[:1])
+        single = run(one, slice(None), step_args, state, processor, config)
         with open(out_path, "w") as handle:
             json.dump(dict(devices=jax.device_count(), processes=jax.process_count(), multi=multi, single=single),
                       handle)
