@@ -104,7 +104,7 @@ def as_pretrained(params: dict, rng: jax.Array, scale: float = 0.02) -> dict:
 
     A stand-in for a trained expert: the adaLN-Zero init makes a fresh expert's output identically
     zero, which would hide what the injector, freezing and skip-block tests must see. One draw cut into the
-    leaves: a draw per leaf shape is a sampler per shape to compile (op by op ~9 s, one program of them ~4 s).
+    leaves: a draw per leaf shape is a sampler per shape to compile (4 s for the test expert; op by op 18 s).
     """
     expert = {name: subtree for name, subtree in params.items() if name != "injector"}
     leaves, treedef = jax.tree_util.tree_flatten(expert)

@@ -327,7 +327,7 @@ def _frames(name, entry, dataset_index, config, split, statistics, cameras, proc
         return transforms.normalize_trajectory(trajectory, stats, normalization_methods(config.normalization))
 
     # Mapped functions skip AutoGraph's conversion (tf.data applies it by default): they branch on Python
-    # values only, and converting them was ~2 s of every run's start.
+    # values only, and converting them took 1.2 s of each dataset's construction (a run builds train and val).
     plain_graph = tf.autograph.experimental.do_not_convert
     frames = episodes.map(plain_graph(to_trajectory), num_parallel_calls=parallel)
     frames = frames.flat_map(plain_graph(transforms.trajectory_to_frames))
