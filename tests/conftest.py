@@ -148,9 +148,11 @@ def data_root(tmp_path_factory):
 # Under pytest-xdist (`-n 2 --dist loadfile`, docs/development.md#test-tiers) a worker takes the next file when it is
 # free, in collection order: the longest files go first, so that no long file starts last and keeps one worker busy
 # while the other idles. Per-file times of a `-n 2` run, longest first (265 s to 22 s; AMD EPYC, 2 cores); a file
-# missing from the list or out of order costs only balance, never a result.
+# missing from the list or out of order costs only balance, never a result. One exception: test_faults.py follows
+# test_distributed.py, so that its train.py runs start once test_training.py's (the same train step) have filled
+# the session's compilation cache, rather than compiling it beside them.
 LONGEST_FILES_FIRST = (
-    "test_training.py", "test_faults.py", "test_distributed.py", "test_eval.py", "test_parallel.py",
+    "test_training.py", "test_distributed.py", "test_faults.py", "test_eval.py", "test_parallel.py",
     "test_finetune.py", "test_sim_smoke.py", "test_sim_height_config.py", "test_sim_state.py",
     "test_remat_attention.py", "test_injector.py", "test_configs.py", "test_serve.py", "test_data_key_map.py",
     "test_qwen2_vl.py", "test_dry_run.py", "test_policy.py", "test_convert.py", "test_pointvla.py",
