@@ -20,11 +20,11 @@ constant height for every episode: 0, 100 or 125 mm) 20/60. In the old 0-100 mm 
 succeeded 18/20 at 20, 50 and 80 mm.
 
     # demos: the family above, the arms' points removed, an empty crop holding the episode's last cloud
-    # (100 demos of 104 attempts in 28 min)
+    # (100 demos of 104 attempts in 28 min; the shipped pair's demos used --robot-filter segmentation)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
         --variant height_range --platform-height-range 0 0.2 --platform-height-modes 3 \
         --platform-height-jitter 0.005 --platform-margin -0.01 --pick-slide 0.06 \
-        --remove-robot-points --hold-last-point-cloud --depth-size 240 320 --output /tmp/sim_demos_height \
+        --robot-filter kinematic --hold-last-point-cloud --depth-size 240 320 --output /tmp/sim_demos_height \
         --name aloha_sim_height
     python train.py --config configs/sim_height.py               # PointVLA: /tmp/pointvla_sim_height/export
     python train.py --config configs/sim_height.py:control       # control:  /tmp/pointvla_sim_height_2d/export
@@ -135,7 +135,6 @@ def get_config(arg=None):
         sim[key] = value
     sim.first_seed = FIRST_TEST_SEED
     sim.depth_size = (240, 320)
-    sim.remove_robot_points = True
     sim.hold_last_point_cloud = True
     config.num_episodes = 150  # >= 100 paired episodes (issue 24)
 

@@ -16,7 +16,7 @@ its `processor` and `data` sections say how observations reach the model.
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
   eval.sim.*        tasks, variants, platform_heights, platform_height_range (platform_height_modes,
                     platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
-                    depth_size, point_cloud_cameras, remove_robot_points, hold_last_point_cloud,
+                    depth_size, point_cloud_cameras, robot_filter, self_filter_margin, hold_last_point_cloud,
                     empty_point_cloud, object_state, max_steps, execution, execute_steps, query_every, decay,
                     first_seed, video, ...
   eval.sim.inference_delay, eval.sim.rtc.*   simulated inference latency (control steps; a tuple sweeps)
@@ -79,7 +79,11 @@ def get_eval_config() -> ml_collections.ConfigDict:
             image_size=(120, 160),  # (H, W) rendered; the processor resizes to its camera sizes
             depth_size=(),  # (H, W) of the point cloud's depth renders; (): image_size (make_demos --depth-size)
             point_cloud_cameras=("top",),  # depth cameras of the point cloud (a 2D policy renders none)
-            remove_robot_points=False,  # drop the arms' points from the cloud (make_demos --remove-robot-points)
+            # how the arms' points leave the cloud: "kinematic" (their model posed by the measured joints, what a
+            # real robot can do), "segmentation" (the simulator's geom-id render, privileged: to compare only),
+            # "none" (SimConfig.robot_filter; make_demos --robot-filter)
+            robot_filter="kinematic",
+            self_filter_margin=0.01,  # metres around each link ("kinematic")
             hold_last_point_cloud=False,  # an empty cropped cloud sees the episode's last one (SimConfig)
             # an empty cropped cloud with none to hold: "error", or "no_points" (the policy reads a 2D-only row;
             # a policy_server must then run with --empty_point_cloud no_points)
@@ -255,7 +259,7 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: i
         raise ValueError("the policy reads point clouds but config.eval.sim.point_cloud_cameras is empty")
     common = dict(cameras=cameras, image_size=tuple(sim.image_size), depth_size=tuple(sim.depth_size) or None,
                   point_cloud_cameras=tuple(sim.point_cloud_cameras) if use_points else (),
-                  remove_robot_points=bool(sim.remove_robot_points),
+                  robot_filter=sim.robot_filter, self_filter_margin=float(sim.self_filter_margin),
                   hold_last_point_cloud=bool(sim.hold_last_point_cloud), empty_point_cloud=sim.empty_point_cloud,
                   num_points=points.num_points, point_dim=points.point_dim, sampling=points.sampling,
                   crop_low=tuple(points.crop_low), crop_high=tuple(points.crop_high),

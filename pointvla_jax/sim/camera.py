@@ -5,7 +5,9 @@ columns are the camera axes in the world frame. The vertical field of view `fovy
 image height give the focal length in pixels, f = H / (2 tan(fovy / 2)), the same for both
 axes (square pixels), with the principal point at the image centre. The back-projection
 itself and the crop/sampling are those of `pointvla_jax.core.points`, so
-the clouds a policy sees in simulation are made like those it was trained on.
+the clouds a policy sees in simulation are made like those it was trained on: a scene camera is a
+`core.cameras.DepthCamera` (`depth_camera`), and the simulator's observations go through the same
+`core.depth_pipeline.DepthPipeline` as a real robot's frames.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import mujoco
 import numpy as np
 from dm_control.mujoco import engine as dm_engine
 
-from pointvla_jax.core.points import depth_to_points
+from pointvla_jax.core.cameras import DepthCamera, deproject
 
 
 def camera_id(physics, name: str) -> int:
@@ -46,6 +48,20 @@ def extrinsics(physics, camera: str) -> np.ndarray:
     pose[:3, :3] = physics.data.cam_xmat[index].reshape(3, 3)
     pose[:3, 3] = physics.data.cam_xpos[index]
     return pose
+
+
+# Metres: a depth render's far wall and beyond give no point.
+MAX_DEPTH = 3.0
+
+
+def depth_camera(physics, camera: str, size: Sequence[int], max_depth: float = MAX_DEPTH) -> DepthCamera:
+    """Scene camera `camera` rendered at size (H, W), at its current pose, as a depth camera: a pinhole
+    (no distortion) in OpenGL axes, metric float depth, valid up to `max_depth` metres."""
+    height, width = int(size[0]), int(size[1])
+    matrix = intrinsics(physics, camera, height, width)
+    return DepthCamera(name=camera, width=width, height=height, fx=matrix[0, 0], fy=matrix[1, 1], cx=matrix[0, 2],
+                       cy=matrix[1, 2], extrinsics=extrinsics(physics, camera).tolist(), max_depth=max_depth,
+                       convention="opengl")
 
 
 # Where a physics keeps its render cameras (`_camera`).
@@ -86,9 +102,10 @@ def render_segmentation(physics, camera: str, size: Sequence[int]) -> np.ndarray
 
 
 def world_points(physics, cameras: Sequence[str], size: Sequence[int],
-                 images: Mapping[str, np.ndarray] | None = None, max_depth: float = 3.0,
+                 images: Mapping[str, np.ndarray] | None = None, max_depth: float = MAX_DEPTH,
                  exclude_geoms: Sequence[int] = ()) -> np.ndarray:
-    """Back-projects each camera's depth render into the world frame and concatenates the clouds.
+    """Back-projects each camera's depth render into the world frame and concatenates the clouds (no crop,
+    no self-filter: the raw fused cloud, for diagnostics; observations use `core.depth_pipeline`).
 
     Args:
       cameras: names of the depth cameras.
@@ -105,9 +122,13 @@ def world_points(physics, cameras: Sequence[str], size: Sequence[int],
     for camera in cameras:
         depth = render_depth(physics, camera, size)
         if len(exclude_geoms):
-            # depth_to_points keeps no point where the depth is 0 (no measurement).
-            depth = np.where(np.isin(render_segmentation(physics, camera, size), exclude_geoms), 0.0, depth)
+            depth = without_geoms(physics, camera, size, depth, exclude_geoms)
         rgb = None if images is None else images[camera]
-        clouds.append(depth_to_points(depth, intrinsics(physics, camera, *size), extrinsics(physics, camera),
-                                      rgb=rgb, convention="opengl", max_depth=max_depth))
+        clouds.append(deproject(depth_camera(physics, camera, size, max_depth), depth, rgb=rgb))
     return np.concatenate(clouds, axis=0)
+
+
+def without_geoms(physics, camera: str, size: Sequence[int], depth: np.ndarray,
+                  geoms: Sequence[int]) -> np.ndarray:
+    """`depth` (H, W) of `camera` with 0 (no measurement) at the pixels of `geoms` (a segmentation render)."""
+    return np.where(np.isin(render_segmentation(physics, camera, size), geoms), np.float32(0.0), depth)

@@ -13,6 +13,11 @@ import numpy as np
 from pointvla_jax.core.points import SAMPLING_METHODS, check_empty_point_cloud_mode
 from pointvla_jax.sim.tasks import get_task, state_names
 
+# How the arms' own points leave the cloud: "kinematic", a real robot's way (its model file posed by the
+# measured joint state, `core.self_filter`); "segmentation", the simulator's geom-id render (an input no
+# real robot has; kept to compare with); "none".
+ROBOT_FILTERS = ("kinematic", "segmentation", "none")
+
 VARIANT_KINDS = ("standard", "height", "height_range", "photo")
 PLATFORM_KINDS = ("height", "height_range")  # the variants whose objects stand on platforms
 # Platform heights are metres: a larger one is taken for millimetres given by mistake.
@@ -158,9 +163,11 @@ class SimConfig:
       point_dim: 3 (xyz) or 6 (xyz + rgb in [0, 1]; the rgb cameras must be among `cameras`).
       sampling: "uniform" or "farthest".
       crop_low, crop_high: the workspace box, world frame, metres.
-      remove_robot_points: the arms' own geoms give no point (a segmentation render of geom ids beside the
-        depth: the stand-in for a real robot's self-filtering by forward kinematics), in demonstrations and
-        closed loop alike.
+      robot_filter: how the arms' own points leave the cloud, in demonstrations and closed loop alike
+        (ROBOT_FILTERS): "kinematic" drops the points within `self_filter_margin` of the arms' links posed
+        from the measured joint state (`scenes.aloha_self_filter_spec`); "segmentation" drops the pixels a
+        geom-id render says are the arms' (privileged: no real robot has it); "none" keeps them.
+      self_filter_margin: metres, the kinematic filter's margin around each link.
       hold_last_point_cloud: an observation whose cropped cloud holds no point (with the arms' points
         removed, the arms can hide the object and its support from the camera) sees the episode's last
         non-empty cloud instead, as a live pipeline holds the last good frame of a depth camera
@@ -188,7 +195,8 @@ class SimConfig:
     sampling: str = "uniform"
     crop_low: tuple[float, float, float] = DEFAULT_CROP_LOW
     crop_high: tuple[float, float, float] = DEFAULT_CROP_HIGH
-    remove_robot_points: bool = False
+    robot_filter: str = "kinematic"
+    self_filter_margin: float = 0.01
     hold_last_point_cloud: bool = False
     empty_point_cloud: str = "error"
     variant: Variant = Variant()
@@ -227,6 +235,11 @@ class SimConfig:
             if low.shape != (3,) or high.shape != (3,) or np.any(low >= high):
                 raise ValueError(f"SimConfig: crop box needs 3 coordinates with low < high, got {low} and {high}")
         check_empty_point_cloud_mode(self.empty_point_cloud, "SimConfig.empty_point_cloud")
+        if self.robot_filter not in ROBOT_FILTERS:
+            raise ValueError(f"SimConfig.robot_filter: expected one of {ROBOT_FILTERS}, got {self.robot_filter!r}")
+        if not 0 <= self.self_filter_margin <= 0.2:
+            raise ValueError(f"SimConfig.self_filter_margin: expected metres in [0, 0.2], got "
+                             f"{self.self_filter_margin}")
         if not isinstance(self.variant, Variant):
             raise ValueError(f"SimConfig.variant must be a Variant, got {type(self.variant).__name__}")
         if self.episode_len is not None and self.episode_len < 1:

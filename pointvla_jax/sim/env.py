@@ -24,7 +24,8 @@ from gym_aloha.constants import DT, START_ARM_POSE
 from gym_aloha.tasks.sim import BimanualViperXTask
 from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
-from pointvla_jax.core.points import EmptyPointCloudError, no_points, preprocess_point_cloud
+from pointvla_jax.core.depth_pipeline import DepthPipeline
+from pointvla_jax.core.points import EmptyPointCloudError, no_points
 from pointvla_jax.sim import camera as cam
 from pointvla_jax.sim import scenes
 from pointvla_jax.sim.config import SimConfig
@@ -132,7 +133,10 @@ class AlohaSimEnv:
         self.platform_height = 0.0  # the current episode's (metres; `Variant.platform_height_for`)
         self._env = make_environment(config, lambda: (self._poses, self.platform_height))
         self._object_slices = scenes.object_qpos_slices(self.physics, self.task)
-        self._excluded_geoms = scenes.robot_geoms(self.physics) if config.remove_robot_points else ()
+        self._excluded_geoms = scenes.robot_geoms(self.physics) if config.robot_filter == "segmentation" else ()
+        self._self_filter = (scenes.aloha_self_filter_spec(self.task, config.self_filter_margin)
+                             if config.robot_filter == "kinematic" else None)
+        self._depth_pipeline = None  # kept while the depth cameras stay where they are
         self._seed = 0
         self.steps = 0
         self.last_state = None
@@ -210,6 +214,18 @@ class AlohaSimEnv:
         """(H, W, 3) uint8 image of any scene camera (for videos)."""
         return cam.render_rgb(self.physics, camera, size)
 
+    def depth_pipeline(self) -> DepthPipeline:
+        """The `core.depth_pipeline.DepthPipeline` of the point-cloud cameras at their current poses: what a
+        real robot with these cameras, this crop and the arms' self-filter would run."""
+        config = self.config
+        size = config.depth_size or config.image_size
+        cameras = tuple(cam.depth_camera(self.physics, c, size) for c in config.point_cloud_cameras)
+        if self._depth_pipeline is None or self._depth_pipeline.cameras != cameras:
+            self._depth_pipeline = DepthPipeline(
+                cameras=cameras, crop_low=config.crop_low, crop_high=config.crop_high, num_points=config.num_points,
+                point_dim=config.point_dim, sampling=config.sampling, self_filter=self._self_filter)
+        return self._depth_pipeline
+
     def observe(self) -> Observation:
         """Renders the configured cameras and the point cloud at the current state."""
         config = self.config
@@ -217,24 +233,28 @@ class AlohaSimEnv:
         point_cloud = point_mask = None
         if config.has_point_cloud:
             depth_size = config.depth_size or config.image_size
+            depths = {}
+            for c in config.point_cloud_cameras:
+                depths[c] = cam.render_depth(self.physics, c, depth_size)
+                if len(self._excluded_geoms):
+                    depths[c] = cam.without_geoms(self.physics, c, depth_size, depths[c], self._excluded_geoms)
             colours = None
             if config.point_dim == 6:  # registered RGB: reuse the observation's images when sizes match
                 colours = {c: images[c] if depth_size == config.image_size
                            else cam.render_rgb(self.physics, c, depth_size) for c in config.point_cloud_cameras}
-            raw = cam.world_points(self.physics, config.point_cloud_cameras, depth_size, images=colours,
-                                   exclude_geoms=self._excluded_geoms)
-            point_cloud, point_mask = self._point_cloud(raw)
+            point_cloud, point_mask = self._point_cloud(depths, colours)
         return Observation(images=images, point_cloud=point_cloud, point_mask=point_mask, state=self.state(),
                            instruction=self.instruction, step=self.steps)
 
-    def _point_cloud(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The cropped and sampled (num_points, point_dim) float32 cloud and its (num_points,) bool mask."""
+    def _point_cloud(self, depths, colours) -> tuple[np.ndarray, np.ndarray]:
+        """The cropped, self-filtered and sampled (num_points, point_dim) float32 cloud and its (num_points,)
+        bool mask, from the depth renders {camera: (H, W) float32} and the measured joint state."""
         config = self.config
         try:
             # The sampling seed is (episode seed, step): rollouts are reproducible without hidden RNG state.
-            cloud = preprocess_point_cloud(raw, config.crop_low, config.crop_high, config.num_points,
-                                           config.point_dim, config.sampling, seed=(self._seed, self.steps),
-                                           name=f"{config.task} seed {self._seed} step {self.steps}")
+            cloud = self.depth_pipeline()(depths, joint_state=self.robot_state(), rgb=colours,
+                                          seed=(self._seed, self.steps),
+                                          where=f"{config.task} seed {self._seed} step {self.steps}")
         except EmptyPointCloudError as error:
             if config.hold_last_point_cloud and self._last_point_cloud is not None:
                 self.held_point_cloud_steps += 1

@@ -37,7 +37,14 @@ import time
 import traceback
 
 # Only the MuJoCo-free modules here: this process imports TensorFlow (see the docstring).
-from pointvla_jax.sim.config import DEFAULT_CROP_HIGH, DEFAULT_CROP_LOW, VARIANT_KINDS, SimConfig, Variant
+from pointvla_jax.sim.config import (
+    DEFAULT_CROP_HIGH,
+    DEFAULT_CROP_LOW,
+    ROBOT_FILTERS,
+    VARIANT_KINDS,
+    SimConfig,
+    Variant,
+)
 from pointvla_jax.sim.tasks import TASKS, state_names
 
 SEED_STRIDE_TASK = 10_000
@@ -69,8 +76,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--sampling", default="uniform", choices=("uniform", "farthest"))
     parser.add_argument("--crop-low", nargs=3, type=float, default=list(DEFAULT_CROP_LOW))
     parser.add_argument("--crop-high", nargs=3, type=float, default=list(DEFAULT_CROP_HIGH))
-    parser.add_argument("--remove-robot-points", action="store_true",
-                        help="the arms' own geoms give no point (segmentation of the depth render; SimConfig)")
+    parser.add_argument("--robot-filter", default="kinematic", choices=ROBOT_FILTERS,
+                        help="how the arms' own points leave the cloud: kinematic (their links posed by the measured "
+                        "joints, a real robot's self-filter), segmentation (the simulator's geom-id render, "
+                        "privileged), none (SimConfig.robot_filter)")
+    parser.add_argument("--self-filter-margin", type=float, default=0.01,
+                        help="metres around each link the kinematic filter drops")
     parser.add_argument("--hold-last-point-cloud", action="store_true",
                         help="a step whose cropped cloud is empty records the episode's last non-empty cloud "
                              "(counted per episode) instead of leaving the demonstration unrecorded")
@@ -174,7 +185,8 @@ def main(argv=None) -> int:
                              depth_size=depth_size,
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),
-                             crop_high=tuple(args.crop_high), remove_robot_points=args.remove_robot_points,
+                             crop_high=tuple(args.crop_high), robot_filter=args.robot_filter,
+                             self_filter_margin=args.self_filter_margin,
                              hold_last_point_cloud=args.hold_last_point_cloud, variant=variant,
                              object_state=args.object_state)
                    for task in args.tasks]

@@ -30,8 +30,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 from dm_control import mujoco as dm_mujoco
-from gym_aloha.constants import ASSETS_DIR
+from gym_aloha.constants import ASSETS_DIR, PUPPET_GRIPPER_POSITION_CLOSE, PUPPET_GRIPPER_POSITION_OPEN
 
+from pointvla_jax.core.self_filter import DEFAULT_MARGIN as DEFAULT_SELF_FILTER_MARGIN
+from pointvla_jax.core.self_filter import PACKAGE_SCHEME, JointMap, SelfFilterSpec
 from pointvla_jax.sim.config import MAX_PLATFORM_HEIGHT, Variant
 from pointvla_jax.sim.tasks import ARMS, TaskSpec
 
@@ -267,3 +269,20 @@ def arrange(physics, task: TaskSpec, variant: Variant, poses: np.ndarray, platfo
             body = model.name2id(platform_geom(obj), "body")
             # z too: a platform resized after the data reset still has its old rest height there.
             physics.data.mocap_pos[model.body_mocapid[body]] = [*pose[:2], model.body_pos[body, 2]]
+
+
+def aloha_self_filter_spec(task: TaskSpec, margin: float = DEFAULT_SELF_FILTER_MARGIN) -> SelfFilterSpec:
+    """The self-filter of gym-aloha's bimanual ViperX, read from the task's own scene file (what a real ALOHA
+    has: its model and its joint encoders), for ACT's 14-D joint state: per arm 6 joint angles, then the
+    gripper opening normalised to [0, 1] (gym-aloha's PUPPET_GRIPPER_POSITION_NORMALIZE_FN of the left
+    finger), which sets both fingers (the right one mirrors the left)."""
+    close, open_ = PUPPET_GRIPPER_POSITION_CLOSE, PUPPET_GRIPPER_POSITION_OPEN
+    joints = []
+    for arm, base in zip(ARMS, (0, 7)):
+        names = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+        joints += [JointMap(f"vx300s_{arm}/{name}", base + i) for i, name in enumerate(names)]
+        joints.append(JointMap(f"vx300s_{arm}/left_finger", base + 6, open_ - close, close))
+        joints.append(JointMap(f"vx300s_{arm}/right_finger", base + 6, -(open_ - close), -close))
+    return SelfFilterSpec(model=f"{PACKAGE_SCHEME}gym_aloha/assets/{task.joint_xml}",
+                          bodies=tuple(f"vx300s_{arm}" for arm in ARMS), joints=tuple(joints), state_dim=14,
+                          margin=margin)
