@@ -175,7 +175,7 @@ def post_scene_checks(seed: int) -> dict:
         narrow_error = str(error)
     # A crop box above everything: the first recorded step has no point, so the demo is not written.
     empty = dataclasses.replace(config, point_cloud_cameras=("top",), num_points=64, crop_low=(-0.45, 0.15, 0.58),
-                                crop_high=(0.45, 1.05, 0.6), remove_robot_points=True)
+                                crop_high=(0.45, 1.05, 0.6))
     episode, unrecordable = DemoRecorder(empty).record(seed)
     # Holding the last cloud cannot help a first step: there is nothing earlier to hold.
     _, unheld = DemoRecorder(dataclasses.replace(empty, hold_last_point_cloud=True)).record(seed)
@@ -220,7 +220,8 @@ def cached_against_fresh_renders(seed: int) -> dict:
 
 def robot_free_cloud(seed: int) -> dict:
     """Worker: the top camera's raw cloud with and without the arms' geoms, the segmentation's pixel counts,
-    and two observations of the same state with robot points removed."""
+    two observations of the same state with robot points removed by the segmentation, and the held and
+    2D-only clouds of a frame without a measurement."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses
 
@@ -229,7 +230,7 @@ def robot_free_cloud(seed: int) -> dict:
     from pointvla_jax.sim.env import AlohaSimEnv
 
     config = SimConfig(task="transfer_cube", cameras=("top",), image_size=(48, 64), num_points=256,
-                       depth_size=(240, 320), remove_robot_points=True)
+                       depth_size=(240, 320), robot_filter="segmentation")
     env = AlohaSimEnv(config)
     first = env.reset(seed)
     robot = scenes.robot_geoms(env.physics)
@@ -237,22 +238,22 @@ def robot_free_cloud(seed: int) -> dict:
     depth = camera.render_depth(env.physics, "top", (240, 320))
     measured = (depth > 0) & (depth <= 3.0)
     box = env.physics.model.name2id("red_box", "geom")
-    outside = np.array([[5.0, 5.0, 5.0]], np.float32)  # nothing inside the workspace box: an empty crop
+    unmeasured = {"top": np.zeros((240, 320), np.float32)}  # no pixel measured: an empty cloud
     holding = AlohaSimEnv(dataclasses.replace(config, hold_last_point_cloud=True))
-    held = [holding.reset(seed), holding._point_cloud(outside), holding._point_cloud(outside)]
+    held = [holding.reset(seed), holding._point_cloud(unmeasured, None), holding._point_cloud(unmeasured, None)]
     held_steps = holding.held_point_cloud_steps
     holding.reset(seed + 1)
     # empty_point_cloud="no_points": an empty crop with none to hold is an all-False mask; one to hold is held.
     blank = AlohaSimEnv(dataclasses.replace(config, empty_point_cloud="no_points"))
     blank.reset(seed)
-    no_points = [blank._point_cloud(outside), blank._point_cloud(outside)]
+    no_points = [blank._point_cloud(unmeasured, None), blank._point_cloud(unmeasured, None)]
     blank_steps = blank.empty_point_cloud_steps
     blank.reset(seed)
     holding_first = AlohaSimEnv(dataclasses.replace(config, empty_point_cloud="no_points", hold_last_point_cloud=True))
     holding_first.reset(seed)
-    held_over_no_points = holding_first._point_cloud(outside)
+    held_over_no_points = holding_first._point_cloud(unmeasured, None)
     try:
-        env._point_cloud(outside)
+        env._point_cloud(unmeasured, None)
         unheld_error = ""
     except EmptyPointCloudError as error:
         unheld_error = str(error)
@@ -382,12 +383,12 @@ def test_eval_keys_select_the_height_range_scene():
     config.eval.sim.platform_heights = (0.025, 0.14)
     config.eval.sim.platform_height_range = (0.0, 0.1)
     config.eval.sim.depth_size = (240, 320)
-    config.eval.sim.remove_robot_points = True
+    config.eval.sim.robot_filter = "segmentation"
     scenes = sim_scenes(config, use_points=True)
     assert [s.name for s in scenes] == ["transfer_cube/standard", "transfer_cube/height_25mm",
                                         "transfer_cube/height_140mm", "transfer_cube/height_0-100mm"]
     assert scenes[-1].sim.variant == Variant("height_range", platform_height_range=(0.0, 0.1))
-    assert all(s.sim.depth_size == (240, 320) and s.sim.remove_robot_points for s in scenes)
+    assert all(s.sim.depth_size == (240, 320) and s.sim.robot_filter == "segmentation" for s in scenes)
     config.eval.sim.depth_size = ()
     assert sim_scenes(config, use_points=True)[0].sim.depth_size is None
     config.eval.sim.platform_height_range = (0.1, 0.0)

@@ -130,7 +130,7 @@ def height_demos(tmp_path_factory):
         "--output", str(shared), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
         "--num-points", "64", "--sampling", "farthest", "--variant", "height_range",
         "--platform-height-range", "0", "0.2", "--platform-height-modes", "3", "--platform-height-jitter", "0.005",
-        "--platform-margin", "-0.01", "--pick-slide", "0.06", "--remove-robot-points", "--hold-last-point-cloud",
+        "--platform-margin", "-0.01", "--pick-slide", "0.06", "--hold-last-point-cloud",
         "--depth-size", "96", "128")
     return shared / "demos" / "1.0.0", shared
 

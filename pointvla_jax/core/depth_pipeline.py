@@ -49,6 +49,7 @@ from pointvla_jax.core.points import (
     SAMPLING_METHODS,
     EmptyPointCloudError,
     check_empty_point_cloud_mode,
+    format_corner,
     no_points,
     sample_points,
 )
@@ -202,9 +203,10 @@ class DepthPipeline:
             if self.empty_point_cloud == "no_points":
                 return no_points(self.num_points, self.point_dim)
             raise EmptyPointCloudError(
-                f"{where}: no point left of cameras {list(self.camera_names)} inside the workspace box "
-                f"low={list(self.crop_low)} high={list(self.crop_high)}"
-                + (" after the robot's self-filter" if self.self_filter is not None else ""))
+                f"{where}: empty after the crop to the workspace box low={format_corner(self.crop_low)} "
+                f"high={format_corner(self.crop_high)}" + (" and the robot's self-filter" if self.self_filter else "")
+                + f" (cameras {list(self.camera_names)}; empty_point_cloud='no_points' reads such a frame as "
+                "2D-only)")
         points = sample_points(cloud, self.num_points, self.sampling, np.random.default_rng(seed))
         return points, np.arange(self.num_points) < len(cloud)
 

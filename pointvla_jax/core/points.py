@@ -298,12 +298,12 @@ def preprocess_point_cloud(
     if cropped.shape[0] == 0:
         raise EmptyPointCloudError(
             f"{name}: empty after the crop to the workspace box "
-            f"low={_fmt(crop_low)} high={_fmt(crop_high)} "
+            f"low={format_corner(crop_low)} high={format_corner(crop_high)} "
             f"({points.shape[0]} points before)"
         )
     sampled = sample_points(cropped, num_points, method, np.random.default_rng(seed))
     return sampled, np.arange(num_points) < cropped.shape[0]
 
 
-def _fmt(corner) -> str:
+def format_corner(corner) -> str:
     return "[" + ", ".join(f"{float(v):g}" for v in np.asarray(corner).ravel()) + "]"

@@ -35,7 +35,7 @@ def main(argv=None) -> None:
     variant = Variant("height_range", platform_height_range=(0.0, 0.1)) if args.scene == "range" \
         else Variant("height_range", **sim_height.SCENE)
     config = SimConfig(task="transfer_cube", cameras=("top",), image_size=(120, 160), depth_size=(240, 320),
-                       point_cloud_cameras=("top",), num_points=1024, remove_robot_points=True, variant=variant)
+                       point_cloud_cameras=("top",), num_points=1024, robot_filter="segmentation", variant=variant)
     recorder = DemoRecorder(config)
     profile = cProfile.Profile()
     started = time.perf_counter()

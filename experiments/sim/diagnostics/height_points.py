@@ -7,7 +7,7 @@ encoder features tell two platform heights apart.
 
 The top camera's depth becomes a cloud as the simulator makes it (`pointvla_jax.sim.camera.world_points`, the
 workspace crop and the sampling of `preprocess_point_cloud`), in every combination of: with or without the
-arms' own points (segmentation, `SimConfig.remove_robot_points`), uniform or farthest-point sampling, each
+arms' own points (segmentation, as `SimConfig(robot_filter="segmentation")`), uniform or farthest-point sampling, each
 --num-points, each --depth-size.
 
 1. Point counts, at reset of TransferCube's height_range scene on --seeds seeds from --first-seed (platform
