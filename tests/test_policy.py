@@ -1,6 +1,7 @@
 """The Policy object without training: a tiny random PointVLA saved, loaded, sampled, and refusing bad input."""
 
 import dataclasses
+import json
 import os
 
 import jax
@@ -64,7 +65,7 @@ def test_metadata_describes_the_inputs(tiny):
     assert meta["cameras"] == {"top": [56, 56], "wrist": [28, 28]}
     assert (meta["state_dim"], meta["action_dim"], meta["action_horizon"]) == (14, 14, 16)
     assert meta["point_cloud"] == {"point_dim": 3, "num_points": 256, "crop_low": [-0.6, -0.6, -0.05],
-                                   "crop_high": [0.6, 0.6, 0.5], "sampling": "uniform"}
+                                   "crop_high": [0.6, 0.6, 0.5], "sampling": "uniform", "depth_cameras": None}
 
 
 def test_policy_is_a_base_policy_and_its_example_observation_samples(tiny):
@@ -176,6 +177,12 @@ BAD_OBSERVATIONS = {
     "empty after crop": (lambda o: dict(o, point_cloud=np.full((5, 3), 9.0, np.float32)),
                          r"point_cloud.*empty after the crop"),
     "mask shape": (lambda o: dict(o, point_mask=np.ones(3, bool)), r"observation\['point_mask'\]"),
+    # A misspelt key is refused by name, as the server refuses it, not read as an unmasked cloud.
+    "unknown key": (lambda o: dict(o, points_mask=np.ones(NUM_REAL_POINTS, bool)),
+                    r"unknown key\(s\) \['points_mask'\]"),
+    "depth without cameras": (lambda o: {**{k: v for k, v in o.items() if k != "point_cloud"},
+                                         "depth": {"top": np.ones((4, 4), np.uint16)}},
+                              r"observation\['depth'\].*describes no depth cameras.*calibration=FILE"),
 }
 
 
@@ -231,3 +238,111 @@ def test_reconcile_injector_adds_keeps_checks_and_drops(tiny):
     assert "injector" not in reconcile_injector(dataclasses.replace(expert, inject_blocks=()), params)
     with pytest.raises(ValueError, match="DIR: its point injector does not fit inject_blocks=\\(1,\\)"):
         reconcile_injector(dataclasses.replace(expert, inject_blocks=(1,)), params, source="DIR")
+
+
+# A depth camera 1 m above the table's centre looking straight down (OpenCV axes: x right, y down, z forward),
+# 40x32 pixels, with RealSense-like Brown-Conrady distortion; raw uint16 depth in millimetres.
+DOWN = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]
+CALIBRATION = {"cameras": {"overhead": {
+    "width": 40, "height": 32, "fx": 30.0, "fy": 30.0, "cx": 19.5, "cy": 15.5,
+    "distortion": {"model": "brown_conrady", "coeffs": [0.05, -0.02, 0.001, -0.001, 0.0]},
+    "depth_scale": 0.001, "min_depth": 0.1, "max_depth": 3.0, "extrinsics": DOWN, "convention": "opencv"}}}
+
+
+def _depth_policy(tiny, tmp_path, calibration=CALIBRATION):
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(calibration))
+    config = tiny["config"].copy_and_resolve_references()
+    config.data.point_cloud.calibration = str(path)
+    policy = tiny["policy"]
+    spec = spec_from_config(config, True)
+    return Policy(policy.model, policy.params, policy.statistics, policy.processor_dir, spec,
+                  reasoning=False, processor=policy.processor), path
+
+
+def _table_depth(height_mm: int) -> np.ndarray:
+    """The overhead camera's uint16 (32, 40) frame of a table 1 m below it with a box `height_mm` tall on
+    its centre, and a few pixels without a measurement (0)."""
+    depth = np.full((32, 40), 1000, np.uint16)
+    depth[12:20, 15:25] = 1000 - height_mm
+    depth[0, :5] = 0
+    return depth
+
+
+def test_a_policy_with_depth_cameras_builds_its_cloud_from_raw_depth(tiny, tmp_path):
+    policy, path = _depth_policy(tiny, tmp_path)
+    assert policy.metadata["point_cloud"]["depth_cameras"] == {"overhead": [32, 40]}
+    frame = _table_depth(150)
+    observation = {k: v for k, v in _observation(seed=3).items() if k != "point_cloud"}
+    key = jax.random.PRNGKey(4)
+    actions = policy.sample(dict(observation, depth={"overhead": frame}), rng=key)
+    # The same cloud sent as points (the pipeline's cropped cloud) gives the same chunk: one preprocessing.
+    cloud = policy.depth_pipeline.fused_cloud({"overhead": frame})
+    # The frame's edges lie outside the crop box (x, y within 0.6 m), the 5 unmeasured pixels give nothing.
+    assert 1000 < len(cloud) < 32 * 40 - 5 and np.all(np.abs(cloud[:, :2]) <= 0.6)
+    assert np.isclose(cloud[:, 2].max(), 0.15, atol=1e-6) and np.isclose(cloud[:, 2].min(), 0.0, atol=1e-6)
+    np.testing.assert_array_equal(policy.sample(dict(observation, point_cloud=cloud), rng=key), actions)
+    # Metric float32 depth is the same frame.
+    np.testing.assert_array_equal(
+        policy.sample(dict(observation, depth={"overhead": frame.astype(np.float32) / 1000}), rng=key), actions)
+    # The description travels with the export; a calibration file given at load replaces it by name.
+    directory = policy.save(str(tmp_path / "export"))
+    loaded = Policy.load(directory, reasoning=False)
+    assert loaded.spec == policy.spec
+    np.testing.assert_array_equal(loaded.sample(dict(observation, depth={"overhead": frame}), rng=key), actions)
+    moved = json.loads(path.read_text())
+    moved["cameras"]["overhead"]["extrinsics"][2][3] = 1.05  # the camera 5 cm higher: the box reads 5 cm lower
+    other = tmp_path / "moved.json"
+    other.write_text(json.dumps(moved))
+    relocated = Policy.load(directory, reasoning=False, calibration=str(other))
+    assert np.isclose(relocated.depth_pipeline.fused_cloud({"overhead": frame})[:, 2].max(), 0.2, atol=1e-6)
+    with pytest.raises(ValueError, match="calibration=.*does not exist"):
+        Policy.load(directory, reasoning=False, calibration=str(tmp_path / "nowhere.json"))
+
+
+DEPTH_FAULTS = {
+    "depth and points": (lambda o: dict(o, point_cloud=np.zeros((4, 3), np.float32)), r"either 'depth'.*not both"),
+    "unknown camera": (lambda o: dict(o, depth={"overhead": _table_depth(0), "belly": _table_depth(0)}),
+                       r"depth cameras are \['overhead'\]; missing \[\], unknown \['belly'\]"),
+    "missing camera": (lambda o: dict(o, depth={}), r"missing \['overhead'\]"),
+    "wrong shape": (lambda o: dict(o, depth={"overhead": np.ones((40, 32), np.uint16)}), r"overhead.*\(32, 40\)"),
+    "wrong dtype": (lambda o: dict(o, depth={"overhead": np.ones((32, 40), np.int64)}), r"overhead.*dtype"),
+    "metres as raw units": (lambda o: dict(o, depth={"overhead": np.full((32, 40), 1000.0, np.float32)}),
+                            r"is the depth in millimetres\?"),
+    "all invalid": (lambda o: dict(o, depth={"overhead": np.zeros((32, 40), np.uint16)}),
+                    r"empty after the crop"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DEPTH_FAULTS))
+def test_bad_depth_observations_are_refused_by_name(tiny, tmp_path, case):
+    policy, _ = _depth_policy(tiny, tmp_path)
+    change, message = DEPTH_FAULTS[case]
+    observation = {k: v for k, v in _observation().items() if k != "point_cloud"}
+    with pytest.raises(ValueError, match=message):
+        policy.sample(change(dict(observation, depth={"overhead": _table_depth(100)})), rng=jax.random.PRNGKey(0))
+
+
+def test_calibration_faults_are_named_when_the_config_is_checked(tiny, tmp_path):
+    from pointvla_jax.data.pipeline import validate_data_config
+
+    def check(calibration, **keys):
+        path = tmp_path / "faulty.json"
+        path.write_text(json.dumps(calibration))
+        config = tiny["config"].copy_and_resolve_references()
+        config.data.datasets.main.path = "unused/1.0.0"
+        config.data.point_cloud.calibration = str(path)
+        config.data.point_cloud.update(keys)
+        validate_data_config(config.data, where="config.data")
+
+    camera = CALIBRATION["cameras"]["overhead"]
+    sheared = [row[:] for row in DOWN]
+    sheared[0][1] = 0.3
+    cases = [({"cameras": {"overhead": {k: v for k, v in camera.items() if k != "fx"}}}, {}, r"missing.*'fx'"),
+             ({"cameras": {"overhead": dict(camera, extrinsics=sheared)}}, {}, r"not a rigid transform"),
+             ({"cameras": {"overhead": dict(camera, cx=55.0)}}, {}, r"principal point.*outside the 40x32 image"),
+             ({**CALIBRATION, "lens": {}}, {}, r"unknown key\(s\) \['lens'\]"),
+             (CALIBRATION, {"cameras": ("side",)}, r"no camera\(s\) \['side'\]")]
+    for calibration, keys, message in cases:
+        with pytest.raises(ValueError, match=r"config\.data\.point_cloud\.calibration: .*" + message):
+            check(calibration, **keys)

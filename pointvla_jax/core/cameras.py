@@ -25,7 +25,8 @@ then the camera-frame point is depth * (x, y, 1). Each pixel's ray depends on th
 camera computes its (H*W, 3) table of rays in the base frame once (`base_rays`): a frame's points are
 `origin + depth * ray`, the deprojection, the axis convention and the extrinsic transform in one product.
 
-Raw depth: uint16 (scaled by `depth_scale`) or float (metres, times `depth_scale` if it is not 1). A
+Depth frames: uint16 raw units (times the camera's `depth_scale`: what a RealSense streams) or float
+metres (what the SDK's, a simulator's or LeRobot's metric frames hold; `depth_scale` does not apply). A
 pixel carries no measurement when it is 0, not finite, or outside [min_depth, max_depth] metres.
 """
 
@@ -50,6 +51,8 @@ OPTIONAL_FIELDS = {"distortion": {"model": "none", "coeffs": [0.0] * 5}, "depth_
 # A rotation whose R Rᵀ differs from the identity by more than this is not a rotation (a scale, a shear or
 # a transposed matrix): hand-eye calibrations are printed to 6 decimals or more.
 RIGID_TOLERANCE = 1e-4
+# A calibration file's sections: the cameras, and optionally the robot's self-filter (core.self_filter).
+CALIBRATION_SECTIONS = ("cameras", "self_filter")
 # uint16 frames scaled to metres: the dtypes a depth stream sends.
 DEPTH_DTYPES = ("uint16", "float16", "float32", "float64")
 
@@ -207,6 +210,10 @@ def parse_calibration(values, where: str = "calibration") -> dict[str, DepthCame
     if not isinstance(values, Mapping) or "cameras" not in values:
         raise CalibrationError(f"{where}: expected {{\"cameras\": {{NAME: {{...}}}}}}, got "
                                f"{sorted(values) if isinstance(values, Mapping) else type(values).__name__}")
+    unknown = sorted(set(map(str, values)) - set(CALIBRATION_SECTIONS))
+    if unknown:
+        raise CalibrationError(f"{where}: unknown key(s) {unknown}; a calibration file holds "
+                               f"{list(CALIBRATION_SECTIONS)}")
     cameras = values["cameras"]
     if not isinstance(cameras, Mapping) or not cameras:
         raise CalibrationError(f"{where}: \"cameras\" must map at least one camera name to its fields")
@@ -303,8 +310,13 @@ def base_rays(camera: DepthCamera) -> tuple[np.ndarray, np.ndarray]:
     return pose[:3, 3].astype(np.float32), rays
 
 
+def frame_scale(camera: DepthCamera, depth) -> float:
+    """Metres per unit of a frame: the camera's depth_scale for integer (raw) frames, 1 for float (metric) ones."""
+    return 1.0 if np.asarray(depth).dtype.kind == "f" else camera.depth_scale
+
+
 def frame_as_float32(camera: DepthCamera, depth, where: str | None = None) -> np.ndarray:
-    """A raw frame of `camera`, checked, as (H, W) float32 in its own units (not yet scaled by depth_scale).
+    """A frame of `camera`, checked, as (H, W) float32 in its own units (`frame_scale` turns them into metres).
 
     Raises DepthFrameError on a frame of the wrong shape or dtype for its camera."""
     where = where or f"depth[{camera.name!r}]"
@@ -317,12 +329,13 @@ def frame_as_float32(camera: DepthCamera, depth, where: str | None = None) -> np
     return np.ascontiguousarray(frame, np.float32)
 
 
-def depth_scale_error(camera: DepthCamera, where: str, nearest: float) -> DepthFrameError:
-    """The error of a frame whose every measured pixel lies beyond max_depth, `nearest` metres the nearest."""
+def depth_scale_error(camera: DepthCamera, where: str, nearest: float, scale: float) -> DepthFrameError:
+    """The error of a frame whose every measured pixel lies beyond max_depth, `nearest` metres the nearest
+    at `scale` metres per unit."""
     return DepthFrameError(
         f"{where}: every measured pixel lies beyond max_depth {camera.max_depth:g} m (the nearest at {nearest:.4g} m "
-        f"with depth_scale {camera.depth_scale:g}): is the depth in millimetres? Raw uint16 frames need the "
-        f"camera's depth_scale (metres per unit: 0.001 for a D435, 0.00025 for an L515)")
+        f"at {scale:g} m per unit): is the depth in millimetres? Float frames are metres; raw uint16 frames "
+        f"are scaled by the camera's depth_scale (metres per unit: 0.001 for a D435, 0.00025 for an L515)")
 
 
 def metric_depth(camera: DepthCamera, depth, where: str | None = None) -> np.ndarray:
@@ -331,13 +344,14 @@ def metric_depth(camera: DepthCamera, depth, where: str | None = None) -> np.nda
     Raises DepthFrameError on a frame of the wrong shape or dtype, or one whose every measured pixel lies
     beyond max_depth (a depth scale off by a unit: "is the depth in millimetres?")."""
     where = where or f"depth[{camera.name!r}]"
-    metres = frame_as_float32(camera, depth, where) * np.float32(camera.depth_scale)
+    scale = frame_scale(camera, depth)
+    metres = frame_as_float32(camera, depth, where) * np.float32(scale)
     measured = np.isfinite(metres) & (metres > 0)
     valid = measured & (metres >= camera.min_depth) & (metres <= camera.max_depth)
     if measured.any() and not valid.any():
         nearest = float(metres[measured].min())
         if nearest > camera.max_depth:
-            raise depth_scale_error(camera, where, nearest)
+            raise depth_scale_error(camera, where, nearest, scale)
     return np.where(valid, metres, np.float32(np.nan))
 
 

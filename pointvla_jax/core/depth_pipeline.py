@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 
 import numba
@@ -43,6 +44,7 @@ from pointvla_jax.core.cameras import (
     check_registered_rgb,
     depth_scale_error,
     frame_as_float32,
+    frame_scale,
 )
 from pointvla_jax.core.points import (
     POINT_DIMS,
@@ -164,14 +166,15 @@ class DepthPipeline:
         for camera in self.cameras:
             name = f"{where}[{camera.name!r}]"
             frame = frame_as_float32(camera, depth[camera.name], name)
+            scale = frame_scale(camera, depth[camera.name])
             origin, rays = base_rays(camera)
             xyz = np.empty((frame.size, 3), np.float32)
             pixels = np.empty(frame.size, np.int64)
             count, measured, nearest = _deproject_and_crop(
-                frame.ravel(), np.float32(camera.depth_scale), np.float32(camera.min_depth),
+                frame.ravel(), np.float32(scale), np.float32(camera.min_depth),
                 np.float32(camera.max_depth), origin, rays, low, high, xyz, pixels)
             if count == 0 and measured and nearest > camera.max_depth:
-                raise depth_scale_error(camera, name, nearest)
+                raise depth_scale_error(camera, name, nearest, scale)
             xyz = xyz[:count]
             if self.point_dim == 6:
                 colours = check_registered_rgb(camera, rgb[camera.name], name).reshape(-1, 3)[pixels[:count]]
@@ -242,6 +245,38 @@ class DepthPipeline:
                        empty_point_cloud=values.get("empty_point_cloud", "error"))
         except ValueError as error:
             raise CalibrationError(f"{where}: {str(error).removeprefix('depth pipeline: ')}") from None
+
+
+def pipeline_from_calibration(path: str, crop_low, crop_high, num_points: int, *, cameras=(), point_dim: int = 3,
+                              sampling: str = "farthest", voxel_size: float = 0.0,
+                              empty_point_cloud: str = "error") -> DepthPipeline:
+    """The pipeline of a calibration file (docs/data.md#depth-cameras): its cameras (`cameras`: the names to
+    fuse, in that order; empty: all, in file order) and its optional "self_filter" section.
+
+    Raises CalibrationError naming the file and what is wrong (a missing key, a non-rigid extrinsic, a camera
+    the file does not hold)."""
+    from pointvla_jax.core.cameras import parse_calibration, read_calibration_file
+
+    where = f"calibration file {path}"
+    values = read_calibration_file(path)
+    described = parse_calibration(values, where)
+    names = tuple(cameras) or tuple(described)
+    unknown = [c for c in names if c not in described]
+    if unknown:
+        raise CalibrationError(f"{where}: no camera(s) {unknown}; it holds {list(described)}")
+    self_filter = values.get("self_filter")
+    if isinstance(self_filter, Mapping) and isinstance(self_filter.get("model"), str):
+        model = self_filter["model"]  # a relative model path is the calibration file's neighbour
+        if model and not model.startswith("package://") and not os.path.isabs(model):
+            self_filter = {**self_filter, "model": os.path.join(os.path.dirname(os.path.abspath(path)), model)}
+    try:
+        return DepthPipeline(
+            cameras=tuple(described[c] for c in names), crop_low=crop_low, crop_high=crop_high,
+            num_points=num_points, point_dim=point_dim, sampling=sampling, voxel_size=voxel_size,
+            self_filter=None if self_filter is None else SelfFilterSpec.from_json(self_filter, f"{where}: self_filter"),
+            empty_point_cloud=empty_point_cloud)
+    except ValueError as error:
+        raise CalibrationError(f"{where}: {error}") from None
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float, origin) -> np.ndarray:

@@ -77,6 +77,12 @@ def get_data_config() -> ml_collections.ConfigDict:
             "sampling": "uniform",  # or "farthest" (farthest-point sampling)
             "crop_low": (-1.0, -1.0, -1.0),  # workspace box, world frame, metres
             "crop_high": (1.0, 1.0, 1.0),
+            # The depth cameras the clouds come from (docs/data.md#depth-cameras): a calibration file, the
+            # names of its cameras to fuse (() all) and a voxel grid (metres, 0 none). The export writes
+            # them into policy.json, so a deployed policy builds its cloud from raw depth as the data did.
+            "calibration": "",
+            "cameras": (),
+            "voxel_size": 0.0,
         }
     )
     config.val_fraction = 0.1  # share of episodes held out (at least one when > 0)
@@ -92,6 +98,28 @@ def get_data_config() -> ml_collections.ConfigDict:
     config.processor_workers = 2
     config.device_prefetch = 2  # batches (>= 1)
     return config
+
+
+def depth_pipeline_of(config: ml_collections.ConfigDict, where: str = "config.data.point_cloud",
+                      empty_point_cloud: str = "error"):
+    """The `core.depth_pipeline.DepthPipeline` of a data config's point_cloud section, or None without a
+    calibration file; a ValueError names the key (e.g. `config.data.point_cloud.calibration`) and the fault."""
+    from pointvla_jax.core.cameras import CalibrationError
+    from pointvla_jax.core.depth_pipeline import pipeline_from_calibration
+
+    points = config.point_cloud
+    if not points.calibration:
+        if points.cameras or points.voxel_size:
+            raise ValueError(f"{where}.cameras/voxel_size: set only with {where}.calibration (the depth cameras' "
+                             "calibration file)")
+        return None
+    try:
+        return pipeline_from_calibration(
+            points.calibration, tuple(points.crop_low), tuple(points.crop_high), points.num_points,
+            cameras=tuple(points.cameras), point_dim=points.point_dim, sampling=points.sampling,
+            voxel_size=points.voxel_size, empty_point_cloud=empty_point_cloud)
+    except CalibrationError as error:
+        raise ValueError(f"{where}.calibration: {error}") from None
 
 
 def dataset_entry(path: str, weight: float = 1.0, key_map=None) -> ml_collections.ConfigDict:
@@ -148,6 +176,8 @@ def validate_data_config(config: ml_collections.ConfigDict, process_count: int =
         raise ValueError(f"{where}.point_cloud.num_points: must be >= 1, got {points.num_points}")
     if len(points.crop_low) != 3 or len(points.crop_high) != 3:
         raise ValueError(f"{where}.point_cloud.crop_low/crop_high: expected 3 values each")
+    if points.calibration or points.cameras or points.voxel_size:
+        depth_pipeline_of(config, f"{where}.point_cloud")
     if config.chunk_size < 1:
         raise ValueError(f"{where}.chunk_size: must be >= 1, got {config.chunk_size}")
     for key, low, meaning in (("processor_workers", 0, "0 runs the processor on the training thread"),

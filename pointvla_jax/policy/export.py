@@ -37,13 +37,37 @@ EXPORT_DTYPES = ("float32", "bfloat16")
 
 @dataclasses.dataclass(frozen=True)
 class PointCloudSpec:
-    """The training pipeline's point preprocessing: crop to [crop_low, crop_high], sample to num_points."""
+    """The training pipeline's point preprocessing: crop to [crop_low, crop_high], sample to num_points.
+
+    depth: where the clouds came from, when the data was made from depth cameras: {"cameras": {NAME:
+      calibration entry}, "self_filter": SelfFilterSpec JSON or None, "voxel_size": metres} (the
+      calibration file's format, docs/data.md#depth-cameras). With it a policy takes raw depth frames
+      (`observation["depth"]`) and builds its cloud with `depth_pipeline()`, as the data's conversion did.
+    """
 
     point_dim: int
     num_points: int
     crop_low: tuple[float, float, float]
     crop_high: tuple[float, float, float]
     sampling: str = "uniform"  # or "farthest" (points.SAMPLING_METHODS)
+    depth: dict | None = None
+
+    def depth_pipeline(self, empty_point_cloud: str = "error", where: str = SPEC_FILE):
+        """The `core.depth_pipeline.DepthPipeline` of `depth` with this crop and sampling (None without)."""
+        from pointvla_jax.core.depth_pipeline import DepthPipeline
+
+        if self.depth is None:
+            return None
+        return DepthPipeline.from_json(
+            {**self.depth, "crop_low": list(self.crop_low), "crop_high": list(self.crop_high),
+             "num_points": self.num_points, "point_dim": self.point_dim, "sampling": self.sampling,
+             "empty_point_cloud": empty_point_cloud}, f"{where}: point_cloud.depth")
+
+
+def depth_description(pipeline) -> dict:
+    """`PointCloudSpec.depth` of a `DepthPipeline`: its cameras, self-filter and voxel grid."""
+    values = pipeline.to_json()
+    return {key: values[key] for key in ("cameras", "self_filter", "voxel_size")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,19 +104,23 @@ class PolicySpec:
                    image_size=tuple(values["image_size"]) if values.get("image_size") else None,
                    point_cloud=None if points is None else PointCloudSpec(
                        int(points["point_dim"]), int(points["num_points"]), tuple(points["crop_low"]),
-                       tuple(points["crop_high"]), points.get("sampling", "uniform")),
+                       tuple(points["crop_high"]), points.get("sampling", "uniform"), points.get("depth")),
                    datasets=tuple(values.get("datasets", ())), reasoning=bool(values.get("reasoning", True)))
 
 
 def spec_from_config(config: ml_collections.ConfigDict, injects_points: bool) -> PolicySpec:
     """The spec of a training config (its `processor` and `data` sections): what the pipeline did."""
+    from pointvla_jax.data.pipeline import depth_pipeline_of
+
     points = config.data.point_cloud
+    depth = depth_pipeline_of(config.data) if injects_points and points.get("calibration") else None
     return PolicySpec(
         cameras={name: tuple(size) if size else None for name, size in config.processor.camera_sizes.items()},
         max_length=int(config.processor.max_length),
         image_size=tuple(config.data.image_size) or None,
         point_cloud=PointCloudSpec(int(points.point_dim), int(points.num_points), tuple(points.crop_low),
-                                   tuple(points.crop_high), str(points.sampling)) if injects_points else None,
+                                   tuple(points.crop_high), str(points.sampling),
+                                   None if depth is None else depth_description(depth)) if injects_points else None,
         datasets=tuple(config.data.datasets.keys()),
         reasoning=bool(config.get("use_reasoning", True)))
 

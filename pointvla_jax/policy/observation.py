@@ -10,9 +10,15 @@ An observation is a dict:
   prompt       str, the instruction
   point_cloud  float (N, 3) or (N, 6), world frame (iff the policy reads point clouds)
   point_mask   bool (N,), optional: False on entries that are not points (dropped before the crop)
+  depth        {camera: uint16 (H, W) raw units or float32 (H, W) metres}, in place of point_cloud, for a
+               policy whose export describes its depth cameras (`PointCloudSpec.depth`): the cloud is
+               built by that `DepthPipeline` (deprojection with the lens model, base frame, crop, the
+               self-filter posed by `state`, sampling), as the training data's conversion built it; a
+               point_dim-6 policy takes the colours from `images` of the same camera names
 A cloud with no point inside the workspace box raises `EmptyPointCloudError`, or with
 `empty_point_cloud="no_points"` becomes an all-False mask (the injector adds nothing: a 2D-only row).
-Other keys are ignored. Anything wrong raises a ValueError naming the key and what was expected.
+Any other key is refused, as the server refuses it: a misspelt `points_mask` must not pass as an
+unmasked cloud. Anything wrong raises a ValueError naming the key and what was expected.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ import numpy as np
 from pointvla_jax.core.points import EmptyPointCloudError, no_points, preprocess_point_cloud
 from pointvla_jax.data.text import as_text
 from pointvla_jax.policy.export import PolicySpec
+
+OBSERVATION_KEYS = ("state", "images", "prompt", "point_cloud", "point_mask", "depth")
 
 
 def _error(key: str, expected: str, got: str) -> ValueError:
@@ -101,14 +109,40 @@ def check_prompt(value) -> str:
     return value
 
 
-def preprocess_points(observation: Mapping, spec: PolicySpec, seed, empty_point_cloud: str = "error"
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """The (P, point_dim) float32 cloud and (P,) bool mask the model reads (crop, then sample; `seed` seeds it).
+def depth_points(observation: Mapping, pipeline, state: np.ndarray, seed) -> tuple[np.ndarray, np.ndarray]:
+    """The (P, C) float32 cloud and (P,) bool mask of `observation["depth"]` through the policy's
+    `DepthPipeline` (the self-filter posed by the checked (S,) float32 `state`)."""
+    depth = observation["depth"]
+    if not isinstance(depth, Mapping):
+        raise _error("depth", f"a dict camera → (H, W) uint16 or float32 frame for cameras "
+                     f"{list(pipeline.camera_names)}", _describe(depth))
+    rgb = None
+    if pipeline.point_dim == 6:
+        images = observation.get("images") or {}
+        rgb = {c: check_image(images[c], f"observation['images.{c}']") for c in pipeline.camera_names
+               if c in images}
+    return pipeline(depth, joint_state=state, rgb=rgb, seed=seed, where="observation['depth']")
+
+
+def preprocess_points(observation: Mapping, spec: PolicySpec, seed, empty_point_cloud: str = "error",
+                      depth_pipeline=None, state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The (P, point_dim) float32 cloud and (P,) bool mask the model reads (crop, then sample; `seed` seeds it),
+    from `point_cloud`, or from `depth` through `depth_pipeline` (the export's; `state` poses its self-filter).
     A cloud with nothing inside the crop raises EmptyPointCloudError, or ("no_points") gives `no_points`."""
     points_spec = spec.point_cloud
+    if "depth" in observation:
+        if "point_cloud" in observation or "point_mask" in observation:
+            raise ValueError("observation: give either 'depth' (frames the policy turns into its cloud) or "
+                             "'point_cloud', not both")
+        if depth_pipeline is None:
+            raise _error("depth", "no depth frames: this policy's export describes no depth cameras (its "
+                         "data's clouds were not made from a calibration); send 'point_cloud', or load it with "
+                         "Policy.load(..., calibration=FILE)", "depth frames")
+        return depth_points(observation, depth_pipeline, state, seed)
     if "point_cloud" not in observation:
+        also = (f", or 'depth' frames of cameras {list(depth_pipeline.camera_names)}" if depth_pipeline else "")
         raise ValueError(f"observation['point_cloud']: missing; this policy reads a float (N, 3) or (N, 6) cloud "
-                         f"(point_dim {points_spec.point_dim}) in the world frame")
+                         f"(point_dim {points_spec.point_dim}) in the world frame{also}")
     points = np.asarray(observation["point_cloud"])
     if points.ndim != 2 or points.shape[1] not in (3, 6) or not np.issubdtype(points.dtype, np.floating):
         raise _error("point_cloud", "a float array of shape (N, 3) or (N, 6)", _describe(points))
@@ -151,12 +185,15 @@ def example_observation(metadata: Mapping, seed: int = 0, prompt: str = "pick up
 
 
 def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, point_seed,
-                    empty_point_cloud: str = "error") -> dict:
+                    empty_point_cloud: str = "error", depth_pipeline=None) -> dict:
     """The checked observation as the raw row `policy_batch` reads: images {camera: (H, W, 3)},
     language_instruction str, state (S,) float32 in robot units, point_cloud (P, C) and point_mask (P,)
-    (`empty_point_cloud`: see `preprocess_points`)."""
+    (`empty_point_cloud`, `depth_pipeline`: see `preprocess_points`)."""
     if not isinstance(observation, Mapping):
         raise ValueError(f"an observation is a dict with state, images, prompt; got {_describe(observation)}")
+    unknown = sorted(str(key) for key in observation if key not in OBSERVATION_KEYS)
+    if unknown:
+        raise ValueError(f"observation: unknown key(s) {unknown}; expected some of {list(OBSERVATION_KEYS)}")
     needed = ["state", "images", "prompt"] if spec.cameras else ["state", "prompt"]
     missing = [key for key in needed if key not in observation]
     if missing:
@@ -164,5 +201,6 @@ def observation_row(observation: Mapping, spec: PolicySpec, state_dim: int, poin
     row = {"images": check_images(observation.get("images", {}), spec), "language_instruction": check_prompt(
         observation["prompt"]), "state": check_state(observation["state"], state_dim)}
     if spec.point_cloud is not None:
-        row["point_cloud"], row["point_mask"] = preprocess_points(observation, spec, point_seed, empty_point_cloud)
+        row["point_cloud"], row["point_mask"] = preprocess_points(
+            observation, spec, point_seed, empty_point_cloud, depth_pipeline, row["state"])
     return row

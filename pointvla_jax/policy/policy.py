@@ -36,10 +36,32 @@ from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
 from pointvla_jax.models.sampling import RealtimeChunking
 from pointvla_jax.policy.batches import flatten_images, policy_batch
-from pointvla_jax.policy.export import PolicySpec, read_export, write_export
+from pointvla_jax.policy.export import PolicySpec, depth_description, read_export, write_export
 from pointvla_jax.policy.observation import example_observation, observation_row
 
 _POINT_STREAM = 1  # fold_in tag of the point-sampling seed, apart from the diffusion noise's key
+
+
+def with_calibration(spec: PolicySpec, calibration: str) -> PolicySpec:
+    """`spec` with its depth cameras (and self-filter, when the file has one) from a calibration file
+    (`Policy.load(..., calibration=)`); the crop, point count and sampling stay the export's."""
+    from pointvla_jax.core.cameras import CalibrationError
+    from pointvla_jax.core.depth_pipeline import pipeline_from_calibration
+
+    points = spec.point_cloud
+    if points is None:
+        raise ValueError(f"calibration={calibration!r}: this is a 2D policy; it reads no point cloud")
+    try:
+        pipeline = pipeline_from_calibration(calibration, points.crop_low, points.crop_high, points.num_points,
+                                             point_dim=points.point_dim, sampling=points.sampling)
+    except CalibrationError as error:
+        raise ValueError(f"calibration={calibration!r}: {error}") from None
+    depth = depth_description(pipeline)
+    if pipeline.self_filter is None and points.depth is not None:
+        depth["self_filter"] = points.depth.get("self_filter")
+    if points.depth is not None:
+        depth["voxel_size"] = points.depth.get("voxel_size", 0.0)
+    return dataclasses.replace(spec, point_cloud=dataclasses.replace(points, depth=depth))
 
 
 def select_statistics(statistics: dict, name: str = "") -> tuple[str, dict]:
@@ -88,6 +110,12 @@ class Policy:
         self.max_new_tokens = max_new_tokens or None
         self.seed = seed
         self.empty_point_cloud = check_empty_point_cloud_mode(empty_point_cloud)
+        self.depth_pipeline = (None if spec.point_cloud is None
+                               else spec.point_cloud.depth_pipeline(self.empty_point_cloud))
+        if self.depth_pipeline is not None and self.depth_pipeline.self_filter is not None \
+                and self.depth_pipeline.self_filter.state_dim != expert.state_dim:
+            raise ValueError(f"the depth pipeline's self-filter reads a joint state of "
+                             f"{self.depth_pipeline.self_filter.state_dim}, the policy's state has {expert.state_dim}")
         self._base_key = jax.random.PRNGKey(seed)
         self._calls = 0
         self.last_reasoning = None
@@ -97,12 +125,17 @@ class Policy:
     @classmethod
     def load(cls, export_dir: str, dataset: str = "", reasoning: bool | None = None, seed: int = 0, *,
              config: ml_collections.ConfigDict | None = None, max_new_tokens: int | None = None,
-             empty_point_cloud: str = "error") -> "Policy":
+             empty_point_cloud: str = "error", calibration: str | None = None) -> "Policy":
         """The policy of an export. `config` (its training config) is read only for an export without
         policy.json; `reasoning=None` keeps what the model was trained for; `empty_point_cloud`: what an
         observation whose cloud holds no point inside the crop means, "error" (EmptyPointCloudError) or
-        "no_points" (a 2D-only row: the injector adds nothing)."""
+        "no_points" (a 2D-only row: the injector adds nothing). `calibration`: an explicit override of the
+        export's depth cameras by a calibration file's (a camera re-calibrated or moved since training: its
+        "self_filter" section, if it has one, replaces the export's too); the crop and sampling stay the
+        export's. Without it, `observation["depth"]` goes through the cameras the training data used."""
         model, params, statistics, processor_dir, spec = read_export(export_dir, config)
+        if calibration is not None:
+            spec = with_calibration(spec, calibration)
         return cls(model, params, statistics, processor_dir, spec, dataset=dataset, reasoning=reasoning,
                    max_new_tokens=max_new_tokens, seed=seed, empty_point_cloud=empty_point_cloud)
 
@@ -152,7 +185,10 @@ class Policy:
             "state_dim": expert.state_dim, "action_dim": expert.action_dim, "action_horizon": expert.horizon,
             "point_cloud": None if points is None else {
                 "point_dim": points.point_dim, "num_points": points.num_points, "crop_low": list(points.crop_low),
-                "crop_high": list(points.crop_high), "sampling": points.sampling},
+                "crop_high": list(points.crop_high), "sampling": points.sampling,
+                # {camera: [H, W]} of the frames `observation["depth"]` may carry instead of a cloud
+                "depth_cameras": None if self.depth_pipeline is None else {
+                    c.name: [c.height, c.width] for c in self.depth_pipeline.cameras}},
             "dataset": self.dataset, "datasets": list(self.statistics["datasets"]), "reasoning": self.reasoning,
             "max_length": self.spec.max_length,
         }
@@ -168,7 +204,7 @@ class Policy:
             seed = np.asarray(jax.random.key_data(jax.random.fold_in(point_key, index))).tolist()
             try:
                 rows.append(observation_row(observation, self.spec, self.model.config.expert.state_dim, seed,
-                                            self.empty_point_cloud))
+                                            self.empty_point_cloud, self.depth_pipeline))
             except ValueError as error:
                 raise ValueError(f"observation {index}: {error}" if len(observations) > 1 else str(error)) from None
         raw = {"images": {c: np.stack([r["images"][c] for r in rows]) for c in self.spec.cameras},

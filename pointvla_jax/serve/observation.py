@@ -12,6 +12,9 @@ preprocessing stay the policy's, exactly as in-process evaluation:
   own check (`policy.observation.check_image`) makes it uint8 (H, W, 3).
 * `prompt`: a string; absent or "" → the server's default prompt (an error if there is none).
 * `state`, `point_cloud`, `point_mask`: passed on as numpy arrays; the policy checks them.
+* `depth` (in place of `point_cloud`, for a policy whose export describes its depth cameras; metadata's
+  `point_cloud.depth_cameras`): {depth camera: uint16 (H, W) raw units or float32 (H, W) metres}, passed
+  on as numpy arrays; the policy builds its cloud with the export's depth pipeline and the request's state.
 * `rng` (optional, an extension of openpi's protocol): uint32 (2,) raw key data of a
   `jax.random.PRNGKey`; the policy samples with exactly this key, so a remote rollout repeats an
   in-process one. Without it (openpi's clients) the server draws from its own sequence.
@@ -36,7 +39,8 @@ RNG_KEY = "rng"
 REALTIME_KEY = "realtime"
 REALTIME_FIELDS = frozenset(("previous_actions", "delay", "execute_horizon", "max_guidance", "schedule"))
 PASSED_ARRAYS = ("state", "point_cloud", "point_mask")
-KNOWN_KEYS = frozenset(("images", "prompt", RNG_KEY, REALTIME_KEY, *PASSED_ARRAYS))
+DEPTH_KEY = "depth"
+KNOWN_KEYS = frozenset(("images", "prompt", RNG_KEY, REALTIME_KEY, DEPTH_KEY, *PASSED_ARRAYS))
 
 
 def parse_camera_map(text: str) -> dict[str, str]:
@@ -81,6 +85,12 @@ class RequestAdapter:
         for key in PASSED_ARRAYS:
             if key in request:
                 observation[key] = np.asarray(request[key])
+        if DEPTH_KEY in request:
+            depth = request[DEPTH_KEY]
+            if not isinstance(depth, Mapping):
+                raise ValueError(f"'depth' must be a map of depth camera name to (H, W) frame, got "
+                                 f"{type(depth).__name__}")
+            observation[DEPTH_KEY] = {str(name): np.asarray(frame) for name, frame in depth.items()}
         return observation, self._rng(request.get(RNG_KEY))
 
     def _images(self, images) -> dict[str, np.ndarray]:
