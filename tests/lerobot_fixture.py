@@ -203,3 +203,108 @@ def decode_all_frames(path: str) -> np.ndarray:
 
     with av.open(path) as container:
         return np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)])
+
+
+# Depth maps (lerobot >= 0.6.1), written by hand into the v3.0 fixture: a 12-bit depth video and raw TIFFs.
+DEPTH_VIDEO_KEY = "observation.images.cam_high_depth"  # uint16 mm → linear 12-bit codes, HEVC gray12le lossless
+DEPTH_IMAGE_KEY = "observation.images.cam_wrist_depth"  # float32 m, raw TIFF in the parquet
+# Not lerobot's default quantizer (log, 0.01 .. 10 m, shift 3.5): the reader must take these from info.json.
+DEPTH_QUANTIZER = {"depth_min": 0.2, "depth_max": 4.0, "shift": 3.5, "use_log": False}
+
+
+def source_depth(index: int) -> dict:
+    """Episode `index`'s depth: "mm" uint16 (T, H, W) for the video, "m" float32 (T, H, W) for the TIFFs.
+
+    Each has 0 (invalid) in a corner and a row beyond the quantizer's depth_max.
+    """
+    rows, cols = np.mgrid[0 : SIZE[0], 0 : SIZE[1]]
+    mm, m = [], []
+    for t in range(LENGTHS[index]):
+        frame = 250 + 45 * cols + 13 * rows + 31 * t + 97 * index
+        frame[:4, :4] = 0
+        frame[-1] = 4500
+        mm.append(frame.astype(np.uint16))
+        metres = 0.3 + 0.011 * cols + 0.017 * rows + 0.021 * t + 0.005 * index
+        metres[-4:, -4:] = 0.0
+        m.append(metres.astype(np.float32))
+    return {"mm": np.stack(mm), "m": np.stack(m)}
+
+
+def quantize_linear_mm(depth_mm: np.ndarray, depth_min: float, depth_max: float) -> np.ndarray:
+    """lerobot's linear quantization of millimetres (depth_min/max in metres) → 12-bit codes, in float64."""
+    norm = (depth_mm.astype(np.float64) - depth_min * 1000) / ((depth_max - depth_min) * 1000)
+    return np.clip(np.rint(norm * 4095), 0, 4095).astype(np.uint16)
+
+
+def _encode_gray12(path: str, codes: np.ndarray) -> None:
+    import av
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with av.open(path, "w") as container:
+        # lerobot's DepthEncoderConfig options (g 2, x265 lossless). With x265's default GOP instead, this
+        # content decodes with one 4x4 block wrong in an episode-1 frame (PyAV 15.1 and 18.1 alike).
+        stream = container.add_stream("libx265", rate=FPS, options={"g": "2", "crf": "30",
+                                                                     "x265-params": "lossless=1:log-level=error"})
+        stream.width, stream.height, stream.pix_fmt = SIZE[1], SIZE[0], "gray12le"
+        for array in codes:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(array), format="gray12le")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def tiff(array: np.ndarray) -> bytes:
+    """A raw (uncompressed) TIFF of a 2D uint16 or float32 array, as lerobot's image writer saves depth."""
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(array)).save(buffer, format="TIFF", compression="raw")
+    return buffer.getvalue()
+
+
+def add_depth(root: str, episodes: dict, video_frames: dict | None = None) -> dict:
+    """Adds DEPTH_VIDEO_KEY and DEPTH_IMAGE_KEY to the v3.0 fixture at ROOT, as lerobot 0.6.1 lays them out.
+
+    info.json gets both features ((H, W, 1), `info.is_depth_map`, `depth_unit`, the video's codec and
+    quantizer), the episodes parquet the depth video's columns, each data parquet a TIFF column.
+    video_frames: {episode index: how many depth video frames to write} (default all), to cut a video short.
+    Returns {episode index: {"mm", "m", "codes"}}.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    depth = {index: source_depth(index) for index in episodes}
+    cut = video_frames or {}
+    for values in depth.values():
+        values["codes"] = quantize_linear_mm(values["mm"], DEPTH_QUANTIZER["depth_min"], DEPTH_QUANTIZER["depth_max"])
+    info_path = os.path.join(root, "meta", "info.json")
+    with open(info_path) as handle:
+        info = json.load(handle)
+    names = ["height", "width", "channels"]
+    info["features"][DEPTH_VIDEO_KEY] = {
+        "dtype": "video", "shape": [*SIZE, 1], "names": names,
+        "info": {"is_depth_map": True, "depth_unit": "mm", "video.height": SIZE[0], "video.width": SIZE[1],
+                 "video.codec": "hevc", "video.pix_fmt": "gray12le", "video.fps": FPS, "video.channels": 1,
+                 "video.extra_options": {"x265-params": "lossless=1"},
+                 **{f"video.{k}": v for k, v in DEPTH_QUANTIZER.items()}}}
+    info["features"][DEPTH_IMAGE_KEY] = {"dtype": "image", "shape": [*SIZE, 1], "names": names,
+                                         "info": {"is_depth_map": True, "depth_unit": "m"}}
+    with open(info_path, "w") as handle:
+        json.dump(info, handle, indent=2)
+    for file_index in sorted(set(FILE_OF_EPISODE)):
+        members = [i for i in episodes if FILE_OF_EPISODE[i] == file_index]
+        _encode_gray12(os.path.join(root, "videos", DEPTH_VIDEO_KEY, "chunk-000", f"file-{file_index:03d}.mp4"),
+                       np.concatenate([depth[i]["codes"][: cut.get(i, LENGTHS[i])] for i in members]))
+        path = os.path.join(root, "data", "chunk-000", f"file-{file_index:03d}.parquet")
+        table = pq.read_table(path)
+        column = [{"bytes": tiff(depth[i]["m"][t]), "path": None} for i in members for t in range(LENGTHS[i])]
+        table = table.append_column(DEPTH_IMAGE_KEY, pa.array(column, pa.struct([("bytes", pa.binary()),
+                                                                                  ("path", pa.string())])))
+        pq.write_table(table, path)
+    path = os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")
+    rows = pq.read_table(path).to_pylist()
+    for row in rows:
+        for field in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"):
+            row[f"videos/{DEPTH_VIDEO_KEY}/{field}"] = row[f"videos/{VIDEO_KEY}/{field}"]
+    pq.write_table(pa.Table.from_pylist(rows), path)
+    return depth
