@@ -22,10 +22,10 @@ into `episode["depth"] = {camera: (T, H, W)}` in the unit they were recorded in:
 millimetres or float32 metres (`episode["depth_unit"]` says which), with no other
 conversion. As a "video" feature lerobot stores 12-bit codes (HEVC, gray12le, lossless
 x265) of a log (or linear) quantization between `video.depth_min` and `video.depth_max`
-(metres); they are decoded and dequantized exactly as lerobot's reader does (`DepthQuantizer`),
-so the depth is the recorded one within half a quantization step, 0 (invalid) comes back as
-depth_min and anything beyond depth_max as depth_max. As an "image" feature depth is a raw
-TIFF inside the parquet, read losslessly in its native dtype.
+(metres); they are decoded and dequantized as lerobot's reader does (`DepthQuantizer`: the
+same millimetres, metres within 1 µm), so the depth is the recorded one within half a code
+step, 0 (invalid) comes back as depth_min and anything beyond depth_max as depth_max. As an
+"image" feature depth is a raw TIFF inside the parquet, read losslessly in its native dtype.
 """
 
 from __future__ import annotations
@@ -152,8 +152,9 @@ class DepthQuantizer:
         Computed as lerobot's reader does (`dequantize_depth` on a torch tensor): float32 codes ·
         scale + offset, exp, − shift, clamp to [depth_min, depth_max]; for mm then · 1000, rounded
         half to even. The exp is float64 rounded to float32 (torch's float32 exp, SLEEF's, is not
-        reproducible in numpy): on lerobot 0.6.1's tables this gives the same millimetres for every
-        code and the same metres for all but ~40 of 4096 codes, which differ by one float32 ulp.
+        reproducible in numpy): against lerobot 0.6.1's tables this gives the same millimetres for
+        every code and the same metres for all but ~40 of 4096 log codes, which differ by one float32
+        ulp of depth + shift (≤ 5e-7 m).
         """
         if unit not in DEPTH_UNITS:
             raise ValueError(f"depth unit {unit!r}: expected one of {sorted(DEPTH_UNITS)}")
