@@ -12,6 +12,9 @@ from command_helpers import FAST_COMPILE_XLA_FLAGS  # noqa: E402  (imports neith
 # does: the HLO programs stay as they are (fast math stays off), and a compile takes about a third less.
 os.environ.setdefault("XLA_FLAGS", " ".join(["--xla_force_host_platform_device_count=8", *FAST_COMPILE_XLA_FLAGS]))
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+# MuJoCo off screen, as everywhere here: without it importing mujoco (the self-filter) loads glfw, whose
+# import runs a Python program to read its library version.
+os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # as the CLIs set it (core.tensorflow_env)
 # The CLIs run here (often as subprocesses) enable JAX's persistent compilation cache: point it at a
 # folder of this test session, never the user's cache (it also lets repeated CLI runs share compilations).

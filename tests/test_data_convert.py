@@ -1,6 +1,7 @@
 """HDF5 (ACT/DexVLA layout) → RLDS conversion, good and bad files."""
 
 import io
+import re
 import os
 
 import h5py
@@ -192,3 +193,97 @@ def test_an_input_folder_without_episodes_says_where_they_are(tmp_path, capsys):
     assert main(["--input", str(tmp_path / "session"), "--output", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert f"holds no *.hdf5 or *.h5 files; folders below it that do: ['{inner}']" in err
+
+
+# --calibration: a depth camera 1 m above the table looking down (OpenCV axes), raw uint16 millimetres, and a
+# self-filter of a one-joint "robot": a 10 cm cube standing on the table, slid along x by the state's first value.
+ROBOT_MJCF = """<mujoco><worldbody><body name="robot"><joint name="slide" type="slide" axis="1 0 0"/>
+<geom type="box" size="0.05 0.05 0.05" pos="0 0 0.05"/></body></worldbody></mujoco>"""
+DEPTH_SIZE = (24, 30)
+
+
+def _calibration(tmp_path, **camera_changes):
+    import json
+
+    (tmp_path / "robot.xml").write_text(ROBOT_MJCF)
+    camera = {"width": DEPTH_SIZE[1], "height": DEPTH_SIZE[0], "fx": 25.0, "fy": 25.0, "cx": 14.5, "cy": 11.5,
+              "distortion": {"model": "brown_conrady", "coeffs": [0.02, -0.01, 0.0005, 0.0005, 0.0]},
+              "depth_scale": 0.001, "min_depth": 0.2, "max_depth": 2.0, "convention": "opencv",
+              "extrinsics": [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 1], [0, 0, 0, 1]], **camera_changes}
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({"cameras": {"top": camera}, "self_filter": {
+        "model": "robot.xml", "bodies": ["robot"], "joints": [{"joint": "slide", "state_index": 0}],
+        "state_dim": 4, "margin": 0.01}}))
+    return path
+
+
+def _write_depth_episode(path, slides, depth_dtype=np.uint16, depth_value=1000):
+    episode = tiny_episode(len(slides), 7, 0, "depth")
+    episode["state"][:, 0] = slides
+    write_hdf5(path, episode)
+    with h5py.File(path, "a") as root:
+        root["observations/depth/top"] = np.full((len(slides), *DEPTH_SIZE), depth_value, depth_dtype)
+    return episode
+
+
+CROP = ["--crop-low", "-0.5", "-0.5", "-0.01", "--crop-high", "0.5", "0.5", "0.3"]
+
+
+def test_calibration_makes_each_steps_cloud_from_raw_depth_and_the_robots_state(tmp_path, capsys):
+    import json
+    import zlib
+
+    import tensorflow_datasets as tfds
+
+    from pointvla_jax.core.depth_pipeline import DepthPipeline
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    calibration = _calibration(tmp_path)
+    slides = np.array([-0.2, 0.0, 0.25], np.float32)
+    _write_depth_episode(folder / "episode_0.hdf5", slides)
+    status = main(["--input", str(folder), "--output", str(tmp_path / "out"), "--name", "rgbd",
+                   "--calibration", str(calibration), "--num-points", "64", *CROP])
+    assert status == 0, capsys.readouterr()
+    dataset = tmp_path / "out" / "rgbd" / "1.0.0"
+    record = json.loads((dataset / "depth_pipeline.json").read_text())
+    pipeline = DepthPipeline.from_json(record)
+    assert pipeline.num_points == 64 and pipeline.self_filter.state_dim == 4
+    steps = list(next(iter(tfds.builder_from_directory(str(dataset)).as_dataset(split="train")))["steps"])
+    frame = np.full(DEPTH_SIZE, 1000, np.uint16)
+    for t, step in enumerate(steps):
+        cloud = step["observation"]["point_cloud"].numpy()
+        state = step["observation"]["state"].numpy()
+        expected, mask = pipeline({"top": frame}, joint_state=state, seed=(zlib.crc32(str(folder / "episode_0.hdf5")
+                                                                                       .encode()), t))
+        np.testing.assert_array_equal(cloud, expected[mask])
+        # The table plane, without the robot's footprint at this step's slide (its base stands on the table).
+        assert np.allclose(cloud[:, 2], 0.0, atol=1e-5)
+        near = (np.abs(cloud[:, 0] - slides[t]) < 0.05) & (np.abs(cloud[:, 1]) < 0.05)
+        assert not near.any()
+    full = pipeline.replace(self_filter=None).fused_cloud({"top": frame})
+    assert ((np.abs(full[:, 0] - slides[0]) < 0.05) & (np.abs(full[:, 1]) < 0.05)).any()
+
+
+def test_calibration_faults_are_one_line_before_reading_or_name_the_episode(tmp_path, capsys):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    calibration = _calibration(tmp_path)
+    # Every raw value 1000 read as metres (a float frame) lies beyond max_depth: the scale question.
+    _write_depth_episode(folder / "metres.hdf5", [0.0, 0.1], np.float32, 1000.0)
+    _write_depth_episode(folder / "good.hdf5", [0.0, 0.1])
+    status = main(["--input", str(folder), "--output", str(tmp_path / "out"), "--calibration", str(calibration),
+                   "--num-points", "16", *CROP])
+    out = capsys.readouterr().out
+    assert status == 0 and "SKIPPED metres.hdf5: EpisodeError" in out and "is the depth in millimetres?" in out
+    for argv, message in (
+            (["--calibration", str(calibration)], "--calibration needs the workspace box"),
+            (["--calibration", str(tmp_path / "none.json"), *CROP], "--calibration: calibration file .* does not exist"),
+            (["--calibration", str(calibration), "--depth-cameras", "side", *CROP], r"no camera\(s\) \['side'\]"),
+            (["--calibration", str(calibration), "--num-points", "0", *CROP], "--num-points: must be >= 1"),
+            (CROP, "--crop-low, --crop-high: only with --calibration")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--input", str(folder), "--output", str(tmp_path / "refused"), *argv])
+        assert exit_info.value.code == 2
+        assert re.search(message, capsys.readouterr().err)
+        assert not (tmp_path / "refused").exists()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import os
 from collections.abc import Callable, Sequence
 
@@ -28,6 +29,8 @@ from pointvla_jax.data.writer import write_dataset
 # (EpisodeError, HDF5LayoutError, LeRobotFormatError); h5py and pyarrow raise KeyError /
 # TypeError / IndexError on broken links, odd dtypes and short tables. All mean: skip, say why.
 SOURCE_ERRORS = (OSError, ValueError, KeyError, TypeError, IndexError)
+# Beside dataset_info.json: the depth pipeline (`DepthPipeline.to_json`) the dataset's clouds were made with.
+DEPTH_PIPELINE_FILE = "depth_pipeline.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,8 +91,12 @@ def convert_sources(
     strict: bool = False,
     progress: bool = True,
     description: str = "convert",
+    depth_pipeline=None,
 ) -> ConversionReport:
     """Converts sources into the RLDS dataset OUTPUT/NAME/1.0.0 (module doc for the rules).
+
+    With `depth_pipeline` (a `core.depth_pipeline.DepthPipeline`) each episode's raw depth becomes its
+    clouds (`validate_episode`), and the dataset folder records the pipeline in DEPTH_PIPELINE_FILE.
 
     Returns:
       The report; `dataset_dir` is None when nothing was written (no episode converted, or
@@ -134,7 +141,7 @@ def convert_sources(
     def episodes():
         for source in agreeing:
             try:
-                episode = validate_episode(source.load(), majority)
+                episode = validate_episode(source.load(), majority, depth_pipeline=depth_pipeline)
             except SOURCE_ERRORS as e:
                 report.skipped.append((source.label, f"{type(e).__name__}: {e}"))
                 if strict:
@@ -147,6 +154,9 @@ def convert_sources(
 
     try:
         report.dataset_dir = write_dataset(episodes(), output_dir, majority, overwrite=overwrite)
+        if depth_pipeline is not None:
+            with open(os.path.join(report.dataset_dir, DEPTH_PIPELINE_FILE), "w") as handle:
+                json.dump(depth_pipeline.to_json(), handle, indent=2)
     except StrictAbort:
         report.strict_refused = True
         report.converted.clear()
@@ -171,6 +181,54 @@ def add_output_arguments(parser, input_help: str) -> None:
     parser.add_argument("--image-encoding", default="png", choices=("png", "jpeg"))
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     parser.add_argument("--strict", action="store_true", help="write nothing and exit 1 if any episode is skipped")
+
+
+def add_depth_arguments(parser) -> None:
+    """The flags that make clouds from raw depth at conversion (`depth_pipeline_from_args`)."""
+    group = parser.add_argument_group("clouds from depth cameras (docs/data.md#depth-cameras)")
+    group.add_argument("--calibration", default=None, metavar="FILE",
+                       help="calibration file (JSON or YAML) of the depth cameras and the robot's self-filter: "
+                            "each step's cloud is made from their raw depth")
+    group.add_argument("--depth-cameras", nargs="+", default=None, metavar="CAMERA",
+                       help="the calibration's cameras to fuse, in order (default: all of them)")
+    group.add_argument("--crop-low", nargs=3, type=float, default=None, metavar=("X", "Y", "Z"),
+                       help="workspace box, robot base frame, metres (needed with --calibration)")
+    group.add_argument("--crop-high", nargs=3, type=float, default=None, metavar=("X", "Y", "Z"))
+    group.add_argument("--num-points", type=int, default=1024, help="points per step (default 1024)")
+    group.add_argument("--sampling", default="farthest", choices=("farthest", "uniform"))
+    group.add_argument("--voxel-size", type=float, default=0.0, metavar="M",
+                       help="a voxel grid of M metres before sampling (0: none)")
+
+
+def depth_pipeline_from_args(parser, args):
+    """The `DepthPipeline` of `add_depth_arguments`' flags (None without --calibration); a bad flag or
+    calibration file exits through `parser.error` with one line naming it, before any episode is read."""
+    from pointvla_jax.core.cameras import CalibrationError
+    from pointvla_jax.core.depth_pipeline import pipeline_from_calibration
+
+    if args.calibration is None:
+        given = [flag for flag, value in (("--depth-cameras", args.depth_cameras), ("--crop-low", args.crop_low),
+                                          ("--crop-high", args.crop_high), ("--voxel-size", args.voxel_size))
+                 if value]
+        if given:
+            parser.error(f"{', '.join(given)}: only with --calibration (the depth cameras' calibration file)")
+        return None
+    if args.crop_low is None or args.crop_high is None:
+        parser.error("--calibration needs the workspace box: --crop-low X Y Z --crop-high X Y Z (metres, robot "
+                     "base frame)")
+    point_dim = getattr(args, "point_dim", 3)
+    if point_dim == 0:
+        parser.error("--calibration makes clouds; --point-dim 0 drops them (give 3 or 6)")
+    if args.num_points < 1:
+        parser.error(f"--num-points: must be >= 1, got {args.num_points}")
+    if not args.voxel_size >= 0:
+        parser.error(f"--voxel-size: must be >= 0 metres, got {args.voxel_size}")
+    try:
+        return pipeline_from_calibration(args.calibration, args.crop_low, args.crop_high, args.num_points,
+                                         cameras=tuple(args.depth_cameras or ()), point_dim=point_dim,
+                                         sampling=args.sampling, voxel_size=args.voxel_size)
+    except CalibrationError as error:
+        parser.error(f"--calibration: {error}")
 
 
 def dataset_name(args) -> str:

@@ -1,6 +1,12 @@
 """Converts a folder of ACT/DexVLA HDF5 episodes into one RLDS dataset.
 
   python -m pointvla_jax.data.convert_hdf5 --input DIR_OF_HDF5 --output DIR [--name NAME]
+      [--calibration calibration.json --crop-low X Y Z --crop-high X Y Z --num-points N]
+
+With --calibration each step's cloud is made from the raw /observations/depth/<camera> frames of the
+cameras the file names (uint16 raw units or float metres) by `core.depth_pipeline`: the cameras' lens
+models and extrinsics, the crop box, the robot's self-filter posed by the step's qpos, then N points
+(docs/data.md#depth-cameras); the dataset records that description in depth_pipeline.json.
 
 Every `*.hdf5` / `*.h5` file in DIR_OF_HDF5 (sorted by name) is read
 (`pointvla_jax.data.hdf5`) and validated (lengths agree, dtypes, shapes, no
@@ -27,9 +33,11 @@ import sys
 from pointvla_jax.data.conversion import (
     ConversionReport,
     Source,
+    add_depth_arguments,
     add_output_arguments,
     convert_sources,
     dataset_name,
+    depth_pipeline_from_args,
     run_conversion,
 )
 from pointvla_jax.data.hdf5 import read_hdf5_episode, read_hdf5_spec
@@ -58,6 +66,7 @@ def convert_folder(
     overwrite: bool = False,
     progress: bool = True,
     strict: bool = False,
+    depth_pipeline=None,
 ) -> ConversionReport:
     """Converts every HDF5 episode of `input_dir` into the RLDS dataset OUTPUT/NAME/1.0.0.
 
@@ -71,19 +80,27 @@ def convert_folder(
       overwrite: replace an existing dataset of that name.
       progress: show a tqdm bar.
       strict: write nothing when any file is skipped.
+      depth_pipeline: a `core.depth_pipeline.DepthPipeline` (`--calibration`): each step's cloud is made
+        from its cameras' raw depth and the step's joint state; None: stored clouds, or the per-file
+        intrinsics path.
     Returns:
       The report; `dataset_dir` is None when nothing was written.
     """
     files = find_hdf5_files(input_dir)
+    if depth_pipeline is not None:
+        point_dim = depth_pipeline.point_dim
+    depth_cameras = None if depth_pipeline is None else depth_pipeline.camera_names
     sources = [
         Source(
             label=path,
-            schema=functools.partial(read_hdf5_spec, path, name, cameras, point_dim, image_encoding),
-            load=functools.partial(read_hdf5_episode, path, cameras=cameras, point_dim=point_dim),
+            schema=functools.partial(read_hdf5_spec, path, name, cameras, point_dim, image_encoding, depth_cameras),
+            load=functools.partial(read_hdf5_episode, path, cameras=cameras, point_dim=point_dim,
+                                   depth_cameras=depth_cameras),
         )
         for path in files
     ]
-    return convert_sources(sources, output_dir, name, overwrite=overwrite, strict=strict, progress=progress)
+    return convert_sources(sources, output_dir, name, overwrite=overwrite, strict=strict, progress=progress,
+                           depth_pipeline=depth_pipeline)
 
 
 def main(argv=None) -> int:
@@ -95,10 +112,13 @@ def main(argv=None) -> int:
         help="point channels kept: 3 = xyz, 6 = xyz + rgb (from the images when back-projecting depth); "
         "0 drops point clouds (a 2D-only dataset)",
     )
+    add_depth_arguments(parser)
     args = parser.parse_args(argv)
+    depth_pipeline = depth_pipeline_from_args(parser, args)
     return run_conversion(lambda: convert_folder(
         args.input, args.output, dataset_name(args), cameras=args.cameras, point_dim=args.point_dim,
-        image_encoding=args.image_encoding, overwrite=args.overwrite, strict=args.strict))
+        image_encoding=args.image_encoding, overwrite=args.overwrite, strict=args.strict,
+        depth_pipeline=depth_pipeline))
 
 
 if __name__ == "__main__":

@@ -14,12 +14,15 @@ An episode (what the writer takes; `T` steps) is a dict:
     intrinsics: {camera: float (3, 3)}
     extrinsics: {camera: float (4, 4) camera-to-world, or (T, 4, 4) per step}
     camera_convention: "opencv" (default) or "opengl"
+  or, for a calibration file's depth pipeline (`validate_episode(..., depth_pipeline=)`):
+    depth:      {camera: uint16 (T, H, W) raw units or float (T, H, W) metres} of its cameras
 
 A dataset without point clouds (spec.point_dim == 0) must not carry them.
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -100,12 +103,44 @@ def point_clouds_from_depth(episode: Mapping, cameras: Sequence[str], point_dim:
     return clouds
 
 
-def validate_episode(episode: Mapping, spec: DatasetSpec) -> dict:
+def clouds_from_depth_pipeline(episode: Mapping, pipeline, state: np.ndarray, images: Mapping, where: str
+                               ) -> list[np.ndarray]:
+    """Each step's cloud of `episode["depth"]` ({camera: (T, H, W) uint16 or float}) through a
+    `core.depth_pipeline.DepthPipeline`, its self-filter posed by that step's (S,) state: T float32
+    (n_t, point_dim) arrays, the sampled points without their padding repeats (n_t <= num_points). The
+    sampling seed is (CRC-32 of the episode's file path, step): a conversion is reproducible."""
+    from pointvla_jax.core.points import EmptyPointCloudError
+
+    depth = episode.get("depth")
+    if not isinstance(depth, Mapping):
+        raise EpisodeError(f"{where}: the calibration's cameras {list(pipeline.camera_names)} need raw depth frames")
+    length = len(state)
+    for camera in pipeline.camera_names:
+        if camera in depth and len(depth[camera]) != length:
+            raise EpisodeError(f"{where}: depth[{camera!r}] has {len(depth[camera])} frames, expected {length}")
+    file_seed = zlib.crc32(where.encode())
+    clouds = []
+    for t in range(length):
+        frames = {c: depth[c][t] for c in depth}
+        rgb = {c: images[c][t] for c in pipeline.camera_names if c in images} if pipeline.point_dim == 6 else None
+        try:
+            points, mask = pipeline(frames, joint_state=state[t], rgb=rgb, seed=(file_seed, t),
+                                    where=f"{where}: step {t}")
+        except (EmptyPointCloudError, ValueError) as error:
+            raise EpisodeError(str(error)) from None
+        clouds.append(points[mask])
+    return clouds
+
+
+def validate_episode(episode: Mapping, spec: DatasetSpec, depth_pipeline=None) -> dict:
     """Checks an episode against the spec and returns it in canonical form.
 
     Args:
       episode: see the module doc.
       spec: the dataset it is written to.
+      depth_pipeline: a `core.depth_pipeline.DepthPipeline`: the clouds are made from `episode["depth"]`
+        (raw frames of its cameras) with it (`clouds_from_depth_pipeline`); None: `point_cloud`, or depth
+        with per-episode intrinsics.
     Returns:
       dict with images {cam: uint8 (T, H, W, 3)}, state float32 (T, S), action
       float32 (T, A), point_cloud (list of T float32 (N_t, C)) or None,
@@ -139,7 +174,9 @@ def validate_episode(episode: Mapping, spec: DatasetSpec) -> dict:
 
     point_cloud = None
     if spec.has_point_cloud:
-        if episode.get("point_cloud") is not None:
+        if depth_pipeline is not None:
+            raw = clouds_from_depth_pipeline(episode, depth_pipeline, state, checked_images, where)
+        elif episode.get("point_cloud") is not None:
             raw = episode["point_cloud"]
         elif episode.get("depth") is not None:
             raw = point_clouds_from_depth(episode, list(episode["depth"]), spec.point_dim)

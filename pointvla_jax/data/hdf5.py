@@ -12,11 +12,14 @@ Layout (T steps; keys marked * are optional):
   /observations/intrinsics/<cam>* float (3, 3) and
   /observations/extrinsics/<cam>* float (4, 4) or (T, 4, 4) camera-to-world;
                                   the file attribute `camera_convention`* is
-                                  "opencv" (default) or "opengl" (MuJoCo)
+                                  "opencv" (default) or "opengl" (MuJoCo);
+                                  or, with a calibration file (`depth_cameras`),
+                                  uint16 (T, H, W) raw units or float metres of
+                                  the cameras it names, no per-file intrinsics
   /language_raw                   bytes (1,) or (T,)      → language_instruction
   /substep_reasonings*            bytes (T,)              → reasoning
 
-A stored point cloud wins over depth.
+A stored point cloud wins over depth, except with a calibration file: its cameras' depth is then read.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ def _cameras(root, path: str, cameras):
     return observations, image_group, cameras
 
 
-def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
+def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3, depth_cameras=None) -> dict:
     """Reads an ACT/DexVLA HDF5 episode (layout in the module doc).
 
     Args:
@@ -76,6 +79,9 @@ def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
       cameras: cameras to keep (all when None); each must be in the file.
       point_dim: 3 or 6 channels when the cloud is back-projected from depth
         (6 takes colours from the images); 0 ignores any point cloud or depth.
+      depth_cameras: the cameras of a calibration file (`core.depth_pipeline`): their raw
+        /observations/depth/<cam> frames go into episode["depth"] as stored (uint16 or float),
+        for the pipeline to turn into clouds; None: the per-file intrinsics path.
     Returns:
       An episode dict (`pointvla_jax.data.episodes`), not yet validated.
     Raises:
@@ -106,7 +112,9 @@ def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
             episode["reasoning"] = [as_text(v) for v in np.atleast_1d(root["substep_reasonings"][()])]
         if point_dim == 0:
             return episode
-        if "point_cloud" in observations:
+        if depth_cameras is not None:
+            episode["depth"] = _raw_depth(observations, depth_cameras, path)
+        elif "point_cloud" in observations:
             cloud = observations["point_cloud"][()]
             episode["point_cloud"] = cloud[..., :point_dim] if cloud.ndim == 3 else cloud
         elif "depth" in observations:
@@ -122,6 +130,23 @@ def read_hdf5_episode(path: str, cameras=None, point_dim: int = 3) -> dict:
             episode["extrinsics"] = {cam: extrinsics[cam][()] for cam in depth_cameras}
             episode["camera_convention"] = as_text(root.attrs.get("camera_convention", "opencv"))
     return episode
+
+
+def _raw_depth(observations, cameras, path: str) -> dict:
+    """{camera: (T, H, W) uint16 or float} of the calibrated cameras, as stored."""
+    depth_group = _require(observations, "depth", path)
+    missing = [c for c in cameras if c not in depth_group]
+    if missing:
+        raise HDF5LayoutError(f"{path}: no /observations/depth of the calibration's camera(s) {missing} (the file "
+                              f"has {sorted(depth_group.keys())})")
+    frames = {}
+    for cam in cameras:
+        data = depth_group[cam]
+        if data.ndim != 3 or data.dtype.name not in ("uint16", "float16", "float32", "float64"):
+            raise HDF5LayoutError(f"{path}: /observations/depth/{cam} must be uint16 raw units or float metres of "
+                                  f"shape (T, H, W), got {data.dtype} {data.shape}")
+        frames[cam] = data[()]
+    return frames
 
 
 def spec_from_episode(episode: dict, name: str, point_dim: int, image_encoding: str = "png") -> DatasetSpec:
@@ -142,7 +167,8 @@ def spec_from_episode(episode: dict, name: str, point_dim: int, image_encoding: 
     )
 
 
-def read_hdf5_spec(path: str, name: str, cameras=None, point_dim: int = 3, image_encoding: str = "png") -> DatasetSpec:
+def read_hdf5_spec(path: str, name: str, cameras=None, point_dim: int = 3, image_encoding: str = "png",
+                   depth_cameras=None) -> DatasetSpec:
     """The dataset spec an HDF5 episode implies, from its headers (and one compressed frame), not its pixels.
 
     Same arguments as `read_hdf5_episode`; equal to `spec_from_episode(read_hdf5_episode(...))`.
@@ -162,7 +188,10 @@ def read_hdf5_spec(path: str, name: str, cameras=None, point_dim: int = 3, image
             image_size = first.shape[1:3]
         _require(root, "language_raw", path)
         stored = 0
-        if point_dim and "point_cloud" in observations:
+        if point_dim and depth_cameras is not None:
+            _require(observations, "depth", path)
+            stored = point_dim
+        elif point_dim and "point_cloud" in observations:
             cloud = observations["point_cloud"]
             stored = min(cloud.shape[-1], point_dim) if cloud.ndim == 3 else point_dim
         elif point_dim and "depth" in observations:
