@@ -267,10 +267,14 @@ def _geom_grid(model, geom: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
     """(near (X, Y, Z) bool, low corner (3,)) of one geom, in its own frame."""
     import mujoco
 
+    kind = model.geom_type[geom]
+    if kind not in _GRID_TYPES:  # before the grid: a plane's box is unbounded
+        raise SelfFilterError(f"self_filter: geom {model.geom(geom).name or geom!r} of type "
+                              f"{mujoco.mjtGeom(kind).name} cannot be part of the robot (planes, height fields and "
+                              "SDF geoms are not supported)")
     centre, half = model.geom_aabb[geom][:3], model.geom_aabb[geom][3:]
     low = centre - half - reach - CELL
     shape = tuple(int(n) for n in np.ceil((2 * (half + reach + CELL)) / CELL))
-    kind = model.geom_type[geom]
     if kind == mujoco.mjtGeom.mjGEOM_MESH:
         mesh = model.geom_dataid[geom]
         start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
@@ -283,6 +287,9 @@ def _geom_grid(model, geom: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
     distance = _primitive_distance(int(kind), model.geom_size[geom], grid, mujoco)
     return distance <= reach, low
+
+
+_GRID_TYPES = (2, 3, 4, 5, 6, 7)  # mjGEOM_SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH
 
 
 def _primitive_distance(kind: int, size: np.ndarray, p: np.ndarray, mujoco) -> np.ndarray:
