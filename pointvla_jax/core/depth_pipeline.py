@@ -155,9 +155,13 @@ class DepthPipeline:
           (M, point_dim) float32, base frame; M may be 0.
         """
         self.check_frames(depth, rgb, where)
-        if self.self_filter is not None and joint_state is None:
-            raise DepthFrameError(f"{where}: the policy's self-filter needs the robot's joint state "
-                                  f"({self.self_filter.state_dim} values)")
+        if self.self_filter is not None:
+            if joint_state is None:
+                raise DepthFrameError(f"{where}: the policy's self-filter needs the robot's joint state "
+                                      f"({self.self_filter.state_dim} values)")
+            # Checked before the frames: a wrong state is an error even when a frame leaves no point.
+            robot = robot_self_filter(self.self_filter)
+            state = robot.check_joint_state(joint_state, f"{where}: joint state")
         low = np.asarray(self.crop_low, np.float32)
         high = np.asarray(self.crop_high, np.float32)
         clouds = []
@@ -179,8 +183,6 @@ class DepthPipeline:
             clouds.append(xyz)
         cloud = np.concatenate(clouds) if len(clouds) > 1 else clouds[0]
         if self.self_filter is not None and len(cloud):
-            robot = robot_self_filter(self.self_filter)
-            state = robot.check_joint_state(joint_state, f"{where}: joint state")
             cloud = cloud[~robot.near_robot(cloud, state)]
         if self.voxel_size > 0 and len(cloud):
             cloud = voxel_downsample(cloud, self.voxel_size, low)
