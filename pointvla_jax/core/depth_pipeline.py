@@ -157,9 +157,13 @@ class DepthPipeline:
           (M, point_dim) float32, base frame; M may be 0.
         """
         self.check_frames(depth, rgb, where)
-        if self.self_filter is not None and joint_state is None:
-            raise DepthFrameError(f"{where}: the policy's self-filter needs the robot's joint state "
-                                  f"({self.self_filter.state_dim} values)")
+        if self.self_filter is not None:
+            if joint_state is None:
+                raise DepthFrameError(f"{where}: the policy's self-filter needs the robot's joint state "
+                                      f"({self.self_filter.state_dim} values)")
+            # Checked before the frames: a wrong state is an error even when a frame leaves no point.
+            robot = robot_self_filter(self.self_filter)
+            state = robot.check_joint_state(joint_state, f"{where}: joint state")
         low = np.asarray(self.crop_low, np.float32)
         high = np.asarray(self.crop_high, np.float32)
         clouds = []
@@ -182,8 +186,6 @@ class DepthPipeline:
             clouds.append(xyz)
         cloud = np.concatenate(clouds) if len(clouds) > 1 else clouds[0]
         if self.self_filter is not None and len(cloud):
-            robot = robot_self_filter(self.self_filter)
-            state = robot.check_joint_state(joint_state, f"{where}: joint state")
             cloud = cloud[~robot.near_robot(cloud, state)]
         if self.voxel_size > 0 and len(cloud):
             cloud = voxel_downsample(cloud, self.voxel_size, low)
@@ -289,12 +291,27 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin) -> np.ndarra
       (V, C) float32, V <= M.
     """
     keys = np.floor((points[:, :3] - np.asarray(origin, np.float32)) / np.float32(voxel_size)).astype(np.int64)
-    _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True,
-                                          return_counts=True)
-    sums = np.zeros((len(first), points.shape[1]), np.float64)
-    np.add.at(sums, inverse.ravel(), points)
+    keys -= keys.min(0)
+    dims = keys.max(0) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+        # One int64 per voxel, sorted once (np.unique with its index and inverse costs 7x more, by rows 30x).
+        codes = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+        order = np.argsort(codes)
+        ordered = codes[order]
+        starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+        first = np.minimum.reduceat(order, starts)
+        counts = np.diff(np.r_[starts, len(codes)])
+        inverse = np.empty(len(codes), np.int64)
+        inverse[order] = np.repeat(np.arange(len(starts)), counts)
+    else:
+        _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True,
+                                              return_counts=True)
+        inverse = inverse.ravel()
+    # bincount adds each voxel's points in their order, as np.add.at did: the same float64 sums, far faster
+    sums = np.stack([np.bincount(inverse, points[:, c].astype(np.float64), len(first))
+                     for c in range(points.shape[1])], -1)
     centroids = (sums / counts[:, None]).astype(np.float32)
-    return centroids[np.argsort(first, kind="stable")]
+    return centroids[np.argsort(first)]  # first indices are distinct: any sort is stable
 
 
 @numba.njit(nogil=True, cache=True)
