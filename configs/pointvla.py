@@ -28,7 +28,7 @@ analysis; XLA:CPU's memory-minimising scheduler for the frozen-VLM two; docs/sca
 Add --config.device_memory_gib=24 to a dry run to be told whether a plan fits and what to change.
 
 Overrides that matter: --config.model.expert.inject_blocks (the blocks
-`python -m pointvla_jax.eval.skip_blocks` recommends), --config.data.point_cloud.crop_low/crop_high
+`python -m pointvla_jax.cli.skip_blocks` recommends), --config.data.point_cloud.crop_low/crop_high
 (the workspace box), --config.parallel.fsdp.
 
 This is the base of every config: configs/dexvla_2d.py drops the point branch, configs/tiny.py

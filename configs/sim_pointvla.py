@@ -7,7 +7,7 @@ encoder, the injector and the VLM trained on the same demos. `:control` is its e
         --config.output_dir=/tmp/sim_eval_pointvla
 
 The argument after the colon is `init_checkpoint` (default /tmp/pointvla_sim_2d/export), then any OPTIONS.
-`inject_blocks` defaults to (1,), what `python -m pointvla_jax.eval.skip_blocks` recommended for the 2D expert
+`inject_blocks` defaults to (1,), what `python -m pointvla_jax.cli.skip_blocks` recommended for the 2D expert
 of configs/sim_2d.py (no block was skippable; block 1 the least harmful): pass what it recommends for yours.
 
 Result: 33/50 for PointVLA against 35/50 for the control at the training height, no paired difference

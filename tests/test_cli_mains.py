@@ -12,6 +12,7 @@ import os
 import sys
 
 import pytest
+from absl import app as absl_app
 from absl import flags
 from absl import logging as absl_logging
 
@@ -19,6 +20,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarni
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(REPO, "configs", "tiny.py")
 MAIN_FLAGS: dict[str, dict[str, flags.Flag]] = {}  # module → the absl flags its import defined
+absl_app.define_help_flags()  # absl's own flags (at its import and its first app.run) belong to no main
 
 
 def main_module(name: str):
@@ -149,3 +151,151 @@ def test_public_import_paths_give_the_core_objects(public, home):
     assert public_module.__all__
     for name in public_module.__all__:
         assert getattr(public_module, name) is getattr(home_module, name), name
+
+
+def command_run(name: str, *args: str) -> SystemExit:
+    """`name`'s console entry point `run()` with argv `args`, in this process; the SystemExit it ends with.
+
+    Only `name`'s absl flags are registered while it runs (those of the other mains are put aside), and the flags
+    it defines or parses are removed after.
+    """
+    registry = flags.FLAGS
+    module = importlib.import_module(name)
+    own = MAIN_FLAGS.get(name, {})
+    aside = {flag_name: registry[flag_name] for main, other in MAIN_FLAGS.items() if main != name
+             for flag_name, flag in other.items()
+             if flag_name in registry and registry[flag_name] is flag and own.get(flag_name) is not flag}
+    for flag_name in aside:
+        delattr(registry, flag_name)
+    before = set(registry)
+    saved_argv = sys.argv
+    try:
+        sys.argv = [name, *args]
+        with pytest.raises(SystemExit) as exit_info:
+            module.run()
+        return exit_info.value
+    finally:
+        sys.argv = saved_argv
+        registry.unparse_flags()
+        for flag_name in set(registry) - before:
+            if name in MAIN_FLAGS and flag_name in MAIN_FLAGS[name]:
+                continue
+            delattr(registry, flag_name)
+        for flag_name, flag in aside.items():
+            if flag_name not in registry:
+                registry[flag_name] = flag
+
+
+@pytest.mark.parametrize("name, usage, example", [
+    ("pointvla_jax.cli.train", "usage: python train.py --config FILE[:ARG]", "python train.py --config configs/"),
+    ("pointvla_jax.cli.eval", "usage: python eval.py --config FILE[:ARG]", "python eval.py --config configs/"),
+    ("pointvla_jax.cli.skip_blocks", "usage: pointvla-skip-blocks --config FILE[:ARG]", "pointvla-skip-blocks --"),
+    ("pointvla_jax.cli.learning_curve", "usage: pointvla-learning-curve --config", "pointvla-learning-curve --"),
+])
+@pytest.mark.parametrize("help_flag", ["--help", "-h"])
+def test_help_says_what_the_command_does_with_its_flags_and_an_example(main_env, capsys, name, usage, example,
+                                                                        help_flag):
+    if name in ("pointvla_jax.cli.train", "pointvla_jax.cli.eval"):
+        main_module(name)  # their flags are defined at import
+    assert command_run(name, help_flag).code in (0, None)
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert lines[0].startswith(usage), out
+    assert "--config.KEY=VALUE" in out and "flags:" in out
+    assert lines[lines.index("example:") + 1].strip().startswith(example), out
+    if name.endswith("skip_blocks"):
+        assert "--max_consecutive" in out  # the command's own flags, with their help
+
+
+def test_no_library_module_imports_the_command_layer():
+    """`pointvla_jax.cli` imports the library; nothing below it imports `pointvla_jax.cli` (no import circles).
+    `serve/__main__.py` is a script that nothing imports."""
+    import ast
+
+    package = os.path.join(REPO, "pointvla_jax")
+    offenders = []
+    for folder, _, files in os.walk(package):
+        for file in files:
+            path = os.path.join(folder, file)
+            relative = os.path.relpath(path, package)
+            if not file.endswith(".py") or relative.startswith("cli" + os.sep) or relative == "serve/__main__.py":
+                continue
+            for node in ast.walk(ast.parse(open(path).read())):
+                names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+                offenders += [f"{relative}: {n}" for n in names if n == "pointvla_jax.cli" or
+                              n.startswith("pointvla_jax.cli.")]
+    assert not offenders, offenders
+
+
+def _eval_args(output_dir, *extra):
+    # Through a policy server: validated without an export; nothing connects (evaluate is replaced).
+    return ("--config", TINY, "--config.eval.policy_server=ws://127.0.0.1:9", f"--config.output_dir={output_dir}",
+            *extra)
+
+
+def _snapshot(directory) -> dict:
+    return {path.name: path.read_bytes() for path in directory.iterdir()} if directory.exists() else {}
+
+
+def test_eval_refuses_an_output_dir_that_holds_results_and_changes_nothing(main_env, tmp_path, monkeypatch):
+    import pointvla_jax.cli.eval as cli_eval
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "sim.json").write_text('{"scenes": {}}')
+    before = _snapshot(out)
+    monkeypatch.setattr(cli_eval, "evaluate", lambda config: pytest.fail("evaluated into a folder with results"))
+    with pytest.raises(SystemExit) as exit_info:
+        absl_main("pointvla_jax.cli.eval", *_eval_args(out))
+    message = str(exit_info.value.code)
+    assert message.startswith(f"eval.py: {out} already holds results (sim.json)"), message
+    assert "--config.overwrite=true" in message and "--config.output_dir" in message
+    assert _snapshot(out) == before  # not even a lock file
+
+
+def test_eval_holds_the_output_dir_lock_until_its_results_are_written(main_env, tmp_path, monkeypatch):
+    import pointvla_jax.cli.eval as cli_eval
+    from pointvla_jax.core.run_lock import DirectoryBusyError, DirectoryLock
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "sim.json").write_text('{"scenes": {}}')
+    seen = []
+
+    def evaluate(config):  # a second evaluation into `out` while this one runs is refused
+        with pytest.raises(DirectoryBusyError, match="in use by eval.py"):
+            DirectoryLock.for_workdir(str(out), "probe").acquire()
+        seen.append(config.overwrite)
+        return {"mode": "sim", "scenes": {}, "json": str(out / "sim.json")}
+
+    monkeypatch.setattr(cli_eval, "evaluate", evaluate)
+    absl_main("pointvla_jax.cli.eval", *_eval_args(out, "--config.overwrite=true"))
+    assert seen == [True]
+    DirectoryLock.for_workdir(str(out), "probe").acquire().release()  # released at the end
+
+
+def test_eval_into_a_directory_another_run_holds_is_refused(main_env, tmp_path, monkeypatch):
+    import pointvla_jax.cli.eval as cli_eval
+    from pointvla_jax.core.run_lock import DirectoryLock
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(cli_eval, "evaluate", lambda config: pytest.fail("evaluated into a busy folder"))
+    with DirectoryLock.for_workdir(str(out), "eval.py"):
+        with pytest.raises(SystemExit) as exit_info:
+            absl_main("pointvla_jax.cli.eval", *_eval_args(out))
+    assert "is in use by eval.py" in str(exit_info.value.code)
+
+
+def test_skip_blocks_refuses_an_output_dir_with_its_results(main_env, tmp_path, monkeypatch):
+    import pointvla_jax.cli.skip_blocks as cli_skip
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "skip_blocks.json").write_text("{}")
+    before = _snapshot(out)
+    monkeypatch.setattr(cli_skip, "run_analysis", lambda *a: pytest.fail("analysed into a folder with results"))
+    exit_info = command_run("pointvla_jax.cli.skip_blocks", "--config", TINY, "--checkpoint", str(tmp_path),
+                            "--output_dir", str(out))
+    assert str(exit_info.code).startswith(f"skip_blocks: {out} already holds results (skip_blocks.json)")
+    assert _snapshot(out) == before

@@ -574,7 +574,7 @@ def test_the_docs_check_many_commands_of_every_kind():
     checked = " ".join(checker.checked)
     for kind in ("python train.py --config", "python eval.py --config", "config key model.",
                  "python -m pointvla_jax.serve --checkpoint", "python -m pointvla_jax.convert scaledp --out",
-                 "python -m pointvla_jax.eval.skip_blocks --metric", "python bench/", "pointvla-data convert-hdf5",
+                 "python -m pointvla_jax.cli.skip_blocks --metric", "python bench/", "pointvla-data convert-hdf5",
                  "pytest tests", "pip .[test]"):
         assert kind in checked, f"no command of the kind {kind!r} was checked"
     assert len(checker.checked) > 300
@@ -596,8 +596,8 @@ def test_the_docs_check_many_commands_of_every_kind():
     ("pointvla-serve --checkpoint EXPORT --port 8000 --default-prompt hi", "no flag --default-prompt"),
     ("python -m pointvla_jax.convert scaledp --checkpoint DIR --out OUT --inject_blocks 1", "no flag --inject_blocks"),
     ("python -m pointvla_jax.convert scaledpp --checkpoint DIR --out OUT", "expected a subcommand"),
-    ("python -m pointvla_jax.eval.skip_blocks --config configs/sim_2d.py --metrc sim", "no flag --metrc"),
-    ("python -m pointvla_jax.eval.skip_blocks --config configs/sim_2d.py --config.eval.sim.taskz=x", "no key"),
+    ("python -m pointvla_jax.cli.skip_blocks --config configs/sim_2d.py --metrc sim", "no flag --metrc"),
+    ("python -m pointvla_jax.cli.skip_blocks --config configs/sim_2d.py --config.eval.sim.taskz=x", "no key"),
     ("pointvla-data convert-hdf5 --inptu DIR --output DIR", "no flag --inptu"),
     ("pointvla-data convert-hfd5 --input DIR --output DIR", "no subcommand 'convert-hfd5'"),
     ("pointvla-trian --config configs/tiny.py", "not a command of [project.scripts]"),

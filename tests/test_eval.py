@@ -162,7 +162,7 @@ def test_skip_blocks_curves_and_recommendation(export):
     from pointvla_jax.eval.skip_blocks import recommend, skippable
 
     out = export["root"] / "skip"
-    done = export["run"]("-m", "pointvla_jax.eval.skip_blocks", "--config", TINY, "--checkpoint", export["dir"],
+    done = export["run"]("-m", "pointvla_jax.cli.skip_blocks", "--config", TINY, "--checkpoint", export["dir"],
                          "--output_dir", str(out), "--max_consecutive", "2", export["data_flag"],
                          "--config.batch_size=2", "--config.eval.offline.max_batches=1",
                          "--config.eval.reasoning=false")
@@ -188,7 +188,7 @@ def test_skip_blocks_curves_and_recommendation(export):
 def test_skip_blocks_sim_metric_refuses_a_model_that_never_succeeds(export):
     # The tiny random model cannot succeed in 6 steps: the baseline is scored first and stops the run.
     out = export["root"] / "skip_sim"
-    done = export["run"]("-m", "pointvla_jax.eval.skip_blocks", "--config", TINY, "--checkpoint", export["dir"],
+    done = export["run"]("-m", "pointvla_jax.cli.skip_blocks", "--config", TINY, "--checkpoint", export["dir"],
                          "--output_dir", str(out), "--metric", "sim", "--config.num_episodes=1",
                          "--config.eval.sim.tasks=('transfer_cube',)", "--config.eval.sim.variants=('standard',)",
                          "--config.eval.sim.max_steps=6", "--config.eval.sim.execute_steps=3",
@@ -275,7 +275,7 @@ def test_learning_curve_evaluates_each_step_export_once(export):
         shutil.copytree(export["dir"], exports / f"step_{step}")
     (exports / "not_a_step").mkdir()
     out = export["root"] / "curve"
-    args = ("-m", "pointvla_jax.eval.learning_curve", "--config", TINY, f"--exports={exports}",
+    args = ("-m", "pointvla_jax.cli.learning_curve", "--config", TINY, f"--exports={exports}",
             f"--output_dir={out}", "--config.num_episodes=1", "--config.eval.sim.max_steps=4",
             "--config.eval.sim.execute_steps=2", "--config.eval.max_new_tokens=2")
     first = export["run"](*args)

@@ -130,9 +130,11 @@ def test_resume_refuses_another_dataset(harness):
     statistics = json.loads((workdir / "dataset_statistics.json").read_text())
     statistics["datasets"]["main"]["num_episodes"] = 5
     (workdir / "dataset_statistics.json").write_text(json.dumps(statistics))
-    refused = harness["train"]("rewritten")
+    before = (workdir / "config.json").read_text()
+    refused = harness["train"]("rewritten", "--config.log_every=3")  # a key a resume may change
     assert refused.returncode == 1
     assert "8 episodes now, the statistics were computed over 5" in refused.stderr
+    assert (workdir / "config.json").read_text() == before  # a refused run records nothing (issue 37)
 
 
 @pytest.mark.e2e

@@ -27,6 +27,7 @@ from pointvla_jax.training.workdir import (
     config_differences,
     fixed_differences,
     prepare_workdir,
+    record_config,
 )
 
 
@@ -122,10 +123,15 @@ def tiny_run_config(workdir, **changes):
 
 def test_resume_refuses_another_architecture_or_dataset_and_allows_run_keys(tmp_path):
     assert not prepare_workdir(str(tmp_path), tiny_run_config(tmp_path))
+    assert not (tmp_path / "config.json").exists()  # recorded once the run's checks pass (record_config)
+    record_config(str(tmp_path), tiny_run_config(tmp_path))
     (tmp_path / "checkpoints" / "3").mkdir(parents=True)
     # configs/pointvla.py derives the warm-up from num_steps: an extended run changes both.
-    assert prepare_workdir(str(tmp_path), tiny_run_config(tmp_path, num_steps=5, log_every=2,
-                                                          **{"data.num_threads": 4, "optimizer.warmup_steps": 1}))
+    extended = tiny_run_config(tmp_path, num_steps=5, log_every=2, **{"data.num_threads": 4,
+                                                                      "optimizer.warmup_steps": 1})
+    assert prepare_workdir(str(tmp_path), extended)
+    assert json.loads((tmp_path / "config.json").read_text())["num_steps"] == 3  # checked, not yet recorded
+    record_config(str(tmp_path), extended)
     changed = tiny_run_config(tmp_path, **{"model.expert.num_heads": 2, "data.datasets.main.path": "/data/b/1.0.0"})
     with pytest.raises(WorkdirMismatchError) as error:
         prepare_workdir(str(tmp_path), changed)
@@ -140,10 +146,12 @@ def test_resume_refuses_another_architecture_or_dataset_and_allows_run_keys(tmp_
 
 
 def test_a_workdir_without_checkpoint_starts_afresh_on_a_new_dataset(tmp_path):
-    prepare_workdir(str(tmp_path), tiny_run_config(tmp_path))
+    record_config(str(tmp_path), tiny_run_config(tmp_path))
     (tmp_path / "dataset_statistics.json").write_text("{}")
     (tmp_path / "processor").mkdir()
-    prepare_workdir(str(tmp_path), tiny_run_config(tmp_path, **{"data.datasets.main.path": "/data/b/1.0.0"}))
+    new = tiny_run_config(tmp_path, **{"data.datasets.main.path": "/data/b/1.0.0"})
+    prepare_workdir(str(tmp_path), new)
+    record_config(str(tmp_path), new)
     assert not (tmp_path / "dataset_statistics.json").exists() and not (tmp_path / "processor").exists()
     assert json.loads((tmp_path / "config.json").read_text())["data"]["datasets"]["main"]["path"] == "/data/b/1.0.0"
 

@@ -31,7 +31,7 @@ import ml_collections
 from pointvla_jax.core.config_checks import check_config_keys
 from pointvla_jax.data.pipeline import get_data_config, validate_data_config
 from pointvla_jax.data.processor_config import get_processor_config, validate_processor_config
-from pointvla_jax.eval.config import add_eval_keys, check_prompts_fit, validate_eval_config
+from pointvla_jax.eval.config import add_eval_keys, check_execution_horizon, check_prompts_fit, validate_eval_config
 from pointvla_jax.models.config_section import DATACLASS_SECTIONS, get_model_config, validate_model_config
 from pointvla_jax.training.config import check_device_split, get_training_config, validate_training_config
 
@@ -92,6 +92,8 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
             validate_data_config(config.data, process_count, check_paths=check_paths, where="config.data")
         return
     validate_eval_config(config)
+    if config.eval.mode == "sim" and isinstance(config.model.expert.get("horizon"), int):
+        check_execution_horizon(config.eval.sim, config.model.expert.horizon)  # again with the policy's (a server's)
     if config.eval.mode == "offline":
         validate_data_config(config.data, process_count, check_paths=check_paths, where="config.data")
     elif not config.eval.policy_server:  # a server's policy checks its prompts itself
@@ -164,20 +166,58 @@ def config_from_flag(holder, program: str, verbose: bool = False) -> ml_collecti
         raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
 
 
-def flags_parser(program: str):
-    """A `flags_parser` for absl's `app.run`: an override of a key the config lacks, which ml_collections
-    raises while the flags are parsed (before main), is one line naming the key unless --verbose is given."""
+HELP_ARGS = ("-h", "--help", "-?", "--helpshort")
+
+
+def flags_parser(program: str, *, commands: Sequence[str] = (), summary: str = "", example: str = "",
+                 module: str | None = None):
+    """A `flags_parser` for absl's `app.run`.
+
+    `--help` (or -h) prints `command_help(...)` and exits 0, before anything else is parsed. An override of a
+    key the config lacks and a config file that cannot be loaded, which ml_collections raises while the flags
+    are parsed (before main), are one line naming them unless --verbose is given.
+    """
     from absl import app
 
     def parse(argv):
+        if any(arg in HELP_ARGS for arg in argv[1:]):
+            print(command_help(commands or (program,), summary, example, module))
+            raise SystemExit(0)
         try:
             return app.parse_flags_with_usage(argv)
-        except (AttributeError, KeyError, ValueError, TypeError) as error:
+        except (AttributeError, KeyError, OSError, ValueError, TypeError) as error:
             if "--verbose" in argv or "--verbose=true" in argv:
                 raise
             raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
 
     return parse
+
+
+def command_help(commands: Sequence[str], summary: str, example: str, module: str | None = None) -> str:
+    """The `--help` of a config-file command: a usage line, what it does, its main flags, one example.
+
+    Args:
+      commands: the ways to start it (`python train.py`, `pointvla-train`); the first is the usage line's.
+      summary: what the command does (a paragraph).
+      example: one command line.
+      module: the module whose absl flags are listed after --config (None: only --config).
+    """
+    from absl import flags
+
+    rows = [("--config FILE[:ARG]", "a config file (configs/*.py), with the options it takes after a colon"),
+            ("--config.KEY=VALUE", "override one key of the config (repeat for more); a key it lacks is an error")]
+    for flag in sorted(flags.FLAGS.flags_by_module_dict().get(module, []) if module else [], key=lambda f: f.name):
+        if flag.name != "config":
+            default = "" if flag.default in (None, "") else f" (default: {flag.default_as_str.strip(chr(39))})"
+            rows.append((f"--{flag.name}", f"{flag.help}{default}"))
+    width = max(len(name) for name, _ in rows) + 2
+    lines = [f"usage: {commands[0]} --config FILE[:ARG] [--config.KEY=VALUE ...] [flags]"]
+    if len(commands) > 1:
+        lines.append(f"   or: {' | '.join(commands[1:])} (the same flags)")
+    lines += ["", summary.strip(), "", "flags:"]
+    lines += [f"  {name.ljust(width)}{text}" for name, text in rows]
+    lines += ["", "example:", f"  {example}", "", "--helpfull lists every flag, the libraries' included."]
+    return "\n".join(lines)
 
 
 def _config_flag_problem(error: Exception) -> str:

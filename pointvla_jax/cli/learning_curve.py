@@ -1,4 +1,4 @@
-"""The main of `python -m pointvla_jax.eval.learning_curve` and `pointvla-learning-curve` (the tool itself:
+"""The main of `python -m pointvla_jax.cli.learning_curve` and `pointvla-learning-curve` (the tool itself:
 pointvla_jax/eval/learning_curve.py, whose docstring gives the flags)."""
 
 from __future__ import annotations
@@ -12,8 +12,15 @@ from ml_collections import config_flags
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import config_from_flag, flags_parser, validate_config
 from pointvla_jax.cli.config_path import add_config_package_to_path
-from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
+from pointvla_jax.cli.output_dir import claim_output_dir
 from pointvla_jax.eval.learning_curve import CURVE_FILE, CURVE_PLOT, run_learning_curve, step_exports
+
+HELP_SUMMARY = """Closed-loop success against training steps: evaluates every step_N export of a run (trained with
+--config.export.every=N) in the simulator into OUTPUT_DIR/step_N/sim.json, then writes learning_curve.json and
+learning_curve.png. A step already evaluated in OUTPUT_DIR is kept (a rerun evaluates only the new exports);
+--config.overwrite=true evaluates every step again."""
+HELP_EXAMPLE = ("pointvla-learning-curve --config configs/sim_2d.py:top --exports /tmp/pointvla_sim_2d/exports "
+                "--output_dir /tmp/sim_curve")
 
 
 def _main(argv) -> None:
@@ -32,9 +39,10 @@ def _main(argv) -> None:
         validate_config(config, "eval")
     except ValueError as error:
         raise SystemExit(f"learning_curve: bad config: {error}") from None
-    # One curve per output directory: a second one is refused before it rolls out an episode.
-    lock_or_exit(DirectoryLock.for_workdir(config.output_dir, "learning_curve"), "learning_curve")
-    result = run_learning_curve(config, values.exports, config.output_dir)
+    # One curve per output directory, held until it is written: a second one is refused before it rolls out an
+    # episode. Its results are kept by design (a rerun evaluates only new steps): nothing is refused for them.
+    with claim_output_dir(config.output_dir, "learning_curve", (), config.overwrite):
+        result = run_learning_curve(config, values.exports, config.output_dir, overwrite=config.overwrite)
     for scene, rows in result["scenes"].items():
         points = ", ".join(f"{step}: {row['successes']}/{row['num_episodes']} ({row['average_stages_completed']:.2f} "
                            "stages)" for step, row in zip(result["steps"], rows))
@@ -55,4 +63,10 @@ def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     _define_flags()
-    app.run(_main, flags_parser=flags_parser("learning_curve"))
+    app.run(_main, flags_parser=flags_parser("learning_curve", commands=("pointvla-learning-curve",
+                                                                         "python -m pointvla_jax.cli.learning_curve"),
+                                             summary=HELP_SUMMARY, example=HELP_EXAMPLE, module=__name__))
+
+
+if __name__ == "__main__":
+    run()

@@ -1,4 +1,4 @@
-"""The main of `python -m pointvla_jax.eval.skip_blocks` and `pointvla-skip-blocks` (the analysis itself:
+"""The main of `python -m pointvla_jax.cli.skip_blocks` and `pointvla-skip-blocks` (the analysis itself:
 pointvla_jax/eval/skip_blocks.py, whose docstring gives the flags)."""
 
 from __future__ import annotations
@@ -12,8 +12,15 @@ from ml_collections import config_flags
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.cli.config import config_from_flag, flags_parser
 from pointvla_jax.cli.config_path import add_config_package_to_path
-from pointvla_jax.core.run_lock import DirectoryLock, lock_or_exit
+from pointvla_jax.cli.output_dir import claim_output_dir
 from pointvla_jax.eval.skip_blocks import METRICS, SKIP_FILE, SKIP_PLOT, run_analysis
+
+HELP_SUMMARY = """Skip-block analysis (paper section 3.3): scores the trained 2D expert with each block, then runs of
+consecutive blocks, left out, and recommends the blocks PointVLA injects point features into. Writes
+OUTPUT_DIR/skip_blocks.json and skip_blocks.png; an OUTPUT_DIR holding them is refused unless
+--config.overwrite=true. The rule and the metrics: pointvla_jax/eval/skip_blocks.py, docs/evaluation.md."""
+HELP_EXAMPLE = ("pointvla-skip-blocks --config configs/sim_2d.py --checkpoint /tmp/pointvla_sim_2d/export "
+                "--output_dir /tmp/skip_2d")
 
 
 def _main(argv) -> None:
@@ -28,10 +35,11 @@ def _main(argv) -> None:
             config.checkpoint = values.checkpoint
         if values.output_dir:
             config.output_dir = values.output_dir
-    # One analysis per output directory: a second one is refused before it scores a block.
-    lock_or_exit(DirectoryLock.for_workdir(config.output_dir, "skip_blocks"), "skip_blocks")
-    result = run_analysis(config, values.metric, values.max_consecutive, values.tolerance, values.slack,
-                          values.start_block)
+    # One analysis per output directory, held until it is written; a directory holding one (or held by another
+    # run) is refused before a block is scored.
+    with claim_output_dir(config.output_dir, "skip_blocks", (SKIP_FILE, SKIP_PLOT), config.overwrite):
+        result = run_analysis(config, values.metric, values.max_consecutive, values.tolerance, values.slack,
+                              values.start_block)
     if not result["start_found"]:
         print(f"no block is skippable within the tolerance; the least harmful is block {result['start_block']}")
     print(f"critical prefix: blocks {result['critical_prefix']}; threshold {result['threshold']:.5g} "
@@ -59,4 +67,10 @@ def run() -> None:
     """The console entry point: defines and parses the flags, then `_main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     _define_flags()
-    app.run(_main, flags_parser=flags_parser("skip_blocks"))
+    app.run(_main, flags_parser=flags_parser("skip_blocks", commands=("pointvla-skip-blocks",
+                                                                      "python -m pointvla_jax.cli.skip_blocks"),
+                                             summary=HELP_SUMMARY, example=HELP_EXAMPLE, module=__name__))
+
+
+if __name__ == "__main__":
+    run()

@@ -34,6 +34,11 @@ from pointvla_jax.training import distributed  # noqa: E402
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
 _VERBOSE = flags.DEFINE_bool("verbose", False, "Also log the libraries' INFO lines (orbax, tfds, absl).")
 SYNTHETIC_DIR = "synthetic_data"
+HELP_SUMMARY = """Trains PointVLA (or its 2D DexVLA baseline) as the config file says. Checkpoints, statistics, logs and
+the final export go to config.workdir; a rerun on the same workdir resumes it. A config without a dataset
+(configs/tiny.py) trains on a synthetic task. Exit status: 0 done, 1 an error, 143 stopped by SIGTERM with a
+checkpoint saved (rerun to resume). `--config.dry_run=true` compiles one step and reports its memory instead."""
+HELP_EXAMPLE = "python train.py --config configs/tiny.py --config.workdir=/tmp/pointvla_tiny --config.num_steps=200"
 logger = logging.getLogger("pointvla_jax.train")
 
 
@@ -156,7 +161,8 @@ def run() -> None:
     """The console entry point: parses the flags, then `main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
-    app.run(main, flags_parser=flags_parser("train.py"))
+    app.run(main, flags_parser=flags_parser("train.py", commands=("python train.py", "pointvla-train"),
+                                            summary=HELP_SUMMARY, example=HELP_EXAMPLE, module=__name__))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 Modules: `config` (the eval keys of a config and the scenes they describe; no MuJoCo, no
 TensorFlow), `policy` (the config's `pointvla_jax.policy.Policy` and the closed-loop adapter over it),
 `offline` (action error on held-out RLDS episodes; TensorFlow), `closed_loop` (episodes in the
-simulator; MuJoCo), `skip_blocks` (the analysis CLI), `learning_curve` (closed-loop success of a
+simulator; MuJoCo), `skip_blocks` (the skip-block analysis), `learning_curve` (closed-loop success of a
 run's step exports), `compare`
 (several models' sim results side by side). TensorFlow and MuJoCo's EGL renderer crash
 in one process, so each mode imports only its own side; `evaluate` picks by `config.eval.mode`.

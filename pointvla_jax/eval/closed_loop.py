@@ -18,10 +18,17 @@ import sys
 
 import numpy as np
 
-from pointvla_jax.eval.config import Scene, camera_map, execution_config, inference_delays, sim_scenes
+from pointvla_jax.eval.config import (
+    SIM_FILE,
+    SWEEP_FILE,
+    Scene,
+    camera_map,
+    check_execution_horizon,
+    execution_config,
+    inference_delays,
+    sim_scenes,
+)
 
-SIM_FILE = "sim.json"
-SWEEP_FILE = "sim_sweep.json"
 SMOOTHNESS_KEYS = ("max_seam_jump", "mean_seam_jump", "median_chunk_step", "waiting_steps")
 
 
@@ -103,6 +110,7 @@ def evaluate_sim(config) -> dict:
     from pointvla_jax.eval.policy import VLAPolicy, policy_for_eval
 
     loaded = policy_for_eval(config)  # in process, or a client of config.eval.policy_server
+    check_execution_horizon(config.eval.sim, int(loaded.metadata["action_horizon"]), "the policy's action horizon")
     # Checks tasks, variants, cameras and the state width before any rendering.
     scenes = sim_scenes(config, loaded.use_points, loaded.metadata["state_dim"])
     policy = VLAPolicy(loaded, camera_map(config))

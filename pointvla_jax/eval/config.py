@@ -6,7 +6,8 @@ its `processor` and `data` sections say how observations reach the model.
 
   checkpoint        an export directory (`train.py` writes WORKDIR/export)
   num_episodes      closed-loop episodes per task and scene variant
-  output_dir        JSON results, plots and videos go here
+  output_dir        JSON results, plots and videos go here (a directory holding results is refused)
+  overwrite         replace the results an output_dir already holds (default False: refuse it)
   eval.mode         "offline" (action error on held-out RLDS episodes) or "sim" (closed loop)
   eval.seed         diffusion noise; closed-loop episode seeds are eval.sim.first_seed + i
   eval.reasoning, eval.max_new_tokens   greedy reasoning before the actions (0: the model's limit)
@@ -46,6 +47,11 @@ VIDEO_FORMATS = ("mp4", "gif")
 # Seeds of evaluation episodes start far from make_demos' (seed * 100000 + task * 10000 + attempt,
 # so below 900000 for its --seed 0..8): a policy is never scored on a scene it was trained on.
 FIRST_EVAL_SEED = 900_000
+SIM_FILE, SWEEP_FILE = "sim.json", "sim_sweep.json"
+OFFLINE_FILE, OFFLINE_PLOT = "offline.json", "offline_errors.png"
+# What each mode writes into config.output_dir (fnmatch patterns): eval.py refuses a directory holding any of
+# them unless config.overwrite.
+RESULT_PATTERNS = {"sim": (SIM_FILE, SWEEP_FILE, "delay_*", "videos"), "offline": (OFFLINE_FILE, OFFLINE_PLOT)}
 
 
 def get_eval_config() -> ml_collections.ConfigDict:
@@ -100,17 +106,18 @@ def get_eval_config() -> ml_collections.ConfigDict:
 
 
 def add_eval_keys(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """Adds `checkpoint`, `num_episodes`, `output_dir` and the `eval` section to a training config."""
+    """Adds `checkpoint`, `num_episodes`, `output_dir`, `overwrite` and the `eval` section to a training config."""
     config.checkpoint = ""
     config.num_episodes = 10
     config.output_dir = "/tmp/pointvla_eval"
+    config.overwrite = False  # eval.py, skip_blocks, learning_curve: replace results output_dir already holds
     config.eval = get_eval_config()
     return config
 
 
 def validate_eval_config(config: ml_collections.ConfigDict) -> None:
     """Raises ValueError naming a missing, unknown or bad evaluation key (not the scenes: `sim_scenes`)."""
-    for key in ("checkpoint", "num_episodes", "output_dir", "eval"):
+    for key in ("checkpoint", "num_episodes", "output_dir", "overwrite", "eval"):
         if key not in config:
             raise ValueError(f"config has no {key!r}: not an evaluation config (see pointvla_jax.eval.config)")
     ev = config.eval
@@ -296,3 +303,23 @@ def inference_delays(sim: ml_collections.ConfigDict) -> tuple[int, ...]:
     if len(set(delays)) != len(delays):
         raise ValueError(f"config.eval.sim.inference_delay: repeated delays in {delays}")
     return delays
+
+
+def check_execution_horizon(sim: ml_collections.ConfigDict, horizon: int,
+                            source: str = "config.model.expert.horizon") -> None:
+    """Raises ValueError naming `eval.sim.inference_delay` / `execute_steps` when they do not fit the policy's
+    action horizon H (`source` says where H comes from): a chunk that arrives d ≥ H steps after its observation
+    has no action left to execute under async, rtc and temporal_ensemble (the robot would wait), and async / rtc
+    execute s + d ≤ H actions of each chunk."""
+    steps = int(sim.execute_steps or 0)
+    if steps > horizon:
+        raise ValueError(f"config.eval.sim.execute_steps={steps}: more than the action horizon {horizon} ({source})")
+    for delay in inference_delays(sim):
+        if delay >= horizon and sim.execution in ("async", "rtc", "temporal_ensemble"):
+            raise ValueError(f"config.eval.sim.inference_delay={delay}: not below the action horizon {horizon} "
+                             f"({source}): under execution={sim.execution!r} a chunk arriving {delay} steps after "
+                             f"its observation has no action left to execute; give delays below {horizon}")
+        if steps and delay and steps + delay > horizon and sim.execution in ("async", "rtc"):
+            raise ValueError(f"config.eval.sim.execute_steps={steps} with inference_delay={delay}: under "
+                             f"execution={sim.execution!r} s + d must be at most the action horizon {horizon} "
+                             f"({source}); lower one of them")

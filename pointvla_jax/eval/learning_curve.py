@@ -1,16 +1,16 @@
 """Closed-loop success against training steps: every export of a run (`--config.export.every=N`) in the simulator.
 
-    python -m pointvla_jax.eval.learning_curve --config configs/sim_2d.py:top \
+    python -m pointvla_jax.cli.learning_curve --config configs/sim_2d.py:top \
         --exports /tmp/pointvla_sim_2d/exports --output_dir /tmp/sim_curve [--config.num_episodes=50 ...]
 
 `--exports` holds `step_N` export directories (train.py writes them to WORKDIR/exports with
 `--config.export.every=N`). Each is evaluated with `eval.py`'s closed loop (the config's scenes and
 `num_episodes`, the same seeds at every step) into OUTPUT_DIR/step_N/sim.json; a step whose sim.json is
-complete is not run again, so the command can be rerun while training is still writing exports, and an
-interrupted curve resumes. Writes OUTPUT_DIR/learning_curve.json (per step and scene: successes, rate,
-95% Wilson interval, average stages completed) and learning_curve.png (success rate with its interval
-and stages completed against steps, beside the run's training and validation losses when
-WORKDIR/metrics.jsonl is next to the exports).
+complete is not run again (unless --config.overwrite=true), so the command can be rerun while training is
+still writing exports, and an interrupted curve resumes. Writes OUTPUT_DIR/learning_curve.json (per step
+and scene: successes, rate, 95% Wilson interval, average stages completed) and learning_curve.png (success
+rate with its interval and stages completed against steps, beside the run's training and validation losses
+when WORKDIR/metrics.jsonl is next to the exports).
 
 This process renders with MuJoCo's EGL: like `closed_loop` it must not import TensorFlow.
 """
@@ -52,14 +52,15 @@ def _finished(output_dir: str) -> bool:
     return True
 
 
-def evaluate_steps(config, exports: dict[int, str], output_dir: str) -> dict[int, str]:
-    """Runs the closed loop of `config` on every export not yet evaluated; {step: its sim.json}."""
+def evaluate_steps(config, exports: dict[int, str], output_dir: str, overwrite: bool = False) -> dict[int, str]:
+    """Runs the closed loop of `config` on every export not yet evaluated (every one with `overwrite`);
+    {step: its sim.json}."""
     from pointvla_jax.eval.closed_loop import evaluate_sim
 
     results = {}
     for step, export in exports.items():
         step_dir = os.path.join(output_dir, f"step_{step}")
-        if _finished(step_dir):
+        if not overwrite and _finished(step_dir):
             logger.info("step %d: %s already complete", step, os.path.join(step_dir, SIM_FILE))
         else:
             logger.info("step %d: evaluating %s", step, export)
@@ -133,11 +134,12 @@ def plot_curve(result: dict, path: str, metrics_file: str | None = None) -> str:
     return path
 
 
-def run_learning_curve(config, exports_dir: str, output_dir: str) -> dict:
-    """Evaluates every `step_N` export of `exports_dir` and writes learning_curve.json / .png into output_dir."""
+def run_learning_curve(config, exports_dir: str, output_dir: str, overwrite: bool = False) -> dict:
+    """Evaluates every `step_N` export of `exports_dir` not yet evaluated in output_dir (all with `overwrite`) and
+    writes learning_curve.json / .png into output_dir."""
     exports = step_exports(exports_dir)
     os.makedirs(output_dir, exist_ok=True)
-    result = curve(evaluate_steps(config, exports, output_dir))
+    result = curve(evaluate_steps(config, exports, output_dir, overwrite))
     with open(os.path.join(output_dir, CURVE_FILE), "w") as handle:
         json.dump(result, handle, indent=1)
     metrics_file = os.path.join(os.path.dirname(os.path.abspath(exports_dir)), "metrics.jsonl")
@@ -145,7 +147,6 @@ def run_learning_curve(config, exports_dir: str, output_dir: str) -> dict:
     return result
 
 
-if __name__ == "__main__":
-    from pointvla_jax.cli.learning_curve import run
-
-    run()
+if __name__ == "__main__":  # the library never imports the command layer: the command is pointvla_jax.cli's
+    raise SystemExit("the learning curve's command is `pointvla-learning-curve` or "
+                     "`python -m pointvla_jax.cli.learning_curve` (same flags)")

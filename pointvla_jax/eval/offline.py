@@ -30,14 +30,13 @@ import jax
 import numpy as np
 
 from pointvla_jax.data.normalization import normalization_methods, unnormalize
+from pointvla_jax.eval.config import OFFLINE_FILE, OFFLINE_PLOT
 from pointvla_jax.models.pointvla import fused_condition
 from pointvla_jax.models.sampling import prepare_inference_params, sample_action_chunk
 from pointvla_jax.models.scaledp import ScaleDPConfig
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 
 logger = logging.getLogger(__name__)
-OFFLINE_FILE = "offline.json"
-OFFLINE_PLOT = "offline_errors.png"
 ROW_KEYS = ("images", "language_instruction", "state", "actions", "is_pad", "point_cloud", "point_mask",
             "dataset_index")
 

@@ -1,7 +1,7 @@
 """Skip-block analysis (paper §3.3): which blocks of the trained 2D expert can be left out, so that
 PointVLA injects point features there.
 
-    python -m pointvla_jax.eval.skip_blocks --config configs/sim_2d.py --checkpoint EXPORT_DIR \
+    python -m pointvla_jax.cli.skip_blocks --config configs/sim_2d.py --checkpoint EXPORT_DIR \
         --output_dir DIR [--metric offline|sim] [--max_consecutive 5] [--tolerance T] [--slack S] \
         [--start_block B] [--config.KEY=VALUE ...]
 
@@ -210,7 +210,6 @@ def run_analysis(config, metric: str = "offline", max_consecutive: int = 5, tole
     return result
 
 
-if __name__ == "__main__":
-    from pointvla_jax.cli.skip_blocks import run
-
-    run()
+if __name__ == "__main__":  # the library never imports the command layer: the command is pointvla_jax.cli's
+    raise SystemExit("the skip-block analysis's command is `pointvla-skip-blocks` or "
+                     "`python -m pointvla_jax.cli.skip_blocks` (same flags)")

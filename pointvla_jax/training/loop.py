@@ -48,6 +48,7 @@ from pointvla_jax.training.workdir import (
     check_stored_statistics,
     check_writable,
     prepare_workdir,
+    record_config,
 )
 
 logger = logging.getLogger(__name__)
@@ -168,6 +169,8 @@ def _train_in_workdir(config: ml_collections.ConfigDict, workdir: str, is_main: 
         run, setup = _prepare_run(config, workdir, is_main)
         state, start_step, consumed = _initial_state(run, setup)
         del setup  # an init_checkpoint's host copy is on the devices now
+        if is_main:  # every check passed (the datasets, the checkpoint restored): this run is the workdir's now
+            record_config(workdir, config)
         log = MetricsLog(workdir, is_main, last_step=start_step)
         if is_main:
             counts, parallel = run.parameter_counts, config.parallel

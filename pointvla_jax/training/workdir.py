@@ -148,9 +148,12 @@ def check_writable(workdir: str) -> None:
 
 
 def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, write: bool = True) -> bool:
-    """Checks `config` against the run already in `workdir`, then records it there; returns whether it resumes.
+    """Checks `config` against the run already in `workdir`; returns whether it resumes.
 
-    Only the process that `write`s (process 0) creates files or discards stale ones.
+    Only the process that `write`s (process 0) creates files or discards stale ones (a workdir without a
+    checkpoint whose config changed starts afresh). `config.json` is not written here: `record_config` writes
+    it once every check of the run has passed (the datasets, the checkpoint restored), so a refused run leaves
+    the workdir's record as it was.
 
     Raises:
       WorkdirMismatchError: the workdir holds a checkpoint of a run whose model, data or
@@ -180,9 +183,12 @@ def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, write: bool
         raise WorkdirMismatchError(
             f"workdir {workdir} holds a checkpoint at step {latest}, past num_steps={config.num_steps}: set "
             f"--config.num_steps={latest} or more to continue that run, or use another workdir")
-    if write:
-        _write_json(os.path.join(workdir, CONFIG_FILE), new)
     return resumes
+
+
+def record_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Writes `config` as the workdir's `config.json` (after `prepare_workdir` and the run's other checks)."""
+    _write_json(os.path.join(workdir, CONFIG_FILE), config_as_json(config))
 
 
 def _discard_derived(workdir: str, config: ml_collections.ConfigDict) -> None:
