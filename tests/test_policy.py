@@ -231,3 +231,40 @@ def test_reconcile_injector_adds_keeps_checks_and_drops(tiny):
     assert "injector" not in reconcile_injector(dataclasses.replace(expert, inject_blocks=()), params)
     with pytest.raises(ValueError, match="DIR: its point injector does not fit inject_blocks=\\(1,\\)"):
         reconcile_injector(dataclasses.replace(expert, inject_blocks=(1,)), params, source="DIR")
+
+
+def test_a_state_far_outside_the_statistics_never_becomes_a_nan_action(tiny, caplog):
+    """Issue 37: a finite but absurd state (1e30) gave a chunk of NaN without a word; now the chunk is refused,
+    naming the state entry with its statistic, and a state only far outside is logged once, its chunk returned."""
+    from pointvla_jax.policy.action_checks import NonFiniteActionError
+
+    policy = tiny["policy"]
+    stats = policy.statistics["datasets"]["main"]["state"]
+    far = _observation(state=(stats["mean"] + 50 * stats["std"]).astype(np.float32))
+    with caplog.at_level("WARNING", logger="pointvla_jax.policy.policy"):
+        actions = policy.sample(far, rng=jax.random.PRNGKey(0))
+        policy.sample(far, rng=jax.random.PRNGKey(0))
+    assert np.isfinite(actions).all()
+    warned = sorted(r.getMessage() for r in caplog.records if "far outside the data" in r.getMessage())
+    assert len(warned) == 14 and "observation['state'][0] = " in warned[0] and "50 standard deviations" in warned[0]
+    absurd = _observation(state=np.full(14, 1e30, np.float32))
+    with pytest.raises(NonFiniteActionError, match=r"not returned; the input that drove it out of range: "
+                                                   r"observation\['state'\]\[\d+\] = 1e\+30 is .* standard "
+                                                   r"deviations from the mean of dataset 'main' \(mean .*, std"):
+        policy.sample(absurd, rng=jax.random.PRNGKey(0))
+
+
+def test_previous_actions_far_outside_are_named_when_the_chunk_is_not_finite(tiny):
+    from pointvla_jax.models.sampling import RealtimeChunking
+    from pointvla_jax.policy.action_checks import NonFiniteActionError, check_chunk
+
+    policy = tiny["policy"]
+    horizon, action_dim = policy.model.config.expert.horizon, policy.model.config.expert.action_dim
+    previous = np.full((horizon // 2, action_dim), 1e20, np.float32)
+    realtime = RealtimeChunking(previous, delay=1, execute_horizon=horizon - horizon // 2)
+    with pytest.raises(NonFiniteActionError, match=r"realtime\.previous_actions\[\d+\]\[\d+\] = 1e\+20 is .* "
+                                                   r"half-ranges from the centre of the range"):
+        policy.sample(_observation(), rng=jax.random.PRNGKey(0), realtime=realtime)
+    # A NaN chunk with no input out of range (damaged params) is refused too, saying so.
+    with pytest.raises(NonFiniteActionError, match="no input is far outside"):
+        check_chunk(np.full((horizon, action_dim), np.nan))

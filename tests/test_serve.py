@@ -44,6 +44,7 @@ class FakePolicy:
         self.calls = []  # ("warmup", batch) / ("sample", prompt, rng or None)
         self.delay = 0.0
         self.fail_with = None
+        self.returns = None  # a chunk to answer instead (a policy gone wrong)
 
     def warmup(self, batch_size=1):
         self.calls.append(("warmup", batch_size))
@@ -60,6 +61,8 @@ class FakePolicy:
         if not np.all(np.isfinite(state)):
             raise ValueError("'state' contains NaN or inf")
         time.sleep(self.delay)
+        if self.returns is not None:
+            return self.returns
         return expected_actions(observation["images"], state.astype(np.float32))
 
     def last_key(self):
@@ -125,7 +128,7 @@ def served():
 
 @pytest.fixture(autouse=True)
 def fresh_policy_settings(served):
-    served["policy"].delay, served["policy"].fail_with = 0.0, None
+    served["policy"].delay, served["policy"].fail_with, served["policy"].returns = 0.0, None, None
 
 
 def open_connection(url):
@@ -305,6 +308,16 @@ def test_internal_error_is_reported_and_the_server_serves_on(served):
     connection, _ = open_connection(served["url"])
     with connection:
         assert ask(connection, observation(9)[0])["actions"].shape == (HORIZON, ACTION_DIM)
+
+
+def test_a_non_finite_chunk_is_never_sent(served):
+    """Issue 37: whatever the policy returns, a NaN or inf action never reaches the client."""
+    chunk = np.zeros((HORIZON, ACTION_DIM), np.float32)
+    chunk[3, 5] = np.nan
+    served["policy"].returns = chunk
+    text = expect_refusal(served["url"], pack_like_openpi(observation(8)[0]), "bad request",
+                          "FakePolicy's action chunk (6, 14) has 1 NaN or inf values of 84 and was not returned")
+    assert "Traceback" not in text
 
 
 def test_healthz_answers_while_a_request_is_being_served(served):

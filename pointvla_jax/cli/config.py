@@ -23,6 +23,7 @@ changes both (`tie_config_keys`):
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 
@@ -112,6 +113,13 @@ def _check_across_sections(config: ml_collections.ConfigDict) -> None:
         if source is not None and value != source:
             raise ValueError(f"config.{derived_key}={value!r} but config.{source_key} gives {source!r}: "
                              f"set only config.{source_key} (the other follows it)")
+    freeze = config.get("freeze")
+    if isinstance(freeze, ml_collections.ConfigDict) and not config.model.get("lora_rank"):
+        lora = [p for key in ("frozen", "trainable") for p in freeze.get(key, ()) if "lora_" in p]
+        if lora:  # the patterns name adapters that rank 0 does not create
+            raise ValueError(f"config.model.lora_rank={config.model.get('lora_rank')!r} (no LoRA adapters) but "
+                             f"config.freeze names LoRA parameters {lora}: give a rank >= 1 (the `lora` recipe's is "
+                             "16), or a recipe without LoRA (configs/pointvla.py:inject_only)")
     sizes = {tuple(size) if size else None for size in camera_sizes.values()}
     if config.model.get("vision_per_image") and (len(sizes) > 1 or None in sizes):
         raise ValueError(f"config.model.vision_per_image=True needs one fixed size for every camera, "
@@ -143,6 +151,11 @@ def parse_config_arg(arg: str | None, config_file: str, options: Sequence[str], 
     if len(others) > 1:
         raise ValueError(f"{config_file}: one {path} expected, got {others}; the options are {tuple(options)} "
                          f"(comma-separated after the {path})")
+    # A bare word that names no file is a misspelt option, not a path (`:inject_only,nonsense`).
+    for item in others:
+        if not os.path.exists(item) and os.sep not in item and not item.startswith(("~", ".")):
+            raise ValueError(f"{config_file}: {item!r} is neither one of its options {tuple(options)} nor an "
+                             f"existing {path} (a path not written yet needs a '/', e.g. ./{item})")
     for first, second in exclusive:
         if first in given and second in given:
             raise ValueError(f"{config_file}: `{first}` and `{second}` exclude each other")
@@ -177,20 +190,40 @@ def flags_parser(program: str, *, commands: Sequence[str] = (), summary: str = "
     key the config lacks and a config file that cannot be loaded, which ml_collections raises while the flags
     are parsed (before main), are one line naming them unless --verbose is given.
     """
-    from absl import app
+    from absl import app, flags
 
     def parse(argv):
         if any(arg in HELP_ARGS for arg in argv[1:]):
             print(command_help(commands or (program,), summary, example, module))
             raise SystemExit(0)
+        verbose = "--verbose" in argv or "--verbose=true" in argv
         try:
-            return app.parse_flags_with_usage(argv)
+            return flags.FLAGS(argv)
+        except flags.Error as error:  # a bad flag value, a config file that raised: one line naming the flag
+            if verbose:
+                return app.parse_flags_with_usage(argv)  # absl's own report, with the config file's traceback
+            raise SystemExit(f"{program}: {_flag_error_line(error)}") from None
         except (AttributeError, KeyError, OSError, ValueError, TypeError) as error:
-            if "--verbose" in argv or "--verbose=true" in argv:
+            if verbose:
                 raise
             raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
 
     return parse
+
+
+def _flag_error_line(error: Exception) -> str:
+    """One line for absl's flags.Error: the flag as typed and what is wrong with it; for a config file that raised
+    while loading (its traceback is in the message), the exception's own line."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    if not lines:
+        return f"bad flags: {type(error).__name__}"
+    head = lines[0]
+    if "Traceback (most recent call last):" in lines:
+        kind, sep, message = lines[-1].partition(": ")
+        last = message if sep and kind.replace(".", "").isidentifier() else lines[-1]
+        flag = head.removeprefix("flag ").split(": ")[0]
+        return f"bad config: {last} (in {flag}; --verbose shows the traceback)"
+    return "bad flag: " + " ".join(line for line in lines if not line.startswith("Pass --help")).removeprefix("flag ")
 
 
 def command_help(commands: Sequence[str], summary: str, example: str, module: str | None = None) -> str:

@@ -14,6 +14,9 @@ from __future__ import annotations
 import importlib
 import sys
 
+SUMMARY = ("The dataset tools: convert HDF5 (ACT / DexVLA) or LeRobot recordings into the RLDS datasets train.py "
+           "reads,\ninspect one (shapes, statistics, a sample image), or write the quick start's synthetic task.")
+EXAMPLE = "pointvla-data convert-hdf5 --input /data/aloha_hdf5 --output /data/rlds --name aloha_lift"
 # command → the module whose main it runs
 COMMANDS = {
     "convert-hdf5": "pointvla_jax.data.convert_hdf5",
@@ -26,7 +29,9 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        usage = f"usage: pointvla-data {{{','.join(COMMANDS)}}} ...\n\n{__doc__.split(chr(10) + chr(10))[1]}"
+        usage = (f"usage: pointvla-data {{{','.join(COMMANDS)}}} ...\n\n{SUMMARY}\n\n"
+                 f"{__doc__.split(chr(10) + chr(10))[1]}\n\nexample:\n  {EXAMPLE}\n\n"
+                 "pointvla-data COMMAND --help lists the command's flags.")
         if argv and argv[0] not in ("-h", "--help"):
             print(f"pointvla-data: unknown command {argv[0]!r}; expected one of {list(COMMANDS)}\n", file=sys.stderr)
             print(usage, file=sys.stderr)

@@ -18,28 +18,36 @@ from __future__ import annotations
 import argparse
 import logging
 
+from pointvla_jax.cli.arguments import ArgumentParser, non_negative, port_number
 from pointvla_jax.cli.compilation_cache import enable_compilation_cache
 from pointvla_jax.core.points import EMPTY_POINT_CLOUD_MODES
 from pointvla_jax.serve.observation import parse_camera_map
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m pointvla_jax.serve", description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(
+        prog="python -m pointvla_jax.serve", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Serves an exported policy over openpi's websocket protocol (also `pointvla-serve`): each binary "
+                    "msgpack\nobservation is answered with an action chunk in robot units; GET /healthz answers OK "
+                    "once it is compiled.",
+        epilog="example:\n  python -m pointvla_jax.serve --checkpoint /tmp/pointvla_tiny/export --port 8000 "
+               "--default_prompt 'lift the box'")
     parser.add_argument("--checkpoint", required=True, help="an export directory (train.py writes WORKDIR/export)")
-    parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--host", default="0.0.0.0")
+    parser.add_argument("--port", type=port_number, default=8000, help="the port to listen on (default 8000)")
+    parser.add_argument("--host", default="0.0.0.0", help="the address to listen on (default 0.0.0.0: all)")
     parser.add_argument("--default_prompt", default="", help="the instruction when a request has no prompt")
     parser.add_argument("--camera_map", type=parse_camera_map, default={},
                         help="CLIENT_CAMERA=POLICY_CAMERA,... (CLIENT_CAMERA= drops it)")
     parser.add_argument("--dataset", default="", help="whose statistics (un)normalise ('' = the only one)")
     parser.add_argument("--reasoning", choices=("true", "false"), default=None,
                         help="generate reasoning before the actions (default: as the export says)")
-    parser.add_argument("--max_new_tokens", type=int, default=0, help="reasoning length limit (0: the model's)")
+    parser.add_argument("--max_new_tokens", type=non_negative(int), default=0,
+                        help="reasoning length limit (0: the model's)")
     parser.add_argument("--seed", type=int, default=0, help="the server's key sequence for requests without rng")
     parser.add_argument("--empty_point_cloud", choices=EMPTY_POINT_CLOUD_MODES, default="error",
                         help="a point cloud with nothing inside the crop: an error (the default) or no_points "
                              "(a 2D-only query: the injector adds nothing)")
-    parser.add_argument("--max_frame_mb", type=float, default=64.0,
+    parser.add_argument("--max_frame_mb", type=non_negative(float), default=64.0,
                         help="largest request frame read, in MiB (0: no limit); a larger one closes its "
                              "connection with code 1009")
     parser.add_argument("--verbose", action="store_true", help="show the traceback of an error, not its one line")

@@ -83,9 +83,17 @@ def main(argv):
             validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
         except ValueError as error:
             sys.exit(f"train.py: bad config: {error}")
-        from pointvla_jax.training.dry_run import dry_run
+        from pointvla_jax.training.dry_run import dry_run, fit_message
 
-        dry_run(config)
+        try:
+            report = dry_run(config)
+        except ValueError as error:  # what only the model's shapes tell (a freeze pattern, a mesh): one line
+            if _VERBOSE.value:
+                raise
+            sys.exit(f"train.py: dry run: {error} (--verbose shows where)")
+        if report.get("fits") and not report["fits"]["fits"]:  # the report is written; the plan is refused
+            sys.exit(f"train.py: dry run: config.device_memory_gib={report['fits']['device_memory_gib']:g}: the "
+                     f"train step {fit_message(report['fits'], report['per_device_bytes']['total'])}")
         return
     try:
         synthetic = synthetic_dataset_path(config)

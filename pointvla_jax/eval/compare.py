@@ -47,10 +47,13 @@ def load_sim_results(path: str) -> dict:
     file = os.path.join(path, SIM_FILE) if os.path.isdir(path) else path
     if not os.path.exists(file):
         raise FileNotFoundError(f"{file}: no such file (expected an eval.py --config.eval.mode=sim output)")
-    with open(file) as handle:
-        result = json.load(handle)
-    if result.get("mode") != "sim":
-        raise ValueError(f"{file}: mode is {result.get('mode')!r}, not 'sim'")
+    try:
+        with open(file) as handle:
+            result = json.load(handle)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{file}: not an eval.py sim.json (not JSON: {error})") from None
+    if not isinstance(result, dict) or result.get("mode") != "sim":
+        raise ValueError(f"{file}: mode is {result.get('mode') if isinstance(result, dict) else None!r}, not 'sim'")
     if not result.get("complete", True):
         raise ValueError(f"{file}: the evaluation did not finish (complete: false; scenes done: "
                          f"{sorted(result.get('scenes', {}))}); rerun it before comparing")
@@ -200,17 +203,33 @@ def parse_named_paths(arguments: Sequence[str]) -> dict[str, str]:
     return named
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py sim output directory or its sim.json")
-    parser.add_argument("--output_dir", required=True)
+def report_main(parser: argparse.ArgumentParser, argv, work) -> None:
+    """Parses `argv` with `parser` and runs `work(args)`; a bad input (a missing, unfinished or malformed sim
+    result, an unwritable output directory, a bad NAME=PATH) exits with one line `PROG: ...` (status 1)."""
     args = parser.parse_args(argv)
-    results = {name: load_sim_results(path) for name, path in parse_named_paths(args.runs).items()}
-    comparison = compare(results)
-    paths = write_comparison(comparison, args.output_dir)
-    print(markdown_table(comparison), end="")
-    print("wrote " + ", ".join(paths.values()))
+    try:
+        work(args)
+    except (ValueError, OSError) as error:  # json.JSONDecodeError is a ValueError
+        parser.exit(1, f"{parser.prog}: {error}\n")
+    except (KeyError, TypeError) as error:
+        parser.exit(1, f"{parser.prog}: a run is not an eval.py sim output ({type(error).__name__}: {error})\n")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m pointvla_jax.eval.compare", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="example:\n  " + __doc__.split("\n\n")[1].strip())
+    parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py sim output directory or its sim.json")
+    parser.add_argument("--output_dir", required=True, help="where compare.json, compare.md and compare.png go")
+
+    def work(args):
+        results = {name: load_sim_results(path) for name, path in parse_named_paths(args.runs).items()}
+        comparison = compare(results)
+        paths = write_comparison(comparison, args.output_dir)
+        print(markdown_table(comparison), end="")
+        print("wrote " + ", ".join(paths.values()))
+
+    report_main(parser, argv, work)
 
 
 if __name__ == "__main__":

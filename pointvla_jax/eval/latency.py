@@ -18,7 +18,7 @@ import os
 import numpy as np
 
 from pointvla_jax.eval.closed_loop import SIM_FILE
-from pointvla_jax.eval.compare import load_sim_results, wilson_interval, write_json_table_and_plot
+from pointvla_jax.eval.compare import load_sim_results, report_main, wilson_interval, write_json_table_and_plot
 
 LATENCY_FILES = ("latency.json", "latency.md", "latency.png")
 
@@ -153,14 +153,20 @@ def write_report(report: dict, output_dir: str) -> dict[str, str]:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m pointvla_jax.eval.latency", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="example:\n  python -m pointvla_jax.eval.latency --output_dir /tmp/latency "
+                                            "/tmp/eval_async_sweep /tmp/eval_rtc_sweep")
     parser.add_argument("runs", nargs="+", help="eval.py sim output directories (single delays or sweeps)")
-    parser.add_argument("--output_dir", required=True)
-    args = parser.parse_args(argv)
-    report = collect(args.runs)
-    paths = write_report(report, args.output_dir)
-    print(markdown_table(report), end="")
-    print("wrote " + ", ".join(paths.values()))
+    parser.add_argument("--output_dir", required=True, help="where latency.json, latency.md and latency.png go")
+
+    def work(args):
+        report = collect(args.runs)
+        paths = write_report(report, args.output_dir)
+        print(markdown_table(report), end="")
+        print("wrote " + ", ".join(paths.values()))
+
+    report_main(parser, argv, work)
 
 
 if __name__ == "__main__":

@@ -114,6 +114,13 @@ class RealtimeChunking:
         if self.schedule not in PREFIX_SCHEDULES:
             raise ValueError(f"RealtimeChunking.schedule: expected one of {PREFIX_SCHEDULES}, got {self.schedule!r}")
         if not 0 < self.execute_horizon <= horizon:
+            rows = jnp.shape(self.previous_actions)[-2] if jnp.ndim(self.previous_actions) >= 2 else None
+            if rows is not None and rows >= horizon and self.execute_horizon == horizon - rows:
+                # A caller (the policy server) that derives execute_horizon as horizon - T' when none is given.
+                raise ValueError(f"RealtimeChunking.previous_actions: {rows} rows, the whole action horizon "
+                                 f"{horizon}, leave execute_horizon = horizon - rows = {self.execute_horizon} "
+                                 f"actions to execute: pass only the previous chunk's actions not yet executed "
+                                 f"(fewer than {horizon} rows), or give execute_horizon (1..{horizon})")
             raise ValueError(f"RealtimeChunking.execute_horizon: expected 1..{horizon}, got {self.execute_horizon}")
         if not 0 <= self.delay <= self.execute_horizon:
             raise ValueError(f"RealtimeChunking.delay: expected 0..execute_horizon={self.execute_horizon}, "

@@ -21,6 +21,7 @@ is seeded from it. With `rng=None` the policy uses its own stream, fold_in(PRNGK
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Mapping, Sequence
 
 import jax
@@ -35,10 +36,12 @@ from pointvla_jax.models.inference_layout import prepare_inference_params
 from pointvla_jax.models.parameters import reconcile_injector
 from pointvla_jax.models.pointvla import PointVLA, sample_actions
 from pointvla_jax.models.sampling import RealtimeChunking
+from pointvla_jax.policy.action_checks import check_chunk, far_outside
 from pointvla_jax.policy.batches import flatten_images, policy_batch
 from pointvla_jax.policy.export import PolicySpec, read_export, write_export
 from pointvla_jax.policy.observation import example_observation, observation_row
 
+logger = logging.getLogger(__name__)
 _POINT_STREAM = 1  # fold_in tag of the point-sampling seed, apart from the diffusion noise's key
 
 
@@ -92,6 +95,7 @@ class Policy:
         self._calls = 0
         self.last_reasoning = None
         self._inference_params = None
+        self._warned: set[str] = set()  # the input entries already logged as far outside the statistics
 
     # -- construction ------------------------------------------------------------------------------
     @classmethod
@@ -201,9 +205,18 @@ class Policy:
         """float32 (B, horizon, action_dim) action chunks in robot units, row b for observations[b].
 
         `realtime`: real-time chunking toward the previous chunks' unexecuted actions, (B, T', A) in robot
-        units (`models.sampling.RealtimeChunking`); None samples as before."""
+        units (`models.sampling.RealtimeChunking`); None samples as before.
+
+        Never returns a NaN or inf action: such a chunk raises `policy.action_checks.NonFiniteActionError` (a
+        ValueError) naming the input that drove it out of range (a state or previous action far outside the
+        export's dataset statistics, with the statistic); such an input is also logged once as a warning."""
         key = self._next_key(rng)
-        batch = self.model_inputs(list(observations), key)
+        observations = list(observations)
+        batch = self.model_inputs(observations, key)
+        rows = None if len(observations) == 1 else [f"observations[{b}]['state']" for b in range(len(observations))]
+        state = np.asarray(batch["state"])
+        findings = far_outside("observation['state']", state if rows else state[0], self._state_stats,
+                               self._methods["state"], self.dataset, rows=rows)
         if realtime is not None:
             expert = self.model.config.expert
             previous = np.asarray(realtime.previous_actions, np.float32)
@@ -212,13 +225,27 @@ class Policy:
                 raise ValueError(f"realtime.previous_actions: expected (B, T', {expert.action_dim}) robot-unit "
                                  f"actions, got {previous.shape}")
             network = normalize(previous, self._action_stats, self._methods["action"]).astype(np.float32)
+            findings += far_outside("realtime.previous_actions", network if len(previous) > 1 else network[0],
+                                    self._action_stats, self._methods["action"], self.dataset)
             realtime = dataclasses.replace(realtime, previous_actions=network).checked(
                 expert.horizon, expert.action_dim, len(observations))
+        self._warn_far_outside(findings)
         out = sample_actions(self.model, self.inference_params, key, batch, reasoning=self.reasoning,
                              max_new_tokens=self.max_new_tokens, realtime=realtime)
         if out.reasoning is not None:
             self.last_reasoning = np.asarray(out.reasoning[0, :int(out.num_reasoning_tokens[0])])
-        return self.unnormalize_actions(out.actions)
+        # A robot never receives a NaN or inf action: refused, naming the input that drove the chunk there.
+        return check_chunk(self.unnormalize_actions(out.actions), findings, "the policy")
+
+    def _warn_far_outside(self, findings: list) -> None:
+        """Logs each input entry far outside the export's dataset statistics (`policy.action_checks`), once per
+        entry and policy: the chunk sampled from it may be finite and still wrong."""
+        for _, description in findings:
+            entry = description.split(" = ")[0]
+            if entry not in self._warned:
+                self._warned.add(entry)
+                logger.warning("%s: far outside the data the policy was trained on (warned once per entry)",
+                               description)
 
     def sample(self, observation: Mapping, rng: jax.Array | None = None,
                realtime: RealtimeChunking | None = None) -> np.ndarray:

@@ -11,7 +11,8 @@ observation (optionally with a `realtime` field: real-time chunking, `serve.obse
 "server_timing": {"infer_ms", "queue_ms", "prev_total_ms" (from the second reply on)}}.
 `GET /healthz` on the same port answers 200 "OK". A bad request (not msgpack, a missing or
 unknown key, a wrong shape or dtype, NaN, an unknown camera: any `ValueError` of the request
-adapter or the policy) gets a text frame naming the problem and close code 1011; so does an
+adapter or the policy, among them a chunk that would hold NaN or inf actions, never sent: `policy.action_checks`)
+gets a text frame naming the problem and close code 1011; so does an
 internal error (with its traceback in the log). Other connections and the process live on.
 
 Inference runs in one worker thread fed in arrival order (a FIFO queue): the event loop keeps
@@ -42,6 +43,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 
+from pointvla_jax.policy.action_checks import check_chunk
 from pointvla_jax.policy.observation import example_observation
 from pointvla_jax.serve.msgpack_numpy import packb, unpackb
 from pointvla_jax.serve.observation import REALTIME_KEY, RNG_KEY, RequestAdapter
@@ -132,7 +134,9 @@ class PolicyServer:
             actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng))
         else:
             actions = self.policy.sample(observation, rng=jax.numpy.asarray(rng), realtime=realtime)
-        actions = np.asarray(actions, np.float32)
+        # Never a NaN or inf action on the wire, whatever the policy (a `Policy` refuses one itself, naming the
+        # input; a relayed PolicyClient may not): a ValueError, so the client gets "bad request: ...".
+        actions = check_chunk(actions, source=type(self.policy).__name__)
         return actions, (time.monotonic() - started) * 1e3, (started - enqueued) * 1e3
 
     # --- websocket side (event loop) ---------------------------------------------------------------
