@@ -9,8 +9,10 @@ makes are put back after it.
 import importlib
 import logging
 import os
+import re
 import sys
 
+import numpy as np
 import pytest
 from absl import app as absl_app
 from absl import flags
@@ -299,3 +301,94 @@ def test_skip_blocks_refuses_an_output_dir_with_its_results(main_env, tmp_path, 
                             "--output_dir", str(out))
     assert str(exit_info.code).startswith(f"skip_blocks: {out} already holds results (skip_blocks.json)")
     assert _snapshot(out) == before
+
+
+# Issue 37 item 4: every flag and config value is checked when it is parsed, in one line naming what was typed.
+@pytest.mark.parametrize("args, start", [
+    (("--config", os.path.join(REPO, "configs", "pointvla.py") + ":inject_only,nonsense"),
+     "train.py: bad config: configs/pointvla.py: 'nonsense' is neither one of its options"),
+    (("--config", TINY, "--config.num_steps=abc"), "train.py: bad flag: --config.num_steps=abc: invalid literal"),
+    (("--config", TINY, "--verbose=maybe"), "train.py: bad flag: --verbose=maybe"),
+    (("--config", os.path.join(REPO, "configs", "nope.py")), "train.py: bad config: cannot load the config file"),
+])
+def test_train_flags_are_refused_while_parsed_in_one_line(main_env, args, start):
+    main_module("pointvla_jax.cli.train")
+    message = str(command_run("pointvla_jax.cli.train", *args).code)
+    assert message.startswith(start) and "\n" not in message, message
+
+
+def test_lora_rank_zero_with_lora_freeze_patterns_is_a_config_error():
+    from configs import pointvla, tiny
+    from pointvla_jax.cli.config import validate_config
+
+    config = pointvla.apply_recipe(tiny.get_config(), "lora")
+    config.model.lora_rank = 0
+    with pytest.raises(ValueError, match=r"config.model.lora_rank=0 \(no LoRA adapters\) but config.freeze names "
+                                         r"LoRA parameters \['vlm/\*lora_\*'\]"):
+        validate_config(config, "train", check_data=False)
+
+
+def test_a_dry_run_that_cannot_fit_device_memory_exits_non_zero(main_env, tmp_path, monkeypatch):
+    import pointvla_jax.training.dry_run as dry_run_module
+
+    report = {"fits": {"device_memory_gib": 0.001, "fits": False, "advice": ["--config.batch_size=1"]},
+              "per_device_bytes": {"total": 3 << 30}}
+    monkeypatch.setattr(dry_run_module, "dry_run", lambda config: report)
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # the dry run adds its flags: put back
+    with pytest.raises(SystemExit) as exit_info:
+        absl_main("pointvla_jax.cli.train", "--config", TINY, "--config.dry_run=true",
+                  "--config.device_memory_gib=0.001", f"--config.workdir={tmp_path / 'run'}")
+    assert str(exit_info.value.code).startswith("train.py: dry run: config.device_memory_gib=0.001: the train step "
+                                                "does not fit: 3.00 GiB per device > 0.001 GiB; try: --config.batch")
+
+
+@pytest.mark.parametrize("execution, delay, words", [
+    ("async", 8, "config.eval.sim.inference_delay=8: not below the action horizon 8 (config.model.expert.horizon)"),
+    ("rtc", 9, "config.eval.sim.inference_delay=9: not below the action horizon 8"),
+])
+def test_an_inference_delay_past_the_horizon_names_inference_delay(execution, delay, words):
+    from configs import tiny
+    from pointvla_jax.cli.config import validate_config
+
+    config = tiny.get_config()
+    config.model.expert.horizon = 8
+    config.eval.policy_server = "ws://127.0.0.1:9"  # no export needed
+    config.eval.sim.execution, config.eval.sim.inference_delay = execution, (delay,)
+    with pytest.raises(ValueError, match=re.escape(words)):
+        validate_config(config, "eval")
+    config.eval.sim.inference_delay = (7,)
+    validate_config(config, "eval")
+
+
+def test_previous_actions_as_long_as_the_horizon_are_named_not_execute_horizon():
+    from pointvla_jax.models.sampling import RealtimeChunking
+
+    guidance = RealtimeChunking(np.zeros((8, 14), np.float32), delay=1, execute_horizon=0)  # the server's default
+    with pytest.raises(ValueError, match=r"RealtimeChunking.previous_actions: 8 rows, the whole action horizon 8"):
+        guidance.checked(8, 14)
+
+
+@pytest.mark.parametrize("value, words", [("-5", "expected a value >= 0, got '-5'"),
+                                          ("nan", "expected a finite number, got 'nan'")])
+def test_serve_refuses_a_bad_max_frame_mb_while_parsing(capsys, value, words):
+    from pointvla_jax.cli import serve
+
+    with pytest.raises(SystemExit) as exit_info:
+        serve.parse_args(["--checkpoint", "EXPORT", "--max_frame_mb", value])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err == f"python -m pointvla_jax.serve: error: argument --max_frame_mb: {words} (--help lists the flags)\n"
+
+
+def test_latency_report_names_a_bad_run_in_one_line(tmp_path, capsys):
+    from pointvla_jax.eval import latency
+
+    (tmp_path / "bad.json").write_text("{")
+    for run, words in ((str(tmp_path / "missing"), "no sim.json and no delay_*/sim.json"),
+                       (str(tmp_path / "bad.json"), "not an eval.py sim.json (not JSON")):
+        with pytest.raises(SystemExit) as exit_info:
+            latency.main([run, "--output_dir", str(tmp_path / "out")])
+        assert exit_info.value.code == 1
+        err = capsys.readouterr().err
+        assert err.startswith("python -m pointvla_jax.eval.latency: ") and words in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()

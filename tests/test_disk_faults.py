@@ -169,3 +169,19 @@ def test_a_loss_plot_that_does_not_fit_is_a_warning_once_the_run_is_complete(tmp
         result = loop._finish(run, None, 0, 1, "finished", types.SimpleNamespace(path=str(tmp_path / "metrics.jsonl")))
     assert result["status"] == "finished"
     assert f"could not write the loss plot into {tmp_path} ([Errno 28] No space left on device)" in caplog.text
+
+
+def test_after_a_failed_save_the_closed_event_loop_reports_are_dropped(monkeypatch, capsys):
+    """Issue 37: on a real full disk, TensorStore's writes still in flight printed one `RuntimeError: Event loop
+    is closed` traceback each through sys.excepthook (50-830 lines after the one-line error)."""
+    import sys
+
+    from pointvla_jax.policy.checkpoint import drop_closed_event_loop_reports
+
+    seen = []
+    monkeypatch.setattr(sys, "excepthook", lambda kind, value, tb: seen.append(str(value)))
+    drop_closed_event_loop_reports()
+    drop_closed_event_loop_reports()  # installed once
+    sys.excepthook(RuntimeError, RuntimeError("Event loop is closed"), None)
+    sys.excepthook(ValueError, ValueError("something else"), None)
+    assert seen == ["something else"]

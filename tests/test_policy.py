@@ -268,3 +268,15 @@ def test_previous_actions_far_outside_are_named_when_the_chunk_is_not_finite(tin
     # A NaN chunk with no input out of range (damaged params) is refused too, saying so.
     with pytest.raises(NonFiniteActionError, match="no input is far outside"):
         check_chunk(np.full((horizon, action_dim), np.nan))
+
+
+def test_an_export_with_a_deleted_params_file_is_named_as_damaged(tiny):
+    from pointvla_jax.core.errors import CheckpointError
+
+    export = tiny["policy"].save(str(tiny["root"] / "damaged"))
+    files = [os.path.join(folder, name) for folder, _, names in os.walk(os.path.join(export, "params"))
+             for name in names]
+    os.remove(max(files, key=os.path.getsize))  # the data file, not orbax's metadata
+    with pytest.raises(CheckpointError, match=r"params: the params cannot be read \(.*\); a file under it is "
+                                              r"missing or damaged"):
+        Policy.load(export)

@@ -130,6 +130,8 @@ def main(argv):
             MemoryPlanError, PermissionError, DiskFullError) as error:
         if _VERBOSE.value and isinstance(error, CheckpointDamagedError | DiskFullError):
             raise
+        if isinstance(error, DiskFullError):
+            _exit_after_disk_full(f"error: {error}")
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
     except ValueError as error:  # the user's to fix (the device split, a dataset's shapes): one line
         if _VERBOSE.value:
@@ -144,10 +146,21 @@ def main(argv):
             raise
         steps = committed_steps(os.path.join(os.path.abspath(config.workdir), "checkpoints"))
         last = f"the last good checkpoint is step {steps[-1]}" if steps else "no checkpoint was committed"
-        sys.exit(f"error: no space left on device while writing into {os.path.abspath(config.workdir)} ({cause}); "
-                 f"{last}: free space, then rerun the same command to resume")
+        _exit_after_disk_full(f"error: no space left on device while writing into {os.path.abspath(config.workdir)} "
+                              f"({cause}); {last}: free space, then rerun the same command to resume")
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)
+
+
+def _exit_after_disk_full(message: str) -> None:
+    """Exits 1 with `message` as the last line of stderr: after a full disk, TensorStore's writes still in flight
+    report orbax's closed event loop while the interpreter shuts down (a traceback each, after the message), so
+    stderr is closed once the message is out. --verbose keeps them (the error is raised instead)."""
+    print(message, file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stderr.fileno())
+    sys.exit(1)
 
 
 def _lock_workdir(workdir: str):

@@ -82,6 +82,7 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
         directory = check_output_dir(directory, overwrite)
         parent, name = os.path.split(directory)
         staging = make_staging_dir(parent, name, "convert")
+        drop_closed_event_loop_reports()  # before the save: a failing one reports the closed loop from then on
         try:
             checkpointer = ocp.StandardCheckpointer(multiprocessing_options=_this_process_only())
             checkpointer.save(os.path.join(staging, PARAMS_DIR), params)
@@ -103,6 +104,26 @@ def save_params(directory: str, params, scaledp_config: ScaleDPConfig, overwrite
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return directory
+
+
+def drop_closed_event_loop_reports() -> None:
+    """When an orbax save fails (a full disk, reported in one line), TensorStore's callbacks for the writes still in
+    flight find orbax's asyncio loop closed, and each prints a traceback through `sys.excepthook` (`RuntimeError:
+    Event loop is closed`, up to hundreds of lines around the one that matters, some at exit). Called before a
+    save, this drops those reports for the rest of the process; every other uncaught error is reported as
+    before."""
+    import sys
+
+    previous = sys.excepthook
+    if getattr(previous, "drops_closed_event_loop", False):
+        return
+
+    def hook(kind, value, traceback):
+        if not (issubclass(kind, RuntimeError) and str(value) == "Event loop is closed"):
+            previous(kind, value, traceback)
+
+    hook.drops_closed_event_loop = True
+    sys.excepthook = hook
 
 
 def _this_process_only() -> ocp.options.MultiprocessingOptions:
@@ -148,7 +169,18 @@ def load_params(directory: str) -> tuple[dict, ScaleDPConfig, dict]:
 
 
 def _restore_params(directory: str) -> dict:
-    return ocp.StandardCheckpointer().restore(os.path.join(os.path.abspath(directory), PARAMS_DIR))
+    """The params of `directory`; a CheckpointError naming the directory when they cannot be read (a file under
+    params/ deleted or truncated gives orbax's low-level text, e.g. "Truncated Zstd-compressed stream")."""
+    path = os.path.join(os.path.abspath(directory), PARAMS_DIR)
+    try:
+        return ocp.StandardCheckpointer().restore(path)
+    except (ValueError, OSError, RuntimeError, KeyError) as error:
+        if disk_full_cause(error) is not None:
+            raise
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+        detail = lines[0][:300] if lines else type(error).__name__
+        raise CheckpointError(f"{path}: the params cannot be read ({type(error).__name__}: {detail}); a file under "
+                              "it is missing or damaged: write the export (or conversion) again") from error
 
 
 def describe_pointvla(config: PointVLAConfig) -> dict:

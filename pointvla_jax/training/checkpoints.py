@@ -29,6 +29,7 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from pointvla_jax.core.errors import DiskFullError, disk_full_cause, space_report
+from pointvla_jax.policy.checkpoint import drop_closed_event_loop_reports
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +47,7 @@ class Checkpointer:
         self.manager = ocp.CheckpointManager(os.path.join(self.directory, "checkpoints"), options=options)
         self._pending: tuple[int, int] | None = None  # (step, bytes) of the save started last
         self._failed = False  # a save failed: close() then only lets orbax's threads go
+        drop_closed_event_loop_reports()  # a failed save's writes in flight would report the closed loop each
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
