@@ -1,8 +1,8 @@
 """HDF5 (ACT/DexVLA layout) → RLDS conversion, good and bad files."""
 
 import io
-import re
 import os
+import re
 
 import h5py
 import numpy as np
@@ -278,7 +278,8 @@ def test_calibration_faults_are_one_line_before_reading_or_name_the_episode(tmp_
     assert status == 0 and "SKIPPED metres.hdf5: EpisodeError" in out and "is the depth in millimetres?" in out
     for argv, message in (
             (["--calibration", str(calibration)], "--calibration needs the workspace box"),
-            (["--calibration", str(tmp_path / "none.json"), *CROP], "--calibration: calibration file .* does not exist"),
+            (["--calibration", str(tmp_path / "none.json"), *CROP],
+             "--calibration: calibration file .* does not exist"),
             (["--calibration", str(calibration), "--depth-cameras", "side", *CROP], r"no camera\(s\) \['side'\]"),
             (["--calibration", str(calibration), "--num-points", "0", *CROP], "--num-points: must be >= 1"),
             (CROP, "--crop-low, --crop-high: only with --calibration")):

@@ -23,6 +23,7 @@ changes both (`tie_config_keys`):
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 
@@ -31,7 +32,7 @@ import ml_collections
 from pointvla_jax.core.config_checks import check_config_keys
 from pointvla_jax.data.pipeline import get_data_config, validate_data_config
 from pointvla_jax.data.processor_config import get_processor_config, validate_processor_config
-from pointvla_jax.eval.config import add_eval_keys, check_prompts_fit, validate_eval_config
+from pointvla_jax.eval.config import add_eval_keys, check_execution_horizon, check_prompts_fit, validate_eval_config
 from pointvla_jax.models.config_section import DATACLASS_SECTIONS, get_model_config, validate_model_config
 from pointvla_jax.training.config import check_device_split, get_training_config, validate_training_config
 
@@ -92,6 +93,8 @@ def validate_config(config: ml_collections.ConfigDict, mode: str = "train", *, n
             validate_data_config(config.data, process_count, check_paths=check_paths, where="config.data")
         return
     validate_eval_config(config)
+    if config.eval.mode == "sim" and isinstance(config.model.expert.get("horizon"), int):
+        check_execution_horizon(config.eval.sim, config.model.expert.horizon)  # again with the policy's (a server's)
     if config.eval.mode == "offline":
         validate_data_config(config.data, process_count, check_paths=check_paths, where="config.data")
     elif not config.eval.policy_server:  # a server's policy checks its prompts itself
@@ -110,6 +113,13 @@ def _check_across_sections(config: ml_collections.ConfigDict) -> None:
         if source is not None and value != source:
             raise ValueError(f"config.{derived_key}={value!r} but config.{source_key} gives {source!r}: "
                              f"set only config.{source_key} (the other follows it)")
+    freeze = config.get("freeze")
+    if isinstance(freeze, ml_collections.ConfigDict) and not config.model.get("lora_rank"):
+        lora = [p for key in ("frozen", "trainable") for p in freeze.get(key, ()) if "lora_" in p]
+        if lora:  # the patterns name adapters that rank 0 does not create
+            raise ValueError(f"config.model.lora_rank={config.model.get('lora_rank')!r} (no LoRA adapters) but "
+                             f"config.freeze names LoRA parameters {lora}: give a rank >= 1 (the `lora` recipe's is "
+                             "16), or a recipe without LoRA (configs/pointvla.py:inject_only)")
     sizes = {tuple(size) if size else None for size in camera_sizes.values()}
     if config.model.get("vision_per_image") and (len(sizes) > 1 or None in sizes):
         raise ValueError(f"config.model.vision_per_image=True needs one fixed size for every camera, "
@@ -141,6 +151,11 @@ def parse_config_arg(arg: str | None, config_file: str, options: Sequence[str], 
     if len(others) > 1:
         raise ValueError(f"{config_file}: one {path} expected, got {others}; the options are {tuple(options)} "
                          f"(comma-separated after the {path})")
+    # A bare word that names no file is a misspelt option, not a path (`:inject_only,nonsense`).
+    for item in others:
+        if not os.path.exists(item) and os.sep not in item and not item.startswith(("~", ".")):
+            raise ValueError(f"{config_file}: {item!r} is neither one of its options {tuple(options)} nor an "
+                             f"existing {path} (a path not written yet needs a '/', e.g. ./{item})")
     for first, second in exclusive:
         if first in given and second in given:
             raise ValueError(f"{config_file}: `{first}` and `{second}` exclude each other")
@@ -164,20 +179,78 @@ def config_from_flag(holder, program: str, verbose: bool = False) -> ml_collecti
         raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
 
 
-def flags_parser(program: str):
-    """A `flags_parser` for absl's `app.run`: an override of a key the config lacks, which ml_collections
-    raises while the flags are parsed (before main), is one line naming the key unless --verbose is given."""
-    from absl import app
+HELP_ARGS = ("-h", "--help", "-?", "--helpshort")
+
+
+def flags_parser(program: str, *, commands: Sequence[str] = (), summary: str = "", example: str = "",
+                 module: str | None = None):
+    """A `flags_parser` for absl's `app.run`.
+
+    `--help` (or -h) prints `command_help(...)` and exits 0, before anything else is parsed. An override of a
+    key the config lacks and a config file that cannot be loaded, which ml_collections raises while the flags
+    are parsed (before main), are one line naming them unless --verbose is given.
+    """
+    from absl import app, flags
 
     def parse(argv):
+        if any(arg in HELP_ARGS for arg in argv[1:]):
+            print(command_help(commands or (program,), summary, example, module))
+            raise SystemExit(0)
+        verbose = "--verbose" in argv or "--verbose=true" in argv
         try:
-            return app.parse_flags_with_usage(argv)
-        except (AttributeError, KeyError, ValueError, TypeError) as error:
-            if "--verbose" in argv or "--verbose=true" in argv:
+            return flags.FLAGS(argv)
+        except flags.Error as error:  # a bad flag value, a config file that raised: one line naming the flag
+            if verbose:
+                return app.parse_flags_with_usage(argv)  # absl's own report, with the config file's traceback
+            raise SystemExit(f"{program}: {_flag_error_line(error)}") from None
+        except (AttributeError, KeyError, OSError, ValueError, TypeError) as error:
+            if verbose:
                 raise
             raise SystemExit(f"{program}: bad config: {_config_flag_problem(error)}") from None
 
     return parse
+
+
+def _flag_error_line(error: Exception) -> str:
+    """One line for absl's flags.Error: the flag as typed and what is wrong with it; for a config file that raised
+    while loading (its traceback is in the message), the exception's own line."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    if not lines:
+        return f"bad flags: {type(error).__name__}"
+    head = lines[0]
+    if "Traceback (most recent call last):" in lines:
+        kind, sep, message = lines[-1].partition(": ")
+        last = message if sep and kind.replace(".", "").isidentifier() else lines[-1]
+        flag = head.removeprefix("flag ").split(": ")[0]
+        return f"bad config: {last} (in {flag}; --verbose shows the traceback)"
+    return "bad flag: " + " ".join(line for line in lines if not line.startswith("Pass --help")).removeprefix("flag ")
+
+
+def command_help(commands: Sequence[str], summary: str, example: str, module: str | None = None) -> str:
+    """The `--help` of a config-file command: a usage line, what it does, its main flags, one example.
+
+    Args:
+      commands: the ways to start it (`python train.py`, `pointvla-train`); the first is the usage line's.
+      summary: what the command does (a paragraph).
+      example: one command line.
+      module: the module whose absl flags are listed after --config (None: only --config).
+    """
+    from absl import flags
+
+    rows = [("--config FILE[:ARG]", "a config file (configs/*.py), with the options it takes after a colon"),
+            ("--config.KEY=VALUE", "override one key of the config (repeat for more); a key it lacks is an error")]
+    for flag in sorted(flags.FLAGS.flags_by_module_dict().get(module, []) if module else [], key=lambda f: f.name):
+        if flag.name != "config":
+            default = "" if flag.default in (None, "") else f" (default: {flag.default_as_str.strip(chr(39))})"
+            rows.append((f"--{flag.name}", f"{flag.help}{default}"))
+    width = max(len(name) for name, _ in rows) + 2
+    lines = [f"usage: {commands[0]} --config FILE[:ARG] [--config.KEY=VALUE ...] [flags]"]
+    if len(commands) > 1:
+        lines.append(f"   or: {' | '.join(commands[1:])} (the same flags)")
+    lines += ["", summary.strip(), "", "flags:"]
+    lines += [f"  {name.ljust(width)}{text}" for name, text in rows]
+    lines += ["", "example:", f"  {example}", "", "--helpfull lists every flag, the libraries' included."]
+    return "\n".join(lines)
 
 
 def _config_flag_problem(error: Exception) -> str:

@@ -34,6 +34,11 @@ from pointvla_jax.training import distributed  # noqa: E402
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Path to a configs/*.py file.", lock_config=True)
 _VERBOSE = flags.DEFINE_bool("verbose", False, "Also log the libraries' INFO lines (orbax, tfds, absl).")
 SYNTHETIC_DIR = "synthetic_data"
+HELP_SUMMARY = """Trains PointVLA (or its 2D DexVLA baseline) as the config file says. Checkpoints, statistics, logs and
+the final export go to config.workdir; a rerun on the same workdir resumes it. A config without a dataset
+(configs/tiny.py) trains on a synthetic task. Exit status: 0 done, 1 an error, 143 stopped by SIGTERM with a
+checkpoint saved (rerun to resume). `--config.dry_run=true` compiles one step and reports its memory instead."""
+HELP_EXAMPLE = "python train.py --config configs/tiny.py --config.workdir=/tmp/pointvla_tiny --config.num_steps=200"
 logger = logging.getLogger("pointvla_jax.train")
 
 
@@ -78,9 +83,17 @@ def main(argv):
             validate_config(config, "train", num_devices=jax.device_count(), check_data=False)
         except ValueError as error:
             sys.exit(f"train.py: bad config: {error}")
-        from pointvla_jax.training.dry_run import dry_run
+        from pointvla_jax.training.dry_run import dry_run, fit_message
 
-        dry_run(config)
+        try:
+            report = dry_run(config)
+        except ValueError as error:  # what only the model's shapes tell (a freeze pattern, a mesh): one line
+            if _VERBOSE.value:
+                raise
+            sys.exit(f"train.py: dry run: {error} (--verbose shows where)")
+        if report.get("fits") and not report["fits"]["fits"]:  # the report is written; the plan is refused
+            sys.exit(f"train.py: dry run: config.device_memory_gib={report['fits']['device_memory_gib']:g}: the "
+                     f"train step {fit_message(report['fits'], report['per_device_bytes']['total'])}")
         return
     try:
         synthetic = synthetic_dataset_path(config)
@@ -117,6 +130,8 @@ def main(argv):
             MemoryPlanError, PermissionError, DiskFullError) as error:
         if _VERBOSE.value and isinstance(error, CheckpointDamagedError | DiskFullError):
             raise
+        if isinstance(error, DiskFullError):
+            _exit_after_disk_full(f"error: {error}")
         sys.exit(f"error: {error}")  # the message says what to do; a traceback would only hide it
     except ValueError as error:  # the user's to fix (the device split, a dataset's shapes): one line
         if _VERBOSE.value:
@@ -131,10 +146,21 @@ def main(argv):
             raise
         steps = committed_steps(os.path.join(os.path.abspath(config.workdir), "checkpoints"))
         last = f"the last good checkpoint is step {steps[-1]}" if steps else "no checkpoint was committed"
-        sys.exit(f"error: no space left on device while writing into {os.path.abspath(config.workdir)} ({cause}); "
-                 f"{last}: free space, then rerun the same command to resume")
+        _exit_after_disk_full(f"error: no space left on device while writing into {os.path.abspath(config.workdir)} "
+                              f"({cause}); {last}: free space, then rerun the same command to resume")
     if result["status"] == "preempted":
         sys.exit(PREEMPTED_EXIT_CODE)
+
+
+def _exit_after_disk_full(message: str) -> None:
+    """Exits 1 with `message` as the last line of stderr: after a full disk, TensorStore's writes still in flight
+    report orbax's closed event loop while the interpreter shuts down (a traceback each, after the message), so
+    stderr is closed once the message is out. --verbose keeps them (the error is raised instead)."""
+    print(message, file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stderr.fileno())
+    sys.exit(1)
 
 
 def _lock_workdir(workdir: str):
@@ -156,7 +182,8 @@ def run() -> None:
     """The console entry point: parses the flags, then `main`."""
     add_config_package_to_path()  # `from configs import …` in the config file, as `python train.py` finds it
     flags.mark_flags_as_required(["config"])
-    app.run(main, flags_parser=flags_parser("train.py"))
+    app.run(main, flags_parser=flags_parser("train.py", commands=("python train.py", "pointvla-train"),
+                                            summary=HELP_SUMMARY, example=HELP_EXAMPLE, module=__name__))
 
 
 if __name__ == "__main__":
