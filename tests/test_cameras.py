@@ -207,8 +207,8 @@ def test_pinhole_uint16_matches_the_reference(depth_scale):
 
 
 def test_float_metric_depth_and_invalid_pixels():
-    """Float frames are metres (times depth_scale if not 1); 0, NaN, inf, negative and out-of-range pixels
-    give no point; `metric_depth` marks them NaN."""
+    """Float frames are metres, whatever the camera's depth_scale (it scales raw uint16 units); 0, NaN, inf,
+    negative and out-of-range pixels give no point; `metric_depth` marks them NaN."""
     cam = camera("none", (0.0,) * 5, min_depth=0.2, max_depth=2.0, width=4, height=2, cx=1.5, cy=0.5, fx=2.0,
                  fy=2.0)
     frame = np.array([[0.0, np.nan, np.inf, -1.0], [0.1, 0.2, 2.0, 2.5]], np.float32)
@@ -217,7 +217,9 @@ def test_float_metric_depth_and_invalid_pixels():
     np.testing.assert_allclose(deproject(cam, frame), [[-0.05, 0.05, 0.2], [0.5, 0.5, 2.0]], atol=1e-7)
     halved = camera("none", (0.0,) * 5, min_depth=0.2, max_depth=2.0, width=4, height=2, cx=1.5, cy=0.5, fx=2.0,
                     fy=2.0, depth_scale=0.5)
-    np.testing.assert_array_equal(np.isfinite(metric_depth(halved, frame)), [[0, 0, 0, 0], [0, 0, 1, 1]])
+    np.testing.assert_array_equal(metric_depth(halved, frame), metres)
+    raw = np.array([[0, 0, 0, 0], [0, 1, 4, 5]], np.uint16)  # 0.5, 2 and 2.5 m
+    np.testing.assert_array_equal(np.isfinite(metric_depth(halved, raw)), [[0, 0, 0, 0], [0, 1, 1, 0]])
 
 
 # ----------------------------------------------------------------------------- (e) conventions and extrinsics
