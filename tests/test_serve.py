@@ -467,6 +467,38 @@ def test_real_policy_through_the_server_equals_in_process(real):
             client.sample({k: v for k, v in obs.items() if k != "point_cloud"})
 
 
+def test_raw_depth_through_the_server_equals_in_process(real):
+    import dataclasses
+
+    import jax
+
+    from pointvla_jax.policy import Policy
+
+    policy = real["policy"]
+    # A 40x32 overhead camera 1 m above the table (OpenCV axes), raw uint16 millimetres: the export's description.
+    camera = {"width": 40, "height": 32, "fx": 30.0, "fy": 30.0, "cx": 19.5, "cy": 15.5,
+              "distortion": {"model": "brown_conrady", "coeffs": [0.05, -0.02, 0.001, -0.001, 0.0]},
+              "depth_scale": 0.001, "min_depth": 0.1, "max_depth": 3.0, "convention": "opencv",
+              "extrinsics": [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 1], [0, 0, 0, 1]]}
+    points = dataclasses.replace(policy.spec.point_cloud,
+                                 depth={"cameras": {"overhead": camera}, "self_filter": None, "voxel_size": 0.0})
+    rgbd = Policy(policy.model, policy.params, policy.statistics, policy.processor_dir,
+                  dataclasses.replace(policy.spec, point_cloud=points), reasoning=False, processor=policy.processor)
+    frame = np.full((32, 40), 1000, np.uint16)
+    frame[10:20, 12:28] = 850  # a 15 cm box on the table
+    obs = {k: v for k, v in example_observation(rgbd.metadata, seed=2).items() if k != "point_cloud"}
+    obs["depth"] = {"overhead": frame}
+    key = jax.random.PRNGKey(7)
+    expected = rgbd.sample(obs, rng=key)
+    with PolicyServer(rgbd).running() as url, PolicyClient(url) as client:
+        assert client.metadata["point_cloud"]["depth_cameras"] == {"overhead": [32, 40]}
+        np.testing.assert_array_equal(client.sample(obs, rng=key), expected)
+        with pytest.raises(RuntimeError, match=r"'depth' must be a map"):
+            client.sample(dict(obs, depth=frame))
+        with pytest.raises(RuntimeError, match=r"unknown \['side'\]"):
+            client.sample(dict(obs, depth={"overhead": frame, "side": frame}))
+
+
 def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
