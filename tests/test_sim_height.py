@@ -481,6 +481,66 @@ def test_kept_render_cameras_render_what_physics_render_does(sim):
     np.testing.assert_array_equal(returned, copy)  # untouched by the renders after it
 
 
+def kinematic_cloud(seed: int) -> dict:
+    """Worker: at steps 0, 120 and 240 of a scripted TransferCube episode (before the grasp, at it, in the
+    handover), the kinematic self-filter's cloud (the default robot_filter) against MuJoCo's segmentation
+    render: the cropped points of the arms' pixels, of the cube's and of the table's."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    from pointvla_jax.core.cameras import deproject
+    from pointvla_jax.core.points import crop_to_box
+    from pointvla_jax.sim import camera, scenes
+    from pointvla_jax.sim.env import AlohaSimEnv
+    from pointvla_jax.sim.scripted import ScriptedDemonstrator
+
+    config = SimConfig(task="transfer_cube", cameras=("top",), image_size=(48, 64), num_points=256,
+                       depth_size=(240, 320))
+    actions = ScriptedDemonstrator(config).plan(seed).joint_actions
+    env = AlohaSimEnv(config)
+    env.reset(seed, observe=False)
+    model = env.physics.model
+    robot, box = scenes.robot_geoms(env.physics), model.name2id("red_box", "geom")
+    table = model.name2id("table", "geom")
+    # The table's height where nothing stands on it, from MuJoCo's own ray cast down onto its mesh.
+    hit = np.array([-1], np.int32)
+    drop = mujoco.mj_ray(model.ptr, env.physics.data.ptr, np.array([0.3, 0.3, 1.0]), np.array([0.0, 0.0, -1.0]),
+                         None, 1, -1, hit)
+    table_top = 1.0 - float(drop) if hit[0] == table else float("nan")
+    out = []
+    for step, action in enumerate(actions[:241]):
+        if step in (0, 120, 240):
+            depth = camera.render_depth(env.physics, "top", (240, 320))
+            labels = camera.render_segmentation(env.physics, "top", (240, 320))
+            pipeline = env.depth_pipeline()
+            points = {name: deproject(pipeline.cameras[0], np.where(pixels, depth, 0))
+                      for name, pixels in (("robot", np.isin(labels, robot)), ("box", labels == box),
+                                           ("table", labels == table))}
+            out.append({"kept": pipeline.fused_cloud({"top": depth}, joint_state=env.robot_state()),
+                        "robot": crop_to_box(points["robot"], pipeline.crop_low, pipeline.crop_high),
+                        "box": crop_to_box(points["box"], pipeline.crop_low, pipeline.crop_high),
+                        "table": points["table"]})
+        env.step(action)
+    return {"steps": out, "table_top": table_top}
+
+
+def test_the_kinematic_self_filter_drops_the_arms_and_keeps_the_cube(sim):
+    """Oracles: MuJoCo's segmentation render (which pixels are an arm's, the cube's, the table's) and the
+    table's geometry (a plane at a known height)."""
+    out = sim(kinematic_cloud, 4242000)
+    for index, step in enumerate(out["steps"]):
+        kept = {tuple(p) for p in step["kept"].tolist()}
+        assert len(step["robot"]) > 1000  # the arms are in the workspace box
+        assert not any(tuple(p) in kept for p in step["robot"].tolist())  # none of their points is left
+        box_kept = sum(tuple(p) in kept for p in step["box"].tolist())
+        if index < 2:  # the cube alone on the table, the grippers closing on it: every point kept
+            assert box_kept == len(step["box"]) > 40
+        else:  # held between the fingers: the points within the margin of a finger go with it
+            assert 0 < box_kept < len(step["box"])
+    # The table plane at its known height: every pixel of it deprojects to within 1 mm of its top.
+    assert np.abs(out["steps"][0]["table"][:, 2] - out["table_top"]).max() < 0.001
+
+
 def test_robot_points_are_removed_by_segmentation(sim):
     out = sim(robot_free_cloud, 4242000)
     assert len(out["robot_names"]) == 22 and all(n.startswith("vx300s_") for n in out["robot_names"])
