@@ -9,6 +9,7 @@ over two files, and is broken on purpose for the error cases.
 import json
 import math
 import os
+import re
 import shutil
 
 import numpy as np
@@ -293,3 +294,109 @@ def test_depth_mapping_errors(depth_root, capsys, tmp_path):
         reader.check_mapping(mapping(depth=((DEPTH_VIDEO_KEY, "d"), (DEPTH_IMAGE_KEY, "d"))))
     status = main(["--input", depth_root[0], "--output", str(tmp_path), "--name", "x", "--depth", "nonsense"])
     assert status == 2 and "--depth 'nonsense': expected LEROBOT_KEY=CAMERA" in capsys.readouterr().err
+
+
+# --calibration: the lerobot-written depth maps through the depth pipeline. Two depth cameras 1.5 m above the
+# table looking down (OpenCV axes), half a metre apart along x: "overhead" reads the millimetre video, "wrist"
+# the metre video; the self-filter's one-joint "robot" (a 10 cm cube on the table) slides along x by state[0].
+ROBOT_MJCF = """<mujoco><worldbody><body name="robot"><joint name="slide" type="slide" axis="1 0 0"/>
+<geom type="box" size="0.05 0.05 0.05" pos="0 0 0.05"/></body></worldbody></mujoco>"""
+HEIGHT_M = 1.5
+DEPTH_FLAGS = ["--depth", f"{VIDEO_MM}=overhead", "--depth", f"{VIDEO_M}=wrist"]
+CROP = ["--crop-low", "-2", "-2", "-2", "--crop-high", "2", "2", "2"]
+
+
+def _calibration(tmp_path, overhead=None, state_dim=14):
+    def camera(x, **changes):
+        return {"width": 32, "height": 24, "fx": 30.0, "fy": 30.0, "cx": 15.5, "cy": 11.5,
+                "distortion": {"model": "brown_conrady", "coeffs": [0.02, -0.01, 0.0005, 0.0005, 0.0]},
+                "depth_scale": 0.001, "min_depth": 0.2, "max_depth": 5.0, "convention": "opencv",
+                "extrinsics": [[1, 0, 0, x], [0, -1, 0, 0], [0, 0, -1, HEIGHT_M], [0, 0, 0, 1]], **changes}
+
+    (tmp_path / "robot.xml").write_text(ROBOT_MJCF)
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({
+        "cameras": {"overhead": camera(0.0, **(overhead or {})), "wrist": camera(0.5, depth_scale=1.0)},
+        "self_filter": {"model": "robot.xml", "bodies": ["robot"], "joints": [{"joint": "slide", "state_index": 0}],
+                        "state_dim": state_dim, "margin": 0.01}}))
+    return path
+
+
+def test_calibration_makes_the_clouds_of_lerobots_depth_maps(tmp_path, capsys, lerobot_episodes):
+    import zlib
+
+    import tensorflow_datasets as tfds
+
+    from pointvla_jax.core.depth_pipeline import DepthPipeline
+
+    calibration = _calibration(tmp_path)
+    status = main(["--input", FIXTURE, "--output", str(tmp_path / "out"), "--name", "rgbd", *DEPTH_FLAGS,
+                   "--calibration", str(calibration), "--num-points", "64", *CROP])
+    captured = capsys.readouterr()
+    assert status == 0, captured
+    assert "converted 2 episode(s), skipped 0" in captured.out and "warning" not in captured.err
+    dataset = tmp_path / "out" / "rgbd" / "1.0.0"
+    pipeline = DepthPipeline.from_json(json.loads((dataset / "depth_pipeline.json").read_text()))
+    assert pipeline.camera_names == ("overhead", "wrist") and pipeline.num_points == 64
+    reader, episodes = lerobot_episodes
+    stored = list(tfds.builder_from_directory(str(dataset)).as_dataset(split="train"))
+    assert len(stored) == len(episodes) == 2
+    for example, episode in zip(stored, episodes):
+        depth = {"overhead": episode["depth"]["top_depth"], "wrist": episode["depth"]["wrist_depth"]}
+        assert depth["overhead"].dtype == np.uint16 and depth["wrist"].dtype == np.float32
+        seed = zlib.crc32(episode["file_path"].encode())
+        for t, step in enumerate(example["steps"]):
+            cloud = step["observation"]["point_cloud"].numpy()
+            expected_points, mask = pipeline({c: d[t] for c, d in depth.items()}, joint_state=episode["state"][t],
+                                             seed=(seed, t))
+            np.testing.assert_array_equal(cloud, expected_points[mask])
+            # min_depth 0.2 m and max_depth 5 m drop the video's invalid pixels (stored as 10 mm) and the
+            # clamped 10 m ones: every point lies 0.2..5 m below the cameras.
+            assert cloud[:, 2].max() <= HEIGHT_M - 0.2 + 1e-5 and cloud[:, 2].min() >= HEIGHT_M - 5.0 - 1e-5
+
+
+def test_lerobot_millimetres_need_a_depth_scale_of_a_millimetre_and_the_cameras_must_match(tmp_path, capsys):
+    refused = tmp_path / "refused"
+    for overhead, flags, message in (
+            ({"depth_scale": 0.00025}, DEPTH_FLAGS,
+             rf"--depth {VIDEO_MM}=overhead: lerobot stores this depth map in millimetres \(depth_unit 'mm'\), "
+             r"but calibration camera 'overhead' has depth_scale 0.00025"),
+            (None, [], r"--calibration makes clouds from depth maps: name one for each of its cameras "
+                       r"\['overhead', 'wrist'\]"),
+            (None, ["--depth", f"{VIDEO_MM}=top"],
+             r"--depth cameras \['top'\] do not match the calibration's cameras \['overhead', 'wrist'\]: "
+             r"missing \['overhead', 'wrist'\], not in the calibration \['top'\]"),
+            (None, ["--depth", "all"], "do not match the calibration's cameras"),
+            ({"width": 30, "cx": 14.5}, DEPTH_FLAGS, "the depth map is 24x32 .*, calibration camera 'overhead' 24x30"),
+            (None, [*DEPTH_FLAGS, "--point_cloud", "observation.points"], "--point_cloud .* and --calibration")):
+        status = main(["--input", FIXTURE, "--output", str(refused), *flags,
+                       "--calibration", str(_calibration(tmp_path, overhead)), *CROP])
+        err = capsys.readouterr().err
+        assert status == 2 and re.search(message, err), err
+        assert len(err.strip().splitlines()) == 1
+    status = main(["--input", FIXTURE, "--output", str(refused), *DEPTH_FLAGS,
+                   "--calibration", str(_calibration(tmp_path, state_dim=7)), *CROP])
+    assert status == 2 and "the self-filter reads a joint state of 7 values" in capsys.readouterr().err
+    # Float ("m") depth is metres whatever the depth_scale: "wrist" (depth_scale 1.0) passes, and so would 0.001.
+    assert not refused.exists()
+
+
+def test_a_range_that_keeps_the_videos_clamped_pixels_is_warned_about(tmp_path, capsys, lerobot_episodes):
+    from pointvla_jax.core.depth_pipeline import pipeline_from_calibration
+
+    calibration = _calibration(tmp_path, {"min_depth": 0.0, "max_depth": 10.0})
+    status = main(["--input", FIXTURE, "--output", str(tmp_path / "out"), "--name", "w", *DEPTH_FLAGS,
+                   "--calibration", str(calibration), "--num-points", "16", *CROP])
+    err = capsys.readouterr().err
+    assert status == 0
+    warnings = [line for line in err.splitlines() if line.startswith("warning: ")]
+    assert len(warnings) == 2, err
+    assert "min_depth 0 m <= the depth video's depth_min 0.01 m" in warnings[0]
+    assert "max_depth 10 m >= the depth video's depth_max 10 m" in warnings[1]
+    # What it warns about: the invalid (0) pixels come back as 10 mm and become points 1 cm below the camera.
+    pipeline = pipeline_from_calibration(str(calibration), [-2, -2, -2], [2, 2, 2], 16)
+    _, episodes = lerobot_episodes
+    frame = episodes[0]["depth"]["top_depth"][0]
+    assert (frame == 10).any()
+    near = pipeline.replace(cameras=pipeline.cameras[:1], self_filter=None).fused_cloud({"overhead": frame})
+    assert np.isclose(near[:, 2], HEIGHT_M - 0.01, atol=1e-4).sum() == (frame == 10).sum()
