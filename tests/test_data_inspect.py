@@ -40,3 +40,60 @@ def test_wrong_directories_say_what_was_expected_and_where_it_is(data_root, tmp_
     config.datasets.main.path = os.path.dirname(dataset)  # NAME without VERSION
     with pytest.raises(FileNotFoundError, match=r"config.datasets.main.path .* holds datasets: use one of .*1\.0\.0"):
         pipeline.load_or_compute_statistics(config, str(tmp_path / "work"))
+
+
+def _red_pixels(png) -> int:
+    import numpy as np
+    from PIL import Image
+
+    image = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    return int(np.count_nonzero((image[..., 0] > 200) & (image[..., 1] < 110) & (image[..., 2] < 110)))
+
+
+def test_inspect_draws_the_cloud_by_height_and_the_crop_box_of_depth_pipeline_json(data_root, tmp_path, capsys):
+    import json
+    import shutil
+
+    import numpy as np
+    from PIL import Image
+
+    from pointvla_jax.core.cameras import DepthCamera
+    from pointvla_jax.core.depth_pipeline import DepthPipeline
+    from pointvla_jax.data.conversion import DEPTH_PIPELINE_FILE
+
+    original = data_root["pc"]["dir"]
+    dataset = tmp_path / "pc" / "1.0.0"
+    shutil.copytree(original, dataset)
+    camera = DepthCamera(name="top", width=8, height=6, fx=5.0, fy=5.0, cx=3.5, cy=2.5, depth_scale=0.001,
+                         extrinsics=((1, 0, 0, 0), (0, -1, 0, 0), (0, 0, -1, 1), (0, 0, 0, 1)))
+    pipeline = DepthPipeline(cameras=(camera,), crop_low=(-0.4, -0.3, -0.2), crop_high=(0.4, 0.3, 0.45),
+                             num_points=32)
+    (dataset / DEPTH_PIPELINE_FILE).write_text(json.dumps(pipeline.to_json()))
+    pngs = {name: tmp_path / f"{name}.png" for name in ("json", "flags", "none")}
+    for name, directory, flags in (
+            ("json", dataset, []), ("none", original, []),
+            ("flags", original, ["--crop-low", "-0.4", "-0.3", "-0.2", "--crop-high", "0.4", "0.3", "0.45"])):
+        assert main([str(directory), "--episode", "1", "--step", "3", "--output", str(pngs[name]), *flags]) == 0
+        out = capsys.readouterr().out
+        source = {"json": str(dataset / DEPTH_PIPELINE_FILE), "flags": "--crop-low/--crop-high"}.get(name)
+        assert ("crop box: low [-0.4 -0.3 -0.2] high [0.4  0.3  0.45] (from " in out) == (source is not None), out
+        assert source is None or f"(from {source})" in out
+    for png in pngs.values():
+        image = np.asarray(Image.open(png).convert("RGB"))
+        assert image.shape[0] >= 300 and image.shape[1] >= 1500  # 2 cameras, 2 cloud views, colorbar, actions
+        # Not blank: the images, the viridis points and the colorbar's gradient give hundreds of colours.
+        assert len(np.unique(image.reshape(-1, 3), axis=0)) > 200
+    # The box (dashed red) is drawn from depth_pipeline.json exactly as from the same flags, and only then.
+    assert _red_pixels(pngs["json"]) > _red_pixels(pngs["none"]) + 300
+    assert pngs["json"].read_bytes() == pngs["flags"].read_bytes() != pngs["none"].read_bytes()
+
+
+def test_inspect_crop_flags_are_checked_in_one_line(data_root, tmp_path, capsys):
+    dataset = data_root["pc"]["dir"]
+    png = tmp_path / "x.png"
+    for flags, message in ((["--crop-low", "0", "0", "0"], "give both corners of the box"),
+                           (["--crop-low", "0", "0", "0", "--crop-high", "1", "1", "0"], "with low < high")):
+        assert main([dataset, "--output", str(png), *flags]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: --crop-low") and message in err and len(err.splitlines()) == 1
+    assert not png.exists()

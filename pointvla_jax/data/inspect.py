@@ -1,16 +1,24 @@
 """Looks inside an RLDS dataset: counts, feature shapes, statistics, and a PNG of one sample.
 
   python -m pointvla_jax.data.inspect DIR [--episode 0] [--step 0] [--chunk-size 50] [--output PNG]
+      [--crop-low X Y Z --crop-high X Y Z]
 
 DIR is a dataset folder NAME/VERSION (as written by the writer or the
 conversion CLI). The PNG (default `inspect_<NAME>.png` in the current folder)
 shows the sample's camera images, a top-down (x-y) and a side (x-z) view of its
-point cloud, and the action chunk that starts at the step.
+point cloud coloured by height (z, metres, with a colorbar), and the action
+chunk that starts at the step. Both cloud views draw the workspace crop box:
+the one of the dataset's depth_pipeline.json (a conversion with --calibration
+writes it), or the --crop-low/--crop-high pair (which takes its place when
+given); with neither, no box.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
 import sys
 
 import numpy as np
@@ -62,28 +70,83 @@ def point_summary(steps: list[dict]) -> str:
         )
 
 
-def plot_sample(steps: list[dict], step: int, cameras, chunk_size: int, path: str) -> None:
-    """Writes the PNG: camera images, two views of the point cloud, the action chunk."""
+def crop_box(dataset_dir: str, crop_low=None, crop_high=None) -> tuple[tuple, tuple, str] | None:
+    """The workspace box to draw: (low (3,), high (3,), where it came from), or None.
+
+    --crop-low/--crop-high when given (both), else the crop box of DATASET_DIR/depth_pipeline.json (the
+    depth pipeline a conversion with --calibration recorded), else None.
+
+    Raises:
+      ValueError: only one of the flags, a box with low >= high, or a depth_pipeline.json without a crop box.
+    """
+    from pointvla_jax.data.conversion import DEPTH_PIPELINE_FILE
+
+    if (crop_low is None) != (crop_high is None):
+        raise ValueError("--crop-low and --crop-high: give both corners of the box (or neither)")
+    if crop_low is not None:
+        low, high, where = crop_low, crop_high, "--crop-low/--crop-high"
+    else:
+        path = os.path.join(dataset_dir, DEPTH_PIPELINE_FILE)
+        if not os.path.isfile(path):
+            return None
+        try:
+            with open(path) as handle:
+                record = json.load(handle)
+            low, high = record["crop_low"], record["crop_high"]
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise ValueError(f"{path}: no crop box ({type(error).__name__}: {error})") from None
+        where = path
+    try:
+        low, high = tuple(float(v) for v in low), tuple(float(v) for v in high)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: the crop box's corners must be 3 numbers each, got {low!r} and {high!r}") from None
+    if len(low) != 3 or len(high) != 3 or not all(math.isfinite(v) for v in low + high) \
+            or any(lo >= hi for lo, hi in zip(low, high)):
+        raise ValueError(f"{where}: the crop box needs 3 finite numbers per corner with low < high, got "
+                         f"{list(low)} and {list(high)}")
+    return low, high, where
+
+
+def plot_sample(steps: list[dict], step: int, cameras, chunk_size: int, path: str, box=None) -> None:
+    """Writes the PNG: camera images, two views of the point cloud coloured by height, the action chunk.
+
+    Args:
+      box: (low (3,), high (3,)) the workspace crop box drawn on both cloud views, or None.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
     observation = steps[step]["observation"]
     cloud = observation.get("point_cloud")
     panels = len(cameras) + (2 if cloud is not None else 0) + 1
-    figure, axes = plt.subplots(1, panels, figsize=(3.2 * panels, 3.4))
+    figure, axes = plt.subplots(1, panels, figsize=(3.2 * panels + (0.6 if cloud is not None else 0), 3.4))
     for axis, cam in zip(axes, cameras):
         axis.imshow(observation[f"{IMAGE_PREFIX}{cam}"])
         axis.set_title(cam)
         axis.axis("off")
     index = len(cameras)
     if cloud is not None:
-        colours = cloud[:, 3:6] if cloud.shape[1] == 6 else cloud[:, 2]
+        height = cloud[:, 2]
+        outside = 0
+        if box is not None:
+            low, high = np.asarray(box[0]), np.asarray(box[1])
+            outside = int(np.count_nonzero(np.any((cloud[:, :3] < low) | (cloud[:, :3] > high), axis=1)))
+        scatter = None
         for axis, (a, b, title) in zip(axes[index:], ((0, 1, "top (x-y)"), (0, 2, "side (x-z)"))):
-            axis.scatter(cloud[:, a], cloud[:, b], c=colours, s=2)
-            axis.set_title(f"{title}, {len(cloud)} pts")
+            scatter = axis.scatter(cloud[:, a], cloud[:, b], c=height, cmap="viridis", s=2)
+            if box is not None:
+                axis.add_patch(Rectangle((box[0][a], box[0][b]), box[1][a] - box[0][a], box[1][b] - box[0][b],
+                                         fill=False, edgecolor="red", linestyle="--", linewidth=1.2,
+                                         label="crop box"))
+            axis.set_xlabel("xyz"[a] + " (m)")
+            axis.set_ylabel("xyz"[b] + " (m)")
+            axis.set_title(f"{title}, {len(cloud)} pts" + (f", {outside} outside the box" if outside else ""),
+                           fontsize=9)
             axis.set_aspect("equal", adjustable="datalim")
+        figure.colorbar(scatter, ax=axes[index + 1], label="height z (m)", fraction=0.08, pad=0.04)
         index += 2
     chunk = np.stack([s["action"] for s in steps[step : step + chunk_size]])
     axes[index].plot(chunk)
@@ -103,10 +166,14 @@ def main(argv=None) -> int:
     parser.add_argument("--step", type=int, default=0)
     parser.add_argument("--chunk-size", type=int, default=50)
     parser.add_argument("--output", default=None, help="PNG path (default: ./inspect_<NAME>.png)")
+    parser.add_argument("--crop-low", nargs=3, type=float, default=None, metavar=("X", "Y", "Z"),
+                        help="a workspace box to draw on the cloud views (default: depth_pipeline.json's, if any)")
+    parser.add_argument("--crop-high", nargs=3, type=float, default=None, metavar=("X", "Y", "Z"))
     args = parser.parse_args(argv)
     quiet_tensorflow()
     try:  # a missing folder, an episode or step out of range: one line (exit 2), no traceback
         builder = open_dataset(args.dir, "DIR")
+        box = crop_box(builder.data_dir, args.crop_low, args.crop_high)
         description = describe(builder)
         print(description)
         steps = load_steps(builder, args.episode)
@@ -118,8 +185,11 @@ def main(argv=None) -> int:
     spec = spec_from_info(builder.info)
     if spec.has_point_cloud:
         print(f"episode {args.episode}: {point_summary(steps)}")
+        if box is not None:
+            with np.printoptions(precision=3, suppress=True):
+                print(f"crop box: low {np.array(box[0])} high {np.array(box[1])} (from {box[2]})")
     output = args.output or f"inspect_{spec.name}.png"
-    plot_sample(steps, args.step, spec.cameras, args.chunk_size, output)
+    plot_sample(steps, args.step, spec.cameras, args.chunk_size, output, box=None if box is None else box[:2])
     print(f"wrote {output}")
     return 0
 
