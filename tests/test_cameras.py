@@ -329,6 +329,8 @@ def test_missing_and_unknown_keys_are_named():
     message = calibration_error({"cameras": {"top": entry(distortion={"model": "brown_conrady",
                                                                         "coeffs": [0.1, 0.2, 0.0, 0.0]})}})
     assert "5 finite numbers (k1, k2, p1, p2, k3)" in message
+    message = calibration_error({"cameras": {"top": entry(distortion={"model": "brown_conrady", "coeffs": 0.1})}})
+    assert "coeffs must be a list of 5 numbers" in message
     assert "convention 'ros' is not one of" in calibration_error({"cameras": {"top": entry(convention="ros")}})
     assert "width must be a positive int" in calibration_error({"cameras": {"top": entry(width=640.5)}})
     assert "fx must be a finite number" in calibration_error({"cameras": {"top": entry(fx="615")}})

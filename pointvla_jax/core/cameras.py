@@ -122,7 +122,11 @@ class DepthCamera:
                                    f"{self.min_depth} and {self.max_depth}")
         if self.distortion not in DISTORTION_MODELS:
             raise CalibrationError(f"{where}: distortion model {self.distortion!r} is not one of {DISTORTION_MODELS}")
-        coeffs = tuple(float(c) for c in self.coeffs)
+        try:
+            coeffs = tuple(float(c) for c in self.coeffs)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{where}: distortion coeffs must be a list of 5 numbers (k1, k2, p1, p2, k3), "
+                                   f"got {self.coeffs!r}") from None
         if len(coeffs) != 5 or not all(math.isfinite(c) for c in coeffs):
             raise CalibrationError(f"{where}: distortion coeffs must be 5 finite numbers (k1, k2, p1, p2, k3), "
                                    f"got {list(self.coeffs)}")

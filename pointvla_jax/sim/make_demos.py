@@ -58,8 +58,11 @@ def episode_seed(base_seed: int, task_index: int, attempt: int) -> int:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example (20 TransferCube demos, the top camera's cloud self-filtered from the arms' joints):\n"
+               "  pointvla-demos --tasks transfer_cube --episodes-per-task 20 --cameras top --output /tmp/demos\n"
+               "more: docs/simulation.md#scripted-demonstrations")
     parser.add_argument("--tasks", nargs="+", default=["transfer_cube", "insertion"], choices=sorted(TASKS))
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--output", required=True, help="parent folder of the dataset")
