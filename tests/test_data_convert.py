@@ -263,6 +263,14 @@ def test_calibration_makes_each_steps_cloud_from_raw_depth_and_the_robots_state(
         assert not near.any()
     full = pipeline.replace(self_filter=None).fused_cloud({"top": frame})
     assert ((np.abs(full[:, 0] - slides[0]) < 0.05) & (np.abs(full[:, 1]) < 0.05)).any()
+    # A policy trained on the dataset carries its depth cameras and self-filter into policy.json.
+    from configs.tiny import get_config
+    from pointvla_jax.policy.export import depth_description, spec_from_config
+
+    config = get_config()
+    config.data.datasets.main.path = str(dataset)
+    assert spec_from_config(config, True).point_cloud.depth == depth_description(pipeline)
+    assert spec_from_config(config, False).point_cloud is None
 
 
 def test_calibration_faults_are_one_line_before_reading_or_name_the_episode(tmp_path, capsys):

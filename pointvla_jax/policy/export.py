@@ -113,16 +113,35 @@ def spec_from_config(config: ml_collections.ConfigDict, injects_points: bool) ->
     from pointvla_jax.data.pipeline import depth_pipeline_of
 
     points = config.data.point_cloud
-    depth = depth_pipeline_of(config.data) if injects_points and points.get("calibration") else None
+    depth = None
+    if injects_points and points.get("calibration"):
+        depth = depth_description(depth_pipeline_of(config.data))
+    elif injects_points:
+        depth = recorded_depth_description(config.data)
     return PolicySpec(
         cameras={name: tuple(size) if size else None for name, size in config.processor.camera_sizes.items()},
         max_length=int(config.processor.max_length),
         image_size=tuple(config.data.image_size) or None,
         point_cloud=PointCloudSpec(int(points.point_dim), int(points.num_points), tuple(points.crop_low),
-                                   tuple(points.crop_high), str(points.sampling),
-                                   None if depth is None else depth_description(depth)) if injects_points else None,
+                                   tuple(points.crop_high), str(points.sampling), depth) if injects_points else None,
         datasets=tuple(config.data.datasets.keys()),
         reasoning=bool(config.get("use_reasoning", True)))
+
+
+def recorded_depth_description(data_config: ml_collections.ConfigDict) -> dict | None:
+    """`PointCloudSpec.depth` of the depth pipeline the training datasets' clouds were converted with
+    (their `depth_pipeline.json`, `data.conversion`), when every dataset records the same one; else None."""
+    from pointvla_jax.core.depth_pipeline import DepthPipeline
+    from pointvla_jax.data.conversion import DEPTH_PIPELINE_FILE
+
+    described = []
+    for entry in data_config.datasets.values():
+        path = os.path.join(str(entry.get("path", "")), DEPTH_PIPELINE_FILE)
+        if not os.path.isfile(path):
+            return None
+        with open(path) as handle:
+            described.append(depth_description(DepthPipeline.from_json(json.load(handle), path)))
+    return described[0] if described and all(d == described[0] for d in described) else None
 
 
 def cast_params(params, dtype: str):
