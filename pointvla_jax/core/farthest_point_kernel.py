@@ -11,6 +11,12 @@ loop's. Distances are float32 ((dx*dx + dy*dy) + dz*dz, no FMA, as numpy
 computes them); a bound is shrunk by a relative 1e-5, far above the float32
 rounding of either side, so a skip is always safe.
 
+The order only decides how much the bounds skip, never which points are
+picked (ties go to the smallest original index whatever the order). It is the
+stable order of 30-bit Morton codes, sorted by an LSD radix sort (three 10-bit
+counting passes over code << 32 | index): on a 640x480 frame's ~83k points it
+costs about a tenth of numba's merge sort (np.argsort kind="mergesort").
+
 numba compiles the kernel on its first call and caches the machine code in
 __pycache__ (or $NUMBA_CACHE_DIR), so later processes load it in well under a second.
 """
@@ -51,63 +57,153 @@ def _box_bound(low, high, k, cx, cy, cz):
     return (gx * gx + gy * gy + gz * gz) * np.float32(1.0 - 1e-5)
 
 
+# The Morton codes' 30 bits are sorted in three stable counting passes of 10 bits.
+RADIX_BITS = 10
+RADIX_PASSES = 3
+
+
 @numba.njit(cache=True)
-def _boxes(coords, size, count):
-    """(count, 3) low and high corners of the runs of `size` consecutive points."""
+def _bounds(xyz):
+    """(low, high) corners (3,) float32 of the points, one pass over them."""
+    lx = hx = xyz[0, 0]
+    ly = hy = xyz[0, 1]
+    lz = hz = xyz[0, 2]
+    for p in range(xyz.shape[0]):
+        x, y, z = xyz[p, 0], xyz[p, 1], xyz[p, 2]
+        lx, hx = min(lx, x), max(hx, x)
+        ly, hy = min(ly, y), max(hy, y)
+        lz, hz = min(lz, z), max(hz, z)
+    return np.array([lx, ly, lz], np.float32), np.array([hx, hy, hz], np.float32)
+
+
+@numba.njit(cache=True)
+def _morton_order(xyz):
+    """(M,) int64 indices ordering the points by their 30-bit Morton code (10 bits an axis, each axis scaled to
+    its range), equal codes by index: np.argsort(codes, kind="stable"), as an LSD radix sort of code << 32 |
+    index in three 10-bit passes (a pass whose digit every point shares is skipped)."""
+    m = xyz.shape[0]
+    lo, hi = _bounds(xyz)
+    low = np.empty(3, np.float64)
+    span = np.empty(3, np.float64)
+    for a in range(3):
+        low[a] = lo[a]
+        span[a] = np.float64(hi[a]) - low[a]
+    buckets = 1 << RADIX_BITS
+    digit = buckets - 1
+    counts = np.zeros((RADIX_PASSES, buckets), np.int64)
+    keys = np.empty(m, np.uint64)
+    for p in range(m):
+        code = 0
+        for a in range(3):
+            q = int((xyz[p, a] - low[a]) / span[a] * 1023.0) if span[a] > 0 else 0
+            code |= _spread_bits(q) << a
+        for r in range(RADIX_PASSES):
+            counts[r, (code >> (r * RADIX_BITS)) & digit] += 1
+        keys[p] = (np.uint64(code) << np.uint64(32)) | np.uint64(p)
+    spare = np.empty(m, np.uint64)
+    for r in range(RADIX_PASSES):
+        total, shared = 0, False
+        for v in range(buckets):  # counts -> first slot of each digit
+            count = counts[r, v]
+            shared |= count == m
+            counts[r, v] = total
+            total += count
+        if shared:
+            continue
+        shift = np.uint64(32 + r * RADIX_BITS)
+        for p in range(m):
+            key = keys[p]
+            v = (key >> shift) & np.uint64(digit)
+            slot = counts[r, v]
+            counts[r, v] = slot + 1
+            spare[slot] = key
+        keys, spare = spare, keys
+    order = np.empty(m, np.int64)
+    for j in range(m):
+        order[j] = keys[j] & np.uint64(0xFFFFFFFF)
+    return order
+
+
+@numba.njit(cache=True)
+def _leaf_boxes(coords, size, count):
+    """(count, 3) low and high corners of the runs of `size` consecutive points (coords (3, M))."""
     m = coords.shape[1]
     low = np.empty((count, 3), np.float32)
     high = np.empty((count, 3), np.float32)
     for k in range(count):
         s, e = k * size, min(m, (k + 1) * size)
         for a in range(3):
-            low[k, a] = coords[a, s:e].min()
-            high[k, a] = coords[a, s:e].max()
+            lo = hi = coords[a, s]
+            for q in range(s + 1, e):
+                v = coords[a, q]
+                lo, hi = min(lo, v), max(hi, v)
+            low[k, a], high[k, a] = lo, hi
     return low, high
+
+
+@numba.njit(cache=True)
+def _merged_boxes(low, high, size, count):
+    """(count, 3) corners of the boxes holding runs of `size` consecutive boxes of (low, high)."""
+    n = low.shape[0]
+    merged_low = np.empty((count, 3), np.float32)
+    merged_high = np.empty((count, 3), np.float32)
+    for g in range(count):
+        s, e = g * size, min(n, (g + 1) * size)
+        for a in range(3):
+            lo, hi = low[s, a], high[s, a]
+            for k in range(s + 1, e):
+                lo, hi = min(lo, low[k, a]), max(hi, high[k, a])
+            merged_low[g, a], merged_high[g, a] = lo, hi
+    return merged_low, merged_high
 
 
 @numba.njit(nogil=True, cache=True)
 def _kernel(xyz, num_points, start, leaf, group):
     m = xyz.shape[0]
-    low = np.empty(3, np.float64)
-    span = np.empty(3, np.float64)
-    for a in range(3):
-        low[a] = xyz[:, a].min()
-        span[a] = xyz[:, a].max() - low[a]
-    codes = np.empty(m, np.int64)
-    for p in range(m):
-        code = 0
-        for a in range(3):
-            q = int((xyz[p, a] - low[a]) / span[a] * 1023.0) if span[a] > 0 else 0
-            code |= _spread_bits(q) << a
-        codes[p] = code
-    order = np.argsort(codes, kind="mergesort")
-    position = np.empty(m, np.int64)
+    order = _morton_order(xyz)
     coords = np.empty((3, m), np.float32)
     for j in range(m):
-        position[order[j]] = j
-        for a in range(3):
-            coords[a, j] = xyz[order[j], a]
+        o = order[j]
+        coords[0, j], coords[1, j], coords[2, j] = xyz[o, 0], xyz[o, 1], xyz[o, 2]
     x, y, z = coords[0], coords[1], coords[2]
     num_leaves = (m + leaf - 1) // leaf
     num_groups = (num_leaves + group - 1) // group
-    leaf_low, leaf_high = _boxes(coords, leaf, num_leaves)
-    group_low, group_high = _boxes(coords, leaf * group, num_groups)
+    leaf_low, leaf_high = _leaf_boxes(coords, leaf, num_leaves)
+    group_low, group_high = _merged_boxes(leaf_low, leaf_high, group, num_groups)
     # Largest nearest-distance of a leaf / group and the original index of its first maximum.
-    leaf_max = np.full(num_leaves, np.inf, np.float32)
+    leaf_max = np.empty(num_leaves, np.float32)
     leaf_arg = np.empty(num_leaves, np.int64)
-    for k in range(num_leaves):
-        leaf_arg[k] = order[k * leaf:min(m, (k + 1) * leaf)].min()
-    group_max = np.full(num_groups, np.inf, np.float32)
+    group_max = np.empty(num_groups, np.float32)
     group_arg = np.empty(num_groups, np.int64)
-    for g in range(num_groups):
-        group_arg[g] = leaf_arg[g * group:min(num_leaves, (g + 1) * group)].min()
-    nearest = np.full(m, np.inf, np.float32)
+    nearest = np.empty(m, np.float32)
     chosen = np.empty(num_points, np.int64)
+    # The first centre updates every point (from inf, min(inf, d) = d): no bounds to test.
     current = start
-    for i in range(num_points):
+    chosen[0] = current
+    cx, cy, cz = xyz[current, 0], xyz[current, 1], xyz[current, 2]
+    for k in range(num_leaves):
+        best, arg = np.float32(-1.0), m
+        for q in range(k * leaf, min(m, (k + 1) * leaf)):
+            dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
+            d = dx * dx + dy * dy + dz * dz
+            nearest[q] = d
+            original = order[q]
+            if d > best or (d == best and original < arg):
+                best, arg = d, original
+        leaf_max[k], leaf_arg[k] = best, arg
+    best, arg = np.float32(-1.0), m
+    for g in range(num_groups):
+        group_best, group_best_arg = np.float32(-1.0), m
+        for k in range(g * group, min(num_leaves, (g + 1) * group)):
+            if leaf_max[k] > group_best or (leaf_max[k] == group_best and leaf_arg[k] < group_best_arg):
+                group_best, group_best_arg = leaf_max[k], leaf_arg[k]
+        group_max[g], group_arg[g] = group_best, group_best_arg
+        if group_best > best or (group_best == best and group_best_arg < arg):
+            best, arg = group_best, group_best_arg
+    current = arg
+    for i in range(1, num_points):
         chosen[i] = current
-        j = position[current]
-        cx, cy, cz = x[j], y[j], z[j]
+        cx, cy, cz = xyz[current, 0], xyz[current, 1], xyz[current, 2]
         for g in range(num_groups):
             if _box_bound(group_low, group_high, g, cx, cy, cz) >= group_max[g]:
                 continue
