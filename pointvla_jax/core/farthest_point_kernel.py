@@ -1,11 +1,11 @@
 """Exact farthest-point sampling as a compiled numba kernel (releases the GIL); `pointvla_jax.core.points` calls it.
 
 Points are ordered along a Morton curve and cut into leaves of consecutive
-points, leaves into groups, each with a bounding box and the largest
-nearest-distance of its points. A new centre c can lower a point's
-nearest-distance only if |p - c|^2 is below it, so a group or leaf whose box's
+points, leaves into groups, groups into blocks, each with a bounding box and the
+largest nearest-distance of its points. A new centre c can lower a point's
+nearest-distance only if |p - c|^2 is below it, so a block, group or leaf whose box's
 lower bound on |p - c|^2 reaches its largest nearest-distance is skipped.
-Updated leaves and groups recompute their maximum (smallest original index on
+Updated leaves, groups and blocks recompute their maximum (smallest original index on
 ties), so the argmax, and therefore every chosen index, equals the full O(P M)
 loop's. Distances are float32 ((dx*dx + dy*dy) + dz*dz, no FMA, as numpy
 computes them); a bound is shrunk by a relative 1e-5, far above the float32
@@ -26,16 +26,18 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-# Two levels of spatial blocks: leaves of 16 points, groups of 8 leaves. Small
-# leaves keep the distance updates near the new point; groups keep the number of
-# bounds tested per iteration small.
+# Three levels of spatial boxes: leaves of 16 points, groups of 8 leaves, blocks
+# of 8 groups. Small leaves keep the distance updates near the new point; groups
+# and blocks keep the number of bounds tested and maxima compared per iteration
+# small (on 83k points: 81 blocks instead of 647 groups).
 LEAF_SIZE = 16
 GROUP_SIZE = 8
+BLOCK_SIZE = 8
 
 
 def farthest_point_indices_kernel(xyz: np.ndarray, num_points: int, start: int) -> np.ndarray:
     """(P,) int64 indices picked from xyz (M, 3) float32 C-contiguous, finite, starting at `start`."""
-    return _kernel(xyz, num_points, start, LEAF_SIZE, GROUP_SIZE)
+    return _kernel(xyz, num_points, start, LEAF_SIZE, GROUP_SIZE, BLOCK_SIZE)
 
 
 @numba.njit(cache=True)
@@ -157,8 +159,18 @@ def _merged_boxes(low, high, size, count):
     return merged_low, merged_high
 
 
+@numba.njit(cache=True)
+def _first_max(values, args, first, end, none):
+    """(largest of values[first:end], the smallest of args where it is reached); (-1, none) when empty."""
+    best, arg = np.float32(-1.0), none
+    for k in range(first, end):
+        if values[k] > best or (values[k] == best and args[k] < arg):
+            best, arg = values[k], args[k]
+    return best, arg
+
+
 @numba.njit(nogil=True, cache=True)
-def _kernel(xyz, num_points, start, leaf, group):
+def _kernel(xyz, num_points, start, leaf, group, block):
     m = xyz.shape[0]
     order = _morton_order(xyz)
     coords = np.empty((3, m), np.float32)
@@ -170,11 +182,15 @@ def _kernel(xyz, num_points, start, leaf, group):
     num_groups = (num_leaves + group - 1) // group
     leaf_low, leaf_high = _leaf_boxes(coords, leaf, num_leaves)
     group_low, group_high = _merged_boxes(leaf_low, leaf_high, group, num_groups)
-    # Largest nearest-distance of a leaf / group and the original index of its first maximum.
+    num_blocks = (num_groups + block - 1) // block
+    block_low, block_high = _merged_boxes(group_low, group_high, block, num_blocks)
+    # Largest nearest-distance of a leaf / group / block and the original index of its first maximum.
     leaf_max = np.empty(num_leaves, np.float32)
     leaf_arg = np.empty(num_leaves, np.int64)
     group_max = np.empty(num_groups, np.float32)
     group_arg = np.empty(num_groups, np.int64)
+    block_max = np.empty(num_blocks, np.float32)
+    block_arg = np.empty(num_blocks, np.int64)
     nearest = np.empty(m, np.float32)
     chosen = np.empty(num_points, np.int64)
     # The first centre updates every point (from inf, min(inf, d) = d): no bounds to test.
@@ -191,44 +207,36 @@ def _kernel(xyz, num_points, start, leaf, group):
             if d > best or (d == best and original < arg):
                 best, arg = d, original
         leaf_max[k], leaf_arg[k] = best, arg
-    best, arg = np.float32(-1.0), m
     for g in range(num_groups):
-        group_best, group_best_arg = np.float32(-1.0), m
-        for k in range(g * group, min(num_leaves, (g + 1) * group)):
-            if leaf_max[k] > group_best or (leaf_max[k] == group_best and leaf_arg[k] < group_best_arg):
-                group_best, group_best_arg = leaf_max[k], leaf_arg[k]
-        group_max[g], group_arg[g] = group_best, group_best_arg
-        if group_best > best or (group_best == best and group_best_arg < arg):
-            best, arg = group_best, group_best_arg
-    current = arg
+        group_max[g], group_arg[g] = _first_max(leaf_max, leaf_arg, g * group, min(num_leaves, (g + 1) * group), m)
+    for b in range(num_blocks):
+        block_max[b], block_arg[b] = _first_max(group_max, group_arg, b * block, min(num_groups, (b + 1) * block), m)
+    current = _first_max(block_max, block_arg, 0, num_blocks, m)[1]
     for i in range(1, num_points):
         chosen[i] = current
         cx, cy, cz = xyz[current, 0], xyz[current, 1], xyz[current, 2]
-        for g in range(num_groups):
-            if _box_bound(group_low, group_high, g, cx, cy, cz) >= group_max[g]:
+        for b in range(num_blocks):
+            if _box_bound(block_low, block_high, b, cx, cy, cz) >= block_max[b]:
                 continue
-            first_leaf, end_leaf = g * group, min(num_leaves, (g + 1) * group)
-            for k in range(first_leaf, end_leaf):
-                if _box_bound(leaf_low, leaf_high, k, cx, cy, cz) >= leaf_max[k]:
+            first_group, end_group = b * block, min(num_groups, (b + 1) * block)
+            for g in range(first_group, end_group):
+                if _box_bound(group_low, group_high, g, cx, cy, cz) >= group_max[g]:
                     continue
-                best, arg = np.float32(-1.0), m
-                for q in range(k * leaf, min(m, (k + 1) * leaf)):
-                    dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
-                    d = dx * dx + dy * dy + dz * dz
-                    nearest[q] = min(nearest[q], d)
-                    value, original = nearest[q], order[q]
-                    if value > best or (value == best and original < arg):
-                        best, arg = value, original
-                leaf_max[k], leaf_arg[k] = best, arg
-            best, arg = np.float32(-1.0), m
-            for k in range(first_leaf, end_leaf):
-                if leaf_max[k] > best or (leaf_max[k] == best and leaf_arg[k] < arg):
-                    best, arg = leaf_max[k], leaf_arg[k]
-            group_max[g], group_arg[g] = best, arg
-        best, arg = np.float32(-1.0), m
-        for g in range(num_groups):
-            if group_max[g] > best or (group_max[g] == best and group_arg[g] < arg):
-                best, arg = group_max[g], group_arg[g]
-        current = arg
+                first_leaf, end_leaf = g * group, min(num_leaves, (g + 1) * group)
+                for k in range(first_leaf, end_leaf):
+                    if _box_bound(leaf_low, leaf_high, k, cx, cy, cz) >= leaf_max[k]:
+                        continue
+                    best, arg = np.float32(-1.0), m
+                    for q in range(k * leaf, min(m, (k + 1) * leaf)):
+                        dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
+                        d = dx * dx + dy * dy + dz * dz
+                        nearest[q] = min(nearest[q], d)
+                        value, original = nearest[q], order[q]
+                        if value > best or (value == best and original < arg):
+                            best, arg = value, original
+                    leaf_max[k], leaf_arg[k] = best, arg
+                group_max[g], group_arg[g] = _first_max(leaf_max, leaf_arg, first_leaf, end_leaf, m)
+            block_max[b], block_arg[b] = _first_max(group_max, group_arg, first_group, end_group, m)
+        current = _first_max(block_max, block_arg, 0, num_blocks, m)[1]
     return chosen
 
