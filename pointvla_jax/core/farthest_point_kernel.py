@@ -159,6 +159,32 @@ def _merged_boxes(low, high, size, count):
     return merged_low, merged_high
 
 
+@numba.njit(cache=True, fastmath={"nnan", "nsz"})
+def _lower(x, y, z, nearest, first, end, cx, cy, cz):
+    """Lowers nearest[first:end] to the squared distances from (cx, cy, cz) where those are smaller; returns
+    their largest value. (No NaN: the points are finite; no -0: sums of squares. The flags let the loop run in
+    SIMD lanes; they permit no reassociation and no FMA, so every value is the scalar loop's.)"""
+    best = np.float32(-1.0)
+    for q in range(first, end):
+        dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
+        d = dx * dx + dy * dy + dz * dz
+        value = min(nearest[q], d)
+        nearest[q] = value
+        best = max(best, value)
+    return best
+
+
+@numba.njit(cache=True)
+def _lower_leaf(x, y, z, nearest, order, first, end, cx, cy, cz):
+    """`_lower` on one leaf: (its largest nearest-distance, the smallest original index reaching it)."""
+    best = _lower(x, y, z, nearest, first, end, cx, cy, cz)
+    arg = order.shape[0]
+    for q in range(first, end):
+        if nearest[q] == best and order[q] < arg:
+            arg = order[q]
+    return best, arg
+
+
 @numba.njit(cache=True)
 def _first_max(values, args, first, end, none):
     """(largest of values[first:end], the smallest of args where it is reached); (-1, none) when empty."""
@@ -191,22 +217,14 @@ def _kernel(xyz, num_points, start, leaf, group, block):
     group_arg = np.empty(num_groups, np.int64)
     block_max = np.empty(num_blocks, np.float32)
     block_arg = np.empty(num_blocks, np.int64)
-    nearest = np.empty(m, np.float32)
+    nearest = np.full(m, np.inf, np.float32)
     chosen = np.empty(num_points, np.int64)
-    # The first centre updates every point (from inf, min(inf, d) = d): no bounds to test.
+    # The first centre updates every point: no bounds to test.
     current = start
     chosen[0] = current
     cx, cy, cz = xyz[current, 0], xyz[current, 1], xyz[current, 2]
     for k in range(num_leaves):
-        best, arg = np.float32(-1.0), m
-        for q in range(k * leaf, min(m, (k + 1) * leaf)):
-            dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
-            d = dx * dx + dy * dy + dz * dz
-            nearest[q] = d
-            original = order[q]
-            if d > best or (d == best and original < arg):
-                best, arg = d, original
-        leaf_max[k], leaf_arg[k] = best, arg
+        leaf_max[k], leaf_arg[k] = _lower_leaf(x, y, z, nearest, order, k * leaf, min(m, (k + 1) * leaf), cx, cy, cz)
     for g in range(num_groups):
         group_max[g], group_arg[g] = _first_max(leaf_max, leaf_arg, g * group, min(num_leaves, (g + 1) * group), m)
     for b in range(num_blocks):
@@ -226,15 +244,8 @@ def _kernel(xyz, num_points, start, leaf, group, block):
                 for k in range(first_leaf, end_leaf):
                     if _box_bound(leaf_low, leaf_high, k, cx, cy, cz) >= leaf_max[k]:
                         continue
-                    best, arg = np.float32(-1.0), m
-                    for q in range(k * leaf, min(m, (k + 1) * leaf)):
-                        dx, dy, dz = x[q] - cx, y[q] - cy, z[q] - cz
-                        d = dx * dx + dy * dy + dz * dz
-                        nearest[q] = min(nearest[q], d)
-                        value, original = nearest[q], order[q]
-                        if value > best or (value == best and original < arg):
-                            best, arg = value, original
-                    leaf_max[k], leaf_arg[k] = best, arg
+                    leaf_max[k], leaf_arg[k] = _lower_leaf(x, y, z, nearest, order, k * leaf, min(m, (k + 1) * leaf),
+                                                           cx, cy, cz)
                 group_max[g], group_arg[g] = _first_max(leaf_max, leaf_arg, first_leaf, end_leaf, m)
             block_max[b], block_arg[b] = _first_max(group_max, group_arg, first_group, end_group, m)
         current = _first_max(block_max, block_arg, 0, num_blocks, m)[1]
