@@ -1,7 +1,7 @@
 """Latency of the depth-camera pipeline on one core: 640x480 uint16 Brown-Conrady frames → cropped,
 self-filtered, 1024 farthest points (issue 35: ≤ 10 ms a frame, ≤ 25 ms for three cameras, ratio ≤ 1.0).
 
-  python bench/depth_pipeline.py [--repeats 50] [--warmup 5] [--core 0] [--output bench/results/depth_pipeline.json]
+  python bench/depth_pipeline.py [--crop table|sim] [--repeats 50] [--warmup 5] [--core 0] [--output FILE]
 
 The frames: gym-aloha's transfer-cube scene (the table, the cube, both ViperX arms at START_ARM_POSE) ray-cast
 with MuJoCo's `mj_multiRay` along every pixel's Brown-Conrady ray (no GL needed), as a D435 sends them: uint16
@@ -16,7 +16,10 @@ both sides pay it), and fpsample's `bucket_fps_kdline_sampling` (QuickFPS, h=7, 
 without the self-filter, and our steps alone (where the time goes). Variants run interleaved, `--repeats` rounds
 after `--warmup`; medians. One core: NUMBA/OMP/MKL threads 1 and the process pinned to `--core`.
 Before timing it checks that Open3D's pinhole cloud is ours (a camera with model "none") and that Open3D's
-`voxel_down_sample` keeps the voxels ours does. Prints the CPU, a table; writes bench/results/depth_pipeline.json.
+`voxel_down_sample` keeps the voxels ours does. Prints the CPU (and the load average before and after: the
+steps are timed on one core, so another process on it slows them), a table with each step alone and the ratios
+(whole pipelines, and step against step: our FPS / QuickFPS, our deproject+crop / Open3D's); writes
+bench/results/depth_pipeline_<crop>.json.
 """
 
 from __future__ import annotations
@@ -298,6 +301,12 @@ def main() -> None:
     suffixes = [f"{n} cam{extra}" for n in (1, 3) for extra in ("", ", no self-filter", f", voxel {VOXEL * 100:g} cm")]
     ratios = {f"ours / open3d+fpsample, {suffix}": rows[f"ours {suffix}"]["median_ms"]
               / rows[f"open3d+fpsample {suffix}"]["median_ms"] for suffix in suffixes}
+    for count in (1, 3):  # where the time goes, step against step
+        ratios[f"step FPS / fpsample QuickFPS, {count} cam"] = (
+            rows[f"  step FPS {count} cam"]["median_ms"] / rows[f"  step fpsample QuickFPS {count} cam"]["median_ms"])
+        ratios[f"step deproject+crop / open3d deproject+crop, {count} cam"] = (
+            rows[f"  step deproject+crop {count} cam"]["median_ms"]
+            / rows[f"  step open3d deproject+crop {count} cam"]["median_ms"])
     print(machine_line(machine))
     print(f"{'variant':<44} {'median ms':>10} {'min ms':>8}  (640x480 uint16 → {POINTS} points, 1 core, "
           f"median of {args.repeats})")
@@ -307,7 +316,7 @@ def main() -> None:
         print(f"{name}: {value:.2f}")
     bars = {"1 cam <= 10 ms": rows["ours 1 cam"]["median_ms"] <= 10.0,
             "3 cam <= 25 ms": rows["ours 3 cam"]["median_ms"] <= 25.0,
-            "ratio <= 1.0": all(v <= 1.0 for k, v in ratios.items() if k.endswith("cam"))}
+            "ratio <= 1.0": all(v <= 1.0 for k, v in ratios.items() if k.startswith("ours") and k.endswith("cam"))}
     print("issue 35's bars: " + ", ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in bars.items()))
     result = {"image_size": SIZE, "cameras": CAMERAS, "points": POINTS, "margin": MARGIN, "crop": args.crop,
               "crop_low": box[0], "crop_high": box[1], "voxel": VOXEL, "depth_scale": DEPTH_SCALE,
