@@ -15,7 +15,9 @@ cell whose centre lies within margin + SAMPLE_SPACING + the cell's half-diagonal
 is dropped when the cell it falls in is marked, so every point within `margin` of the surface is dropped
 (the guarantee the tests check against MuJoCo's own geom distances), and no point farther than
 margin + 2 (SAMPLE_SPACING + half-diagonal) (about 1 cm more) is. Points inside a link but far from its
-surface are kept: a depth camera sees surfaces only.
+surface are kept: a depth camera sees surfaces only. A query bins the posed geoms' bounding spheres into a
+coarse grid first, so a point is tested only against the geoms whose sphere's box reaches its bin (the same
+answer as testing every geom: `_near_binned_kernel`).
 """
 
 from __future__ import annotations
@@ -241,8 +243,12 @@ class RobotSelfFilter:
         positions, rotations = self.geom_poses(joint_state)
         grids = self._grids
         xyz = np.ascontiguousarray(np.asarray(points)[:, :3], np.float32)
-        return _near_kernel(xyz, positions.astype(np.float32), rotations.astype(np.float32), grids.local_low,
-                            grids.dims, grids.offsets, grids.cells, grids.radius, np.float32(CELL))
+        positions, rotations = positions.astype(np.float32), rotations.astype(np.float32)
+        if len(positions) > 64 or not len(xyz):  # one bit of a cell's mask per geom
+            return _near_kernel(xyz, positions, rotations, grids.local_low, grids.dims, grids.offsets, grids.cells,
+                                grids.radius, np.float32(CELL))
+        return _near_binned_kernel(xyz, positions, rotations, grids.local_low, grids.dims, grids.offsets,
+                                   grids.cells, grids.radius, np.float32(CELL))
 
 
 def _robot_grids(model, geoms: np.ndarray, margin: float) -> _Grids:
@@ -379,6 +385,87 @@ def _near_kernel(xyz, positions, rotations, local_low, dims, offsets, cells, rad
             if 0 <= i < dims[g, 0] and 0 <= j < dims[g, 1] and 0 <= k < dims[g, 2]:
                 if cells[offsets[g] + (i * dims[g, 1] + j) * dims[g, 2] + k]:
                     near[p] = True
+    return near
+
+
+@numba.njit(cache=True)
+def _near_geom(x, y, z, g, positions, rotations, local_low, dims, offsets, cells, cell):
+    """Whether the point (x, y, z) falls in a marked cell of geom g's grid (the inner test of `_near_kernel`)."""
+    dx = x - positions[g, 0]
+    dy = y - positions[g, 1]
+    dz = z - positions[g, 2]
+    # Into the geom's frame: Rᵀ (p - x), R's columns the geom's axes.
+    lx = rotations[g, 0, 0] * dx + rotations[g, 1, 0] * dy + rotations[g, 2, 0] * dz
+    ly = rotations[g, 0, 1] * dx + rotations[g, 1, 1] * dy + rotations[g, 2, 1] * dz
+    lz = rotations[g, 0, 2] * dx + rotations[g, 1, 2] * dy + rotations[g, 2, 2] * dz
+    i = int(math.floor((lx - local_low[g, 0]) / cell))
+    j = int(math.floor((ly - local_low[g, 1]) / cell))
+    k = int(math.floor((lz - local_low[g, 2]) / cell))
+    if 0 <= i < dims[g, 0] and 0 <= j < dims[g, 1] and 0 <= k < dims[g, 2]:
+        return cells[offsets[g] + (i * dims[g, 1] + j) * dims[g, 2] + k] != 0
+    return False
+
+
+BIN_CELLS = 1 << 15  # the binned kernel's coarse grid: at most this many cells over the robot's bounding box
+
+
+@numba.njit(nogil=True, cache=True)
+def _near_binned_kernel(xyz, positions, rotations, local_low, dims, offsets, cells, radius, cell):
+    """`_near_kernel`'s result (at most 64 geoms), without testing every point against every geom: a coarse
+    grid over the geoms' bounding spheres holds, per cell, a bit mask of the geoms whose sphere's box (grown by a
+    slack far above float32 rounding) reaches it; a point tests only the geoms of its cell's mask, with the same
+    float32 sphere test and grid lookup. Cell indices are floor((p - low) / size) in float32, monotone in p, so a
+    point inside a grown box lands in one of the cells the box was marked in."""
+    count, num_geoms = xyz.shape[0], positions.shape[0]
+    near = np.zeros(count, np.bool_)
+    lo = np.empty((num_geoms, 3), np.float32)
+    hi = np.empty((num_geoms, 3), np.float32)
+    for g in range(num_geoms):
+        for a in range(3):
+            slack = np.float32(1e-3) + np.float32(1e-4) * (abs(positions[g, a]) + radius[g])
+            lo[g, a] = positions[g, a] - radius[g] - slack
+            hi[g, a] = positions[g, a] + radius[g] + slack
+    low = np.empty(3, np.float32)
+    extent = np.empty(3, np.float32)
+    for a in range(3):
+        low[a], top = lo[:, a].min(), hi[:, a].max()
+        extent[a] = top - low[a]
+    volume = max(np.float64(extent[0]), 1e-6) * max(np.float64(extent[1]), 1e-6) * max(np.float64(extent[2]), 1e-6)
+    size = np.float32(max((volume / BIN_CELLS) ** (1.0 / 3.0), 1e-3))
+    shape = np.empty(3, np.int64)
+    for a in range(3):
+        shape[a] = int(math.floor(extent[a] / size)) + 2  # floor((top - low) / size) + 1 cells, and one spare
+    masks = np.zeros(shape[0] * shape[1] * shape[2], np.uint64)
+    first = np.empty(3, np.int64)
+    last = np.empty(3, np.int64)
+    for g in range(num_geoms):
+        for a in range(3):
+            first[a] = int(math.floor((lo[g, a] - low[a]) / size))
+            last[a] = min(int(math.floor((hi[g, a] - low[a]) / size)), shape[a] - 1)
+        bit = np.uint64(1) << np.uint64(g)
+        for i in range(first[0], last[0] + 1):
+            for j in range(first[1], last[1] + 1):
+                for k in range(first[2], last[2] + 1):
+                    masks[(i * shape[1] + j) * shape[2] + k] |= bit
+    for p in range(count):
+        x, y, z = xyz[p, 0], xyz[p, 1], xyz[p, 2]
+        ti, tj, tk = (x - low[0]) / size, (y - low[1]) / size, (z - low[2]) / size
+        if not (0 <= ti < shape[0] and 0 <= tj < shape[1] and 0 <= tk < shape[2]):
+            continue  # outside every grown box (NaN too)
+        mask = masks[(int(ti) * shape[1] + int(tj)) * shape[2] + int(tk)]
+        g = 0
+        while mask:
+            if mask & np.uint64(1):
+                bound = radius[g] * radius[g]
+                dx = x - positions[g, 0]
+                dy = y - positions[g, 1]
+                dz = z - positions[g, 2]
+                if not dx * dx + dy * dy + dz * dz > bound:
+                    if _near_geom(x, y, z, g, positions, rotations, local_low, dims, offsets, cells, cell):
+                        near[p] = True
+                        break
+            mask >>= np.uint64(1)
+            g += 1
     return near
 
 
