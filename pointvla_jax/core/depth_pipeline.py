@@ -290,7 +290,14 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin) -> np.ndarra
     Returns:
       (V, C) float32, V <= M.
     """
-    keys = np.floor((points[:, :3] - np.asarray(origin, np.float32)) / np.float32(voxel_size)).astype(np.int64)
+    origin = np.asarray(origin, np.float32)
+    if points.dtype == np.float32 and points.ndim == 2 and origin.shape == (3,):
+        # The same keys, voxels and float64 sums, compiled: voxels numbered in the order of their first point
+        # through a table of the occupied voxels, each voxel's sums in its points' order (as np.bincount adds).
+        centroids, done = _voxel_centroids(np.ascontiguousarray(points), origin, np.float32(voxel_size))
+        if done:
+            return centroids
+    keys = np.floor((points[:, :3] - origin) / np.float32(voxel_size)).astype(np.int64)
     keys -= keys.min(0)
     dims = keys.max(0) + 1
     if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
@@ -312,6 +319,74 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin) -> np.ndarra
                      for c in range(points.shape[1])], -1)
     centroids = (sums / counts[:, None]).astype(np.float32)
     return centroids[np.argsort(first)]  # first indices are distinct: any sort is stable
+
+
+DENSE_VOXEL_CELLS = 1 << 21  # `_voxel_centroids` numbers voxels through a dense grid up to this size, else a hash
+
+
+@numba.njit(nogil=True, cache=True)
+def _voxel_centroids(points, origin, size):
+    """`voxel_downsample` of float32 points (M >= 1, C): (centroids (V, C) float32, True), or (empty, False) when
+    the voxel codes would not fit an int64. Keys floor((xyz - origin) / size) in float32 as numpy computes them;
+    voxels numbered by their first point (a dense grid over the keys' extent, or an open-addressing table of
+    the codes); float64 sums in point order divided by the counts, as float32."""
+    m, channels = points.shape
+    low = np.full(3, np.iinfo(np.int64).max, np.int64)
+    high = np.full(3, np.iinfo(np.int64).min, np.int64)
+    for p in range(m):
+        for a in range(3):
+            key = math.floor((points[p, a] - origin[a]) / size)
+            low[a], high[a] = min(low[a], key), max(high[a], key)
+    dims = high - low + 1
+    cells = np.float64(dims[0]) * np.float64(dims[1]) * np.float64(dims[2])
+    if not cells < 2.0**62:
+        return np.empty((0, channels), np.float32), False
+    voxel = np.empty(m, np.int64)
+    count = 0
+    if cells <= max(DENSE_VOXEL_CELLS, 4 * m):
+        number = np.full(dims[0] * dims[1] * dims[2], -1, np.int64)
+        for p in range(m):
+            k0 = math.floor((points[p, 0] - origin[0]) / size) - low[0]
+            k1 = math.floor((points[p, 1] - origin[1]) / size) - low[1]
+            k2 = math.floor((points[p, 2] - origin[2]) / size) - low[2]
+            code = (k0 * dims[1] + k1) * dims[2] + k2
+            if number[code] < 0:
+                number[code] = count
+                count += 1
+            voxel[p] = number[code]
+    else:
+        bits = 1
+        while (1 << bits) < 2 * m:
+            bits += 1
+        slots = (1 << bits) - 1
+        table_code = np.full(1 << bits, -1, np.int64)
+        table_voxel = np.empty(1 << bits, np.int64)
+        shift = np.uint64(64 - bits)
+        for p in range(m):
+            k0 = math.floor((points[p, 0] - origin[0]) / size) - low[0]
+            k1 = math.floor((points[p, 1] - origin[1]) / size) - low[1]
+            k2 = math.floor((points[p, 2] - origin[2]) / size) - low[2]
+            code = (k0 * dims[1] + k1) * dims[2] + k2
+            slot = np.int64((np.uint64(code) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
+            while table_code[slot] != code and table_code[slot] != -1:
+                slot = (slot + 1) & slots
+            if table_code[slot] == -1:
+                table_code[slot] = code
+                table_voxel[slot] = count
+                count += 1
+            voxel[p] = table_voxel[slot]
+    sums = np.zeros((count, channels), np.float64)
+    counts = np.zeros(count, np.int64)
+    for p in range(m):
+        v = voxel[p]
+        counts[v] += 1
+        for c in range(channels):
+            sums[v, c] += np.float64(points[p, c])
+    centroids = np.empty((count, channels), np.float32)
+    for v in range(count):
+        for c in range(channels):
+            centroids[v, c] = np.float32(sums[v, c] / np.float64(counts[v]))
+    return centroids, True
 
 
 @numba.njit(nogil=True, cache=True)
