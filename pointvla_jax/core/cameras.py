@@ -315,8 +315,9 @@ def frame_scale(camera: DepthCamera, depth) -> float:
     return 1.0 if np.asarray(depth).dtype.kind == "f" else camera.depth_scale
 
 
-def frame_as_float32(camera: DepthCamera, depth, where: str | None = None) -> np.ndarray:
-    """A frame of `camera`, checked, as (H, W) float32 in its own units (`frame_scale` turns them into metres).
+def frame_as_float32(camera: DepthCamera, depth, where: str | None = None, keep_uint16: bool = False) -> np.ndarray:
+    """A frame of `camera`, checked, as (H, W) float32 in its own units (`frame_scale` turns them into metres);
+    keep_uint16: a uint16 frame stays uint16 (C-contiguous), for a consumer that converts each value itself.
 
     Raises DepthFrameError on a frame of the wrong shape or dtype for its camera."""
     where = where or f"depth[{camera.name!r}]"
@@ -326,6 +327,8 @@ def frame_as_float32(camera: DepthCamera, depth, where: str | None = None) -> np
     if frame.shape != camera.shape:
         raise DepthFrameError(f"{where}: expected shape {camera.shape} (H, W) for camera {camera.name!r}, got "
                               f"{frame.shape}")
+    if keep_uint16 and frame.dtype == np.uint16:
+        return np.ascontiguousarray(frame)
     return np.ascontiguousarray(frame, np.float32)
 
 

@@ -166,25 +166,30 @@ class DepthPipeline:
             state = robot.check_joint_state(joint_state, f"{where}: joint state")
         low = np.asarray(self.crop_low, np.float32)
         high = np.asarray(self.crop_high, np.float32)
-        clouds = []
+        # Every camera writes its points into one buffer after the previous camera's: fused without a copy.
+        xyz = np.empty((sum(camera.width * camera.height for camera in self.cameras), 3), np.float32)
+        pixels = np.empty(len(xyz) if self.point_dim == 6 else 0, np.int64)
+        clouds, total = [], 0
         for camera in self.cameras:
             name = f"{where}[{camera.name!r}]"
-            frame = frame_as_float32(camera, depth[camera.name], name)
+            frame = frame_as_float32(camera, depth[camera.name], name, keep_uint16=True)
             scale = frame_scale(camera, depth[camera.name])
             origin, rays = base_rays(camera)
-            xyz = np.empty((frame.size, 3), np.float32)
-            pixels = np.empty(frame.size, np.int64)
             count, measured, nearest = _deproject_and_crop(
                 frame.ravel(), np.float32(scale), np.float32(camera.min_depth),
-                np.float32(camera.max_depth), origin, rays, low, high, xyz, pixels)
+                np.float32(camera.max_depth), origin, rays, low, high, xyz, pixels, total)
             if count == 0 and measured and nearest > camera.max_depth:
                 raise depth_scale_error(camera, name, nearest, scale)
-            xyz = xyz[:count]
             if self.point_dim == 6:
-                colours = check_registered_rgb(camera, rgb[camera.name], name).reshape(-1, 3)[pixels[:count]]
-                xyz = np.concatenate([xyz, colours.astype(np.float32) / np.float32(255.0)], -1)
-            clouds.append(xyz)
-        cloud = np.concatenate(clouds) if len(clouds) > 1 else clouds[0]
+                colours = check_registered_rgb(camera, rgb[camera.name], name).reshape(-1, 3)[
+                    pixels[total:total + count]]
+                clouds.append(np.concatenate([xyz[total:total + count],
+                                              colours.astype(np.float32) / np.float32(255.0)], -1))
+            total += count
+        if self.point_dim == 6:
+            cloud = np.concatenate(clouds) if len(clouds) > 1 else clouds[0]
+        else:
+            cloud = xyz[:total]
         if self.self_filter is not None and len(cloud):
             cloud = cloud[~robot.near_robot(cloud, state)]
         if self.voxel_size > 0 and len(cloud):
@@ -390,15 +395,18 @@ def _voxel_centroids(points, origin, size):
 
 
 @numba.njit(nogil=True, cache=True)
-def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, high, xyz, pixels):
+def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, high, xyz, pixels, start):
     """Steps 1-2 for one camera in one pass: returns (points written, any pixel measured, nearest measured
     depth in metres). Writes base-frame xyz (origin + z * ray, float32, the same operations as
-    `cameras.deproject`) and pixel indices of the points inside [low, high], in row-major pixel order."""
-    count = 0
+    `cameras.deproject`) and, where `pixels` is not empty, pixel indices of the points inside [low, high], in
+    row-major pixel order, from row `start` of both. frame: uint16 or float32 (each value as float32 times
+    scale: uint16 converts exactly)."""
+    count = start
     measured = False
     nearest = np.float32(np.inf)
+    keep_pixels = pixels.shape[0] > 0
     for i in range(frame.shape[0]):
-        z = frame[i] * scale
+        z = np.float32(frame[i]) * scale
         if not z > 0:  # 0 is no measurement; NaN fails the comparison too
             continue
         if z == np.inf:
@@ -417,7 +425,8 @@ def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, h
         if w < low[2] or w > high[2]:
             continue
         xyz[count, 0], xyz[count, 1], xyz[count, 2] = x, y, w
-        pixels[count] = i
+        if keep_pixels:
+            pixels[count] = i
         count += 1
-    return count, measured, nearest
+    return count - start, measured, nearest
 
