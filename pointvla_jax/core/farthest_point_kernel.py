@@ -80,16 +80,16 @@ def _bounds(xyz):
 
 @numba.njit(cache=True)
 def _morton_order(xyz):
-    """(M,) int64 indices ordering the points by their 30-bit Morton code (10 bits an axis, each axis scaled to
-    its range), equal codes by index: np.argsort(codes, kind="stable"), as an LSD radix sort of code << 32 |
-    index in three 10-bit passes (a pass whose digit every point shares is skipped)."""
+    """(M,) int64 indices ordering the points by their 30-bit Morton code (10 bits an axis: (v - low) times the
+    float32 1023 / range, truncated), equal codes by index: np.argsort(codes, kind="stable"), as an LSD radix
+    sort of code << 32 | index in three 10-bit passes (a pass whose digit every point shares is skipped)."""
     m = xyz.shape[0]
-    lo, hi = _bounds(xyz)
-    low = np.empty(3, np.float64)
-    span = np.empty(3, np.float64)
+    low, high = _bounds(xyz)
+    scale = np.zeros(3, np.float32)  # 1023 / the axis' range (0 for a flat axis)
     for a in range(3):
-        low[a] = lo[a]
-        span[a] = np.float64(hi[a]) - low[a]
+        span = np.float64(high[a]) - np.float64(low[a])
+        if span > 0:
+            scale[a] = np.float32(1023.0 / span)
     buckets = 1 << RADIX_BITS
     digit = buckets - 1
     counts = np.zeros((RADIX_PASSES, buckets), np.int64)
@@ -97,8 +97,7 @@ def _morton_order(xyz):
     for p in range(m):
         code = 0
         for a in range(3):
-            q = int((xyz[p, a] - low[a]) / span[a] * 1023.0) if span[a] > 0 else 0
-            code |= _spread_bits(q) << a
+            code |= _spread_bits(min(int((xyz[p, a] - low[a]) * scale[a]), 1023)) << a
         for r in range(RADIX_PASSES):
             counts[r, (code >> (r * RADIX_BITS)) & digit] += 1
         keys[p] = (np.uint64(code) << np.uint64(32)) | np.uint64(p)
