@@ -18,8 +18,8 @@ after `--warmup`; medians. One core: NUMBA/OMP/MKL threads 1 and the process pin
 Before timing it checks that Open3D's pinhole cloud is ours (a camera with model "none") and that Open3D's
 `voxel_down_sample` keeps the voxels ours does. Prints the CPU (and the load average before and after: the
 steps are timed on one core, so another process on it slows them), a table with each step alone and the ratios
-(whole pipelines, and step against step: our FPS / QuickFPS, our deproject+crop / Open3D's); writes
-bench/results/depth_pipeline_<crop>.json.
+(whole pipelines, and step against step: our FPS / QuickFPS, our deproject+crop / Open3D's, our voxels /
+Open3D's voxel_down_sample); writes bench/results/depth_pipeline_<crop>.json.
 """
 
 from __future__ import annotations
@@ -235,7 +235,7 @@ def main() -> None:
     machine["load_average_before"] = os.getloadavg()
     print(machine_line(machine), flush=True)
 
-    from pointvla_jax.core.depth_pipeline import DepthPipeline
+    from pointvla_jax.core.depth_pipeline import DepthPipeline, voxel_downsample
     from pointvla_jax.core.points import sample_points
     from pointvla_jax.core.self_filter import robot_self_filter
 
@@ -285,6 +285,11 @@ def main() -> None:
         variants[f"  step open3d deproject+crop {count} cam"] = (lambda b=baseline_plain, f=f: b.cloud(f))
         variants[f"  step fpsample QuickFPS {count} cam"] = (
             lambda c=kept: quickfps(c))
+        variants[f"  step voxel {VOXEL * 100:g} cm {count} cam"] = (
+            lambda c=kept: voxel_downsample(c, VOXEL, np.asarray(box[0], np.float32)))
+        variants[f"  step open3d voxel_down_sample {VOXEL * 100:g} cm {count} cam"] = (
+            lambda c=kept, o3d=baseline_voxels.o3d: o3d.geometry.PointCloud(
+                o3d.utility.Vector3dVector(c.astype(np.float64))).voxel_down_sample(VOXEL))
         print(f"{count} camera(s): {len(fused)} points in the box, {len(fused) - len(kept)} on the robot", flush=True)
     for _ in range(args.warmup):
         for function in variants.values():
@@ -307,11 +312,14 @@ def main() -> None:
         ratios[f"step deproject+crop / open3d deproject+crop, {count} cam"] = (
             rows[f"  step deproject+crop {count} cam"]["median_ms"]
             / rows[f"  step open3d deproject+crop {count} cam"]["median_ms"])
+        ratios[f"step voxel / open3d voxel_down_sample, {count} cam"] = (
+            rows[f"  step voxel {VOXEL * 100:g} cm {count} cam"]["median_ms"]
+            / rows[f"  step open3d voxel_down_sample {VOXEL * 100:g} cm {count} cam"]["median_ms"])
     print(machine_line(machine))
-    print(f"{'variant':<44} {'median ms':>10} {'min ms':>8}  (640x480 uint16 → {POINTS} points, 1 core, "
+    print(f"{'variant':<52} {'median ms':>10} {'min ms':>8}  (640x480 uint16 → {POINTS} points, 1 core, "
           f"median of {args.repeats})")
     for name, row in rows.items():
-        print(f"{name:<44} {row['median_ms']:>10.2f} {row['min_ms']:>8.2f}")
+        print(f"{name:<52} {row['median_ms']:>10.2f} {row['min_ms']:>8.2f}")
     for name, value in ratios.items():
         print(f"{name}: {value:.2f}")
     bars = {"1 cam <= 10 ms": rows["ours 1 cam"]["median_ms"] <= 10.0,
