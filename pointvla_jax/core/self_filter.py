@@ -31,6 +31,7 @@ from collections.abc import Mapping
 
 import numba
 import numpy as np
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 CELL = 0.0025  # metres: the occupancy grids' resolution
 SAMPLE_SPACING = 0.002  # metres: no point of a mesh's surface is farther from its nearest sample
@@ -388,24 +389,6 @@ def _near_kernel(xyz, positions, rotations, local_low, dims, offsets, cells, rad
     return near
 
 
-@numba.njit(cache=True)
-def _near_geom(x, y, z, g, positions, rotations, local_low, dims, offsets, cells, cell):
-    """Whether the point (x, y, z) falls in a marked cell of geom g's grid (the inner test of `_near_kernel`)."""
-    dx = x - positions[g, 0]
-    dy = y - positions[g, 1]
-    dz = z - positions[g, 2]
-    # Into the geom's frame: Rᵀ (p - x), R's columns the geom's axes.
-    lx = rotations[g, 0, 0] * dx + rotations[g, 1, 0] * dy + rotations[g, 2, 0] * dz
-    ly = rotations[g, 0, 1] * dx + rotations[g, 1, 1] * dy + rotations[g, 2, 1] * dz
-    lz = rotations[g, 0, 2] * dx + rotations[g, 1, 2] * dy + rotations[g, 2, 2] * dz
-    i = int(math.floor((lx - local_low[g, 0]) / cell))
-    j = int(math.floor((ly - local_low[g, 1]) / cell))
-    k = int(math.floor((lz - local_low[g, 2]) / cell))
-    if 0 <= i < dims[g, 0] and 0 <= j < dims[g, 1] and 0 <= k < dims[g, 2]:
-        return cells[offsets[g] + (i * dims[g, 1] + j) * dims[g, 2] + k] != 0
-    return False
-
-
 BIN_CELLS = 1 << 15  # the binned kernel's coarse grid: at most this many cells over the robot's bounding box
 
 
@@ -413,9 +396,10 @@ BIN_CELLS = 1 << 15  # the binned kernel's coarse grid: at most this many cells 
 def _near_binned_kernel(xyz, positions, rotations, local_low, dims, offsets, cells, radius, cell):
     """`_near_kernel`'s result (at most 64 geoms), without testing every point against every geom: a coarse
     grid over the geoms' bounding spheres holds, per cell, a bit mask of the geoms whose sphere's box (grown by a
-    slack far above float32 rounding) reaches it; a point tests only the geoms of its cell's mask, with the same
-    float32 sphere test and grid lookup. Cell indices are floor((p - low) / size) in float32, monotone in p, so a
-    point inside a grown box lands in one of the cells the box was marked in."""
+    slack far above float32 rounding) reaches it; a point tests only the geoms of its cell's mask, in order,
+    with the same float32 sphere test and grid lookup (written out here: a call per test costs twice the test).
+    Cell indices are floor((p - low) / size) in float32, monotone in p, so a point inside a grown box lands in
+    one of the cells the box was marked in."""
     count, num_geoms = xyz.shape[0], positions.shape[0]
     near = np.zeros(count, np.bool_)
     lo = np.empty((num_geoms, 3), np.float32)
@@ -453,19 +437,25 @@ def _near_binned_kernel(xyz, positions, rotations, local_low, dims, offsets, cel
         if not (0 <= ti < shape[0] and 0 <= tj < shape[1] and 0 <= tk < shape[2]):
             continue  # outside every grown box (NaN too)
         mask = masks[(int(ti) * shape[1] + int(tj)) * shape[2] + int(tk)]
-        g = 0
-        while mask:
-            if mask & np.uint64(1):
-                bound = radius[g] * radius[g]
-                dx = x - positions[g, 0]
-                dy = y - positions[g, 1]
-                dz = z - positions[g, 2]
-                if not dx * dx + dy * dy + dz * dz > bound:
-                    if _near_geom(x, y, z, g, positions, rotations, local_low, dims, offsets, cells, cell):
-                        near[p] = True
-                        break
-            mask >>= np.uint64(1)
-            g += 1
+        while mask:  # the geoms of its bin, in order, until one holds it
+            g = trailing_zeros(mask)
+            mask &= mask - np.uint64(1)
+            dx = x - positions[g, 0]
+            dy = y - positions[g, 1]
+            dz = z - positions[g, 2]
+            if dx * dx + dy * dy + dz * dz > radius[g] * radius[g]:
+                continue
+            # Into the geom's frame: Rᵀ (p - x), R's columns the geom's axes.
+            lx = rotations[g, 0, 0] * dx + rotations[g, 1, 0] * dy + rotations[g, 2, 0] * dz
+            ly = rotations[g, 0, 1] * dx + rotations[g, 1, 1] * dy + rotations[g, 2, 1] * dz
+            lz = rotations[g, 0, 2] * dx + rotations[g, 1, 2] * dy + rotations[g, 2, 2] * dz
+            i = int(math.floor((lx - local_low[g, 0]) / cell))
+            j = int(math.floor((ly - local_low[g, 1]) / cell))
+            k = int(math.floor((lz - local_low[g, 2]) / cell))
+            if 0 <= i < dims[g, 0] and 0 <= j < dims[g, 1] and 0 <= k < dims[g, 2]:
+                if cells[offsets[g] + (i * dims[g, 1] + j) * dims[g, 2] + k]:
+                    near[p] = True
+                    break
     return near
 
 
