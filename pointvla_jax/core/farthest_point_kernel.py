@@ -49,7 +49,7 @@ def _spread_bits(v):
     return (v | (v << 2)) & 0x09249249
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _box_bound(low, high, k, cx, cy, cz):
     """Lower bound on the squared distance from (cx, cy, cz) to box k, shrunk by the safety margin."""
     zero = np.float32(0.0)
@@ -173,7 +173,7 @@ def _lower(x, y, z, nearest, first, end, cx, cy, cz):
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _lower_leaf(x, y, z, nearest, order, first, end, cx, cy, cz):
     """`_lower` on one leaf: (its largest nearest-distance, the smallest original index reaching it)."""
     best = _lower(x, y, z, nearest, first, end, cx, cy, cz)
@@ -184,7 +184,7 @@ def _lower_leaf(x, y, z, nearest, order, first, end, cx, cy, cz):
     return best, arg
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _first_max(values, args, first, end, none):
     """(largest of values[first:end], the smallest of args where it is reached); (-1, none) when empty."""
     best, arg = np.float32(-1.0), none
