@@ -1,7 +1,7 @@
 """Latency of the depth-camera pipeline on one core: 640x480 uint16 Brown-Conrady frames → cropped,
 self-filtered, 1024 farthest points (issue 35: ≤ 10 ms a frame, ≤ 25 ms for three cameras, ratio ≤ 1.0).
 
-  python bench/depth_pipeline.py [--repeats 50] [--warmup 5] [--core 0] [--output bench/results/depth_pipeline.json]
+  python bench/depth_pipeline.py [--crop table|sim] [--repeats 50] [--warmup 5] [--core 0] [--output FILE]
 
 The frames: gym-aloha's transfer-cube scene (the table, the cube, both ViperX arms at START_ARM_POSE) ray-cast
 with MuJoCo's `mj_multiRay` along every pixel's Brown-Conrady ray (no GL needed), as a D435 sends them: uint16
@@ -16,7 +16,10 @@ both sides pay it), and fpsample's `bucket_fps_kdline_sampling` (QuickFPS, h=7, 
 without the self-filter, and our steps alone (where the time goes). Variants run interleaved, `--repeats` rounds
 after `--warmup`; medians. One core: NUMBA/OMP/MKL threads 1 and the process pinned to `--core`.
 Before timing it checks that Open3D's pinhole cloud is ours (a camera with model "none") and that Open3D's
-`voxel_down_sample` keeps the voxels ours does. Prints the CPU, a table; writes bench/results/depth_pipeline.json.
+`voxel_down_sample` keeps the voxels ours does. Prints the CPU (and the load average before and after: the
+steps are timed on one core, so another process on it slows them), a table with each step alone and the ratios
+(whole pipelines, and step against step: our FPS / QuickFPS, our deproject+crop / Open3D's, our voxels /
+Open3D's voxel_down_sample); writes bench/results/depth_pipeline_<crop>.json.
 """
 
 from __future__ import annotations
@@ -232,7 +235,7 @@ def main() -> None:
     machine["load_average_before"] = os.getloadavg()
     print(machine_line(machine), flush=True)
 
-    from pointvla_jax.core.depth_pipeline import DepthPipeline
+    from pointvla_jax.core.depth_pipeline import DepthPipeline, voxel_downsample
     from pointvla_jax.core.points import sample_points
     from pointvla_jax.core.self_filter import robot_self_filter
 
@@ -282,6 +285,11 @@ def main() -> None:
         variants[f"  step open3d deproject+crop {count} cam"] = (lambda b=baseline_plain, f=f: b.cloud(f))
         variants[f"  step fpsample QuickFPS {count} cam"] = (
             lambda c=kept: quickfps(c))
+        variants[f"  step voxel {VOXEL * 100:g} cm {count} cam"] = (
+            lambda c=kept: voxel_downsample(c, VOXEL, np.asarray(box[0], np.float32)))
+        variants[f"  step open3d voxel_down_sample {VOXEL * 100:g} cm {count} cam"] = (
+            lambda c=kept, o3d=baseline_voxels.o3d: o3d.geometry.PointCloud(
+                o3d.utility.Vector3dVector(c.astype(np.float64))).voxel_down_sample(VOXEL))
         print(f"{count} camera(s): {len(fused)} points in the box, {len(fused) - len(kept)} on the robot", flush=True)
     for _ in range(args.warmup):
         for function in variants.values():
@@ -298,16 +306,25 @@ def main() -> None:
     suffixes = [f"{n} cam{extra}" for n in (1, 3) for extra in ("", ", no self-filter", f", voxel {VOXEL * 100:g} cm")]
     ratios = {f"ours / open3d+fpsample, {suffix}": rows[f"ours {suffix}"]["median_ms"]
               / rows[f"open3d+fpsample {suffix}"]["median_ms"] for suffix in suffixes}
+    for count in (1, 3):  # where the time goes, step against step
+        ratios[f"step FPS / fpsample QuickFPS, {count} cam"] = (
+            rows[f"  step FPS {count} cam"]["median_ms"] / rows[f"  step fpsample QuickFPS {count} cam"]["median_ms"])
+        ratios[f"step deproject+crop / open3d deproject+crop, {count} cam"] = (
+            rows[f"  step deproject+crop {count} cam"]["median_ms"]
+            / rows[f"  step open3d deproject+crop {count} cam"]["median_ms"])
+        ratios[f"step voxel / open3d voxel_down_sample, {count} cam"] = (
+            rows[f"  step voxel {VOXEL * 100:g} cm {count} cam"]["median_ms"]
+            / rows[f"  step open3d voxel_down_sample {VOXEL * 100:g} cm {count} cam"]["median_ms"])
     print(machine_line(machine))
-    print(f"{'variant':<44} {'median ms':>10} {'min ms':>8}  (640x480 uint16 → {POINTS} points, 1 core, "
+    print(f"{'variant':<52} {'median ms':>10} {'min ms':>8}  (640x480 uint16 → {POINTS} points, 1 core, "
           f"median of {args.repeats})")
     for name, row in rows.items():
-        print(f"{name:<44} {row['median_ms']:>10.2f} {row['min_ms']:>8.2f}")
+        print(f"{name:<52} {row['median_ms']:>10.2f} {row['min_ms']:>8.2f}")
     for name, value in ratios.items():
         print(f"{name}: {value:.2f}")
     bars = {"1 cam <= 10 ms": rows["ours 1 cam"]["median_ms"] <= 10.0,
             "3 cam <= 25 ms": rows["ours 3 cam"]["median_ms"] <= 25.0,
-            "ratio <= 1.0": all(v <= 1.0 for k, v in ratios.items() if k.endswith("cam"))}
+            "ratio <= 1.0": all(v <= 1.0 for k, v in ratios.items() if k.startswith("ours") and k.endswith("cam"))}
     print("issue 35's bars: " + ", ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in bars.items()))
     result = {"image_size": SIZE, "cameras": CAMERAS, "points": POINTS, "margin": MARGIN, "crop": args.crop,
               "crop_low": box[0], "crop_high": box[1], "voxel": VOXEL, "depth_scale": DEPTH_SCALE,

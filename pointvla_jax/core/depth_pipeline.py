@@ -166,25 +166,30 @@ class DepthPipeline:
             state = robot.check_joint_state(joint_state, f"{where}: joint state")
         low = np.asarray(self.crop_low, np.float32)
         high = np.asarray(self.crop_high, np.float32)
-        clouds = []
+        # Every camera writes its points into one buffer after the previous camera's: fused without a copy.
+        xyz = np.empty((sum(camera.width * camera.height for camera in self.cameras), 3), np.float32)
+        pixels = np.empty(len(xyz) if self.point_dim == 6 else 0, np.int64)
+        clouds, total = [], 0
         for camera in self.cameras:
             name = f"{where}[{camera.name!r}]"
-            frame = frame_as_float32(camera, depth[camera.name], name)
+            frame = frame_as_float32(camera, depth[camera.name], name, keep_uint16=True)
             scale = frame_scale(camera, depth[camera.name])
             origin, rays = base_rays(camera)
-            xyz = np.empty((frame.size, 3), np.float32)
-            pixels = np.empty(frame.size, np.int64)
             count, measured, nearest = _deproject_and_crop(
                 frame.ravel(), np.float32(scale), np.float32(camera.min_depth),
-                np.float32(camera.max_depth), origin, rays, low, high, xyz, pixels)
+                np.float32(camera.max_depth), origin, rays, low, high, xyz, pixels, total)
             if count == 0 and measured and nearest > camera.max_depth:
                 raise depth_scale_error(camera, name, nearest, scale)
-            xyz = xyz[:count]
             if self.point_dim == 6:
-                colours = check_registered_rgb(camera, rgb[camera.name], name).reshape(-1, 3)[pixels[:count]]
-                xyz = np.concatenate([xyz, colours.astype(np.float32) / np.float32(255.0)], -1)
-            clouds.append(xyz)
-        cloud = np.concatenate(clouds) if len(clouds) > 1 else clouds[0]
+                colours = check_registered_rgb(camera, rgb[camera.name], name).reshape(-1, 3)[
+                    pixels[total:total + count]]
+                clouds.append(np.concatenate([xyz[total:total + count],
+                                              colours.astype(np.float32) / np.float32(255.0)], -1))
+            total += count
+        if self.point_dim == 6:
+            cloud = np.concatenate(clouds) if len(clouds) > 1 else clouds[0]
+        else:
+            cloud = xyz[:total]
         if self.self_filter is not None and len(cloud):
             cloud = cloud[~robot.near_robot(cloud, state)]
         if self.voxel_size > 0 and len(cloud):
@@ -290,7 +295,14 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin) -> np.ndarra
     Returns:
       (V, C) float32, V <= M.
     """
-    keys = np.floor((points[:, :3] - np.asarray(origin, np.float32)) / np.float32(voxel_size)).astype(np.int64)
+    origin = np.asarray(origin, np.float32)
+    if points.dtype == np.float32 and points.ndim == 2 and origin.shape == (3,):
+        # The same keys, voxels and float64 sums, compiled: voxels numbered in the order of their first point
+        # through a table of the occupied voxels, each voxel's sums in its points' order (as np.bincount adds).
+        centroids, done = _voxel_centroids(np.ascontiguousarray(points), origin, np.float32(voxel_size))
+        if done:
+            return centroids
+    keys = np.floor((points[:, :3] - origin) / np.float32(voxel_size)).astype(np.int64)
     keys -= keys.min(0)
     dims = keys.max(0) + 1
     if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
@@ -314,16 +326,87 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin) -> np.ndarra
     return centroids[np.argsort(first)]  # first indices are distinct: any sort is stable
 
 
+DENSE_VOXEL_CELLS = 1 << 21  # `_voxel_centroids` numbers voxels through a dense grid up to this size, else a hash
+
+
 @numba.njit(nogil=True, cache=True)
-def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, high, xyz, pixels):
+def _voxel_centroids(points, origin, size):
+    """`voxel_downsample` of float32 points (M >= 1, C): (centroids (V, C) float32, True), or (empty, False) when
+    the voxel codes would not fit an int64. Keys floor((xyz - origin) / size) in float32 as numpy computes them;
+    voxels numbered by their first point (a dense grid over the keys' extent, or an open-addressing table of
+    the codes); float64 sums in point order divided by the counts, as float32."""
+    m, channels = points.shape
+    low = np.full(3, np.iinfo(np.int64).max, np.int64)
+    high = np.full(3, np.iinfo(np.int64).min, np.int64)
+    for p in range(m):
+        for a in range(3):
+            key = math.floor((points[p, a] - origin[a]) / size)
+            low[a], high[a] = min(low[a], key), max(high[a], key)
+    dims = high - low + 1
+    cells = np.float64(dims[0]) * np.float64(dims[1]) * np.float64(dims[2])
+    if not cells < 2.0**62:
+        return np.empty((0, channels), np.float32), False
+    voxel = np.empty(m, np.int64)
+    count = 0
+    if cells <= max(DENSE_VOXEL_CELLS, 4 * m):
+        number = np.full(dims[0] * dims[1] * dims[2], -1, np.int64)
+        for p in range(m):
+            k0 = math.floor((points[p, 0] - origin[0]) / size) - low[0]
+            k1 = math.floor((points[p, 1] - origin[1]) / size) - low[1]
+            k2 = math.floor((points[p, 2] - origin[2]) / size) - low[2]
+            code = (k0 * dims[1] + k1) * dims[2] + k2
+            if number[code] < 0:
+                number[code] = count
+                count += 1
+            voxel[p] = number[code]
+    else:
+        bits = 1
+        while (1 << bits) < 2 * m:
+            bits += 1
+        slots = (1 << bits) - 1
+        table_code = np.full(1 << bits, -1, np.int64)
+        table_voxel = np.empty(1 << bits, np.int64)
+        shift = np.uint64(64 - bits)
+        for p in range(m):
+            k0 = math.floor((points[p, 0] - origin[0]) / size) - low[0]
+            k1 = math.floor((points[p, 1] - origin[1]) / size) - low[1]
+            k2 = math.floor((points[p, 2] - origin[2]) / size) - low[2]
+            code = (k0 * dims[1] + k1) * dims[2] + k2
+            slot = np.int64((np.uint64(code) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
+            while table_code[slot] != code and table_code[slot] != -1:
+                slot = (slot + 1) & slots
+            if table_code[slot] == -1:
+                table_code[slot] = code
+                table_voxel[slot] = count
+                count += 1
+            voxel[p] = table_voxel[slot]
+    sums = np.zeros((count, channels), np.float64)
+    counts = np.zeros(count, np.int64)
+    for p in range(m):
+        v = voxel[p]
+        counts[v] += 1
+        for c in range(channels):
+            sums[v, c] += np.float64(points[p, c])
+    centroids = np.empty((count, channels), np.float32)
+    for v in range(count):
+        for c in range(channels):
+            centroids[v, c] = np.float32(sums[v, c] / np.float64(counts[v]))
+    return centroids, True
+
+
+@numba.njit(nogil=True, cache=True)
+def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, high, xyz, pixels, start):
     """Steps 1-2 for one camera in one pass: returns (points written, any pixel measured, nearest measured
     depth in metres). Writes base-frame xyz (origin + z * ray, float32, the same operations as
-    `cameras.deproject`) and pixel indices of the points inside [low, high], in row-major pixel order."""
-    count = 0
+    `cameras.deproject`) and, where `pixels` is not empty, pixel indices of the points inside [low, high], in
+    row-major pixel order, from row `start` of both. frame: uint16 or float32 (each value as float32 times
+    scale: uint16 converts exactly)."""
+    count = start
     measured = False
     nearest = np.float32(np.inf)
+    keep_pixels = pixels.shape[0] > 0
     for i in range(frame.shape[0]):
-        z = frame[i] * scale
+        z = np.float32(frame[i]) * scale
         if not z > 0:  # 0 is no measurement; NaN fails the comparison too
             continue
         if z == np.inf:
@@ -342,7 +425,8 @@ def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, h
         if w < low[2] or w > high[2]:
             continue
         xyz[count, 0], xyz[count, 1], xyz[count, 2] = x, y, w
-        pixels[count] = i
+        if keep_pixels:
+            pixels[count] = i
         count += 1
-    return count, measured, nearest
+    return count - start, measured, nearest
 
