@@ -31,8 +31,13 @@ from collections.abc import Mapping
 
 import numba
 import numpy as np
-from numba.cpython.unsafe.numbers import trailing_zeros
 
+# The lowest set bit of a uint64 by de Bruijn multiplication (numba's own trailing_zeros is internal API).
+_DE_BRUIJN = np.uint64(0x03F79D71B4CB0A89)
+_DE_BRUIJN_BIT = np.zeros(64, np.int64)
+for _bit in range(64):
+    _DE_BRUIJN_BIT[((1 << _bit) * 0x03F79D71B4CB0A89 % (1 << 64)) >> 58] = _bit
+del _bit
 CELL = 0.0025  # metres: the occupancy grids' resolution
 SAMPLE_SPACING = 0.002  # metres: no point of a mesh's surface is farther from its nearest sample
 DEFAULT_MARGIN = 0.01
@@ -438,7 +443,7 @@ def _near_binned_kernel(xyz, positions, rotations, local_low, dims, offsets, cel
             continue  # outside every grown box (NaN too)
         mask = masks[(int(ti) * shape[1] + int(tj)) * shape[2] + int(tk)]
         while mask:  # the geoms of its bin, in order, until one holds it
-            g = trailing_zeros(mask)
+            g = _DE_BRUIJN_BIT[((mask & (~mask + np.uint64(1))) * _DE_BRUIJN) >> np.uint64(58)]
             mask &= mask - np.uint64(1)
             dx = x - positions[g, 0]
             dy = y - positions[g, 1]
