@@ -391,7 +391,7 @@ def test_camera_map_flag_and_errors():
         PolicyServer(FakePolicy(), camera_map={"cam_high": "front"})
 
 
-def test_cli_empty_point_cloud_flag_reaches_the_policy(monkeypatch):
+def test_cli_empty_point_cloud_and_calibration_flags_reach_the_policy(monkeypatch):
     from pointvla_jax.cli import serve as serve_cli
     from pointvla_jax.policy import Policy
 
@@ -407,8 +407,10 @@ def test_cli_empty_point_cloud_flag_reaches_the_policy(monkeypatch):
     monkeypatch.setattr(server_module, "bind_socket", lambda host, port: None)  # no port taken
     monkeypatch.setattr(Policy, "load", load)
     with pytest.raises(SystemExit, match="stopped before loading"):
-        serve_cli.main(["--checkpoint", "EXPORT", "--port", "0", "--empty_point_cloud", "no_points"])
+        serve_cli.main(["--checkpoint", "EXPORT", "--port", "0", "--empty_point_cloud", "no_points",
+                        "--calibration", "calibration.json"])
     assert seen["directory"] == "EXPORT" and seen["empty_point_cloud"] == "no_points"
+    assert seen["calibration"] == "calibration.json"
     assert serve_cli.parse_args(["--checkpoint", "EXPORT"]).empty_point_cloud == "error"
     with pytest.raises(SystemExit):
         serve_cli.parse_args(["--checkpoint", "EXPORT", "--empty_point_cloud", "skip"])

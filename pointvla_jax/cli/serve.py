@@ -5,7 +5,7 @@
         [--host 0.0.0.0] [--default_prompt "lift the box"] \
         [--camera_map cam_high=top,cam_left_wrist=wrist,cam_low=] [--dataset NAME] \
         [--reasoning true|false] [--max_new_tokens N] [--seed 0] [--empty_point_cloud error|no_points] \
-        [--max_frame_mb 64] [--verbose]
+        [--calibration FILE] [--max_frame_mb 64] [--verbose]
 
 `--camera_map` renames the cameras clients send (openpi's ALOHA names cam_high, cam_low,
 cam_left_wrist, cam_right_wrist) to the policy's; `NAME=` drops a camera the policy does not use.
@@ -47,6 +47,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--empty_point_cloud", choices=EMPTY_POINT_CLOUD_MODES, default="error",
                         help="a point cloud with nothing inside the crop: an error (the default) or no_points "
                              "(a 2D-only query: the injector adds nothing)")
+    parser.add_argument("--calibration", default=None, metavar="FILE",
+                        help="replace the export's depth cameras (and self-filter) by this calibration file's, "
+                             "for requests carrying raw 'depth' (a camera moved or re-calibrated since training)")
     parser.add_argument("--max_frame_mb", type=non_negative(float), default=64.0,
                         help="largest request frame read, in MiB (0: no limit); a larger one closes its "
                              "connection with code 1009")
@@ -74,7 +77,8 @@ def main(argv=None) -> None:
     reasoning = None if args.reasoning is None else args.reasoning == "true"
     try:
         policy = Policy.load(args.checkpoint, dataset=args.dataset, reasoning=reasoning, seed=args.seed,
-                             max_new_tokens=args.max_new_tokens or None, empty_point_cloud=args.empty_point_cloud)
+                             max_new_tokens=args.max_new_tokens or None, empty_point_cloud=args.empty_point_cloud,
+                             calibration=args.calibration)
         server = PolicyServer(policy, camera_map=args.camera_map, default_prompt=args.default_prompt, seed=args.seed,
                               max_frame_bytes=int(args.max_frame_mb * 2**20) or None)
     except (ValueError, OSError) as error:  # a wrong directory, export or flag: say so, no traceback
