@@ -3,7 +3,7 @@ demos, top camera only, everything trainable. The 2D baseline of the sim experim
 adds points to its export, configs/sim_state.py is its state-only reference.
 
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 50 --cameras top \
-        --output /tmp/sim_demos                          # 50 demos, top camera 120x160, 1024-point clouds
+        --robot-filter none --output /tmp/sim_demos      # 50 demos, top camera 120x160, 1024-point clouds (arms in)
     python train.py --config configs/sim_2d.py         # /tmp/pointvla_sim_2d/export (+ exports/step_N)
     python eval.py --config configs/sim_2d.py --config.checkpoint=/tmp/pointvla_sim_2d/export \
         --config.output_dir=/tmp/sim_eval_2d             # 50 episodes: training height, 26/52 mm, photo
@@ -112,6 +112,9 @@ def get_config(arg=None):
     config.eval.sim.platform_heights = (0.026, 0.052)
     config.eval.sim.execution = "chunk"
     config.eval.sim.execute_steps = 25  # 16 queries per 400-step episode
+    # The first experiment's clouds kept the arms (made before the self-filter existed); its exports are
+    # evaluated on the clouds they were trained on. configs/sim_height.py uses the robot's self-filter.
+    config.eval.sim.robot_filter = "none"
     if "three_cameras" in options:
         config.processor.camera_sizes = ml_collections.ConfigDict({camera: (84, 112) for camera in CAMERAS})
         config.eval.sim.cameras = ml_collections.ConfigDict({camera: camera for camera in CAMERAS})

@@ -4,10 +4,11 @@ platform height varies per episode.
 
 Result (experiments/sim/README.md, "The height scene (issue 24): PointVLA against its equal-budget control";
 AMD EPYC, 2 cores): 8000 steps each from export_2d (92 and 73 min side by side), the recipe 117/150 (78%, 71-84%)
-at drawn heights, its control 7/150 (5%, paired p = 1.5e-33): the shipped experiments/sim/export_height_pointvla
-and export_height_2d. At 4000 steps 74/150 against 14/150, `:constant_points` 10/150. `:single_height` (trained on
-the table, 4000 steps): 71/100 against 59/100 on the 52 mm block, 87 against 78 on the table (the paper's claim not
-reproduced). `:photo` (the shipped exports against the photo, 50 episodes): PointVLA leaves it alone 50/50 (its
+at drawn heights, its control 7/150 (5%, paired p = 1.5e-33), both on segmentation clouds. On the robot's own
+clouds (the kinematic self-filter, issue 35) the recipe retrained completes 107/150 against the same control's
+7/150: the shipped experiments/sim/export_height_pointvla and export_height_2d. At 4000 steps 74/150 against
+14/150, `:constant_points` 10/150. `:single_height` (trained on the table, 4000 steps): 71/100 against 59/100 on
+the 52 mm block, 87 against 78 on the table (the paper's claim not reproduced). `:photo` (issue 24's exports against the photo, 50 episodes): PointVLA leaves it alone 50/50 (its
 cloud is empty there), the control 49/50 (it acts on nothing in this scene). `:train_vlm` (4000 steps, 113 and 107 min
 side by side): 119/150 against its control's 18/150 (p = 1e-25).
 
@@ -20,7 +21,8 @@ constant height for every episode: 0, 100 or 125 mm) 20/60. In the old 0-100 mm 
 succeeded 18/20 at 20, 50 and 80 mm.
 
     # demos: the family above, the arms' points removed, an empty crop holding the episode's last cloud
-    # (100 demos of 104 attempts in 28 min; the shipped pair's demos used --robot-filter segmentation)
+    # (100 demos of 104 attempts in 29 min; the shipped PointVLA's, issue 35; issue 24's used
+    # --robot-filter segmentation, the same episodes)
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube --episodes-per-task 100 --cameras top \
         --variant height_range --platform-height-range 0 0.2 --platform-height-modes 3 \
         --platform-height-jitter 0.005 --platform-margin -0.01 --pick-slide 0.06 \
@@ -135,6 +137,7 @@ def get_config(arg=None):
         sim[key] = value
     sim.first_seed = FIRST_TEST_SEED
     sim.depth_size = (240, 320)
+    sim.robot_filter = "kinematic"  # the robot's own self-filter (issue 35); "segmentation": issue 24's clouds
     sim.hold_last_point_cloud = True
     config.num_episodes = 150  # >= 100 paired episodes (issue 24)
 

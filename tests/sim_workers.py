@@ -11,7 +11,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-TINY = dict(cameras=("top",), image_size=(48, 64), num_points=256)
+# The arms stay in these clouds (robot_filter "none", as before the self-filter): what these workers check is
+# not the filter (tests/test_sim_height.py is), and a 48x64 self-filtered crop empties once the cube is held.
+TINY = dict(cameras=("top",), image_size=(48, 64), num_points=256, robot_filter="none")
 
 
 def box_point_cloud(seed: int) -> dict:

@@ -24,7 +24,7 @@ def demos(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_smoke")
     command_runner(root)("-m", "pointvla_jax.sim.make_demos", "--tasks", "transfer_cube", "--episodes-per-task", "1",
                          "--output", str(root), "--name", "demos", "--cameras", "top", "--image-size", "48", "64",
-                         "--num-points", "256")
+                         "--num-points", "256", "--robot-filter", "none")  # configs/sim_2d.py's clouds
     return root / "demos" / "1.0.0"
 
 
