@@ -8,7 +8,8 @@ at drawn heights, its control 7/150 (5%, paired p = 1.5e-33), both on segmentati
 clouds (the kinematic self-filter, issue 35) the recipe retrained completes 107/150 against the same control's
 7/150: the shipped experiments/sim/export_height_pointvla and export_height_2d. At 4000 steps 74/150 against
 14/150, `:constant_points` 10/150. `:single_height` (trained on the table, 4000 steps): 71/100 against 59/100 on
-the 52 mm block, 87 against 78 on the table (the paper's claim not reproduced). `:photo` (issue 24's exports against the photo, 50 episodes): PointVLA leaves it alone 50/50 (its
+the 52 mm block, 87 against 78 on the table (the paper's claim not reproduced). `:photo` (issue 24's exports
+against the photo, 50 episodes): PointVLA leaves it alone 50/50 (its
 cloud is empty there), the control 49/50 (it acts on nothing in this scene). `:train_vlm` (4000 steps, 113 and 107 min
 side by side): 119/150 against its control's 18/150 (p = 1e-25).
 
