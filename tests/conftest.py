@@ -53,6 +53,17 @@ def is_python_script(word: str) -> bool:
     return first_line.startswith(b"#!") and b"python" in first_line
 
 
+@pytest.fixture(autouse=True)
+def absl_verbosity_restored():
+    """A command's main run in-process parses absl's flags, whose --verbosity default turns absl's INFO logs on
+    for the rest of the worker: restored after each test, so a later test's stderr holds only its own lines."""
+    from absl import logging as absl_logging
+
+    before = absl_logging.get_verbosity()
+    yield
+    absl_logging.set_verbosity(before)
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """A test without the `e2e` mark may not start a Python program: that is what e2e means

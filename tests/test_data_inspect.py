@@ -1,5 +1,7 @@
 """The inspection CLI: text summary and a PNG of one sample."""
 
+import re
+
 import pytest
 
 from pointvla_jax.data.inspect import main
@@ -16,11 +18,21 @@ def test_inspect_prints_counts_and_writes_png(data_root, tmp_path, capsys, name)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def error_lines(capsys) -> list[str]:
+    """stderr's own lines (TensorFlow's and absl's log lines, which an earlier in-process main may have turned
+    on for the worker, are not the command's)."""
+    return [line for line in capsys.readouterr().err.splitlines() if not LOG_LINE.match(line)]
+
+
+LOG_LINE = re.compile(r"[IWE]\d{4} \d\d:\d\d:\d\d\.\d+ +\d+ \S+:\d+\] ")
+
+
 def test_inspect_rejects_a_missing_episode_or_step_in_one_line(data_root, tmp_path, capsys):
     assert main([data_root["pc"]["dir"], "--episode", "9", "--output", str(tmp_path / "x.png")]) == 2
-    assert capsys.readouterr().err.strip() == "error: --episode 9: the dataset has episodes 0..3"
+    assert error_lines(capsys) == ["error: --episode 9: the dataset has episodes 0..3"]
     assert main([data_root["pc"]["dir"], "--step", "999", "--output", str(tmp_path / "x.png")]) == 2
-    assert capsys.readouterr().err.strip().startswith("error: --step 999: episode 0 has steps 0..")
+    lines = error_lines(capsys)
+    assert len(lines) == 1 and lines[0].startswith("error: --step 999: episode 0 has steps 0..")
     assert not (tmp_path / "x.png").exists()
 
 
@@ -94,6 +106,6 @@ def test_inspect_crop_flags_are_checked_in_one_line(data_root, tmp_path, capsys)
     for flags, message in ((["--crop-low", "0", "0", "0"], "give both corners of the box"),
                            (["--crop-low", "0", "0", "0", "--crop-high", "1", "1", "0"], "with low < high")):
         assert main([dataset, "--output", str(png), *flags]) == 2
-        err = capsys.readouterr().err.strip()
-        assert err.startswith("error: --crop-low") and message in err and len(err.splitlines()) == 1
+        lines = error_lines(capsys)
+        assert len(lines) == 1 and lines[0].startswith("error: --crop-low") and message in lines[0]
     assert not png.exists()
