@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import tempfile
 import time
@@ -24,7 +23,7 @@ import time
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import numpy as np
-from machine import describe_machine, machine_line
+from machine import describe_machine, machine_line, write_result
 
 CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 IMAGE_SIZE = (224, 224)
@@ -193,10 +192,7 @@ def main() -> None:
         "episodes": args.episodes, "steps": args.steps, "write_s": write_s, "results": rows,
         "ratios": ratios, "farthest_alone": alone, "machine": machine,
     }
-    os.makedirs(os.path.dirname(args.output), exist_ok=True)
-    with open(args.output, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {args.output}")
+    write_result(args.output, result)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import json
 import os
 import time
 
@@ -34,7 +33,7 @@ for _variable in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OP
     os.environ[_variable] = "1"
 
 import numpy as np  # noqa: E402
-from machine import describe_machine, machine_line  # noqa: E402
+from machine import describe_machine, machine_line, write_result  # noqa: E402
 
 SIZE = (480, 640)
 CAMERAS = ("top", "left_pillar", "right_pillar")
@@ -331,10 +330,7 @@ def main() -> None:
               "coeffs": D435_COEFFS, "repeats": args.repeats,
               "warmup": args.warmup, "results": rows, "ratios": ratios, "bars": bars, "checks": checks,
               "robot_geoms": len(robot.geoms), "machine": machine}
-    os.makedirs(os.path.dirname(args.output), exist_ok=True)
-    with open(args.output, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {args.output}")
+    write_result(args.output, result)
 
 
 if __name__ == "__main__":

@@ -50,3 +50,13 @@ def machine_line(machine: dict) -> str:
     """One line for a log: CPU, cores, versions."""
     versions = ", ".join(f"{k} {v}" for k, v in machine["versions"].items())
     return f"CPU: {machine['cpu']} ({machine['cores_usable']} of {machine['cores_visible']} cores); {versions}"
+
+
+def write_result(path: str, result) -> None:
+    """Writes a benchmark's JSON result to `path` (its folder made) and says where."""
+    import json
+
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as handle:
+        json.dump(result, handle, indent=1)
+    print(f"wrote {path}")

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import os
 import statistics
 import sys
@@ -34,7 +33,7 @@ import time
 
 import jax
 import numpy as np
-from machine import cpu_model
+from machine import cpu_model, write_result
 from tqdm import tqdm
 
 from pointvla_jax.policy import Policy
@@ -165,10 +164,7 @@ def main() -> None:
         batch = f"{r['in_process_batch_samples_per_s']:.2f}" if "clients" in r else "–"
         print(f"| {name} | {r['in_process_ms']:.1f} ms | {r['round_trip_ms']:.1f} ms | {r['server_infer_ms']:.1f} ms | "
               f"{r['transport_ms']:.1f} ms | {r['first_round_trip_ms']:.1f} ms | {concurrent} | {batch} |")
-    os.makedirs(os.path.dirname(args.output), exist_ok=True)
-    with open(args.output, "w") as handle:
-        json.dump(results, handle, indent=1)
-    print(f"wrote {args.output}")
+    write_result(args.output, results)
 
 
 if __name__ == "__main__":
