@@ -68,15 +68,14 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
                            "run closed-loop evaluation in a process of its own (eval.py does)")
     from tqdm import tqdm
 
-    from pointvla_jax.sim.env import AlohaSimEnv
-    from pointvla_jax.sim.rollout import run_episode, save_video
+    from pointvla_jax.sim.rollout import make_env, run_episode, save_video
 
     execution = execution_config(sim_config, delay)
     results = {}
     bar = tqdm(total=len(scenes) * num_episodes, disable=not progress, unit="episode", dynamic_ncols=True)
     with bar:
         for scene in scenes:
-            env = AlohaSimEnv(scene.sim)
+            env = make_env(scene.sim)
             episodes = []
             for index in range(num_episodes):
                 seed = int(sim_config.first_seed) + index
@@ -88,10 +87,11 @@ def run_scenes(policy, scenes: list[Scene], num_episodes: int, sim_config, video
                 if video_dir and result.frames is not None:
                     name = f"{scene.name.replace('/', '_')}_{seed}.{sim_config.video_format}"
                     summary["video"] = save_video(result.frames, os.path.join(video_dir, name),
-                                                  fps=max(1, 50 // sim_config.video_every))
+                                                  fps=max(1, scene.sim.control_hz // sim_config.video_every))
                 episodes.append(summary)
                 bar.update(1)
                 bar.set_postfix(success=f"{np.mean([e['success'] for e in episodes]):.2f}")
+            env.close()
             results[scene.name] = {"task": scene.sim.task, "variant": scene.sim.variant.name,
                                    **summarize_episodes(episodes), "episodes": episodes}
             if on_scene_done is not None:

@@ -15,7 +15,7 @@ its `processor` and `data` sections say how observations reach the model.
   eval.policy_server  ws://HOST:PORT of a policy server (pointvla_jax.serve) to run the closed loop
                     through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
-  eval.sim.*        tasks, variants, platform_heights, platform_height_range (platform_height_modes,
+  eval.sim.*        suite ("aloha" or "metaworld"), tasks, variants, platform_heights, platform_height_range (platform_height_modes,
                     platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
                     depth_size, point_cloud_cameras, robot_filter, self_filter_margin, hold_last_point_cloud,
                     empty_point_cloud, object_state, max_steps, execution, execute_steps, query_every, decay,
@@ -65,6 +65,7 @@ def get_eval_config() -> ml_collections.ConfigDict:
         policy_server="",  # ws://HOST:PORT: the closed loop queries a running `python -m pointvla_jax.serve`
         offline=dict(split="val", max_batches=0, frame_stride=1),
         sim=dict(
+            suite="aloha",  # or "metaworld" (its tasks, cameras and 9-D state; sim.config.SimConfig.suite)
             tasks=("transfer_cube", "insertion"),
             # any of "standard", "height" (one per platform height), "height_range", "photo"
             variants=("standard",),
@@ -169,7 +170,6 @@ def check_prompts_fit(config: ml_collections.ConfigDict) -> None:
 
     from pointvla_jax.data.processor import VLAProcessor
     from pointvla_jax.policy.export import PROCESSOR_DIR, spec_from_config
-    from pointvla_jax.sim.tasks import TASKS
 
     tokenizer_dir = os.path.join(config.checkpoint, PROCESSOR_DIR)
     if not os.path.isdir(tokenizer_dir):
@@ -178,10 +178,12 @@ def check_prompts_fit(config: ml_collections.ConfigDict) -> None:
     sizes = spec_from_config(config, injects_points=False).cameras  # as the export gives them to its processor
     processor = VLAProcessor(tokenizer_dir, sizes, max_length=1 << 30)
     image = np.zeros((*config.eval.sim.image_size, 3), np.uint8)
+    instructions = suite_instructions(config.eval.sim.suite)
     for task in config.eval.sim.tasks:
-        if task not in TASKS:
-            raise ValueError(f"config.eval.sim.tasks: unknown task {task!r}; expected some of {sorted(TASKS)}")
-        batch = processor([{camera: image for camera in sizes}], [TASKS[task].instruction])
+        if task not in instructions:
+            raise ValueError(f"config.eval.sim.tasks: unknown {config.eval.sim.suite} task {task!r}; expected some of "
+                             f"{list(instructions)}")
+        batch = processor([{camera: image for camera in sizes}], [instructions[task]])
         length = int(batch["attention_mask"].sum())
         if length > config.processor.max_length:
             raise ValueError(
@@ -189,9 +191,26 @@ def check_prompts_fit(config: ml_collections.ConfigDict) -> None:
                 f"over config.processor.max_length={config.processor.max_length}; pass "
                 f"--config.processor.max_length={length} or leave {task!r} out of --config.eval.sim.tasks")
 
+def suite_instructions(suite: str) -> dict[str, str]:
+    """{task: instruction} of a simulation suite ("aloha" or "metaworld")."""
+    from pointvla_jax.sim import metaworld_tasks
+    from pointvla_jax.sim.config import SUITES
+    from pointvla_jax.sim.tasks import TASKS
+
+    if suite not in SUITES:
+        raise ValueError(f"config.eval.sim.suite: expected one of {SUITES}, got {suite!r}")
+    if suite == "metaworld":
+        return dict(metaworld_tasks.INSTRUCTIONS)
+    return {name: task.instruction for name, task in TASKS.items()}
+
+
 def camera_map(config: ml_collections.ConfigDict) -> dict[str, str]:
     """Policy camera (the processor's, in its order) → scene camera that renders it."""
+    from pointvla_jax.sim import metaworld_tasks
     from pointvla_jax.sim.config import SCENE_CAMERAS
+
+    suite_instructions(config.eval.sim.suite)  # checks the suite
+    scene_cameras = metaworld_tasks.CAMERAS if config.eval.sim.suite == "metaworld" else SCENE_CAMERAS
 
     mapping = dict(config.eval.sim.cameras.items())
     policy_cameras = list(config.processor.camera_sizes)
@@ -202,9 +221,9 @@ def camera_map(config: ml_collections.ConfigDict) -> dict[str, str]:
     out = {}
     for camera in policy_cameras:
         scene = mapping.get(camera, camera)
-        if scene not in SCENE_CAMERAS:
-            raise ValueError(f"policy camera {camera!r} has no scene camera: {scene!r} is not one of "
-                             f"{SCENE_CAMERAS}; map it with --config.eval.sim.cameras.{camera}=SCENE_CAMERA")
+        if scene not in scene_cameras:
+            raise ValueError(f"policy camera {camera!r} has no scene camera: {scene!r} is not one of the "
+                             f"{config.eval.sim.suite} scenes' {scene_cameras}; map it with --config.eval.sim.cameras.{camera}=SCENE_CAMERA")
         out[camera] = scene
     return out
 
@@ -253,18 +272,20 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: i
     when given, must be every scene's state width (14, or with `eval.sim.object_state` 14 + 7 per object).
     """
     from pointvla_jax.sim.config import SimConfig
-    from pointvla_jax.sim.tasks import TASKS
 
     sim, points = config.eval.sim, config.data.point_cloud
     if not sim.tasks:
         raise ValueError("config.eval.sim.tasks: empty")
-    unknown = [t for t in sim.tasks if t not in TASKS]
+    known = suite_instructions(sim.suite)
+    unknown = [t for t in sim.tasks if t not in known]
     if unknown:
-        raise ValueError(f"config.eval.sim.tasks: unknown tasks {unknown}; expected some of {sorted(TASKS)}")
+        raise ValueError(f"config.eval.sim.tasks: unknown {sim.suite} tasks {unknown}; expected some of {list(known)}")
+    if len(set(sim.tasks)) != len(sim.tasks):
+        raise ValueError(f"config.eval.sim.tasks: a task is named twice in {tuple(sim.tasks)}")
     cameras = tuple(dict.fromkeys(camera_map(config).values()))  # in order, each scene camera once
     if use_points and not sim.point_cloud_cameras:
         raise ValueError("the policy reads point clouds but config.eval.sim.point_cloud_cameras is empty")
-    common = dict(cameras=cameras, image_size=tuple(sim.image_size), depth_size=tuple(sim.depth_size) or None,
+    common = dict(suite=sim.suite, cameras=cameras, image_size=tuple(sim.image_size), depth_size=tuple(sim.depth_size) or None,
                   point_cloud_cameras=tuple(sim.point_cloud_cameras) if use_points else (),
                   robot_filter=sim.robot_filter, self_filter_margin=float(sim.self_filter_margin),
                   hold_last_point_cloud=bool(sim.hold_last_point_cloud), empty_point_cloud=sim.empty_point_cloud,

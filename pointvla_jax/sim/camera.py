@@ -22,9 +22,10 @@ from pointvla_jax.core.cameras import DepthCamera, deproject
 
 
 def camera_id(physics, name: str) -> int:
-    """The id of camera `name`; a ValueError lists the scene's cameras otherwise."""
-    model = physics.model
-    names = [model.id2name(i, "camera") for i in range(model.ncam)]
+    """The id of camera `name`; a ValueError lists the scene's cameras otherwise. `physics` is a dm_control
+    Physics or anything with a raw `mujoco.MjModel` as `.model` and its `MjData` as `.data` (Meta-World's)."""
+    model = getattr(physics.model, "ptr", physics.model)  # dm_control wraps the raw MjModel
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
     if name not in names:
         raise ValueError(f"unknown camera {name!r}; the scene has {names}")
     return names.index(name)

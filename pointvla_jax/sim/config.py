@@ -11,7 +11,12 @@ import dataclasses
 import numpy as np
 
 from pointvla_jax.core.points import SAMPLING_METHODS, check_empty_point_cloud_mode
-from pointvla_jax.sim.tasks import get_task, state_names
+from pointvla_jax.sim import metaworld_tasks
+from pointvla_jax.sim.tasks import ACTION_DIM, get_task, state_names
+
+# The simulators behind the one episode loop: gym-aloha's bimanual ViperX scenes (`env.AlohaSimEnv`) and
+# Meta-World's Sawyer tasks (`metaworld_env.MetaWorldEnv`).
+SUITES = ("aloha", "metaworld")
 
 # How the arms' own points leave the cloud: "kinematic", a real robot's way (its model file posed by the
 # measured joint state, `core.self_filter`); "segmentation", the simulator's geom-id render (an input no
@@ -154,8 +159,12 @@ class SimConfig:
     """Configuration of a simulated task and its observations.
 
     Attributes:
-      task: "transfer_cube" or "insertion".
-      cameras: cameras whose RGB images an observation carries (any of SCENE_CAMERAS).
+      suite: "aloha" (gym-aloha) or "metaworld" (Meta-World; `metaworld_tasks`: its tasks, cameras, the 9-D
+        state, 200-step episodes, the standard scene only, no self-filter: its cloud keeps the arm where the
+        crop holds it, as DP3's does).
+      task: "transfer_cube" or "insertion"; in Meta-World one of `metaworld_tasks.TASK_NAMES`.
+      cameras: cameras whose RGB images an observation carries (any of SCENE_CAMERAS, or Meta-World's
+        `metaworld_tasks.CAMERAS`).
       image_size: (H, W) of those images.
       point_cloud_cameras: cameras whose depth is back-projected and merged; () for no point cloud.
       depth_size: (H, W) of the depth renders; None: image_size.
@@ -178,13 +187,14 @@ class SimConfig:
         with nothing but the arms in the box, e.g. the photo variant's 1 mm plates under a crop that drops the
         table; the policy must then take such clouds too (`Policy.load(..., empty_point_cloud="no_points")`).
       variant: the scene variant (`Variant`).
-      episode_len: steps of an episode; None: the task's (400).
+      episode_len: steps of an episode; None: the task's (400; Meta-World 200, at most its 500).
       shadow_size, offsamples: MuJoCo render quality (see `scenes.build_physics`).
       object_state: append the task objects' poses to the robot state (`tasks.state_names`: per object
         xyz then quaternion w, x, y, z, world frame), in demonstrations and in closed loop alike: the
         state-only reference policy reads them instead of images.
     """
 
+    suite: str = "aloha"
     task: str = "transfer_cube"
     cameras: tuple[str, ...] = ("top", "left_wrist", "right_wrist")
     image_size: tuple[int, int] = (120, 160)
@@ -206,13 +216,20 @@ class SimConfig:
     object_state: bool = False
 
     def __post_init__(self):
-        get_task(self.task)
+        if self.suite not in SUITES:
+            raise ValueError(f"SimConfig.suite: expected one of {SUITES}, got {self.suite!r}")
+        if self.metaworld:
+            metaworld_tasks.check_task(self.task)
+        else:
+            get_task(self.task)
+        scene_cameras = self.scene_cameras
         for field in ("cameras", "point_cloud_cameras"):
             names = tuple(getattr(self, field))
             object.__setattr__(self, field, names)
-            unknown = [c for c in names if c not in SCENE_CAMERAS]
+            unknown = [c for c in names if c not in scene_cameras]
             if unknown:
-                raise ValueError(f"SimConfig.{field}: unknown cameras {unknown}; expected some of {SCENE_CAMERAS}")
+                raise ValueError(f"SimConfig.{field}: unknown cameras {unknown}; the {self.suite} scenes have "
+                                 f"{scene_cameras}")
             if len(set(names)) != len(names):
                 raise ValueError(f"SimConfig.{field}: duplicate cameras in {names}")
         for field in ("image_size", "depth_size"):
@@ -244,9 +261,44 @@ class SimConfig:
             raise ValueError(f"SimConfig.variant must be a Variant, got {type(self.variant).__name__}")
         if self.episode_len is not None and self.episode_len < 1:
             raise ValueError(f"SimConfig.episode_len must be positive, got {self.episode_len}")
+        if self.metaworld:
+            self._check_metaworld()
+
+    def _check_metaworld(self) -> None:
+        if self.variant.kind != "standard":
+            raise ValueError(f"SimConfig.variant: Meta-World has its standard scenes only, not {self.variant.name!r}")
+        if self.robot_filter != "none":
+            raise ValueError(f"SimConfig.robot_filter: Meta-World's cloud keeps the arm (robot_filter 'none', as "
+                             f"DP3's): its 9-D state holds no joint angles to pose a kinematic self-filter by, and "
+                             f"'segmentation' is no real robot's; got {self.robot_filter!r}")
+        if self.object_state:
+            raise ValueError("SimConfig.object_state: Meta-World's state is the arm's own (9-D), never object poses")
+        if self.episode_len is not None and self.episode_len > metaworld_tasks.MAX_PATH_LENGTH:
+            raise ValueError(f"SimConfig.episode_len={self.episode_len}: Meta-World ends every episode at "
+                             f"{metaworld_tasks.MAX_PATH_LENGTH} steps (a step past it raises there)")
+
+    @property
+    def control_hz(self) -> int:
+        """Control steps per second: gym-aloha 50 (DT 0.02 s), Meta-World 80 (frame_skip 5 of 2.5 ms)."""
+        return 80 if self.metaworld else 50
+
+    @property
+    def metaworld(self) -> bool:
+        return self.suite == "metaworld"
+
+    @property
+    def scene_cameras(self) -> tuple[str, ...]:
+        """The cameras of the suite's scenes."""
+        return metaworld_tasks.CAMERAS if self.metaworld else SCENE_CAMERAS
+
+    @property
+    def instruction(self) -> str:
+        return metaworld_tasks.INSTRUCTIONS[self.task] if self.metaworld else get_task(self.task).instruction
 
     @property
     def max_steps(self) -> int:
+        if self.metaworld:
+            return self.episode_len or metaworld_tasks.EPISODE_LEN
         return self.episode_len or get_task(self.task).episode_len
 
     @property
@@ -255,8 +307,19 @@ class SimConfig:
 
     @property
     def state_dim(self) -> int:
-        """Length of an observation's state: 14 (robot), + 7 per task object with `object_state`."""
-        return len(state_names(get_task(self.task), self.object_state))
+        """Length of an observation's state: 14 (robot), + 7 per task object with `object_state`; Meta-World 9."""
+        return len(self.state_names)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """The name of every entry of an observation's state (`tasks.state_names`, `metaworld_tasks.STATE_NAMES`)."""
+        if self.metaworld:
+            return metaworld_tasks.STATE_NAMES
+        return state_names(get_task(self.task), self.object_state)
+
+    @property
+    def action_dim(self) -> int:
+        return metaworld_tasks.ACTION_DIM if self.metaworld else ACTION_DIM
 
 
 FILE_PATH_SCHEME = "sim://"

@@ -1,6 +1,10 @@
 """Recording scripted demonstrations as episodes for the RLDS writer (`pointvla_jax.data.writer`).
 
-Per seed: plan in the mocap scene (`scripted`), replay the joint trajectory in the joint-space
+`demo_recorder(config)` gives the recorder of the config's suite: `DemoRecorder` (gym-aloha) or
+`MetaWorldDemoRecorder` (Meta-World's own scripted experts, which act on its privileged 39-D observation; the
+episodes record only what the policy may see).
+
+gym-aloha, per seed: plan in the mocap scene (`scripted`), replay the joint trajectory in the joint-space
 scene without rendering to check it succeeds, and only then replay it again rendering an
 observation at every step (physics is deterministic, so the two replays agree; the recorded
 one is checked too). Failed demonstrations are counted and skipped, never written; so is one whose recorded
@@ -53,6 +57,9 @@ class DemoRecorder:
         self.config = config
         self.env = AlohaSimEnv(config)
         self.demonstrator = ScriptedDemonstrator(config, assumed_platform_height)
+
+    def close(self) -> None:
+        """Nothing to free: dm_control frees its physics and render contexts itself."""
 
     def _replay(self, actions: np.ndarray, seed: int, record: bool):
         """Returns the observations (if recorded), the highest reward stage, and the photo
@@ -114,21 +121,89 @@ class DemoRecorder:
             return None, dataclasses.replace(attempt, success=False, unrecordable=str(error),
                                              record_seconds=time.perf_counter() - start)
         success = stages >= self.env.task.max_reward
-        episode = self._episode(observations, actions, seed, attempt.platform_height) if success else None
+        episode = episode_dict(self.config, observations, actions, self.env.instruction, seed,
+                               attempt.platform_height) if success else None
         return episode, dataclasses.replace(attempt, success=success, stages_completed=stages,
                                             record_seconds=time.perf_counter() - start,
                                             held_point_cloud_steps=self.env.held_point_cloud_steps)
 
-    def _episode(self, observations, actions: np.ndarray, seed: int, platform_height: float) -> dict:
-        config = self.config
-        episode = {
-            "images": {c: np.stack([o.images[c] for o in observations]) for c in config.cameras},
-            "state": np.stack([o.state for o in observations]).astype(np.float32),
-            "action": np.asarray(actions, np.float32),
-            "language_instruction": self.env.instruction,
-            "file_path": demo_file_path(config, seed, platform_height),
-        }
-        if config.has_point_cloud:
-            # Only the sampled points themselves (no padding repeats): N varies per step, as the schema allows.
-            episode["point_cloud"] = [o.point_cloud[o.point_mask] for o in observations]
-        return episode
+
+class MetaWorldDemoRecorder:
+    """Meta-World's scripted expert of one task, from seeds (configurations, `metaworld_env`): an episode runs
+    until the first step with the task's success signal (Meta-World's `info["success"]`, the evaluation's
+    criterion) or `config.max_steps`, and is kept only if it succeeded."""
+
+    def __init__(self, config: SimConfig):
+        from pointvla_jax.sim.metaworld_env import MetaWorldEnv
+
+        self.config = config
+        self.env = MetaWorldEnv(config)
+
+    def close(self) -> None:
+        """Frees the renderers (their GL contexts) now, not at the interpreter's exit."""
+        self.env.close()
+
+    def _run(self, seed: int, record: bool):
+        observations, actions = [], []
+        observation = self.env.reset(seed, observe=record)
+        for _ in range(self.config.max_steps):
+            action = self.env.expert_action()
+            if record:
+                observations.append(observation)
+            actions.append(action)
+            if self.env.step(action) >= self.env.task.max_reward:
+                break
+            if record:
+                observation = self.env.observe()
+        return observations, np.stack(actions)
+
+    def check(self, seed: int) -> tuple[np.ndarray, DemoAttempt]:
+        """Runs the expert from `seed` without rendering: (actions (T, 4) float32, attempt)."""
+        start = time.perf_counter()
+        _, actions = self._run(seed, record=False)
+        return actions, DemoAttempt(seed=seed, platform_height=0.0, success=self.env.success,
+                                    stages_completed=int(self.env.success), plan_seconds=time.perf_counter() - start,
+                                    record_seconds=0.0)
+
+    def record(self, seed: int) -> tuple[dict | None, DemoAttempt]:
+        """One expert demonstration from `seed`, rendered at every step and kept only if it succeeded: (episode
+        or None, attempt); the episode is `DemoRecorder.record`'s dict (state (T, 9), action (T, 4))."""
+        start = time.perf_counter()
+        try:
+            observations, actions = self._run(seed, record=True)
+        except PointCloudError as error:
+            return None, DemoAttempt(seed=seed, platform_height=0.0, success=False, stages_completed=0,
+                                     plan_seconds=0.0, record_seconds=time.perf_counter() - start,
+                                     unrecordable=str(error))
+        success = self.env.success
+        attempt = DemoAttempt(seed=seed, platform_height=0.0, success=success, stages_completed=int(success),
+                              plan_seconds=0.0, record_seconds=time.perf_counter() - start,
+                              held_point_cloud_steps=self.env.held_point_cloud_steps)
+        if not success:
+            return None, attempt
+        return episode_dict(self.config, observations, actions, self.env.instruction, seed, 0.0), attempt
+
+
+def demo_recorder(config: SimConfig, assumed_platform_height: float | None = None):
+    """The demonstration recorder of `config.suite`."""
+    if config.metaworld:
+        if assumed_platform_height is not None:
+            raise ValueError("a height-blind scripted policy (assumed_platform_height) is gym-aloha's only")
+        return MetaWorldDemoRecorder(config)
+    return DemoRecorder(config, assumed_platform_height)
+
+
+def episode_dict(config: SimConfig, observations, actions: np.ndarray, instruction: str, seed: int,
+                 platform_height: float) -> dict:
+    """The writer's dict of one demonstration (`DemoRecorder.record`)."""
+    episode = {
+        "images": {c: np.stack([o.images[c] for o in observations]) for c in config.cameras},
+        "state": np.stack([o.state for o in observations]).astype(np.float32),
+        "action": np.asarray(actions, np.float32),
+        "language_instruction": instruction,
+        "file_path": demo_file_path(config, seed, platform_height),
+    }
+    if config.has_point_cloud:
+        # Only the sampled points themselves (no padding repeats): N varies per step, as the schema allows.
+        episode["point_cloud"] = [o.point_cloud[o.point_mask] for o in observations]
+    return episode

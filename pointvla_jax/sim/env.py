@@ -15,8 +15,6 @@ the same function for recorded demonstrations and for closed loop.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 from dm_control.rl import control
 from dm_control.suite import base
@@ -24,35 +22,11 @@ from gym_aloha.constants import DT, START_ARM_POSE
 from gym_aloha.tasks.sim import BimanualViperXTask
 from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
-from pointvla_jax.core.depth_pipeline import DepthPipeline
-from pointvla_jax.core.points import EmptyPointCloudError, no_points
 from pointvla_jax.sim import camera as cam
 from pointvla_jax.sim import scenes
 from pointvla_jax.sim.config import SimConfig
+from pointvla_jax.sim.observation import Observation, PointCloudObserver
 from pointvla_jax.sim.tasks import ACTION_DIM, REWARDS, TaskSpec, contact_pairs, get_task, sample_object_poses
-
-
-@dataclasses.dataclass(frozen=True)
-class Observation:
-    """What a policy sees at one step.
-
-    Attributes:
-      images: {camera: (H, W, 3) uint8}.
-      point_cloud: (num_points, point_dim) float32 world-frame points, or None (no point cloud cameras).
-      point_mask: (num_points,) bool, False on the repeats that pad a crop with fewer points
-        (the model's `points_mask`), or None.
-      state: (state_dim,) float32: the robot state (qpos as ACT, 14), then with `SimConfig.object_state`
-        the objects' poses (7 each; `SimConfig.state_dim`, `tasks.state_names`).
-      instruction: the task's language instruction.
-      step: the control step this observation was taken at (0 after reset).
-    """
-
-    images: dict[str, np.ndarray]
-    point_cloud: np.ndarray | None
-    point_mask: np.ndarray | None
-    state: np.ndarray
-    instruction: str
-    step: int
 
 
 class _ArrangedTask:
@@ -123,10 +97,13 @@ def make_environment(config: SimConfig, layout_fn, end_effector: bool = False) -
                                control_timestep=DT, n_sub_steps=None, flat_observation=False)
 
 
-class AlohaSimEnv:
+class AlohaSimEnv(PointCloudObserver):
     """A joint-space gym-aloha task with on-demand observations (see the module docstring)."""
 
     def __init__(self, config: SimConfig):
+        if config.suite != "aloha":
+            raise ValueError(f"AlohaSimEnv runs gym-aloha's scenes, not {config.suite!r} (sim.make_env picks the "
+                             f"environment of a config's suite)")
         self.config = config
         self.task = get_task(config.task)
         self._poses = None
@@ -136,13 +113,10 @@ class AlohaSimEnv:
         self._excluded_geoms = scenes.robot_geoms(self.physics) if config.robot_filter == "segmentation" else ()
         self._self_filter = (scenes.aloha_self_filter_spec(self.task, config.self_filter_margin)
                              if config.robot_filter == "kinematic" else None)
-        self._depth_pipeline = None  # kept while the depth cameras stay where they are
         self._seed = 0
         self.steps = 0
         self.last_state = None
-        self._last_point_cloud = None  # (points, mask) of the episode's last non-empty cloud
-        self.held_point_cloud_steps = 0  # this episode's observations that saw it (`hold_last_point_cloud`)
-        self.empty_point_cloud_steps = 0  # this episode's observations read as holding no points
+        self._start_episode_clouds()
 
     @property
     def physics(self):
@@ -178,7 +152,7 @@ class AlohaSimEnv:
         self._poses = scenes.initial_poses(self.task, variant, sampled, self.platform_height)
         timestep = self._env.reset()
         self.steps = 0
-        self._last_point_cloud, self.held_point_cloud_steps, self.empty_point_cloud_steps = None, 0, 0
+        self._start_episode_clouds()
         self.last_state = timestep.observation["qpos"].astype(np.float32)
         return self.observe() if observe else None
 
@@ -210,21 +184,20 @@ class AlohaSimEnv:
             return self.robot_state()
         return np.concatenate([self.last_state, self.object_poses_now().reshape(-1).astype(np.float32)])
 
+    def close(self) -> None:
+        """Nothing to free now: dm_control frees the physics and its render contexts with it."""
+
     def render(self, camera: str, size=(240, 320)) -> np.ndarray:
         """(H, W, 3) uint8 image of any scene camera (for videos)."""
         return cam.render_rgb(self.physics, camera, size)
 
-    def depth_pipeline(self) -> DepthPipeline:
-        """The `core.depth_pipeline.DepthPipeline` of the point-cloud cameras at their current poses: what a
-        real robot with these cameras, this crop and the arms' self-filter would run."""
-        config = self.config
-        size = config.depth_size or config.image_size
-        cameras = tuple(cam.depth_camera(self.physics, c, size) for c in config.point_cloud_cameras)
-        if self._depth_pipeline is None or self._depth_pipeline.cameras != cameras:
-            self._depth_pipeline = DepthPipeline(
-                cameras=cameras, crop_low=config.crop_low, crop_high=config.crop_high, num_points=config.num_points,
-                point_dim=config.point_dim, sampling=config.sampling, self_filter=self._self_filter)
-        return self._depth_pipeline
+    def _depth_cameras(self) -> tuple:
+        size = self.config.depth_size or self.config.image_size
+        return tuple(cam.depth_camera(self.physics, c, size) for c in self.config.point_cloud_cameras)
+
+    def _self_filter_state(self):
+        # The arms' measured joints: ACT's 14-D qpos, as a real ALOHA's encoders give it.
+        return self.robot_state()
 
     def observe(self) -> Observation:
         """Renders the configured cameras and the point cloud at the current state."""
@@ -245,26 +218,3 @@ class AlohaSimEnv:
             point_cloud, point_mask = self._point_cloud(depths, colours)
         return Observation(images=images, point_cloud=point_cloud, point_mask=point_mask, state=self.state(),
                            instruction=self.instruction, step=self.steps)
-
-    def _point_cloud(self, depths, colours) -> tuple[np.ndarray, np.ndarray]:
-        """The cropped, self-filtered and sampled (num_points, point_dim) float32 cloud and its (num_points,)
-        bool mask, from the depth renders {camera: (H, W) float32} and the measured joint state."""
-        config = self.config
-        try:
-            # The sampling seed is (episode seed, step): rollouts are reproducible without hidden RNG state.
-            cloud = self.depth_pipeline()(depths, joint_state=self.robot_state(), rgb=colours,
-                                          seed=(self._seed, self.steps),
-                                          where=f"{config.task} seed {self._seed} step {self.steps}")
-        except EmptyPointCloudError as error:
-            if config.hold_last_point_cloud and self._last_point_cloud is not None:
-                self.held_point_cloud_steps += 1
-                return tuple(array.copy() for array in self._last_point_cloud)
-            if config.empty_point_cloud == "no_points":
-                self.empty_point_cloud_steps += 1
-                return no_points(config.num_points, config.point_dim)
-            if config.hold_last_point_cloud:
-                raise EmptyPointCloudError(f"{error} (hold_last_point_cloud: no earlier cloud in this episode "
-                                           "to hold)") from error
-            raise
-        self._last_point_cloud = cloud
-        return cloud

@@ -1,6 +1,15 @@
-"""Makes a few-shot multi-task RLDS dataset of scripted bimanual demonstrations.
+"""Makes a few-shot multi-task RLDS dataset of scripted demonstrations (gym-aloha's bimanual tasks, or Meta-World's).
 
     python -m pointvla_jax.sim.make_demos --tasks transfer_cube insertion --episodes-per-task 20 --output DIR
+    python -m pointvla_jax.sim.make_demos --suite metaworld --tasks pick-place shelf-place --episodes-per-task 10 \
+        --output DIR
+
+Meta-World (`--suite metaworld`): its scripted experts (they read the privileged 39-D observation; the episodes
+keep only RGB, the depth camera's cloud and the 9-D arm state), each episode in the configuration its seed
+draws (`metaworld_env`), run until the first successful step or --episode-len (200) steps; failed attempts are
+retried and counted, and a task whose expert fails every attempt is reported and left out. Defaults there:
+--cameras corner2 at 128x128, its cloud from DP3's corner2 pose, Meta-World's crop box, 512 farthest points,
+no robot filter.
 
 writes DIR/NAME/1.0.0 (load it with `tfds.builder_from_directory`) with only successful
 demonstrations, and DIR/NAME/1.0.0/demos_summary.json with the scripted policy's success
@@ -37,15 +46,28 @@ import time
 import traceback
 
 # Only the MuJoCo-free modules here: this process imports TensorFlow (see the docstring).
+from pointvla_jax.sim import metaworld_tasks
 from pointvla_jax.sim.config import (
     DEFAULT_CROP_HIGH,
     DEFAULT_CROP_LOW,
     ROBOT_FILTERS,
+    SUITES,
     VARIANT_KINDS,
     SimConfig,
     Variant,
 )
 from pointvla_jax.sim.tasks import TASKS, state_names
+
+# Each suite's defaults of the flags left unset (None): its scenes' cameras, sizes, crop box and cloud.
+SUITE_DEFAULTS = {
+    "aloha": dict(tasks=["transfer_cube", "insertion"], cameras=["top", "left_wrist", "right_wrist"],
+                  image_size=[120, 160], point_cloud_cameras=["top"], num_points=1024, sampling="uniform",
+                  crop_low=list(DEFAULT_CROP_LOW), crop_high=list(DEFAULT_CROP_HIGH), robot_filter="kinematic"),
+    "metaworld": dict(tasks=list(metaworld_tasks.BENCHMARK_TASKS), cameras=["corner2"], image_size=[128, 128],
+                      point_cloud_cameras=["corner2"], num_points=512, sampling="farthest",
+                      crop_low=list(metaworld_tasks.DEFAULT_CROP_LOW), crop_high=list(metaworld_tasks.DEFAULT_CROP_HIGH),
+                      robot_filter="none"),
+}
 
 SEED_STRIDE_TASK = 10_000
 
@@ -63,26 +85,38 @@ def parse_args(argv=None) -> argparse.Namespace:
         epilog="example (20 TransferCube demos, the top camera's cloud self-filtered from the arms' joints):\n"
                "  pointvla-demos --tasks transfer_cube --episodes-per-task 20 --cameras top --output /tmp/demos\n"
                "more: docs/simulation.md#scripted-demonstrations")
-    parser.add_argument("--tasks", nargs="+", default=["transfer_cube", "insertion"], choices=sorted(TASKS))
+    parser.add_argument("--suite", default="aloha", choices=SUITES,
+                        help="aloha (gym-aloha's bimanual scenes) or metaworld (Meta-World's Sawyer tasks)")
+    parser.add_argument("--tasks", nargs="+", default=None,
+                        help="gym-aloha: transfer_cube, insertion; Meta-World: its task names without -v3 (default: "
+                             "the 22 Medium, Hard and Very hard tasks)")
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--output", required=True, help="parent folder of the dataset")
     parser.add_argument("--name", default="aloha_sim_fewshot", help="dataset name (folder under --output)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-attempts-factor", type=float, default=2.0,
                         help="give up on a task after this many times --episodes-per-task attempts")
-    parser.add_argument("--cameras", nargs="+", default=["top", "left_wrist", "right_wrist"])
-    parser.add_argument("--image-size", nargs=2, type=int, default=[120, 160], metavar=("H", "W"))
-    parser.add_argument("--point-cloud-cameras", nargs="*", default=["top"],
-                        help="cameras whose depth makes the point cloud; none for a 2D-only dataset")
-    parser.add_argument("--num-points", type=int, default=1024)
+    parser.add_argument("--cameras", nargs="+", default=None, help="gym-aloha: top left_wrist right_wrist; "
+                        "Meta-World: corner2")
+    parser.add_argument("--image-size", nargs=2, type=int, default=None, metavar=("H", "W"),
+                        help="gym-aloha: 120 160; Meta-World: 128 128")
+    parser.add_argument("--point-cloud-cameras", nargs="*", default=None,
+                        help="cameras whose depth makes the point cloud (gym-aloha: top; Meta-World: corner2); none "
+                             "for a 2D-only dataset")
+    parser.add_argument("--num-points", type=int, default=None, help="gym-aloha: 1024; Meta-World: 512")
     parser.add_argument("--point-dim", type=int, default=3, choices=(3, 6))
-    parser.add_argument("--sampling", default="uniform", choices=("uniform", "farthest"))
-    parser.add_argument("--crop-low", nargs=3, type=float, default=list(DEFAULT_CROP_LOW))
-    parser.add_argument("--crop-high", nargs=3, type=float, default=list(DEFAULT_CROP_HIGH))
-    parser.add_argument("--robot-filter", default="kinematic", choices=ROBOT_FILTERS,
+    parser.add_argument("--sampling", default=None, choices=("uniform", "farthest"),
+                        help="gym-aloha: uniform; Meta-World: farthest")
+    parser.add_argument("--crop-low", nargs=3, type=float, default=None, help="metres, world frame (each suite's "
+                        "workspace box by default)")
+    parser.add_argument("--crop-high", nargs=3, type=float, default=None)
+    parser.add_argument("--robot-filter", default=None, choices=ROBOT_FILTERS,
                         help="how the arms' own points leave the cloud: kinematic (their links posed by the measured "
-                        "joints, a real robot's self-filter), segmentation (the simulator's geom-id render, "
-                        "privileged), none (SimConfig.robot_filter)")
+                        "joints, a real robot's self-filter; gym-aloha's default), segmentation (the simulator's "
+                        "geom-id render, privileged), none (Meta-World's only; SimConfig.robot_filter)")
+    parser.add_argument("--episode-len", type=int, default=None,
+                        help="control steps an attempt may take (gym-aloha: the task's 400; Meta-World: 200, at most "
+                             "its 500)")
     parser.add_argument("--self-filter-margin", type=float, default=0.01,
                         help="metres around each link the kinematic filter drops")
     parser.add_argument("--hold-last-point-cloud", action="store_true",
@@ -120,6 +154,19 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="run the scripted policy without rendering and report its success rate; write "
                              "OUTPUT/scripted_check.json instead of a dataset (any --variant, photo included)")
     args = parser.parse_args(argv)
+    for key, value in SUITE_DEFAULTS[args.suite].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    known = metaworld_tasks.TASK_NAMES if args.suite == "metaworld" else tuple(sorted(TASKS))
+    unknown = [t for t in args.tasks if t not in known]
+    if unknown:
+        parser.error(f"--tasks: unknown {args.suite} task(s) {unknown}; expected some of {list(known)}")
+    if len(set(args.tasks)) != len(args.tasks):
+        parser.error(f"--tasks: a task is named twice in {args.tasks}")
+    if args.suite == "metaworld" and (args.variant != "standard" or args.assume_platform_height is not None
+                                      or args.object_state):
+        parser.error("--suite metaworld: Meta-World has its standard scenes only (no --variant, "
+                     "--assume-platform-height or --object-state)")
     if args.episodes_per_task < 1:
         parser.error("--episodes-per-task must be positive")
     if args.variant == "photo" and not args.check_only:
@@ -129,7 +176,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.assume_platform_height is not None and not args.check_only:
         parser.error("--assume-platform-height (a height-blind scripted policy) only with --check-only: its "
                      "demonstrations are not recorded")
-    if args.object_state:
+    if args.object_state and args.suite == "aloha":
         widths = {task: len(state_names(TASKS[task], object_state=True)) for task in args.tasks}
         if len(set(widths.values())) > 1:
             parser.error(f"--object-state: the tasks' states have different widths {widths} and a dataset "
@@ -156,16 +203,17 @@ def _record(configs, episodes_per_task: int, max_attempts: int, base_seed: int, 
         sys.exit(1)
 
     try:
-        from pointvla_jax.sim.demos import DemoRecorder
+        from pointvla_jax.sim.demos import demo_recorder
 
         for index, config in enumerate(configs):
-            recorder, kept, attempts = DemoRecorder(config, assumed_platform_height), 0, 0
+            recorder, kept, attempts = demo_recorder(config, assumed_platform_height), 0, 0
             while kept < episodes_per_task and attempts < max_attempts:
                 seed = episode_seed(base_seed, index, attempts)
                 episode, attempt = (None, recorder.check(seed)[1]) if check_only else recorder.record(seed)
                 attempts += 1
                 kept += (episode is not None) or check_only
                 send(("attempt", config.task, dataclasses.asdict(attempt), episode))
+            recorder.close()
         send(("done",))
     except Exception:  # noqa: BLE001 - the parent reports it
         send(("error", traceback.format_exc()))
@@ -184,17 +232,17 @@ def main(argv=None) -> int:
                           platform_margin=args.platform_margin, platform_height_modes=args.platform_height_modes,
                           platform_height_jitter=args.platform_height_jitter, pick_slide=args.pick_slide)
         depth_size = tuple(args.depth_size) if args.depth_size is not None else None
-        configs = [SimConfig(task=task, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
+        configs = [SimConfig(suite=args.suite, task=task, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
                              depth_size=depth_size,
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),
                              crop_high=tuple(args.crop_high), robot_filter=args.robot_filter,
                              self_filter_margin=args.self_filter_margin,
                              hold_last_point_cloud=args.hold_last_point_cloud, variant=variant,
-                             object_state=args.object_state)
+                             object_state=args.object_state, episode_len=args.episode_len)
                    for task in args.tasks]
         spec = DatasetSpec(name=args.name, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
-                           state_dim=configs[0].state_dim,
+                           state_dim=configs[0].state_dim, action_dim=configs[0].action_dim,
                            point_dim=args.point_dim if args.point_cloud_cameras else 0,
                            image_encoding=args.image_encoding)
     except ValueError as error:
@@ -250,7 +298,8 @@ def main(argv=None) -> int:
                "platform_height_range": list(height_range) if height_range else None,
                "assumed_platform_height": args.assume_platform_height,
                "object_state": args.object_state,
-               "state_names": {c.task: list(state_names(TASKS[c.task], c.object_state)) for c in configs},
+               "suite": args.suite,
+               "state_names": {c.task: list(c.state_names) for c in configs},
                "tasks": {}}
     for task, log in attempts.items():
         kept = sum(a["success"] for a in log)  # successful attempts (all of them are kept)
@@ -265,7 +314,10 @@ def main(argv=None) -> int:
                                   "episodes_with_held_point_clouds": sum(a.get("held_point_cloud_steps", 0) > 0
                                                                          for a in log),
                                   "attempt_log": log}
-        if kept < args.episodes_per_task and not args.check_only:
+        if kept == 0 and not args.check_only:
+            print(f"warning: {task}: the scripted policy failed all {len(log)} attempts; the dataset holds no "
+                  f"episode of it", file=sys.stderr)
+        elif kept < args.episodes_per_task and not args.check_only:
             print(f"warning: {task}: only {kept} successful demonstrations in {len(log)} attempts", file=sys.stderr)
         print(f"{task}: scripted success rate {kept / max(len(log), 1):.0%} ({kept} of {len(log)} attempts), "
               f"{seconds / max(len(log), 1):.1f} s per attempt")

@@ -8,7 +8,7 @@ does it for any `pointvla_jax.policy.BasePolicy`):
         def act(self, observation: Observation) -> np.ndarray:
             ...                                            # (T, 14) float32 joint-space chunk
 
-    result = run_episode(AlohaSimEnv(SimConfig(...)), MyPolicy(), seed=0,
+    result = run_episode(make_env(SimConfig(...)), MyPolicy(), seed=0,
                          execution=ExecutionConfig("temporal_ensemble"), video_camera="top")
     save_video(result.frames, "episode_0.mp4")
 
@@ -23,10 +23,23 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from pointvla_jax.sim.env import AlohaSimEnv, Observation
+from pointvla_jax.sim.config import SimConfig
 from pointvla_jax.sim.execution import ExecutionConfig, LatencyExecutor, seam_metrics
+from pointvla_jax.sim.observation import Observation
 from pointvla_jax.sim.photo import PhotoCriterion, PhotoMonitor
 from pointvla_jax.sim.tasks import ACTION_DIM
+
+
+def make_env(config: SimConfig):
+    """The environment of `config.suite`: `env.AlohaSimEnv` or `metaworld_env.MetaWorldEnv` (both give the
+    episode loop reset / step / observe / render and an Observation)."""
+    if config.metaworld:
+        from pointvla_jax.sim.metaworld_env import MetaWorldEnv
+
+        return MetaWorldEnv(config)
+    from pointvla_jax.sim.env import AlohaSimEnv
+
+    return AlohaSimEnv(config)
 
 
 @runtime_checkable
@@ -35,7 +48,7 @@ class EpisodePolicy(Protocol):
         """Called before every episode with the episode's seed."""
 
     def act(self, observation: Observation) -> np.ndarray:
-        """A (T, 14) float joint-space action chunk; row 0 is for `observation.step`. Under the "rtc"
+        """A (T, A) float action chunk (gym-aloha: 14 joint targets; Meta-World: 4); row 0 is for `observation.step`. Under the "rtc"
         execution it is called as `act(observation, realtime=RealtimeChunking(...))` (robot units)."""
 
 
@@ -45,7 +58,7 @@ class EpisodeResult:
 
     Attributes:
       success: the task was solved (max reward reached); in the photo variant, the photo criterion.
-      stages_completed: the highest reward stage reached (0..4; gym-aloha's sub-steps).
+      stages_completed: the highest reward stage reached (0..4, gym-aloha's sub-steps; Meta-World 0 or 1).
       rewards: (length,) float32 reward of every executed step.
       length: control steps executed.
       num_queries: policy calls.
@@ -79,11 +92,11 @@ class EpisodeResult:
                 "empty_point_cloud_steps": int(self.empty_point_cloud_steps), **(self.smoothness or {})}
 
 
-def run_episode(env: AlohaSimEnv, policy: EpisodePolicy, seed: int, execution: ExecutionConfig | None = None,
+def run_episode(env, policy: EpisodePolicy, seed: int, execution: ExecutionConfig | None = None,
                 max_steps: int | None = None, stop_on_success: bool = True, video_camera: str | None = None,
                 video_size: tuple[int, int] = (240, 320), video_every: int = 1,
                 photo_criterion: PhotoCriterion | None = None) -> EpisodeResult:
-    """Runs one closed-loop episode of `policy` in `env`.
+    """Runs one closed-loop episode of `policy` in `env` (a `make_env` environment).
 
     Args:
       seed: the episode's seed (object poses, point sampling; passed to `policy.reset`).

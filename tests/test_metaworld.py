@@ -1,0 +1,176 @@
+"""Meta-World behind the episode loop (issue 36): configurations by seed, the depth camera's cloud against
+MuJoCo's own ray caster, the 9-D state, scripted-expert demonstrations, the episode's end, bad input, and
+(e2e) make_demos → train.py → eval.py on configs/metaworld.py:smoke.
+
+MuJoCo work runs in a spawned worker (tests/metaworld_workers.py); this process checks the data.
+"""
+
+import concurrent.futures
+import json
+import multiprocessing
+import os
+
+import metaworld_workers
+import numpy as np
+import pytest
+from command_helpers import REPO, command_runner
+
+from pointvla_jax.sim import metaworld_tasks
+from pointvla_jax.sim.config import SimConfig, Variant
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@pytest.fixture(scope="module")
+def sim():
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=300)
+
+
+def test_task_facts(sim):
+    groups = metaworld_tasks.DIFFICULTY_GROUPS
+    assert len(metaworld_tasks.TASK_NAMES) == 50 and {k: len(v) for k, v in groups.items()} == {
+        "easy": 28, "medium": 11, "hard": 6, "very_hard": 5}
+    assert len(metaworld_tasks.BENCHMARK_TASKS) == 22 and metaworld_tasks.difficulty("stick-pull") == "very_hard"
+    names = {name.removesuffix("-v3") for name in sim(metaworld_workers.metaworld_task_names)}
+    assert names == set(metaworld_tasks.TASK_NAMES)  # every task has an instruction, and no other name
+
+
+@pytest.mark.parametrize("name, message", [("pick-place-v3", "without the '-v3' suffix"),
+                                           ("pick_place", r"expected one of \['assembly'")])
+def test_unknown_task_lists_the_valid_ones(name, message):
+    with pytest.raises(ValueError, match=message):
+        metaworld_tasks.check_task(name)
+    with pytest.raises(ValueError, match="unknown Meta-World task"):
+        SimConfig(suite="metaworld", task=name, cameras=("corner2",), point_cloud_cameras=())
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(cameras=("top",)), r"unknown cameras \['top'\]; the metaworld scenes have \('topview', 'corner'"),
+    (dict(robot_filter="kinematic"), "9-D state holds no joint angles"),
+    (dict(episode_len=501), "ends every episode at 500 steps"),
+    (dict(variant=Variant("height", platform_height=0.05)), "standard scenes only"),
+    (dict(object_state=True), "never object poses"),
+    (dict(suite="isaac"), "SimConfig.suite: expected one of"),
+])
+def test_bad_metaworld_configs_are_named(changes, message):
+    with pytest.raises(ValueError, match=message):
+        metaworld_workers.config(**changes)
+
+
+def test_metaworld_config_facts():
+    config = metaworld_workers.config()
+    assert config.state_dim == 9 and config.action_dim == 4 and config.max_steps == 200 and config.control_hz == 80
+    assert config.instruction == "Pick up the puck and place it at the goal."
+    assert config.state_names[:3] == ("hand_x", "hand_y", "hand_z")
+
+
+def test_a_seed_fixes_the_configuration(sim):
+    out = sim(metaworld_workers.seeds_fix_configurations, "pick-place")
+    a, b, c = out["a"], out["b"], out["c"]
+    np.testing.assert_array_equal(a["objects"], b["objects"])
+    np.testing.assert_array_equal(a["goal"], b["goal"])
+    np.testing.assert_array_equal(a["image"], b["image"])  # the same scene renders the same pixels
+    assert np.abs(a["objects"][:3] - c["objects"][:3]).max() > 1e-3 or np.abs(a["goal"] - c["goal"]).max() > 1e-3
+    # The state is the hand and the finger sites (9-D, float32), read from the physics.
+    assert c["state"].shape == (9,) and c["state"].dtype == np.float32
+    np.testing.assert_allclose(c["state"], out["sites"], atol=1e-6)
+    assert min(out["camera_up_z"]) >= 0  # no fixed camera renders upside down (topview looks straight down)
+    np.testing.assert_allclose(out["corner2_position"], metaworld_tasks.DP3_CAMERA_POSITIONS["corner2"])
+
+
+def test_depth_cloud_agrees_with_mujocos_ray_caster(sim):
+    out = sim(metaworld_workers.depth_against_mujoco_rays, "shelf-place", 3)
+    assert len(out["ranges"]) > 500
+    hit = out["rays"] > 0
+    assert hit.mean() > 0.99
+    # metric depth + pinhole intrinsics + the camera's pose put each pixel's point where MuJoCo's ray meets a geom;
+    # a few silhouette pixels of the arm differ (the ray meets a collision mesh the rasteriser's pixel centre
+    # misses, or the reverse: 4 of 835 here)
+    error = np.abs(out["ranges"][hit] - out["rays"][hit])
+    assert np.median(error) < 1e-5 and np.mean(error < 1e-3) > 0.98
+    table = np.array([body == "tablelink" for body in out["geoms"]])
+    assert table.sum() > 100
+    assert np.abs(out["points"][table, 2]).max() < 1e-3  # every table point the camera sees lies on z = 0
+    cloud, mask = out["cloud"], out["mask"]
+    assert cloud.shape == (256, 3) and mask.all()  # the shelf, the block and the hand fill the crop
+    low, high = np.array(metaworld_tasks.DEFAULT_CROP_LOW), np.array(metaworld_tasks.DEFAULT_CROP_HIGH)
+    assert np.all(cloud >= low) and np.all(cloud <= high)  # cropped: no table plane
+
+
+def test_expert_demonstration_records_what_a_robot_sees(sim):
+    out = sim(metaworld_workers.expert_demonstration, "pick-place", 11)
+    episode, attempt = out["episode"], out["attempt"]
+    assert attempt["success"] and out["checked"]["success"]  # rendering changes nothing of the physics
+    length = len(episode["action"])
+    assert 10 < length < 200
+    assert episode["state"].shape == (length, 9) and episode["action"].shape == (length, 4)
+    assert np.abs(episode["action"]).max() <= 1.0  # clipped to the action box Meta-World executes
+    assert episode["images"]["corner2"].shape == (length, 64, 64, 3)
+    assert len(episode["point_cloud"]) == length and all(c.shape[1] == 3 for c in episode["point_cloud"])
+    assert episode["language_instruction"] == metaworld_tasks.INSTRUCTIONS["pick-place"]
+    assert episode["file_path"] == "sim://pick-place/standard/seed=11"
+
+
+def test_a_step_past_the_episode_never_reaches_metaworld(sim):
+    out = sim(metaworld_workers.steps_past_the_episode, 5)
+    assert "step 6 is past the episode's 5 steps" in out["error"]
+    assert out["metaworld_steps"] == 5
+
+
+def test_episode_loop_runs_a_metaworld_scene(sim):
+    out = sim(metaworld_workers.still_episode, 5_000_000, 12)
+    assert not out["success"] and out["length"] == 12 and out["num_queries"] == 2
+    assert out["frames"] == (12, 64, 64, 3)
+
+
+def test_make_demos_flags_are_checked_per_suite():
+    from pointvla_jax.sim.make_demos import parse_args
+
+    args = parse_args(["--suite", "metaworld", "--output", "/tmp/x"])
+    assert args.tasks == list(metaworld_tasks.BENCHMARK_TASKS) and args.cameras == ["corner2"]
+    assert args.robot_filter == "none" and args.num_points == 512 and args.sampling == "farthest"
+    assert parse_args(["--output", "/tmp/x"]).cameras == ["top", "left_wrist", "right_wrist"]  # gym-aloha's
+    for argv, message in ((["--tasks", "pick-place"], "unknown aloha task"),
+                          (["--suite", "metaworld", "--tasks", "pick-plate"], "unknown metaworld task"),
+                          (["--suite", "metaworld", "--variant", "height"], "standard scenes only")):
+        with pytest.raises(SystemExit):
+            parse_args([*argv, "--output", "/tmp/x"])
+
+
+def test_eval_scenes_of_metaworld():
+    from configs import metaworld
+
+    from pointvla_jax.eval.config import sim_scenes
+
+    config = metaworld.get_config()
+    scenes = sim_scenes(config, use_points=True, state_dim=9)
+    assert [s.name for s in scenes] == [f"{t}/standard" for t in metaworld_tasks.BENCHMARK_TASKS]
+    assert all(s.sim.metaworld and s.sim.num_points == 512 for s in scenes)
+    config.eval.sim.tasks = ("pick-place", "pick-plate")
+    with pytest.raises(ValueError, match=r"unknown metaworld tasks \['pick-plate'\]; expected some of"):
+        sim_scenes(config, use_points=True)
+    config.eval.sim.tasks = ("pick-place",)
+    config.eval.sim.cameras = {"corner2": "top"}
+    with pytest.raises(ValueError, match="not one of the metaworld scenes'"):
+        sim_scenes(config, use_points=True)
+
+
+@pytest.mark.e2e
+def test_demos_train_and_evaluate_end_to_end(tmp_path):
+    """configs/metaworld.py:base,smoke on make_demos' Meta-World demos, then its closed loop (1 episode)."""
+    run = command_runner(tmp_path)
+    run("-m", "pointvla_jax.sim.make_demos", "--suite", "metaworld", "--tasks", "pick-place",
+        "--episodes-per-task", "1", "--image-size", "48", "48", "--num-points", "64", "--output", str(tmp_path),
+        "--name", "demos")
+    demos = tmp_path / "demos" / "1.0.0"
+    summary = json.loads((demos / "demos_summary.json").read_text())
+    assert summary["suite"] == "metaworld" and summary["tasks"]["pick-place"]["episodes"] == 1
+    config = os.path.join(REPO, "configs", "metaworld.py") + ":base,smoke"
+    run("train.py", "--config", config, f"--config.workdir={tmp_path / 'train'}",
+        f"--config.data.datasets.main.path={demos}")
+    run("eval.py", "--config", config, f"--config.checkpoint={tmp_path / 'train' / 'export'}",
+        f"--config.output_dir={tmp_path / 'eval'}")
+    result = json.loads((tmp_path / "eval" / "sim.json").read_text())
+    episode, = result["scenes"]["pick-place/standard"]["episodes"]
+    assert result["complete"] and episode["length"] == 10 and episode["num_queries"] == 3  # 4 executed per chunk
