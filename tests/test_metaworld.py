@@ -124,7 +124,7 @@ def test_episode_loop_runs_a_metaworld_scene(sim):
     assert out["frames"] == (12, 64, 64, 3)
 
 
-def test_make_demos_flags_are_checked_per_suite():
+def test_make_demos_flags_are_checked_per_suite(capsys):
     from pointvla_jax.sim.make_demos import parse_args
 
     args = parse_args(["--suite", "metaworld", "--output", "/tmp/x"])
@@ -136,11 +136,11 @@ def test_make_demos_flags_are_checked_per_suite():
                           (["--suite", "metaworld", "--variant", "height"], "standard scenes only")):
         with pytest.raises(SystemExit):
             parse_args([*argv, "--output", "/tmp/x"])
+        assert message in capsys.readouterr().err
 
 
 def test_eval_scenes_of_metaworld():
     from configs import metaworld
-
     from pointvla_jax.eval.config import sim_scenes
 
     config = metaworld.get_config()

@@ -15,7 +15,8 @@ its `processor` and `data` sections say how observations reach the model.
   eval.policy_server  ws://HOST:PORT of a policy server (pointvla_jax.serve) to run the closed loop
                     through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
-  eval.sim.*        suite ("aloha" or "metaworld"), tasks, variants, platform_heights, platform_height_range (platform_height_modes,
+  eval.sim.*        suite ("aloha" or "metaworld"), tasks, variants, platform_heights, platform_height_range
+                    (platform_height_modes,
                     platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
                     depth_size, point_cloud_cameras, robot_filter, self_filter_margin, hold_last_point_cloud,
                     empty_point_cloud, object_state, max_steps, execution, execute_steps, query_every, decay,
@@ -223,7 +224,8 @@ def camera_map(config: ml_collections.ConfigDict) -> dict[str, str]:
         scene = mapping.get(camera, camera)
         if scene not in scene_cameras:
             raise ValueError(f"policy camera {camera!r} has no scene camera: {scene!r} is not one of the "
-                             f"{config.eval.sim.suite} scenes' {scene_cameras}; map it with --config.eval.sim.cameras.{camera}=SCENE_CAMERA")
+                             f"{config.eval.sim.suite} scenes' {scene_cameras}; map it with "
+                             f"--config.eval.sim.cameras.{camera}=SCENE_CAMERA")
         out[camera] = scene
     return out
 
@@ -285,7 +287,8 @@ def sim_scenes(config: ml_collections.ConfigDict, use_points: bool, state_dim: i
     cameras = tuple(dict.fromkeys(camera_map(config).values()))  # in order, each scene camera once
     if use_points and not sim.point_cloud_cameras:
         raise ValueError("the policy reads point clouds but config.eval.sim.point_cloud_cameras is empty")
-    common = dict(suite=sim.suite, cameras=cameras, image_size=tuple(sim.image_size), depth_size=tuple(sim.depth_size) or None,
+    common = dict(suite=sim.suite, cameras=cameras, image_size=tuple(sim.image_size),
+                  depth_size=tuple(sim.depth_size) or None,
                   point_cloud_cameras=tuple(sim.point_cloud_cameras) if use_points else (),
                   robot_filter=sim.robot_filter, self_filter_margin=float(sim.self_filter_margin),
                   hold_last_point_cloud=bool(sim.hold_last_point_cloud), empty_point_cloud=sim.empty_point_cloud,

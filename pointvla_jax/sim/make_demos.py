@@ -65,7 +65,8 @@ SUITE_DEFAULTS = {
                   crop_low=list(DEFAULT_CROP_LOW), crop_high=list(DEFAULT_CROP_HIGH), robot_filter="kinematic"),
     "metaworld": dict(tasks=list(metaworld_tasks.BENCHMARK_TASKS), cameras=["corner2"], image_size=[128, 128],
                       point_cloud_cameras=["corner2"], num_points=512, sampling="farthest",
-                      crop_low=list(metaworld_tasks.DEFAULT_CROP_LOW), crop_high=list(metaworld_tasks.DEFAULT_CROP_HIGH),
+                      crop_low=list(metaworld_tasks.DEFAULT_CROP_LOW),
+                      crop_high=list(metaworld_tasks.DEFAULT_CROP_HIGH),
                       robot_filter="none"),
 }
 
@@ -232,7 +233,8 @@ def main(argv=None) -> int:
                           platform_margin=args.platform_margin, platform_height_modes=args.platform_height_modes,
                           platform_height_jitter=args.platform_height_jitter, pick_slide=args.pick_slide)
         depth_size = tuple(args.depth_size) if args.depth_size is not None else None
-        configs = [SimConfig(suite=args.suite, task=task, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
+        configs = [SimConfig(suite=args.suite, task=task, cameras=tuple(args.cameras),
+                             image_size=tuple(args.image_size),
                              depth_size=depth_size,
                              point_cloud_cameras=tuple(args.point_cloud_cameras), num_points=args.num_points,
                              point_dim=args.point_dim, sampling=args.sampling, crop_low=tuple(args.crop_low),

@@ -48,8 +48,9 @@ class EpisodePolicy(Protocol):
         """Called before every episode with the episode's seed."""
 
     def act(self, observation: Observation) -> np.ndarray:
-        """A (T, A) float action chunk (gym-aloha: 14 joint targets; Meta-World: 4); row 0 is for `observation.step`. Under the "rtc"
-        execution it is called as `act(observation, realtime=RealtimeChunking(...))` (robot units)."""
+        """A (T, A) float action chunk (gym-aloha: 14 joint targets; Meta-World: 4); row 0 is for
+        `observation.step`. Under the "rtc" execution it is called as `act(observation,
+        realtime=RealtimeChunking(...))` (robot units)."""
 
 
 @dataclasses.dataclass
