@@ -25,7 +25,8 @@ EVAL_REQUIRED = ("checkpoint", "num_episodes", "output_dir", "eval")
 CONFIGS = [("tiny", None), ("dexvla_2d", None), ("pointvla", "/ckpt/dexvla"), ("sim_2d", None),
            ("sim_pointvla", "/ckpt/sim_2d"), ("sim_pointvla", "/ckpt/sim_2d,top,control"), ("sim_state", None),
            ("sim_2d", "insertion"), ("sim_pointvla", "/ckpt/sim_2d_insertion,insertion,control"),
-           ("sim_state", "insertion")]
+           ("sim_state", "insertion"), ("metaworld", "base"), ("metaworld", "/ckpt/mw_base"),
+           ("metaworld", "/ckpt/mw_base,control")]
 
 
 @pytest.mark.parametrize("name, arg", CONFIGS)

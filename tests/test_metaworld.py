@@ -174,3 +174,20 @@ def test_demos_train_and_evaluate_end_to_end(tmp_path):
     result = json.loads((tmp_path / "eval" / "sim.json").read_text())
     episode, = result["scenes"]["pick-place/standard"]["episodes"]
     assert result["complete"] and episode["length"] == 10 and episode["num_queries"] == 3  # 4 executed per chunk
+
+
+def test_arms_differ_only_by_the_point_branch_and_base_is_from_scratch():
+    from configs import metaworld
+
+    point, control, base = (metaworld.get_config(arg) for arg in (None, "control", "base"))
+    assert point.init_checkpoint == control.init_checkpoint == metaworld.DEFAULT_INIT_CHECKPOINT
+    assert point.model.expert.inject_blocks == metaworld.INJECT_BLOCKS and control.model.expert.inject_blocks == ()
+    assert point.freeze.trainable == ("expert/injector/*", "expert/final_layer/*")
+    assert control.freeze.trainable == ("expert/final_layer/*",) and point.freeze.frozen == control.freeze.frozen
+    same = ("num_steps", "batch_size", "optimizer", "data", "processor", "num_episodes")
+    assert {key for key in same if point[key] != control[key]} == set()
+    assert point.eval.sim == control.eval.sim and point.data.datasets.main.path == metaworld.FEWSHOT_DEMOS
+    assert base.init_checkpoint == "" and base.freeze == "none" and base.model.expert.inject_blocks == ()
+    assert base.data.datasets.main.path == metaworld.BASE_DEMOS and base.workdir != point.workdir
+    assert base.model.vlm == point.model.vlm and base.model.expert.depth == point.model.expert.depth
+    assert point.eval.sim.first_seed // 50 > 900_000 // 50  # no evaluated configuration is a demo's
