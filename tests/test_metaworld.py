@@ -191,3 +191,39 @@ def test_arms_differ_only_by_the_point_branch_and_base_is_from_scratch():
     assert base.data.datasets.main.path == metaworld.BASE_DEMOS and base.workdir != point.workdir
     assert base.model.vlm == point.model.vlm and base.model.expert.depth == point.model.expert.depth
     assert point.eval.sim.first_seed // 50 > 900_000 // 50  # no evaluated configuration is a demo's
+
+
+def _sim_json(path, successes: dict[str, list[bool]], seeds) -> str:
+    scenes = {f"{task}/standard": {"task": task, "variant": "standard", "success_rate": float(np.mean(wins)),
+                                   "average_stages_completed": float(np.mean(wins)), "average_length": 100.0,
+                                   "episodes": [{"seed": s, "success": w, "stages_completed": int(w), "length": 100}
+                                                for s, w in zip(seeds, wins)]}
+              for task, wins in successes.items()}
+    path.mkdir()
+    (path / "sim.json").write_text(json.dumps({"mode": "sim", "complete": True, "seeds": list(seeds),
+                                               "uses_point_cloud": True, "scenes": scenes}))
+    return str(path)
+
+
+def test_benchmark_table_groups_tasks_and_pairs_all_episodes(tmp_path, capsys):
+    from pointvla_jax.eval.benchmark_table import main
+
+    seeds = [5_000_000 + i for i in range(4)]
+    control = _sim_json(tmp_path / "control", {"push": [True, False, False, False], "pick-place": [False] * 4,
+                                               "soccer": [True, True, False, False]}, seeds)
+    point = _sim_json(tmp_path / "point", {"push": [True, True, True, False], "pick-place": [True, True, False, False],
+                                           "soccer": [False, True, True, False]}, seeds)
+    main([f"control={control}", f"PointVLA={point}", "--output_dir", str(tmp_path / "table")])
+    table = json.loads((tmp_path / "table" / "benchmark.json").read_text())
+    assert table["groups"]["hard"]["tasks"] == ["push", "pick-place"]
+    assert table["groups"]["hard"]["PointVLA"] == pytest.approx(100 * (3 / 4 + 2 / 4) / 2)
+    assert table["groups"]["medium"]["control"] == pytest.approx(50.0)
+    every = table["paired"]["PointVLA"]["all"]
+    assert (every["both"], every["only_reference"], every["only_model"], every["neither"]) == (2, 1, 5, 4)
+    assert every["p_value"] == pytest.approx(2 * (1 + 6) / 2**6)  # exact McNemar on 1 against 5
+    assert table["published"]["DP3"]["medium"] == 61.6
+    assert (tmp_path / "table" / "benchmark.png").stat().st_size > 0 and "| push | hard |" in capsys.readouterr().out
+    aloha = _sim_json(tmp_path / "aloha", {"transfer_cube": [True] * 4}, seeds)
+    with pytest.raises(SystemExit):
+        main([f"a={aloha}", "--output_dir", str(tmp_path / "t2")])
+    assert "not Meta-World tasks" in capsys.readouterr().err
