@@ -43,7 +43,6 @@ def _median_ms(fn, repeats: int) -> float:
 
 def bench_task(task: str, episodes: int, steps: int) -> dict:
     from configs import metaworld
-
     from pointvla_jax.eval.config import sim_scenes
     from pointvla_jax.sim.demos import MetaWorldDemoRecorder
 
@@ -78,7 +77,6 @@ def bench_task(task: str, episodes: int, steps: int) -> dict:
 
 def bench_eval(export: str, control: bool, tasks, episodes: int) -> dict:
     from configs import metaworld
-
     from pointvla_jax.eval.closed_loop import run_scenes
     from pointvla_jax.eval.config import camera_map, sim_scenes
     from pointvla_jax.eval.policy import VLAPolicy, load_for_eval
@@ -117,8 +115,8 @@ def main(argv=None) -> None:
     for task in args.tasks:
         out = bench_task(task, args.episodes, args.steps)
         result["tasks"][task] = out
-        print(f"{task:18s} step {out['step_ms']:.2f} ms ({out['steps_per_s']:.0f}/s)  observe {out['observe_ms']:.1f} ms"
-              f" (rgb {out['rgb_ms']:.1f}, depth {out['depth_ms']:.1f}, cloud {out['pipeline_ms']:.1f})  demos "
+        print(f"{task:18s} step {out['step_ms']:.2f} ms ({out['steps_per_s']:.0f}/s)  "
+              f"observe {out['observe_ms']:.1f} ms (rgb {out['rgb_ms']:.1f}, depth {out['depth_ms']:.1f}, cloud {out['pipeline_ms']:.1f})  demos "
               f"{out['demo_episodes_per_min']:.1f}/min ({out['demos_kept']}/{out['demo_attempts']} kept, "
               f"{out['demo_mean_length']:.0f} steps)")
     if args.export:
