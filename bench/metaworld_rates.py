@@ -116,9 +116,9 @@ def main(argv=None) -> None:
         out = bench_task(task, args.episodes, args.steps)
         result["tasks"][task] = out
         print(f"{task:18s} step {out['step_ms']:.2f} ms ({out['steps_per_s']:.0f}/s)  "
-              f"observe {out['observe_ms']:.1f} ms (rgb {out['rgb_ms']:.1f}, depth {out['depth_ms']:.1f}, cloud {out['pipeline_ms']:.1f})  demos "
-              f"{out['demo_episodes_per_min']:.1f}/min ({out['demos_kept']}/{out['demo_attempts']} kept, "
-              f"{out['demo_mean_length']:.0f} steps)")
+              f"observe {out['observe_ms']:.1f} ms (rgb {out['rgb_ms']:.1f}, depth {out['depth_ms']:.1f}, "
+              f"cloud {out['pipeline_ms']:.1f})  demos {out['demo_episodes_per_min']:.1f}/min "
+              f"({out['demos_kept']}/{out['demo_attempts']} kept, {out['demo_mean_length']:.0f} steps)")
     if args.export:
         out = bench_eval(args.export, args.control, args.tasks, args.episodes)
         result["evaluation"] = out
