@@ -30,7 +30,7 @@ layer alone, the same steps, batch and optimizer, on the same 10 demos per task.
 
 import ml_collections
 
-from configs import sim_2d
+from configs import sim_2d, sim_height
 from pointvla_jax.cli.config import parse_config_arg
 from pointvla_jax.sim import metaworld_tasks
 
@@ -44,7 +44,7 @@ DEFAULT_INIT_CHECKPOINT = "/tmp/pointvla_mw_base/export"
 FIRST_TEST_SEED = 5_000_000
 BASE_STEPS = 6000
 ARM_STEPS = 4000
-INJECT_BLOCKS = (1, 2, 3, 4, 5)
+INJECT_BLOCKS = sim_height.INJECT_BLOCKS  # blocks 1-5 of 8, the height recipe's
 
 
 def get_config(arg=None):
@@ -78,10 +78,7 @@ def get_config(arg=None):
     points.crop_low, points.crop_high = metaworld_tasks.DEFAULT_CROP_LOW, metaworld_tasks.DEFAULT_CROP_HIGH
     config.data.normalization.state = "min_max"
 
-    config.model.expert.inject_blocks = INJECT_BLOCKS
-    del config["freeze"]  # a string in sim_2d ("none"); a section here
-    config.freeze = ml_collections.ConfigDict({"frozen": ("*",),
-                                               "trainable": ("expert/injector/*", "expert/final_layer/*")})
+    sim_height.apply_paper_recipe(config, INJECT_BLOCKS)
 
     sim = config.eval.sim
     sim.suite = "metaworld"
@@ -123,18 +120,11 @@ def get_config(arg=None):
 def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
     config.workdir += "_smoke"
     config.output_dir += "_smoke"
-    config.num_steps, config.batch_size, config.log_every = 2, 2, 1
-    config.checkpoint_every, config.eval_every, config.export.every = 2, 0, 0
-    config.data.val_fraction = 0.0
-    config.data.shuffle_buffer_size = 64
+    sim_2d.shrink_for_smoke_test(config, steps=2, horizon=8)
     config.data.point_cloud.num_points = 64
     config.optimizer.warmup_steps = 1
-    config.model.vlm.text.num_hidden_layers, config.model.vlm.vision.depth = 1, 1
-    expert = config.model.expert
-    expert.depth, expert.width, expert.num_heads, expert.horizon = 2, 64, 4, 8
-    expert.combine_hidden_dim = 64
-    if expert.inject_blocks:
-        expert.inject_blocks = (1,)
+    if config.model.expert.inject_blocks:
+        config.model.expert.inject_blocks = (1,)
     config.processor.camera_sizes = ml_collections.ConfigDict({CAMERA: (56, 56)})
     sim = config.eval.sim
     sim.tasks = ("pick-place",)

@@ -137,18 +137,24 @@ def _switch_to_insertion(config: ml_collections.ConfigDict) -> None:
     config.eval.sim.variants = ("standard",)
 
 
-def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
-    config.workdir = "/tmp/pointvla_sim_smoke"
-    config.num_steps, config.batch_size, config.log_every = 3, 2, 1
-    config.checkpoint_every, config.eval_every = 3, 0
+def shrink_for_smoke_test(config: ml_collections.ConfigDict, steps: int = 3, horizon: int = 10) -> None:
+    """The CI-sized model and run of a sim config: a one-layer VLM with one vision block, a 2-block 64-wide
+    expert with `horizon`, batch 2, `steps` steps, no validation split, no learning-curve exports."""
+    config.num_steps, config.batch_size, config.log_every = steps, 2, 1
+    config.checkpoint_every, config.eval_every = steps, 0
     config.export.every = 0
     config.data.val_fraction = 0.0
-    config.data.point_cloud.num_points = 256
     config.data.shuffle_buffer_size = 64
     config.model.vlm.text.num_hidden_layers, config.model.vlm.vision.depth = 1, 1
     expert = config.model.expert
-    expert.depth, expert.width, expert.num_heads, expert.horizon = 2, 64, 4, 10
+    expert.depth, expert.width, expert.num_heads, expert.horizon = 2, 64, 4, horizon
     expert.combine_hidden_dim = 64
+
+
+def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
+    config.workdir = "/tmp/pointvla_sim_smoke"
+    shrink_for_smoke_test(config)
+    config.data.point_cloud.num_points = 256
     config.processor.camera_sizes = ml_collections.ConfigDict({"top": (56, 56)})
     config.eval.sim.image_size = (48, 64)
     config.eval.sim.tasks = ("transfer_cube",)

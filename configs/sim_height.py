@@ -93,6 +93,15 @@ FIRST_TEST_SEED = 4_300_000
 INJECT_BLOCKS = (1, 2, 3, 4, 5)
 
 
+def apply_paper_recipe(config: ml_collections.ConfigDict, inject_blocks=INJECT_BLOCKS) -> None:
+    """The paper's recipe on a sim_2d-style config: nothing of the pre-trained model trains but the expert's final
+    layer, beside the point encoder and the injectors into `inject_blocks`."""
+    config.model.expert.inject_blocks = tuple(inject_blocks)
+    del config["freeze"]  # a string in sim_2d ("none"); a section here
+    config.freeze = ml_collections.ConfigDict({"frozen": ("*",),
+                                               "trainable": ("expert/injector/*", "expert/final_layer/*")})
+
+
 def get_config(arg=None):
     """`configs/sim_height.py[:EXPORT][,OPTION...]`, OPTIONS (comma-separated, any order):
 
@@ -125,11 +134,7 @@ def get_config(arg=None):
 
     config.data.point_cloud.num_points = 256
     config.data.point_cloud.sampling = "farthest"
-    config.model.expert.inject_blocks = INJECT_BLOCKS
-    # The paper's recipe: nothing of the pre-trained model trains but the expert's final layer.
-    del config["freeze"]  # a string in sim_2d ("none"); a section here
-    config.freeze = ml_collections.ConfigDict({"frozen": ("*",),
-                                               "trainable": ("expert/injector/*", "expert/final_layer/*")})
+    apply_paper_recipe(config)
 
     sim = config.eval.sim
     sim.variants = ("height_range",)
