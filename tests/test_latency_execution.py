@@ -151,3 +151,16 @@ def test_zero_delay_is_todays_executor(config):
             reference.add_chunk(step, chunk)
         np.testing.assert_allclose(ours.action(step)[0], reference.action(step), rtol=1e-12, atol=0)
     assert ours.waiting_steps == 0
+
+
+def test_ensemble_mean_is_acts_weighted_mean_and_exact_when_predictions_agree():
+    from pointvla_jax.sim.execution import ensemble_mean
+
+    rng = np.random.default_rng(0)
+    predictions = rng.normal(size=(7, 14)).astype(np.float32)
+    weights = np.exp(-0.01 * np.arange(7))
+    np.testing.assert_allclose(ensemble_mean(predictions, 0.01), weights @ predictions / weights.sum(), rtol=1e-12)
+    same = np.repeat(predictions[:1], 7, axis=0)
+    naive = weights @ same.astype(np.float64) / weights.sum()
+    assert np.array_equal(ensemble_mean(same, 0.01), predictions[0].astype(np.float64))
+    assert not np.array_equal(naive, predictions[0])  # the plain formula rounds: a replay would drift

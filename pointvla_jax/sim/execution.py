@@ -43,6 +43,15 @@ def checked_chunk(step: int, chunk) -> np.ndarray:
     return chunk
 
 
+def ensemble_mean(predictions: np.ndarray, decay: float) -> np.ndarray:
+    """ACT's temporal ensemble of (P, A) predictions for one step, oldest first: their mean weighted by
+    exp(-decay * i), (A,) float64. Taken as the oldest plus the weighted mean of the others' differences from it,
+    so that predictions that agree give that prediction exactly (a replayed demo's actions bit for bit)."""
+    weights = np.exp(-decay * np.arange(len(predictions)))
+    predictions = np.asarray(predictions, np.float64)
+    return predictions[0] + weights @ (predictions - predictions[0]) / weights.sum()
+
+
 @dataclasses.dataclass(frozen=True)
 class ExecutionConfig:
     mode: str = "chunk"
@@ -118,9 +127,7 @@ class ActionExecutor:
         if self.config.mode == "chunk":
             start, chunk = live[-1]
             return chunk[step - start]
-        predictions = np.stack([chunk[step - start] for start, chunk in live])
-        weights = np.exp(-self.config.decay * np.arange(len(live)))
-        return weights @ predictions / weights.sum()
+        return ensemble_mean(np.stack([chunk[step - start] for start, chunk in live]), self.config.decay)
 
 
 @dataclasses.dataclass
@@ -214,9 +221,7 @@ class LatencyExecutor:
             self.waiting_steps += 1
             return self._last_action, -1
         if self.config.mode == "temporal_ensemble":
-            predictions = np.stack([c.actions[step - c.origin] for c in live])
-            weights = np.exp(-self.config.decay * np.arange(len(live)))
-            action = weights @ predictions / weights.sum()
+            action = ensemble_mean(np.stack([c.actions[step - c.origin] for c in live]), self.config.decay)
         else:
             action = live[-1].actions[step - live[-1].origin]
         self._last_action = action

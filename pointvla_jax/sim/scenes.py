@@ -119,7 +119,7 @@ def _replace_by_photos(spec: mujoco.MjSpec, task: TaskSpec, variant: Variant) ->
                          rgb1=rgb, rgb2=rgb, markrgb=rgb * 0.6, width=64, height=64)
         spec.add_material(name=f"{obj}_photo_material", textures=["", f"{obj}_photo_texture"])
         for geom in geoms:
-            spec.delete(geom)
+            geom.delete()  # mujoco 3.3.0's MjSpec API (the sim extra's pin); later releases moved it to spec.delete
         body = spec.body(obj)
         body.add_geom(name=photo_geom(obj), type=mujoco.mjtGeom.mjGEOM_BOX,
                       size=[*half, variant.photo_thickness / 2], material=f"{obj}_photo_material",
