@@ -16,8 +16,7 @@ its `processor` and `data` sections say how observations reach the model.
                     through instead of loading `checkpoint` ("": in process)
   eval.offline.*    split, max_batches (0: all), frame_stride (every k-th step of an episode)
   eval.sim.*        suite ("aloha" or "metaworld"), tasks, variants, platform_heights, platform_height_range
-                    (platform_height_modes,
-                    platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
+                    (platform_height_modes, platform_height_jitter, platform_margin, pick_slide), cameras, image_size,
                     depth_size, point_cloud_cameras, robot_filter, self_filter_margin, hold_last_point_cloud,
                     empty_point_cloud, object_state, max_steps, execution, execute_steps, query_every, decay,
                     first_seed, video, ...
@@ -192,27 +191,37 @@ def check_prompts_fit(config: ml_collections.ConfigDict) -> None:
                 f"over config.processor.max_length={config.processor.max_length}; pass "
                 f"--config.processor.max_length={length} or leave {task!r} out of --config.eval.sim.tasks")
 
-def suite_instructions(suite: str) -> dict[str, str]:
-    """{task: instruction} of a simulation suite ("aloha" or "metaworld")."""
-    from pointvla_jax.sim import metaworld_tasks
+
+def _check_suite(suite: str) -> None:
     from pointvla_jax.sim.config import SUITES
-    from pointvla_jax.sim.tasks import TASKS
 
     if suite not in SUITES:
         raise ValueError(f"config.eval.sim.suite: expected one of {SUITES}, got {suite!r}")
+
+
+def suite_instructions(suite: str) -> dict[str, str]:
+    """{task: instruction} of a simulation suite ("aloha" or "metaworld")."""
+    from pointvla_jax.sim import metaworld_tasks
+    from pointvla_jax.sim.tasks import TASKS
+
+    _check_suite(suite)
     if suite == "metaworld":
         return dict(metaworld_tasks.INSTRUCTIONS)
     return {name: task.instruction for name, task in TASKS.items()}
 
 
-def camera_map(config: ml_collections.ConfigDict) -> dict[str, str]:
-    """Policy camera (the processor's, in its order) → scene camera that renders it."""
+def suite_cameras(suite: str) -> tuple[str, ...]:
+    """The scene cameras of a simulation suite."""
     from pointvla_jax.sim import metaworld_tasks
     from pointvla_jax.sim.config import SCENE_CAMERAS
 
-    suite_instructions(config.eval.sim.suite)  # checks the suite
-    scene_cameras = metaworld_tasks.CAMERAS if config.eval.sim.suite == "metaworld" else SCENE_CAMERAS
+    _check_suite(suite)
+    return metaworld_tasks.CAMERAS if suite == "metaworld" else SCENE_CAMERAS
 
+
+def camera_map(config: ml_collections.ConfigDict) -> dict[str, str]:
+    """Policy camera (the processor's, in its order) → scene camera that renders it."""
+    scene_cameras = suite_cameras(config.eval.sim.suite)
     mapping = dict(config.eval.sim.cameras.items())
     policy_cameras = list(config.processor.camera_sizes)
     unknown = sorted(set(mapping) - set(policy_cameras))
