@@ -229,7 +229,7 @@ def test_bad_evaluation_inputs(tmp_path):
     from pointvla_jax.eval.config import camera_map, sim_scenes, validate_eval_config
     from pointvla_jax.eval.policy import VLAPolicy
 
-    with pytest.raises(ValueError, match="unknown tasks \\['fold_towel'\\]"):
+    with pytest.raises(ValueError, match="unknown aloha tasks \\['fold_towel'\\]"):
         sim_scenes(_tiny(tasks=("fold_towel",)), use_points=True)
     with pytest.raises(ValueError, match="unknown variant 'mirror'"):
         sim_scenes(_tiny(variants=("standard", "mirror")), use_points=False)
