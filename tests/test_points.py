@@ -163,6 +163,23 @@ def test_farthest_point_kernel_picks_the_textbook_indices(cloud):
                                       textbook_farthest(xyz, count, start))
 
 
+@pytest.mark.parametrize("size", [1, 7, 31, 32, 33, 255, 256, 257, 2049, 16385])
+def test_farthest_point_kernel_at_the_edges_of_its_boxes(size):
+    """Clouds one short of, exactly at and one past a leaf (32 points), a group (256), a block (2048) and a chunk
+    (16384), whose coordinates take few values (ties everywhere, duplicate points), picking one, all (where the
+    oracle is quick) or 300 points."""
+    rng = np.random.default_rng(size)
+    xyz = (rng.integers(-3, 4, (size, 3)) * 0.25).astype(np.float32)
+    xyz[rng.random(size) < 0.5] = xyz[0]  # half of them on one point
+    for count in sorted({1, min(size, 300), size if size <= 2049 else 300}):
+        for start in (0, size - 1):
+            np.testing.assert_array_equal(farthest_point_indices_from(xyz, count, start),
+                                          textbook_farthest(xyz, count, start))
+    spread = rng.normal(size=(size, 3)).astype(np.float32)  # and distinct points, far apart and near
+    np.testing.assert_array_equal(farthest_point_indices_from(spread, min(size, 300), size // 2),
+                                  textbook_farthest(spread, min(size, 300), size // 2))
+
+
 def test_farthest_point_kernel_at_the_pipeline_size():
     # 4096 raw points cropped to a box (~2370 left), 1024 picked: the benchmark's case.
     raw = np.random.default_rng(6).uniform(-1.2, 1.2, (4096, 3)).astype(np.float32)
