@@ -216,23 +216,27 @@ def test_voxel_downsample_matches_the_reference(point_dim):
     np.testing.assert_allclose(pipeline.fused_cloud(depth, rgb=rgb), voxel_reference(raw, 0.01, LOW), atol=1e-6)
 
 
-def test_the_self_filter_step(arm_spec):
-    """fused_cloud with a self-filter = the cropped cloud without the points `near_robot` marks at the state."""
+@pytest.mark.parametrize("point_dim", [3, 6])
+def test_the_self_filter_step(arm_spec, point_dim):
+    """fused_cloud with a self-filter = the cropped cloud without the points `near_robot` marks at the state (the
+    pipeline drops them in place, colours with their points)."""
     cams = cameras()
     depth = frames(cams, seed=8)
-    pipeline = DepthPipeline(cams, LOW, HIGH, 256, self_filter=arm_spec)
-    cloud = reference_cloud(cams, depth)
+    rgb = {c.name: np.random.default_rng(9).integers(0, 256, (*c.shape, 3)).astype(np.uint8) for c in cams}
+    pipeline = DepthPipeline(cams, LOW, HIGH, 256, point_dim=point_dim, self_filter=arm_spec)
+    cloud = reference_cloud(cams, depth, rgb if point_dim == 6 else None)
     near = robot_self_filter(arm_spec).near_robot(cloud, STATE)
     assert 0 < near.sum() < len(cloud)
-    np.testing.assert_array_equal(pipeline.fused_cloud(depth, STATE), cloud[~near])
-    points, mask = pipeline(depth, STATE, seed=2)
-    np.testing.assert_array_equal(points, preprocess_point_cloud(cloud[~near], LOW, HIGH, 256, 3, "farthest", 2)[0])
+    np.testing.assert_array_equal(pipeline.fused_cloud(depth, STATE, rgb), cloud[~near])
+    points, mask = pipeline(depth, STATE, rgb, seed=2)
+    np.testing.assert_array_equal(points, preprocess_point_cloud(cloud[~near], LOW, HIGH, 256, point_dim, "farthest",
+                                                                 2)[0])
     with pytest.raises(DepthFrameError, match=r"needs the robot's joint state \(4 values\)"):
-        pipeline(depth)
+        pipeline(depth, rgb=rgb)
     for state in (STATE[:3], np.r_[STATE, 0.0]):
         with pytest.raises(SelfFilterError, match=r"depth: joint state: the self-filter reads a joint state of shape "
                                                   r"\(4,\)"):
-            pipeline(depth, state)
+            pipeline(depth, state, rgb)
 
 
 def test_a_wrong_joint_state_is_an_error_even_when_the_frame_is_empty(arm_spec):

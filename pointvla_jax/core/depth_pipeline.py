@@ -191,7 +191,8 @@ class DepthPipeline:
         else:
             cloud = xyz[:total]
         if self.self_filter is not None and len(cloud):
-            cloud = cloud[~robot.near_robot(cloud, state)]
+            # In place: the cloud is this call's own buffer (numpy's boolean row index of (M, 3) costs 5-10x this).
+            cloud = cloud[:_drop_rows(cloud, robot.near_robot(cloud, state))]
         if self.voxel_size > 0 and len(cloud):
             cloud = voxel_downsample(cloud, self.voxel_size, low)
         return cloud
@@ -394,6 +395,21 @@ def _voxel_centroids(points, origin, size):
     return centroids, True
 
 
+_FLOAT32_MAX = np.float32(np.finfo(np.float32).max)
+
+
+@numba.njit(nogil=True, cache=True)
+def _drop_rows(points, drop):
+    """Moves the rows of points (M, C) where drop (M,) bool is False to its front, in order; returns their count."""
+    kept = 0
+    for p in range(points.shape[0]):
+        if not drop[p]:
+            for c in range(points.shape[1]):
+                points[kept, c] = points[p, c]
+            kept += 1
+    return kept
+
+
 @numba.njit(nogil=True, cache=True)
 def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, high, xyz, pixels, start):
     """Steps 1-2 for one camera in one pass: returns (points written, any pixel measured, nearest measured
@@ -409,7 +425,7 @@ def _deproject_and_crop(frame, scale, min_depth, max_depth, origin, rays, low, h
         z = np.float32(frame[i]) * scale
         if not z > 0:  # 0 is no measurement; NaN fails the comparison too
             continue
-        if z == np.inf:
+        if z > _FLOAT32_MAX:  # inf (this loop with z == inf instead took twice as long)
             continue
         measured = True
         nearest = min(nearest, z)
