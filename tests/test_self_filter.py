@@ -14,6 +14,8 @@ from pointvla_jax.core.self_filter import (
     RobotSelfFilter,
     SelfFilterError,
     SelfFilterSpec,
+    _near_binned_kernel,
+    _near_kernel,
 )
 
 mujoco = pytest.importorskip("mujoco")
@@ -137,6 +139,23 @@ def test_points_within_the_margin_are_dropped_and_far_ones_kept(robot, oracle):
     # the band between is where the grid decides; most of it goes
     band = ~inside & ~beyond
     assert band.sum() > 50 and near[band].mean() > 0.3
+
+
+def test_the_binned_query_tests_every_geom_that_could_hold_a_point(robot, oracle):
+    """The binned kernel (`near_robot` up to 64 geoms) marks exactly the points the kernel that tries every geom
+    on every point marks: around the geoms, on their cell boundaries, and far away."""
+    rng = np.random.default_rng(4)
+    around = oracle.around_geoms(2000, 0.05, seed=3)
+    snapped = np.round(around / CELL) * CELL  # on the grid lines of geoms with axis-aligned frames
+    far = rng.uniform(-2, 2, (2000, 3))
+    points = np.concatenate([around, snapped, far]).astype(np.float32)
+    positions, rotations = robot.geom_poses(STATE)
+    grids = robot._grids
+    args = (positions.astype(np.float32), rotations.astype(np.float32), grids.local_low, grids.dims, grids.offsets,
+            grids.cells, grids.radius, np.float32(CELL))
+    near = _near_binned_kernel(points, *args)
+    assert 0.1 < near.mean() < 0.9
+    np.testing.assert_array_equal(near, _near_kernel(points, *args))
 
 
 def test_the_table_and_the_cube_are_kept(robot, oracle):

@@ -337,11 +337,12 @@ def _voxel_centroids(points, origin, size):
     voxels numbered by their first point (a dense grid over the keys' extent, or an open-addressing table of
     the codes); float64 sums in point order divided by the counts, as float32."""
     m, channels = points.shape
+    # np.floor is one instruction, math.floor a call of libm's floorf: the same integers.
     low = np.full(3, np.iinfo(np.int64).max, np.int64)
     high = np.full(3, np.iinfo(np.int64).min, np.int64)
     for p in range(m):
         for a in range(3):
-            key = math.floor((points[p, a] - origin[a]) / size)
+            key = int(np.floor((points[p, a] - origin[a]) / size))
             low[a], high[a] = min(low[a], key), max(high[a], key)
     dims = high - low + 1
     cells = np.float64(dims[0]) * np.float64(dims[1]) * np.float64(dims[2])
@@ -352,9 +353,9 @@ def _voxel_centroids(points, origin, size):
     if cells <= max(DENSE_VOXEL_CELLS, 4 * m):
         number = np.full(dims[0] * dims[1] * dims[2], -1, np.int64)
         for p in range(m):
-            k0 = math.floor((points[p, 0] - origin[0]) / size) - low[0]
-            k1 = math.floor((points[p, 1] - origin[1]) / size) - low[1]
-            k2 = math.floor((points[p, 2] - origin[2]) / size) - low[2]
+            k0 = int(np.floor((points[p, 0] - origin[0]) / size)) - low[0]
+            k1 = int(np.floor((points[p, 1] - origin[1]) / size)) - low[1]
+            k2 = int(np.floor((points[p, 2] - origin[2]) / size)) - low[2]
             code = (k0 * dims[1] + k1) * dims[2] + k2
             if number[code] < 0:
                 number[code] = count
@@ -369,9 +370,9 @@ def _voxel_centroids(points, origin, size):
         table_voxel = np.empty(1 << bits, np.int64)
         shift = np.uint64(64 - bits)
         for p in range(m):
-            k0 = math.floor((points[p, 0] - origin[0]) / size) - low[0]
-            k1 = math.floor((points[p, 1] - origin[1]) / size) - low[1]
-            k2 = math.floor((points[p, 2] - origin[2]) / size) - low[2]
+            k0 = int(np.floor((points[p, 0] - origin[0]) / size)) - low[0]
+            k1 = int(np.floor((points[p, 1] - origin[1]) / size)) - low[1]
+            k2 = int(np.floor((points[p, 2] - origin[2]) / size)) - low[2]
             code = (k0 * dims[1] + k1) * dims[2] + k2
             slot = np.int64((np.uint64(code) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
             while table_code[slot] != code and table_code[slot] != -1:

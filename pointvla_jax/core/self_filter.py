@@ -385,9 +385,9 @@ def _near_kernel(xyz, positions, rotations, local_low, dims, offsets, cells, rad
             lx = rotations[g, 0, 0] * dx + rotations[g, 1, 0] * dy + rotations[g, 2, 0] * dz
             ly = rotations[g, 0, 1] * dx + rotations[g, 1, 1] * dy + rotations[g, 2, 1] * dz
             lz = rotations[g, 0, 2] * dx + rotations[g, 1, 2] * dy + rotations[g, 2, 2] * dz
-            i = int(math.floor((lx - local_low[g, 0]) / cell))
-            j = int(math.floor((ly - local_low[g, 1]) / cell))
-            k = int(math.floor((lz - local_low[g, 2]) / cell))
+            i = int(np.floor((lx - local_low[g, 0]) / cell))
+            j = int(np.floor((ly - local_low[g, 1]) / cell))
+            k = int(np.floor((lz - local_low[g, 2]) / cell))
             if 0 <= i < dims[g, 0] and 0 <= j < dims[g, 1] and 0 <= k < dims[g, 2]:
                 if cells[offsets[g] + (i * dims[g, 1] + j) * dims[g, 2] + k]:
                     near[p] = True
@@ -454,9 +454,11 @@ def _near_binned_kernel(xyz, positions, rotations, local_low, dims, offsets, cel
             lx = rotations[g, 0, 0] * dx + rotations[g, 1, 0] * dy + rotations[g, 2, 0] * dz
             ly = rotations[g, 0, 1] * dx + rotations[g, 1, 1] * dy + rotations[g, 2, 1] * dz
             lz = rotations[g, 0, 2] * dx + rotations[g, 1, 2] * dy + rotations[g, 2, 2] * dz
-            i = int(math.floor((lx - local_low[g, 0]) / cell))
-            j = int(math.floor((ly - local_low[g, 1]) / cell))
-            k = int(math.floor((lz - local_low[g, 2]) / cell))
+            # np.floor is one instruction, math.floor a call of libm's floorf (this loop took a third longer); the
+            # same integer.
+            i = int(np.floor((lx - local_low[g, 0]) / cell))
+            j = int(np.floor((ly - local_low[g, 1]) / cell))
+            k = int(np.floor((lz - local_low[g, 2]) / cell))
             if 0 <= i < dims[g, 0] and 0 <= j < dims[g, 1] and 0 <= k < dims[g, 2]:
                 if cells[offsets[g] + (i * dims[g, 1] + j) * dims[g, 2] + k]:
                     near[p] = True
