@@ -18,7 +18,7 @@ maximum reaches), and the 8 boxes of a group (or block, or chunk) are one
 (8, 8) row of corners and maxima, so the 8 bounds of a level are computed in one
 vector pass and a leaf's 32 distances in four. On a 640x480 frame's 83k points
 (AMD EPYC, AVX2) 1024 picks took 3.3 ms where the scalar layout of 16-point
-leaves took 7.7 (interleaved in one process): 1.0 ms builds the order, 0.4 the
+leaves took 7.7 (interleaved in one process): 0.8 ms builds the order, 0.35 the
 leaves, the rest is the loop, which computes about 960 distances an iteration
 (30 leaves), of which some 480 are lowered.
 
