@@ -359,8 +359,12 @@ def test_non_rigid_extrinsics_are_refused():
 def test_intrinsics_of_another_image_size_are_refused():
     # a 1280x720 stream's intrinsics (principal point near (640, 360)) given with a 640x480 image
     message = calibration_error({"cameras": {"top": entry(fx=920.0, fy=920.0, cx=641.2, cy=362.5)}})
-    assert "principal point (641.2, 362.5) lies outside the 640x480 image" in message
+    assert "principal point (641.2, 362.5) is 50% of the image's size from the centre of the 640x480" in message
     assert "do not match the image size" in message
+    # an 848x480 stream's (a D435's ppx ~424): inside the 640-wide image, but 16% of its width off centre
+    assert "is 16% of the image's size" in calibration_error({"cameras": {"top": entry(cx=423.6, cy=240.8)}})
+    # a D435's own, 1.5% off centre, is fine
+    assert parse_calibration({"cameras": {"top": entry(cx=329.4, cy=243.9)}})["top"].cx == 329.4
     assert "focal lengths must be positive" in calibration_error({"cameras": {"top": entry(fx=-615.0)}})
     assert "min_depth < max_depth" in calibration_error({"cameras": {"top": entry(min_depth=5.0)}})
     assert "depth_scale must be positive" in calibration_error({"cameras": {"top": entry(depth_scale=0.0)}})

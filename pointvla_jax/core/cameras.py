@@ -45,6 +45,8 @@ DISTORTION_MODELS = ("none", "brown_conrady", "inverse_brown_conrady")
 CONVENTIONS = ("opencv", "opengl")
 # The vendor's iteration count ("10 iterations determined empirically", src/rs.cpp).
 UNDISTORT_ITERATIONS = 10
+# The principal point's largest distance from the image centre, as a fraction of the image's width / height.
+MAX_PRINCIPAL_POINT_OFFSET = 0.12
 REQUIRED_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "extrinsics")
 OPTIONAL_FIELDS = {"distortion": {"model": "none", "coeffs": [0.0] * 5}, "depth_scale": 1.0, "min_depth": 0.0,
                    "max_depth": 10.0, "convention": "opencv"}
@@ -109,11 +111,15 @@ class DepthCamera:
             object.__setattr__(self, field, float(value))
         if self.fx <= 0 or self.fy <= 0:
             raise CalibrationError(f"{where}: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-        # RealSense's principal point lies inside the image; one far outside is a calibration of another size.
-        if not (-0.5 <= self.cx <= self.width - 0.5 and -0.5 <= self.cy <= self.height - 0.5):
+        # A depth camera's principal point lies within a few percent of the image's centre (a D435's within 2%);
+        # one far from it belongs to a calibration of another size, e.g. 848x480 intrinsics (ppx ~424) given
+        # with a 640x480 frame.
+        off = max(abs(self.cx - (self.width - 1) / 2) / self.width, abs(self.cy - (self.height - 1) / 2) / self.height)
+        if off > MAX_PRINCIPAL_POINT_OFFSET:
             raise CalibrationError(
-                f"{where}: principal point ({self.cx:g}, {self.cy:g}) lies outside the {self.width}x{self.height} "
-                f"image: the intrinsics do not match the image size (intrinsics of another resolution?)")
+                f"{where}: principal point ({self.cx:g}, {self.cy:g}) is {off:.0%} of the image's size from the "
+                f"centre of the {self.width}x{self.height} image (at most {MAX_PRINCIPAL_POINT_OFFSET:.0%}): the "
+                f"intrinsics do not match the image size (intrinsics of another resolution?)")
         if self.depth_scale <= 0:
             raise CalibrationError(f"{where}: depth_scale must be positive (metres per raw unit), got "
                                    f"{self.depth_scale}")
