@@ -60,10 +60,10 @@ from pointvla_jax.sim.tasks import TASKS, state_names
 
 # Each suite's defaults of the flags left unset (None): its scenes' cameras, sizes, crop box and cloud.
 SUITE_DEFAULTS = {
-    "aloha": dict(tasks=["transfer_cube", "insertion"], cameras=["top", "left_wrist", "right_wrist"],
+    "aloha": dict(name="aloha_sim_fewshot", tasks=["transfer_cube", "insertion"], cameras=["top", "left_wrist", "right_wrist"],
                   image_size=[120, 160], point_cloud_cameras=["top"], num_points=1024, sampling="uniform",
                   crop_low=list(DEFAULT_CROP_LOW), crop_high=list(DEFAULT_CROP_HIGH), robot_filter="kinematic"),
-    "metaworld": dict(tasks=list(metaworld_tasks.BENCHMARK_TASKS), cameras=["corner2"], image_size=[128, 128],
+    "metaworld": dict(name="metaworld_fewshot", tasks=list(metaworld_tasks.BENCHMARK_TASKS), cameras=["corner2"], image_size=[128, 128],
                       point_cloud_cameras=["corner2"], num_points=512, sampling="farthest",
                       crop_low=list(metaworld_tasks.DEFAULT_CROP_LOW),
                       crop_high=list(metaworld_tasks.DEFAULT_CROP_HIGH),
@@ -93,7 +93,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "the 22 Medium, Hard and Very hard tasks)")
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--output", required=True, help="parent folder of the dataset")
-    parser.add_argument("--name", default="aloha_sim_fewshot", help="dataset name (folder under --output)")
+    parser.add_argument("--name", default=None, help="dataset name (folder under --output; aloha_sim_fewshot, "
+                        "Meta-World: metaworld_fewshot)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-attempts-factor", type=float, default=2.0,
                         help="give up on a task after this many times --episodes-per-task attempts")
