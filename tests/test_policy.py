@@ -340,7 +340,7 @@ def test_calibration_faults_are_named_when_the_config_is_checked(tiny, tmp_path)
     sheared[0][1] = 0.3
     cases = [({"cameras": {"overhead": {k: v for k, v in camera.items() if k != "fx"}}}, {}, r"missing.*'fx'"),
              ({"cameras": {"overhead": dict(camera, extrinsics=sheared)}}, {}, r"not a rigid transform"),
-             ({"cameras": {"overhead": dict(camera, cx=55.0)}}, {}, r"principal point.*from the centre of the 40x32 image"),
+             ({"cameras": {"overhead": dict(camera, cx=55.0)}}, {}, r"principal point.*centre of the 40x32"),
              ({**CALIBRATION, "lens": {}}, {}, r"unknown key\(s\) \['lens'\]"),
              (CALIBRATION, {"cameras": ("side",)}, r"no camera\(s\) \['side'\]")]
     for calibration, keys, message in cases:

@@ -60,14 +60,14 @@ from pointvla_jax.sim.tasks import TASKS, state_names
 
 # Each suite's defaults of the flags left unset (None): its scenes' cameras, sizes, crop box and cloud.
 SUITE_DEFAULTS = {
-    "aloha": dict(name="aloha_sim_fewshot", tasks=["transfer_cube", "insertion"], cameras=["top", "left_wrist", "right_wrist"],
-                  image_size=[120, 160], point_cloud_cameras=["top"], num_points=1024, sampling="uniform",
-                  crop_low=list(DEFAULT_CROP_LOW), crop_high=list(DEFAULT_CROP_HIGH), robot_filter="kinematic"),
-    "metaworld": dict(name="metaworld_fewshot", tasks=list(metaworld_tasks.BENCHMARK_TASKS), cameras=["corner2"], image_size=[128, 128],
-                      point_cloud_cameras=["corner2"], num_points=512, sampling="farthest",
+    "aloha": dict(name="aloha_sim_fewshot", tasks=["transfer_cube", "insertion"],
+                  cameras=["top", "left_wrist", "right_wrist"], image_size=[120, 160], point_cloud_cameras=["top"],
+                  num_points=1024, sampling="uniform", crop_low=list(DEFAULT_CROP_LOW),
+                  crop_high=list(DEFAULT_CROP_HIGH), robot_filter="kinematic"),
+    "metaworld": dict(name="metaworld_fewshot", tasks=list(metaworld_tasks.BENCHMARK_TASKS), cameras=["corner2"],
+                      image_size=[128, 128], point_cloud_cameras=["corner2"], num_points=512, sampling="farthest",
                       crop_low=list(metaworld_tasks.DEFAULT_CROP_LOW),
-                      crop_high=list(metaworld_tasks.DEFAULT_CROP_HIGH),
-                      robot_filter="none"),
+                      crop_high=list(metaworld_tasks.DEFAULT_CROP_HIGH), robot_filter="none"),
 }
 
 SEED_STRIDE_TASK = 10_000
