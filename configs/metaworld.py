@@ -22,6 +22,9 @@ any step (Meta-World's `info["success"]`), 20 fixed configurations per task draw
         --config.eval.sim.first_seed=6000000 --config.eval.sim.tasks="('pick-place', 'shelf-place')" \
         --config.num_episodes=10
 
+Result so far (experiments/metaworld/README.md): the demos are made (every task reached its 10 and 40); the 2D base
+trained by `:base` (6000 steps, 1 h 49 min on 2 cores) completes 0/18 checked episodes, so the arms are not run yet.
+
 The argument after the colon is `init_checkpoint` (default: the 2D base's export, /tmp/pointvla_mw_base/export),
 then any OPTIONS. The recipe of the arms is configs/sim_height.py's: the VLM and the expert frozen but the
 expert's final layer, the point encoder and the injector (blocks 1-5 of 8) trained; the control trains the final
