@@ -16,18 +16,9 @@ episodes paired by task and seed) and per group.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
-from pointvla_jax.eval.compare import (
-    compare,
-    load_sim_results,
-    mcnemar_exact_p_value,
-    parse_named_paths,
-    report_main,
-    write_json_table_and_plot,
-)
+from pointvla_jax.eval.compare import compare, mcnemar_exact_p_value, named_runs_main
 from pointvla_jax.sim import metaworld_tasks
 
 TABLE_FILES = ("benchmark.json", "benchmark.md", "benchmark.png")
@@ -129,27 +120,17 @@ def plot(table: dict, path: str) -> None:
     plt.close(fig)
 
 
+def _report(results: dict[str, dict]):
+    for name, result in results.items():
+        unknown = [s for s in result["scenes"] if s.split("/")[0] not in metaworld_tasks.INSTRUCTIONS]
+        if unknown:
+            raise ValueError(f"{name}: scenes {unknown} are not Meta-World tasks (this table is Meta-World's; "
+                             f"python -m pointvla_jax.eval.compare compares any runs)")
+    return benchmark_table(results), markdown, plot
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m pointvla_jax.eval.benchmark_table",
-                                     description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="example:\n  " + __doc__.split("\n\n")[1].strip())
-    parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py Meta-World output or its sim.json")
-    parser.add_argument("--output_dir", required=True, help="where benchmark.json, .md and .png go")
-
-    def work(args):
-        results = {name: load_sim_results(path) for name, path in parse_named_paths(args.runs).items()}
-        for name, result in results.items():
-            unknown = [s for s in result["scenes"] if s.split("/")[0] not in metaworld_tasks.INSTRUCTIONS]
-            if unknown:
-                raise ValueError(f"{name}: scenes {unknown} are not Meta-World tasks (this table is Meta-World's; "
-                                 f"python -m pointvla_jax.eval.compare compares any runs)")
-        table = benchmark_table(results)
-        paths = write_json_table_and_plot(table, args.output_dir, TABLE_FILES, markdown, plot)
-        print(markdown(table), end="")
-        print("wrote " + ", ".join(paths.values()))
-
-    report_main(parser, argv, work)
+    named_runs_main("python -m pointvla_jax.eval.benchmark_table", __doc__, TABLE_FILES, argv, _report)
 
 
 if __name__ == "__main__":

@@ -215,21 +215,29 @@ def report_main(parser: argparse.ArgumentParser, argv, work) -> None:
         parser.exit(1, f"{parser.prog}: a run is not an eval.py sim output ({type(error).__name__}: {error})\n")
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m pointvla_jax.eval.compare", description=__doc__.split("\n\n")[0],
+def named_runs_main(prog: str, doc: str, files: Sequence[str], argv, report) -> None:
+    """The main of a report over NAME=PATH sim results (`doc`: its module docstring, whose first two paragraphs are
+    the description and the example): loads every run, writes `report(results)`'s (report, table, plot) as
+    `files` (json, md, png) under --output_dir and prints the table; bad input as `report_main`."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="example:\n  " + __doc__.split("\n\n")[1].strip())
+                                     epilog="example:\n  " + doc.split("\n\n")[1].strip())
     parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py sim output directory or its sim.json")
-    parser.add_argument("--output_dir", required=True, help="where compare.json, compare.md and compare.png go")
+    parser.add_argument("--output_dir", required=True, help=f"where {', '.join(files)} go")
 
     def work(args):
         results = {name: load_sim_results(path) for name, path in parse_named_paths(args.runs).items()}
-        comparison = compare(results)
-        paths = write_comparison(comparison, args.output_dir)
-        print(markdown_table(comparison), end="")
+        result, table, plot = report(results)
+        paths = write_json_table_and_plot(result, args.output_dir, files, table, plot)
+        print(table(result), end="")
         print("wrote " + ", ".join(paths.values()))
 
     report_main(parser, argv, work)
+
+
+def main(argv=None) -> None:
+    named_runs_main("python -m pointvla_jax.eval.compare", __doc__, COMPARE_FILES, argv,
+                    lambda results: (compare(results), markdown_table, plot_comparison))
 
 
 if __name__ == "__main__":
