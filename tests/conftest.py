@@ -177,3 +177,14 @@ LONGEST_FILES_FIRST = (
 def pytest_collection_modifyitems(config, items):
     rank = {name: index for index, name in enumerate(LONGEST_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
+
+
+@pytest.fixture(scope="module")
+def sim():
+    """call(fn, *args): `fn(*args)` in one spawned worker process per test module, for MuJoCo work (its EGL renderer
+    and TensorFlow, which the data tests import here, crash in one process; tests/sim_workers.py)."""
+    import concurrent.futures
+    import multiprocessing
+
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=600)

@@ -5,9 +5,7 @@ MuJoCo's own ray caster, the 9-D state, scripted-expert demonstrations, the epis
 MuJoCo work runs in a spawned worker (tests/metaworld_workers.py); this process checks the data.
 """
 
-import concurrent.futures
 import json
-import multiprocessing
 import os
 
 import metaworld_workers
@@ -19,12 +17,6 @@ from pointvla_jax.sim import metaworld_tasks
 from pointvla_jax.sim.config import SimConfig, Variant
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-@pytest.fixture(scope="module")
-def sim():
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=300)
 
 
 def test_task_facts(sim):

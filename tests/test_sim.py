@@ -5,8 +5,6 @@ only checks the returned data. The RLDS dataset make_demos writes is checked in 
 from the demo its smoke run trains on.
 """
 
-import concurrent.futures
-import multiprocessing
 import os
 
 import numpy as np
@@ -14,12 +12,6 @@ import pytest
 import sim_workers
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-@pytest.fixture(scope="module")
-def sim():
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=300)
 
 
 def test_point_cloud_lands_on_the_box(sim):

@@ -6,8 +6,6 @@ and by the dataset check here, and MuJoCo's EGL renderer crash when they share o
 functions are this module's, and return plain numpy data.
 """
 
-import concurrent.futures
-import multiprocessing
 import os
 
 import numpy as np
@@ -269,12 +267,6 @@ def robot_free_cloud(seed: int) -> dict:
             "robot_free": camera.world_points(env.physics, ["top"], (240, 320), exclude_geoms=robot),
             "box": env.physics.named.data.xpos["box"].copy(),
             "clouds": [(o.point_cloud, o.point_mask) for o in (first, env.observe())]}
-
-
-@pytest.fixture(scope="module")
-def sim():
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=600)
 
 
 # --- configuration (no MuJoCo) ---
