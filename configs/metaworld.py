@@ -15,6 +15,7 @@ any step (Meta-World's `info["success"]`), 20 fixed configurations per task draw
     python train.py --config configs/metaworld.py:base           # the 2D base: /tmp/pointvla_mw_base/export
     python train.py --config configs/metaworld.py                # PointVLA:    /tmp/pointvla_mw/export
     python train.py --config configs/metaworld.py:control        # its control: /tmp/pointvla_mw_2d/export
+    python train.py --config configs/metaworld.py:points_only    # the point-only row: /tmp/pointvla_mw_points/export
     python eval.py --config configs/metaworld.py --config.checkpoint=experiments/metaworld/export_pointvla
     python eval.py --config configs/metaworld.py:control --config.checkpoint=experiments/metaworld/export_2d
     # other configurations, fewer tasks:
@@ -22,8 +23,9 @@ any step (Meta-World's `info["success"]`), 20 fixed configurations per task draw
         --config.eval.sim.first_seed=6000000 --config.eval.sim.tasks="('pick-place', 'shelf-place')" \
         --config.num_episodes=10
 
-Result so far (experiments/metaworld/README.md): the demos are made (every task reached its 10 and 40); the 2D base
-trained by `:base` (6000 steps, 1 h 49 min on 2 cores) completes 0/18 checked episodes, so the arms are not run yet.
+Result (experiments/metaworld/README.md): PointVLA 4/440 against its control's 2/440 over the 22 tasks x 20
+configurations (McNemar p = 0.63), far below DP3's published group means: the 2D base trained by `:base` (6000
+steps, 1 h 49 min on 2 cores) does not act, even on its own training configurations, and both arms inherit that.
 
 The argument after the colon is `init_checkpoint` (default: the 2D base's export, /tmp/pointvla_mw_base/export),
 then any OPTIONS. The recipe of the arms is configs/sim_height.py's: the VLM and the expert frozen but the
@@ -37,7 +39,7 @@ from configs import sim_2d, sim_height
 from pointvla_jax.cli.config import parse_config_arg
 from pointvla_jax.sim import metaworld_tasks
 
-OPTIONS = ("base", "control", "smoke")
+OPTIONS = ("base", "control", "points_only", "smoke")
 CAMERA = "corner2"
 BASE_DEMOS = "/tmp/mw_demos_base/metaworld_base/1.0.0"
 FEWSHOT_DEMOS = "/tmp/mw_demos_fewshot/metaworld_fewshot/1.0.0"
@@ -57,11 +59,16 @@ def get_config(arg=None):
                (configs/sim_2d.py's model and optimizer). Own workdir, output_dir
       control  the equal-budget 2D control: from the base, the expert's final layer alone trained on the
                10-per-task demos, no point branch
+      points_only  DP3's design on our parts, the row beside the arms: no image and no pre-trained weight, the
+               cloud (through the point encoder and an injector into every expert block) the policy's only
+               view of the scene, the prompt still naming the task; everything trained from scratch on the
+               10-per-task demos, the arms' steps, batch and optimizer. Own workdir, output_dir
       smoke    the CI-sized variant (tests/test_metaworld.py): one small model, 2 steps, one 10-step episode
                of pick-place
     """
     options, init_checkpoint = parse_config_arg(arg, "configs/metaworld.py", OPTIONS, path="init_checkpoint",
-                                                exclusive=[("base", "control")])
+                                                exclusive=[("base", "control"), ("base", "points_only"),
+                                                           ("control", "points_only")])
     config = sim_2d.get_config("top")
     config.workdir = "/tmp/pointvla_mw"
     config.output_dir = "/tmp/mw_eval"
@@ -115,6 +122,15 @@ def get_config(arg=None):
         config.freeze.trainable = ("expert/final_layer/*",)
         config.workdir = "/tmp/pointvla_mw_2d"
         config.output_dir = "/tmp/mw_eval_2d"
+    if "points_only" in options:
+        config.init_checkpoint = ""
+        config.workdir = "/tmp/pointvla_mw_points"
+        config.output_dir = "/tmp/mw_eval_points"
+        config.processor.camera_sizes = ml_collections.ConfigDict({})
+        config.model.expert.inject_blocks = tuple(range(config.model.expert.depth))
+        del config["freeze"]
+        config.freeze = ml_collections.ConfigDict({"frozen": ("vlm/visual/*",), "trainable": ()})  # no image
+        sim.cameras = ml_collections.ConfigDict({})
     if "smoke" in options:
         _shrink_for_smoke_test(config)
     return config
@@ -128,7 +144,8 @@ def _shrink_for_smoke_test(config: ml_collections.ConfigDict) -> None:
     config.optimizer.warmup_steps = 1
     if config.model.expert.inject_blocks:
         config.model.expert.inject_blocks = (1,)
-    config.processor.camera_sizes = ml_collections.ConfigDict({CAMERA: (56, 56)})
+    if config.processor.camera_sizes:
+        config.processor.camera_sizes = ml_collections.ConfigDict({CAMERA: (56, 56)})
     sim = config.eval.sim
     sim.tasks = ("pick-place",)
     sim.image_size = (48, 48)

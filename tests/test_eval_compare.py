@@ -100,3 +100,33 @@ def test_paired_counts_follow_the_seeds_and_refuse_other_episodes():
     model["scenes"]["transfer_cube/standard"]["episodes"].reverse()
     with pytest.raises(ValueError, match="not the same seeds in the same order"):
         compare.compare({"control": reference, "PointVLA": model})
+
+
+def test_shards_of_one_run_merge_and_disagreeing_shards_are_refused(tmp_path):
+    def shard(name, scenes, **header):
+        result = {**sim_result(scenes, uses_points=True), "checkpoint": "/x/export", "execute_steps": 8, **header}
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "sim.json").write_text(json.dumps(result))
+        return str(tmp_path / name)
+
+    first = shard("a", {"push/standard": [True, False, False]})
+    second = shard("b", {"hammer/standard": [True, True, False], "soccer/standard": [False] * 3})
+    merged = compare.load_run(f"{first},{second}")
+    assert sorted(merged["scenes"]) == ["hammer/standard", "push/standard", "soccer/standard"]
+    assert merged["shards"] == [first, second] and merged["seeds"] == [900_000, 900_001, 900_002]
+    reference = shard("ref", {"push/standard": [False] * 3, "hammer/standard": [False] * 3,
+                              "soccer/standard": [False] * 3})
+    compare.main([f"2D={reference}", f"PointVLA={first},{second}", "--output_dir", str(tmp_path / "out")])
+    paired = json.loads((tmp_path / "out" / "compare.json").read_text())["paired"]
+    assert [paired[s]["PointVLA"]["only_model"] for s in ("push/standard", "hammer/standard")] == [1, 2]
+
+    other_checkpoint = shard("c", {"basketball/standard": [True] * 3}, checkpoint="/y/export")
+    with pytest.raises(ValueError, match=r"not shards of one evaluation: their 'checkpoint' differ"):
+        compare.load_run(f"{first},{other_checkpoint}")
+    other_steps = shard("d", {"basketball/standard": [True] * 3}, execute_steps=4)
+    with pytest.raises(ValueError, match="'execute_steps' differ"):
+        compare.load_run(f"{first},{other_steps}")
+    with pytest.raises(ValueError, match=r"repeats scene\(s\) \['push/standard'\]"):
+        compare.load_run(f"{first},{shard('e', {'push/standard': [True] * 3})}")
+    with pytest.raises(ValueError, match="named twice"):
+        compare.load_run(f"{first},{first}")

@@ -185,6 +185,24 @@ def test_arms_differ_only_by_the_point_branch_and_base_is_from_scratch():
     assert point.eval.sim.first_seed // 50 > 900_000 // 50  # no evaluated configuration is a demo's
 
 
+def test_points_only_row_sees_the_scene_through_its_cloud_alone():
+    from configs import metaworld
+
+    point, points_only = metaworld.get_config(), metaworld.get_config("points_only")
+    assert points_only.init_checkpoint == "" and dict(points_only.processor.camera_sizes) == {}
+    assert dict(points_only.eval.sim.cameras) == {} and points_only.eval.sim.point_cloud_cameras == ("corner2",)
+    assert points_only.model.expert.inject_blocks == tuple(range(points_only.model.expert.depth))
+    assert points_only.freeze.frozen == ("vlm/visual/*",) and points_only.freeze.trainable == ()
+    same = ("num_steps", "batch_size", "optimizer", "num_episodes")
+    assert {key for key in same if point[key] != points_only[key]} == set()
+    data, data_of_points_only = point.data.to_dict(), points_only.data.to_dict()
+    assert data.pop("cameras") == {"corner2": (84, 84)} and data_of_points_only.pop("cameras") == {}
+    assert data == data_of_points_only  # the same 10 demos per task, the same cloud
+    assert points_only.workdir != point.workdir and points_only.output_dir != point.output_dir
+    with pytest.raises(ValueError, match="points_only"):
+        metaworld.get_config("control,points_only")
+
+
 def _sim_json(path, successes: dict[str, list[bool]], seeds) -> str:
     scenes = {f"{task}/standard": {"task": task, "variant": "standard", "success_rate": float(np.mean(wins)),
                                    "average_stages_completed": float(np.mean(wins)), "average_length": 100.0,

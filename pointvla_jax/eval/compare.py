@@ -3,7 +3,9 @@
     python -m pointvla_jax.eval.compare 2D=/tmp/sim_eval_2d PointVLA=/tmp/sim_eval_pointvla \
         --output_dir /tmp/sim_compare
 
-Each argument is NAME=PATH, PATH an `eval.py` output directory (or its `sim.json`). Writes
+Each argument is NAME=PATH, PATH an `eval.py` output directory (or its `sim.json`), or PATH1,PATH2,... the
+shards of one run: the same checkpoint and seeds evaluated by several processes, each on its own scenes
+(`--config.eval.sim.tasks`), merged into one (`merge_sim_shards`). Writes
 DIR/compare.json (per scene and model: success rate with its 95% Wilson interval, average stages
 completed, average length, and for photo scenes the reaches and grasp attempts), DIR/compare.md (the
 same as a Markdown table) and DIR/compare.png (success rates with their intervals, grouped by scene).
@@ -58,6 +60,40 @@ def load_sim_results(path: str) -> dict:
         raise ValueError(f"{file}: the evaluation did not finish (complete: false; scenes done: "
                          f"{sorted(result.get('scenes', {}))}); rerun it before comparing")
     return result
+
+
+# What every shard of one evaluation must agree on: the same policy, run the same way, on the same seeds.
+SHARD_KEYS = ("checkpoint", "policy_server", "reasoning", "num_episodes", "uses_point_cloud", "execution",
+              "execute_steps", "inference_delay", "rtc", "seeds")
+
+
+def merge_sim_shards(shards: dict[str, dict]) -> dict:
+    """One evaluation run as several `eval.py` processes (each its own `--config.eval.sim.tasks`, e.g. on other
+    machines) as one sim result: {path: sim.json} → the first's header with every shard's scenes and "shards"
+    (the paths). Refuses shards that disagree on a key of SHARD_KEYS or that share a scene."""
+    (first_path, merged), *rest = shards.items()
+    merged = {**merged, "scenes": dict(merged["scenes"]), "shards": list(shards)}
+    for path, shard in rest:
+        for key in SHARD_KEYS:
+            if shard.get(key) != merged.get(key):
+                raise ValueError(f"{path} and {first_path} are not shards of one evaluation: their {key!r} differ "
+                                 f"({shard.get(key)!r} vs {merged.get(key)!r})")
+        shared = sorted(set(shard["scenes"]) & set(merged["scenes"]))
+        if shared:
+            raise ValueError(f"{path} repeats scene(s) {shared} of an earlier shard: each scene may come from one "
+                             "shard only")
+        merged["scenes"].update(shard["scenes"])
+    return merged
+
+
+def load_run(path: str) -> dict:
+    """`load_sim_results(path)`, or for PATH1,PATH2,... (one run's shards) `merge_sim_shards` of each."""
+    paths = [p for p in path.split(",") if p]
+    if len(paths) == 1:
+        return load_sim_results(paths[0])
+    if len(set(paths)) != len(paths):
+        raise ValueError(f"{path!r}: a shard is named twice")
+    return merge_sim_shards({p: load_sim_results(p) for p in paths})
 
 
 def mcnemar_exact_p_value(only_reference: int, only_model: int) -> float:
@@ -222,11 +258,12 @@ def named_runs_main(prog: str, doc: str, files: Sequence[str], argv, report) -> 
     parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="example:\n  " + doc.split("\n\n")[1].strip())
-    parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py sim output directory or its sim.json")
+    parser.add_argument("runs", nargs="+", help="NAME=PATH, PATH an eval.py sim output directory or its sim.json, "
+                                                "or PATH1,PATH2,... the shards of one run (split by task list)")
     parser.add_argument("--output_dir", required=True, help=f"where {', '.join(files)} go")
 
     def work(args):
-        results = {name: load_sim_results(path) for name, path in parse_named_paths(args.runs).items()}
+        results = {name: load_run(path) for name, path in parse_named_paths(args.runs).items()}
         result, table, plot = report(results)
         paths = write_json_table_and_plot(result, args.output_dir, files, table, plot)
         print(table(result), end="")
