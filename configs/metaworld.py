@@ -25,7 +25,8 @@ any step (Meta-World's `info["success"]`), 20 fixed configurations per task draw
 
 Result (experiments/metaworld/README.md): PointVLA 4/440 against its control's 2/440 over the 22 tasks x 20
 configurations (McNemar p = 0.63), far below DP3's published group means: the 2D base trained by `:base` (6000
-steps, 1 h 49 min on 2 cores) does not act, even on its own training configurations, and both arms inherit that.
+steps, 1 h 49 min on 2 cores) does not act, even on its own training configurations, and both arms inherit that;
+`:points_only` from scratch completes 10/440.
 
 The argument after the colon is `init_checkpoint` (default: the 2D base's export, /tmp/pointvla_mw_base/export),
 then any OPTIONS. The recipe of the arms is configs/sim_height.py's: the VLM and the expert frozen but the
