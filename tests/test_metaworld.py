@@ -237,3 +237,39 @@ def test_benchmark_table_groups_tasks_and_pairs_all_episodes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([f"a={aloha}", "--output_dir", str(tmp_path / "t2")])
     assert "not Meta-World tasks" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, export", [("", "export_pointvla"), ("control", "export_2d")])
+def test_shipped_metaworld_exports_read_what_their_config_feeds_them(option, export):
+    """experiments/metaworld's exports match configs/metaworld.py: its camera and, for PointVLA, its cloud."""
+    from configs import metaworld
+
+    config = metaworld.get_config(option or None)
+    with open(os.path.join(REPO, "experiments", "metaworld", export, "policy.json")) as f:
+        metadata = json.load(f)
+    assert metadata["cameras"] == {camera: list(size) for camera, size in config.data.cameras.items()}
+    points = metadata["point_cloud"]
+    if option == "control":
+        assert points is None
+    else:
+        wanted = config.data.point_cloud
+        assert {key: points[key] for key in ("num_points", "point_dim", "sampling")} == \
+            {key: wanted[key] for key in ("num_points", "point_dim", "sampling")}
+        assert (tuple(points["crop_low"]), tuple(points["crop_high"])) == (wanted.crop_low, wanted.crop_high)
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("export", ["export_pointvla", "export_2d"])
+def test_shipped_metaworld_export_runs_through_the_contract_command(tmp_path, export):
+    """`eval.py --config configs/metaworld.py --config.checkpoint=EXPORT` with the issue's overrides, as shipped."""
+    run = command_runner(tmp_path)
+    run("eval.py", "--config", os.path.join(REPO, "configs", "metaworld.py"),
+        f"--config.checkpoint={os.path.join(REPO, 'experiments', 'metaworld', export)}",
+        f"--config.output_dir={tmp_path / 'eval'}", "--config.num_episodes=1", "--config.eval.sim.max_steps=16",
+        "--config.eval.sim.first_seed=6000000", "--config.eval.sim.tasks=('pick-place',)")
+    result = json.loads((tmp_path / "eval" / "sim.json").read_text())
+    assert result["complete"] and result["uses_point_cloud"] == (export == "export_pointvla")
+    scene = result["scenes"]["pick-place/standard"]
+    assert scene["num_episodes"] == 1 and 0.0 <= scene["success_rate"] <= 1.0
+    episode, = scene["episodes"]
+    assert episode["seed"] == 6_000_000 and episode["length"] == 16 and episode["num_queries"] == 2
