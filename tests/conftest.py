@@ -6,6 +6,7 @@ import shutil
 import tempfile
 
 from command_helpers import FAST_COMPILE_XLA_FLAGS  # noqa: E402  (imports neither jax nor the package)
+from spawned_worker import SpawnedWorker  # noqa: E402  (neither does this)
 
 # Must happen before jax is imported anywhere. The tests' programs are tiny, so most of their time is XLA:CPU
 # compiling: LLVM's optimisation of the generated kernels is skipped (FAST_COMPILE_XLA_FLAGS), as a CPU dry run
@@ -182,9 +183,8 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="module")
 def sim():
     """call(fn, *args): `fn(*args)` in one spawned worker process per test module, for MuJoCo work (its EGL renderer
-    and TensorFlow, which the data tests import here, crash in one process; tests/sim_workers.py)."""
-    import concurrent.futures
-    import multiprocessing
-
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        yield lambda fn, *args: pool.submit(fn, *args).result(timeout=600)
+    and TensorFlow, which the data tests import here, crash in one process; tests/sim_workers.py). A call that
+    takes over 600 s fails its test and kills the worker, never the session (tests/spawned_worker.py)."""
+    worker = SpawnedWorker(timeout_s=600)
+    yield worker
+    worker.close()

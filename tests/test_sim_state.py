@@ -5,14 +5,13 @@ MuJoCo work runs in a spawned worker process or in the commands' own processes (
 other tests of the session, and MuJoCo's EGL renderer crash when they share one).
 """
 
-import concurrent.futures
 import json
-import multiprocessing
 import os
 
 import numpy as np
 import pytest
 from command_helpers import REPO, command_runner
+from spawned_worker import SpawnedWorker
 
 from pointvla_jax.sim.tasks import TASKS, state_names
 
@@ -49,9 +48,11 @@ def record_then_replay_in_closed_loop(seed: int) -> dict:
 
 @pytest.fixture(scope="module")
 def replay():
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
-        yield pool.submit(record_then_replay_in_closed_loop, 0).result(timeout=300)
+    worker = SpawnedWorker(timeout_s=300)
+    try:
+        yield worker(record_then_replay_in_closed_loop, 0)
+    finally:
+        worker.close()
 
 
 def test_demo_recording_and_closed_loop_give_the_same_state_vector(replay):
