@@ -14,6 +14,7 @@ from __future__ import annotations
 import concurrent.futures
 import ctypes
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import sys
@@ -61,10 +62,9 @@ class SpawnedWorker:
         self._pool = self._pid = None
         if pool is None:
             return
+        # The pool's own thread reaps the worker too, so its end is read from its sentinel, not from join().
+        process = next((child for child in multiprocessing.active_children() if child.pid == pid), None)
         pool.shutdown(wait=False, cancel_futures=True)
-        for process in multiprocessing.active_children():
-            if process.pid == pid:
-                process.join(grace_s)
-                if process.is_alive():
-                    process.kill()
-                    process.join()
+        if process is not None and not multiprocessing.connection.wait([process.sentinel], grace_s):
+            process.kill()
+            multiprocessing.connection.wait([process.sentinel], EXIT_GRACE_S)
