@@ -184,7 +184,7 @@ def pytest_collection_modifyitems(config, items):
 def sim():
     """call(fn, *args): `fn(*args)` in one spawned worker process per test module, for MuJoCo work (its EGL renderer
     and TensorFlow, which the data tests import here, crash in one process; tests/sim_workers.py). A call that
-    takes over 600 s fails its test and kills the worker, never the session (tests/spawned_worker.py)."""
+    takes over 600 s fails its test and its worker is killed: no call can hold the session (tests/spawned_worker.py)."""
     worker = SpawnedWorker(timeout_s=600)
     yield worker
     worker.close()

@@ -20,6 +20,7 @@ def running(pid: int) -> bool:
 
 
 def wait_until_gone(pid: int, seconds: float = 10.0) -> bool:
+    """Whether `pid` ends within `seconds` (a killed process's pipes close a moment before it is a zombie)."""
     deadline = time.monotonic() + seconds
     while running(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -46,7 +47,7 @@ def test_returns_raises_and_a_hung_call_kills_the_worker():
         started = time.monotonic()
         with pytest.raises(TimeoutError, match=r"time\.sleep\(30,\) did not return within 1\.5 s .* killed"):
             worker(time.sleep, 30)
-        assert time.monotonic() - started < 10 and not running(first)
+        assert time.monotonic() - started < 10 and wait_until_gone(first, seconds=5)
         second = worker(os.getpid)  # the next call starts a fresh worker
         assert second != first and running(second)
     finally:
@@ -63,7 +64,7 @@ def test_closing_a_busy_worker_kills_it_rather_than_waiting():
         time.sleep(0.01)
     started = time.monotonic()
     worker.close(grace_s=0.5)
-    assert time.monotonic() - started < 5 and not running(pid)
+    assert time.monotonic() - started < 5 and wait_until_gone(pid, seconds=5)
 
 
 def test_the_worker_dies_with_the_process_that_started_it():
