@@ -65,6 +65,20 @@ def absl_verbosity_restored():
     absl_logging.set_verbosity(before)
 
 
+@pytest.fixture(autouse=True)
+def normal_scheduling_kept():
+    """A test may not leave the test process at real-time scheduling: a library that sets it (SVT-AV1's encoder
+    does, run as root: tests/lerobot_fixture.py:scheduling_restored) would pass it on to every thread and
+    process started later, and on 2 cores without real-time throttling a spinning real-time thread starves
+    the rest. Restored, then the test fails by name."""
+    yield
+    policy, parameters = os.sched_getscheduler(0), os.sched_getparam(0)
+    if policy != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        pytest.fail(f"the test left its thread at scheduling policy {policy} (SCHED_OTHER is {os.SCHED_OTHER}), "
+                    f"priority {parameters.sched_priority}; restore it where it is set")
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """A test without the `e2e` mark may not start a Python program: that is what e2e means

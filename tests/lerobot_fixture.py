@@ -7,6 +7,7 @@ mp4) and one as PNG bytes inside the parquet.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -59,11 +60,27 @@ def source_episode(index: int, wrist_size=SIZE) -> dict:
     }
 
 
+@contextlib.contextmanager
+def scheduling_restored():
+    """Restores the calling thread's scheduling policy and priority on exit.
+
+    SVT-AV1's encoder, run as root, moves the thread that drives it to SCHED_FIFO priority 99, and the threads
+    and processes it starts later inherit that. On these 2-core machines (kernel.sched_rt_runtime_us equals the
+    period: no real-time throttling), a real-time thread that spins while it waits starves the normal threads
+    it waits for (the suite then ran half again as long here, and did not finish within CI's limit).
+    """
+    policy, parameters = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, parameters)
+
+
 def _encode_video(path: str, frames: np.ndarray) -> None:
     import av
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    with av.open(path, "w") as container:
+    with scheduling_restored(), av.open(path, "w") as container:
         stream = container.add_stream(av1_encoder(), rate=FPS)
         stream.width, stream.height, stream.pix_fmt = SIZE[1], SIZE[0], "yuv420p"
         for array in frames:
@@ -236,21 +253,34 @@ def quantize_linear_mm(depth_mm: np.ndarray, depth_min: float, depth_max: float)
     return np.clip(np.rint(norm * 4095), 0, 4095).astype(np.uint16)
 
 
+# x265's lossless mode is not always lossless on this content: 4 to 23 of 80 encodes of the two-episode file
+# decoded with one 4x4 block of its last frame wrong (PyAV 18.1; with one thread as with several, frames kept
+# alive or not; the decoder gives the same frames every time). The fixture's promise is a file that holds
+# exactly the codes, so each encode is decoded and checked, and redone when wrong.
+GRAY12_ENCODE_ATTEMPTS = 8
+
+
 def _encode_gray12(path: str, codes: np.ndarray) -> None:
     import av
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    with av.open(path, "w") as container:
-        # lerobot's DepthEncoderConfig options (g 2, x265 lossless). With x265's default GOP instead, this
-        # content decodes with one 4x4 block wrong in an episode-1 frame (PyAV 15.1 and 18.1 alike).
-        stream = container.add_stream("libx265", rate=FPS, options={"g": "2", "crf": "30",
-                                                                     "x265-params": "lossless=1:log-level=error"})
-        stream.width, stream.height, stream.pix_fmt = SIZE[1], SIZE[0], "gray12le"
-        for array in codes:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(array), format="gray12le")):
+    for _ in range(GRAY12_ENCODE_ATTEMPTS):
+        with scheduling_restored(), av.open(path, "w") as container:
+            # lerobot's DepthEncoderConfig options (g 2, x265 lossless).
+            stream = container.add_stream("libx265", rate=FPS, options={"g": "2", "crf": "30",
+                                                                         "x265-params": "lossless=1:log-level=error"})
+            stream.width, stream.height, stream.pix_fmt = SIZE[1], SIZE[0], "gray12le"
+            for array in codes:
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(array), format="gray12le")
+                for packet in stream.encode(frame):
+                    container.mux(packet)
+            for packet in stream.encode():
                 container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+        with av.open(path) as container:
+            written = np.stack([frame.to_ndarray(format="gray12le") for frame in container.decode(video=0)])
+        if np.array_equal(written, codes):
+            return
+    raise RuntimeError(f"x265 wrote {path} lossy in {GRAY12_ENCODE_ATTEMPTS} lossless encodes")
 
 
 def tiff(array: np.ndarray) -> bytes:
