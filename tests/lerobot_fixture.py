@@ -67,7 +67,7 @@ def scheduling_restored():
     SVT-AV1's encoder, run as root, moves the thread that drives it to SCHED_FIFO priority 99, and the threads
     and processes it starts later inherit that. On these 2-core machines (kernel.sched_rt_runtime_us equals the
     period: no real-time throttling), a real-time thread that spins while it waits starves the normal threads
-    it waits for (the suite then ran half again as long here, and did not finish within CI's limit).
+    it waits for (a run here stalled after the 918th test, where CI's run was cut off at its limit).
     """
     policy, parameters = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
@@ -253,9 +253,9 @@ def quantize_linear_mm(depth_mm: np.ndarray, depth_min: float, depth_max: float)
     return np.clip(np.rint(norm * 4095), 0, 4095).astype(np.uint16)
 
 
-# x265's lossless mode is not always lossless on this content: 4 to 23 of 80 encodes of the two-episode file
-# decoded with one 4x4 block of its last frame wrong (PyAV 18.1; with one thread as with several, frames kept
-# alive or not; the decoder gives the same frames every time). The fixture's promise is a file that holds
+# x265's lossless mode is not always lossless on this content: 5 of 60 and 4 of 80 encodes of the two-episode
+# file (23 of 80 with one thread) decoded with one 4x4 block of its last frame wrong (PyAV 18.1; frames kept
+# alive or not; decoding one file gives the same frames every time). The fixture's promise is a file that holds
 # exactly the codes, so each encode is decoded and checked, and redone when wrong.
 GRAY12_ENCODE_ATTEMPTS = 8
 
