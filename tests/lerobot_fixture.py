@@ -214,12 +214,12 @@ def write_lerobot_dataset(root: str, version: str = "v3.0", timestamp_shift: dic
     return episodes
 
 
-def decode_all_frames(path: str) -> np.ndarray:
-    """Every frame of an mp4 in order, rgb24, decoded by PyAV on its own (no seeking, no timestamps)."""
+def decode_all_frames(path: str, pix_fmt: str = "rgb24") -> np.ndarray:
+    """Every frame of an mp4 in order, as `pix_fmt`, decoded by PyAV on its own (no seeking, no timestamps)."""
     import av
 
     with av.open(path) as container:
-        return np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)])
+        return np.stack([frame.to_ndarray(format=pix_fmt) for frame in container.decode(video=0)])
 
 
 # Depth maps (lerobot >= 0.6.1), written by hand into the v3.0 fixture: a 12-bit depth video and raw TIFFs.
@@ -276,9 +276,7 @@ def _encode_gray12(path: str, codes: np.ndarray) -> None:
                     container.mux(packet)
             for packet in stream.encode():
                 container.mux(packet)
-        with av.open(path) as container:
-            written = np.stack([frame.to_ndarray(format="gray12le") for frame in container.decode(video=0)])
-        if np.array_equal(written, codes):
+        if np.array_equal(decode_all_frames(path, "gray12le"), codes):
             return
     raise RuntimeError(f"x265 wrote {path} lossy in {GRAY12_ENCODE_ATTEMPTS} lossless encodes")
 
